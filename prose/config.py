@@ -1,0 +1,170 @@
+"""Typed configuration of every stage, with the defaults of ``shared/docs/method.md``.
+
+Each stage has one pydantic model; :class:`PipelineConfig` nests them. Unknown keys are
+rejected (a typo in an option must not silently fall back to a default). Presets are named
+partial overrides merged onto the defaults (see :data:`PRESETS`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+
+class _Conf(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    def fingerprint(self) -> str:
+        """Stable short hash of the configuration (for artifact reuse)."""
+        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+class CaptureConfig(_Conf):
+    """How uploads are read (``prose.capture``)."""
+
+    sample_interval_s: float = Field(0.5, gt=0, description="Keep one frame every this many seconds (videos, and bundles with timestamps).")
+    max_frames: int = Field(2000, ge=2, description="Refuse captures with more frames than this after sampling.")
+    max_archive_bytes: int = Field(4 << 30, gt=0, description="Largest total expanded size of a .zip upload.")
+    max_archive_entries: int = Field(100_000, gt=0, description="Most entries accepted in a .zip upload.")
+    default_depth_unit_scale: float = Field(0.001, gt=0, description="Metres per depth unit when transforms.json has no depth_unit_scale_factor (uint16 mm).")
+    max_depth_m: float = Field(10.0, gt=0, description="Depth beyond this many metres is treated as invalid.")
+
+
+class GeometryConfig(_Conf):
+    """Stage 1: per-capture geometry (``prose.geometry``)."""
+
+    backend: Literal["rgbd", "vggt", "mapanything"] = Field("rgbd", description="'rgbd' back-projects the capture's own depth; the others run a geometry foundation model.")
+    down_voxel_m: float = Field(0.02, gt=0, description="Voxel size of the downsampled cloud every later stage works on.")
+    min_depth_m: float = Field(0.1, ge=0, description="Depth below this is invalid (sensor near limit).")
+    gravity: Literal["auto", "bundle", "estimate"] = Field("auto", description="'auto' uses the bundle's gravity when present, else estimates it (method.md §1).")
+    plane_distance_m: float = Field(0.03, gt=0, description="Inlier distance of the support-plane search used to estimate gravity.")
+    min_confidence: float = Field(0.0, ge=0, description="Model backends: drop points whose confidence is below this.")
+
+
+class SegmentationConfig(_Conf):
+    """Stage 3: instance segmentation (``prose.segmentation``)."""
+
+    backend: Literal["geometric", "provided", "sam3"] = Field("geometric", description="'geometric' needs no weights (planes out, connected components); 'provided' uses masks shipped with the capture.")
+    plane_distance_m: float = Field(0.03, gt=0, description="Inlier distance of structural plane RANSAC.")
+    plane_iterations: int = Field(600, gt=0, description="RANSAC iterations per plane.")
+    max_planes: int = Field(12, ge=0, description="Most structural planes removed.")
+    min_plane_area_m2: float = Field(1.2, gt=0, description="A vertical plane must cover at least this area to count as a wall.")
+    min_wall_height_m: float = Field(1.2, gt=0, description="A vertical plane must span at least this height along up to count as a wall.")
+    horizontal_band_m: float = Field(0.15, ge=0, description="A horizontal plane is floor/ceiling only within this distance of the lowest/highest surface.")
+    cluster_voxel_m: float = Field(0.04, gt=0, description="Grid size of the connected-component split of the non-structural points.")
+    min_instance_points: int = Field(40, ge=1, description="Components with fewer downsampled points are discarded as clutter.")
+    seed: int = 42
+
+
+class FusionConfig(_Conf):
+    """Stage 4: per-instance fusion and scene graph (``prose.fusion``), method.md §4."""
+
+    vote_voxel_m: float = Field(0.05, gt=0, description="Voxel of the majority vote and of the containment test.")
+    absorb_ratio: float = Field(0.5, gt=0, le=1, description="Merge an instance into another when at least this share of its points was relabelled to it.")
+    containment: float = Field(0.6, gt=0, le=1, description="Near-duplicate merge: |Va∩Vb| / min(|Va|,|Vb|) at least this.")
+    chamfer_m: float = Field(0.03, gt=0, description="Near-duplicate merge: min of the two mean NN distances at most this.")
+    min_node_points: int = Field(20, ge=1, description="Fused instances with fewer points are dropped from the graph.")
+    knn: int = Field(5, ge=1, description="Edges: each node to its k nearest neighbours ...")
+    edge_radius_m: float = Field(1.0, gt=0, description="... within this centroid distance.")
+
+
+class MatcherConfig(_Conf):
+    """Stage 5: cross-capture correspondence (``prose.matching``)."""
+
+    backend: Literal["appearance", "vlm", "simulated"] = Field("appearance", description="'appearance' is the CPU stand-in for the VLM.")
+    w_color: float = Field(0.45, ge=0, description="Weight of colour similarity in the appearance score.")
+    w_shape: float = Field(0.35, ge=0, description="Weight of OBB-extent similarity.")
+    w_height: float = Field(0.20, ge=0, description="Weight of height-above-floor similarity.")
+    height_scale_m: float = Field(0.25, gt=0, description="Height difference at which height similarity falls to exp(-1).")
+    min_score: float = Field(0.55, ge=0, le=1, description="Assigned pairs below this score are not reported.")
+    consistency_tol_m: float = Field(0.15, gt=0, description="Pairwise centroid distances must agree within this (plus the relative term).")
+    consistency_rel: float = Field(0.1, ge=0, description="Relative part of the pairwise-distance tolerance.")
+
+
+class RegistrationConfig(_Conf):
+    """Stage 6: registration (``prose.registration``), method.md §6."""
+
+    descriptor: Literal["fpfh"] = "fpfh"
+    descriptor_voxel_m: float = Field(0.025, gt=0, description="Instance points are downsampled to this before FPFH.")
+    ransac_iterations: int = Field(10_000, gt=0, description="RANSAC iterations per hypothesis.")
+    inlier_threshold_m: float = Field(0.03, gt=0, description="RANSAC inlier distance.")
+    seed: int = Field(42, description="RANSAC seed (fixed: results are reproducible).")
+    score_voxel_m: float = Field(0.05, gt=0, description="The whole source cloud is downsampled to this for voting.")
+    score_distance_m: float = Field(0.05, gt=0, description="A source point is an inlier of a hypothesis when it lands this close to the reference cloud.")
+    min_score: float = Field(0.08, ge=0, le=1, description="Hypotheses scoring below this are not usable; the full-cloud fallback runs.")
+    min_instance_points: int = Field(30, ge=3, description="Pairs whose instances have fewer points make no hypothesis.")
+    fallback_voxel_m: float = Field(0.05, gt=0, description="Voxel of the full-cloud FPFH fallback.")
+    refine: bool = Field(True, description="Refit the winner on the correspondences of every pair it explains.")
+    support_distance_m: float = Field(0.2, gt=0, description="A matched pair supports a hypothesis when its T maps the source centroid this close to the reference centroid (tie-break, refinement).")
+    fallback_threshold_factor: float = Field(1.5, gt=0, description="RANSAC inlier distance of the full-cloud fallback, in units of fallback_voxel_m.")
+
+
+class PipelineConfig(_Conf):
+    """The whole chain; one section per stage."""
+
+    capture: CaptureConfig = CaptureConfig()
+    geometry: GeometryConfig = GeometryConfig()
+    segmentation: SegmentationConfig = SegmentationConfig()
+    fusion: FusionConfig = FusionConfig()
+    matcher: MatcherConfig = MatcherConfig()
+    registration: RegistrationConfig = RegistrationConfig()
+
+
+#: Named partial configurations, merged onto the defaults.
+PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {},
+    "provided-masks": {"segmentation": {"backend": "provided"}},
+}
+
+
+class ConfigError(ValueError):
+    """A configuration file or override that cannot be used."""
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def build_config(overrides: dict[str, Any] | None = None, preset: str | None = None) -> PipelineConfig:
+    """Defaults, then ``preset``, then ``overrides``; raises :class:`ConfigError` with the bad field."""
+    data: dict[str, Any] = {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
+        data = _merge(data, PRESETS[preset])
+    data = _merge(data, overrides or {})
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"invalid configuration: {problems}") from None
+
+
+def load_config(path: str | Path | None, preset: str | None = None) -> PipelineConfig:
+    """Read a JSON configuration file (a partial :class:`PipelineConfig`)."""
+    if path is None:
+        return build_config(None, preset)
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: configuration file not found") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a JSON object")
+    try:
+        return build_config(data, preset)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None

@@ -1,0 +1,239 @@
+"""Stage 1, geometry (method.md §1): one world-frame point cloud per capture with its 2D-3D index.
+
+Backends: ``rgbd`` back-projects the capture's own depth with its intrinsics and poses (no
+model). The model backends (``vggt``, ``mapanything``) live in ``prose.models`` and produce the
+same :class:`Geometry`.
+
+Artifact ``geometry.npz`` (all arrays of :class:`Geometry`) + ``geometry.json`` (scalars).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from prose.capture import Capture, CaptureError
+from prose.config import GeometryConfig
+
+SCHEMA_VERSION = 1
+
+
+@dataclass
+class Geometry:
+    """The geometry artifact of one capture.
+
+    points:         (P, 3) float32, every kept pixel back-projected, world frame of the capture.
+    colors:         (P, 3) uint8 RGB of those pixels.
+    confidence:     (P,) float32 (``rgbd``: 1 for every valid depth).
+    point_frame:    (P,) int32 frame of each point.
+    point_pixel:    (P,) int32 flat pixel index ``v * W + u`` of each point in its frame.
+    pixel_to_point: (F * H * W,) int32 point of each pixel (frame-major), -1 where none.
+    point_to_down:  (P,) int32 index of each point's voxel in the downsampled cloud.
+    down_points:    (Q, 3) float32 voxel centroids (``down_voxel`` grid), world frame.
+    down_colors:    (Q, 3) uint8 mean colour per voxel.
+    down_counts:    (Q,) int32 number of points per voxel.
+    intrinsics:     (F, 3, 3) float64; cam_to_world: (F, 4, 4) float64, OpenCV axes.
+    up:             (3,) float64 unit vector opposite to gravity, world frame.
+    floor_height:   float, height of the floor along ``up`` (``up · x`` of floor points).
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    confidence: np.ndarray
+    point_frame: np.ndarray
+    point_pixel: np.ndarray
+    pixel_to_point: np.ndarray
+    point_to_down: np.ndarray
+    down_points: np.ndarray
+    down_colors: np.ndarray
+    down_counts: np.ndarray
+    intrinsics: np.ndarray
+    cam_to_world: np.ndarray
+    up: np.ndarray
+    floor_height: float
+    image_size: tuple[int, int]
+    n_frames: int
+    down_voxel: float
+    up_source: str
+    metric: bool
+    backend: str
+
+    _SCALARS = ("floor_height", "image_size", "n_frames", "down_voxel", "up_source", "metric", "backend")
+
+    def pixel_to_down(self) -> np.ndarray:
+        """(F * H * W,) int32 downsampled point of each pixel, -1 where none."""
+        out = np.full(self.pixel_to_point.shape, -1, np.int32)
+        valid = self.pixel_to_point >= 0
+        out[valid] = self.point_to_down[self.pixel_to_point[valid]]
+        return out
+
+    def save(self, directory: str | Path) -> None:
+        from prose.artifacts import write_json, write_npz
+
+        directory = Path(directory)
+        d = asdict(self)
+        scalars = {k: d.pop(k) for k in self._SCALARS}
+        scalars["image_size"] = list(self.image_size)
+        write_npz(directory / "geometry.npz", **d)
+        write_json(directory / "geometry.json", {"schema_version": SCHEMA_VERSION, **scalars})
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "Geometry":
+        from prose.artifacts import read_npz
+
+        directory = Path(directory)
+        meta = json.loads((directory / "geometry.json").read_text())
+        meta.pop("schema_version", None)
+        meta["image_size"] = tuple(meta["image_size"])
+        return cls(**read_npz(directory / "geometry.npz"), **meta)
+
+
+def check(capture_kind: str, has_depth: bool, conf: GeometryConfig) -> None:
+    """Refuse, before any stage runs, a capture the configured backend cannot use."""
+    if conf.backend == "rgbd" and not has_depth:
+        raise CaptureError(
+            f"this {capture_kind} capture is RGB-only (no depth, intrinsics and poses); geometry backend "
+            "'rgbd' needs them. Use geometry.backend='vggt' or 'mapanything' on a GPU worker, "
+            "or upload a capture bundle with depth"
+        )
+
+
+def run(conf: GeometryConfig, capture: Capture) -> Geometry:
+    """Geometry of one capture with the configured backend."""
+    check(capture.kind, capture.has_depth, conf)
+    if conf.backend != "rgbd":
+        from prose.models import run_geometry_model  # lazy: torch and model code
+
+        return run_geometry_model(conf, capture)
+    return from_depth(capture, capture.depths, capture.intrinsics, capture.cam_to_world, conf,
+                      confidence=None, metric=capture.metric, backend="rgbd")
+
+
+def from_depth(capture: Capture, depths: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray,
+               conf: GeometryConfig, confidence: np.ndarray | None, metric: bool, backend: str) -> Geometry:
+    """Back-project per-frame depth into one world cloud with its 2D-3D index.
+
+    depths: (F, H, W) metres (0 = none); intrinsics: (F, 3, 3); cam_to_world: (F, 4, 4) OpenCV;
+    confidence: optional (F, H, W), pixels below ``conf.min_confidence`` are dropped.
+    """
+    n_frames, height, width = depths.shape
+    valid = (depths > conf.min_depth_m) & np.isfinite(depths)
+    if confidence is not None:
+        valid &= confidence >= conf.min_confidence
+    flat = np.flatnonzero(valid.reshape(-1))  # frame-major flat pixel ids
+    if flat.size == 0:
+        raise CaptureError(f"{capture.path}: no pixel has a usable depth (all depths 0 or beyond range)")
+    frame = (flat // (height * width)).astype(np.int32)
+    pixel = (flat % (height * width)).astype(np.int32)
+    points = backproject(depths.reshape(-1)[flat], pixel % width, pixel // width, frame, intrinsics, cam_to_world)
+    pixel_to_point = np.full(n_frames * height * width, -1, np.int32)
+    pixel_to_point[flat] = np.arange(flat.size, dtype=np.int32)
+    colors = capture.images.reshape(-1, 3)[flat]
+    conf_values = np.ones(flat.size, np.float32) if confidence is None else confidence.reshape(-1)[flat].astype(np.float32)
+    point_to_down, down_points, down_colors, down_counts = voxel_downsample(points, colors, conf.down_voxel_m)
+    up, up_source = gravity_up(capture, down_points, cam_to_world, conf)
+    return Geometry(
+        points=points, colors=colors, confidence=conf_values, point_frame=frame, point_pixel=pixel,
+        pixel_to_point=pixel_to_point, point_to_down=point_to_down, down_points=down_points,
+        down_colors=down_colors, down_counts=down_counts, intrinsics=np.asarray(intrinsics, np.float64),
+        cam_to_world=np.asarray(cam_to_world, np.float64), up=up,
+        floor_height=floor_height(down_points, up), image_size=(height, width), n_frames=n_frames,
+        down_voxel=conf.down_voxel_m, up_source=up_source, metric=metric, backend=backend,
+    )
+
+
+def backproject(depth: np.ndarray, u: np.ndarray, v: np.ndarray, frame: np.ndarray,
+                intrinsics: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
+    """World points (N, 3) float32 of pixels (u, v) in ``frame`` with z-depth ``depth`` (N,).
+
+    The ray of pixel (u, v) passes through (u + 0.5, v + 0.5): pixel centres, nerfstudio's convention.
+    """
+    K = intrinsics[frame]
+    x = (u + 0.5 - K[:, 0, 2]) / K[:, 0, 0] * depth
+    y = (v + 0.5 - K[:, 1, 2]) / K[:, 1, 1] * depth
+    cam = np.stack([x, y, depth], axis=1)
+    R = cam_to_world[frame, :3, :3]
+    t = cam_to_world[frame, :3, 3]
+    return (np.einsum("nij,nj->ni", R, cam) + t).astype(np.float32)
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) int64 key of each point's voxel on the fixed grid ``floor(x / voxel)``.
+
+    Keys do not depend on which points are passed, so subsets of one cloud share voxels.
+    """
+    grid = np.floor(points / voxel).astype(np.int64) + (1 << 20)
+    if len(grid) and (grid.min() < 0 or grid.max() >= 1 << 21):
+        raise ValueError(f"points lie beyond ±{(1 << 20) * voxel:.0f} m of the origin at voxel {voxel} m")
+    return (grid[:, 0] << 42) | (grid[:, 1] << 21) | grid[:, 2]
+
+
+def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float):
+    """Voxel-grid downsampling that keeps the index.
+
+    Returns point_to_down (N,) int32, down_points (Q, 3) float32 centroids, down_colors (Q, 3)
+    uint8 mean colours, down_counts (Q,) int32.
+    """
+    _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
+    inverse = inverse.astype(np.int32)
+    q = counts.size
+    sums = np.stack([np.bincount(inverse, weights=points[:, i], minlength=q) for i in range(3)], axis=1)
+    csum = np.stack([np.bincount(inverse, weights=colors[:, i], minlength=q) for i in range(3)], axis=1)
+    down = (sums / counts[:, None]).astype(np.float32)
+    down_colors = np.clip(np.round(csum / counts[:, None]), 0, 255).astype(np.uint8)
+    return inverse, down, down_colors, counts.astype(np.int32)
+
+
+def camera_down(cam_to_world: np.ndarray) -> np.ndarray:
+    """Mean camera 'down' direction (OpenCV +y axis) in the world, unit (3,)."""
+    d = cam_to_world[:, :3, 1].mean(axis=0)
+    n = np.linalg.norm(d)
+    return d / n if n > 1e-9 else np.array([0.0, 0.0, -1.0])
+
+
+def gravity_up(capture: Capture, down_points: np.ndarray, cam_to_world: np.ndarray,
+               conf: GeometryConfig) -> tuple[np.ndarray, str]:
+    """The up axis (unit, world frame) and where it came from: 'bundle', 'estimated' or 'camera'."""
+    if conf.gravity != "estimate" and capture.gravity is not None:
+        return -np.asarray(capture.gravity, float) / np.linalg.norm(capture.gravity), "bundle"
+    if conf.gravity == "bundle":
+        raise CaptureError(f"{capture.path}: geometry.gravity='bundle' but the capture has no gravity vector")
+    return estimate_up(down_points, cam_to_world)
+
+
+def estimate_up(points: np.ndarray, cam_to_world: np.ndarray, prior_deg: float = 35.0,
+                refine_deg: float = 8.0) -> tuple[np.ndarray, str]:
+    """Estimate up (method.md §1): the normal of the horizontal support surfaces, near the mean
+    camera 'up' of a hand-held / head-mounted device.
+
+    Floors, table tops and seats all share the up normal, so their normals form the dominant
+    cluster near the camera prior; walls are perpendicular to it and fall outside the cone.
+    """
+    import open3d as o3d
+
+    prior = -camera_down(cam_to_world)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    pcd = pcd.voxel_down_sample(0.05)
+    if len(pcd.points) < 50:
+        return prior, "camera"
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.15, max_nn=30))
+    normals = np.asarray(pcd.normals)
+    normals = normals * np.sign(normals @ prior)[:, None]  # unoriented normals -> the prior's side
+    up = prior
+    for cone in (prior_deg, refine_deg, refine_deg / 2):
+        near = normals[normals @ up > np.cos(np.radians(cone))]
+        if len(near) < 30:
+            return prior, "camera"
+        up = near.mean(axis=0)
+        up /= np.linalg.norm(up)
+    return up, "estimated"
+
+
+def floor_height(points: np.ndarray, up: np.ndarray, percentile: float = 1.0) -> float:
+    """Height of the floor along ``up``: a low percentile of point heights (robust to noise)."""
+    if len(points) == 0:
+        return 0.0
+    return float(np.percentile(points @ up, percentile))

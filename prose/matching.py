@@ -1,0 +1,133 @@
+"""Stage 5, cross-capture object correspondence (method.md §5).
+
+Backends: ``appearance`` (CPU stand-in for the VLM, below), ``vlm`` and ``simulated``
+(``prose.correspondence``). All return :class:`Correspondences`.
+
+``appearance`` scores every (reference, source) node pair by colour statistics (chromaticity
+and brightness histograms), OBB extents and height above the floor, assigns one-to-one with the
+Hungarian algorithm, and keeps the largest subset whose pairwise centroid distances agree in
+both captures (distances are invariant to the unknown rigid motion; a moved object or a
+swapped twin breaks them). Every assigned pair is reported with its score; ``selected`` marks
+the pairs handed to registration.
+
+Artifact ``correspondence.json``: :meth:`Correspondences.to_json`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from prose.config import MatcherConfig
+from prose.scene_graph import SceneGraph
+
+SCHEMA_VERSION = 1
+
+
+@dataclass
+class Match:
+    reference_node: int
+    source_node: int
+    reference_label: str
+    source_label: str
+    score: float
+    selected: bool
+
+    def to_json(self) -> dict:
+        return {"reference_node": int(self.reference_node), "source_node": int(self.source_node),
+                "reference_label": self.reference_label, "source_label": self.source_label,
+                "score": round(float(self.score), 5), "selected": bool(self.selected)}
+
+
+@dataclass
+class Correspondences:
+    matches: list[Match]
+    backend: str
+    info: dict = field(default_factory=dict)
+
+    @property
+    def selected_pairs(self) -> list[tuple[int, int]]:
+        return [(m.reference_node, m.source_node) for m in self.matches if m.selected]
+
+    def to_json(self) -> dict:
+        return {"schema_version": SCHEMA_VERSION, "backend": self.backend,
+                "matches": [m.to_json() for m in self.matches], "info": self.info}
+
+
+def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph) -> Correspondences:
+    if conf.backend != "appearance":
+        from prose.correspondence import run as run_vlm  # the VLM stage (issue: VLM correspondence)
+
+        return run_vlm(conf, reference, source)
+    return appearance(conf, reference, source)
+
+
+def appearance(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph) -> Correspondences:
+    """One-to-one appearance matching followed by the pairwise-distance consistency check."""
+    if not reference.nodes or not source.nodes:
+        return Correspondences([], "appearance", {"assigned": 0, "consistent": 0})
+    score = appearance_scores(conf, reference, source)
+    rows, cols = linear_sum_assignment(-score)
+    keep = score[rows, cols] >= conf.min_score
+    rows, cols = rows[keep], cols[keep]
+    ref_c = np.array([reference.nodes[i].centroid for i in rows]).reshape(-1, 3)
+    src_c = np.array([source.nodes[j].centroid for j in cols]).reshape(-1, 3)
+    consistent = consistent_subset(ref_c, src_c, score[rows, cols], conf.consistency_tol_m, conf.consistency_rel)
+    matches = [Match(reference.nodes[i].id, source.nodes[j].id, reference.nodes[i].label, source.nodes[j].label,
+                     float(score[i, j]), bool(ok)) for i, j, ok in zip(rows, cols, consistent)]
+    matches.sort(key=lambda m: -m.score)
+    return Correspondences(matches, "appearance", {"assigned": int(rows.size), "consistent": int(consistent.sum())})
+
+
+def appearance_scores(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph) -> np.ndarray:
+    """(N_ref, N_src) similarity in [0, 1]: weighted colour, shape and height similarities."""
+    hr, hs = color_histograms(reference), color_histograms(source)
+    color = np.sqrt(hr[:, None, :] * hs[None, :, :]).sum(-1) / 2.0  # two normalised histograms -> [0, 1]
+    er = np.array([np.sort(n.obb.extent) for n in reference.nodes]) + 0.02
+    es = np.array([np.sort(n.obb.extent) for n in source.nodes]) + 0.02
+    shape = np.exp(-np.abs(np.log(er[:, None, :] / es[None, :, :])).mean(-1) / 0.35)
+    dh = np.abs(np.array([n.height for n in reference.nodes])[:, None] - np.array([n.height for n in source.nodes])[None, :])
+    height = np.exp(-dh / conf.height_scale_m)
+    total = conf.w_color + conf.w_shape + conf.w_height
+    return (conf.w_color * color + conf.w_shape * shape + conf.w_height * height) / max(total, 1e-9)
+
+
+def color_histograms(graph: SceneGraph, chroma_bins: int = 6, bright_bins: int = 4) -> np.ndarray:
+    """(N, chroma_bins² + bright_bins) per node: a normalised chromaticity histogram followed by a
+    normalised brightness histogram (chromaticity is mostly invariant to shading, which differs
+    between two walks through the room)."""
+    n = len(graph.nodes)
+    rgb = graph.colors.astype(np.float64) + 1.0
+    s = rgb.sum(axis=1)
+    r, g = rgb[:, 0] / s, rgb[:, 1] / s
+    ci = np.minimum((r * chroma_bins).astype(int), chroma_bins - 1) * chroma_bins + np.minimum((g * chroma_bins).astype(int), chroma_bins - 1)
+    bi = np.minimum((s / (3 * 256.0) * bright_bins).astype(int), bright_bins - 1)
+    node = np.searchsorted([nd.id for nd in graph.nodes], graph.point_node)
+    chroma = np.bincount(node * chroma_bins**2 + ci, minlength=n * chroma_bins**2).reshape(n, -1).astype(float)
+    bright = np.bincount(node * bright_bins + bi, minlength=n * bright_bins).reshape(n, -1).astype(float)
+    chroma /= np.maximum(chroma.sum(1, keepdims=True), 1)
+    bright /= np.maximum(bright.sum(1, keepdims=True), 1)
+    return np.concatenate([chroma, bright], axis=1)
+
+
+def consistent_subset(ref_centroids: np.ndarray, src_centroids: np.ndarray, scores: np.ndarray,
+                      tol: float, rel: float) -> np.ndarray:
+    """(n,) bool, the pairs kept: drop the pair with most violations (the lowest-scoring one on a
+    tie) until every two kept pairs have |d_ref - d_src| ≤ tol + rel·d_ref, d being the centroid
+    distance within each capture."""
+    n = len(ref_centroids)
+    keep = np.ones(n, bool)
+    if n < 2:
+        return keep
+    d_ref = np.linalg.norm(ref_centroids[:, None] - ref_centroids[None], axis=-1)
+    d_src = np.linalg.norm(src_centroids[:, None] - src_centroids[None], axis=-1)
+    bad = np.abs(d_ref - d_src) > tol + rel * d_ref
+    while keep.sum() > 1:
+        violations = (bad & keep[None, :] & keep[:, None]).sum(axis=1)
+        if violations.max() == 0:
+            break
+        worst = np.flatnonzero(violations == violations.max())
+        keep[worst[np.argmin(scores[worst])]] = False
+    return keep

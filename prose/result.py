@@ -1,0 +1,76 @@
+"""The result document (schema ``prose.result/1``), returned by the CLI and by the service.
+
+```
+{"schema": "prose.result/1", "prose_version": str,
+ "transform": {"matrix": 4x4 row-major (maps source-capture points into the reference frame),
+               "rotation_quat_xyzw": [x, y, z, w], "translation": [x, y, z], "scale": float,
+               "scale_estimated": bool},
+ "valid": bool, "reason": str | null,
+ "registration": {"method": "pairs" | "fallback" | "none", "score": float, "winner": [ref, src] | null,
+                  "hypotheses": [...]},
+ "correspondences": [{"reference_node", "source_node", "reference_label", "source_label",
+                      "score", "selected"}],
+ "scene_graphs": {"reference": SceneGraph, "source": SceneGraph},
+ "inputs": {"reference": {...}, "source": {...}},
+ "timings_s": {"reference": {"load", "geometry", "segmentation", "fusion"}, "source": {...},
+               "correspondence", "registration", "total"},
+ "backends": {"geometry", "segmentation", "matcher", "descriptor"}}
+```
+Scene graphs follow ``prose.scene_graph.SceneGraph.to_json``. Node ids are the fused ids.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from prose import __version__
+from prose.config import PipelineConfig
+
+if TYPE_CHECKING:
+    from prose.matching import Correspondences
+    from prose.pipeline import ParsedCapture
+    from prose.registration import Registration
+
+SCHEMA = "prose.result/1"
+
+
+def transform_json(matrix: np.ndarray, scale: float = 1.0, scale_estimated: bool = False) -> dict:
+    """The ``transform`` block; ``matrix`` is [[sR, t], [0, 1]] with a proper rotation R."""
+    matrix = np.asarray(matrix, float)
+    rot = matrix[:3, :3] / scale
+    return {
+        "matrix": np.round(matrix, 8).tolist(),
+        "rotation_quat_xyzw": np.round(Rotation.from_matrix(rot).as_quat(), 8).tolist(),
+        "translation": np.round(matrix[:3, 3], 8).tolist(),
+        "scale": float(scale),
+        "scale_estimated": bool(scale_estimated),
+    }
+
+
+def _input_json(parsed: "ParsedCapture") -> dict:
+    cap, geo = parsed.capture, parsed.geometry
+    return {"kind": cap.kind, "n_frames": cap.n_frames, "image_size": list(cap.image_size),
+            "metric": bool(geo.metric), "n_points": int(len(geo.points)), "n_points_downsampled": int(len(geo.down_points)),
+            "fusion": parsed.fusion.stats}
+
+
+def build_result(conf: PipelineConfig, reference: "ParsedCapture", source: "ParsedCapture",
+                 corr: "Correspondences", reg: "Registration", timings: dict) -> dict:
+    reg_doc = reg.to_json()
+    return {
+        "schema": SCHEMA,
+        "prose_version": __version__,
+        "transform": transform_json(reg.transform, reg.scale, bool(reg_doc.get("scale_estimated", False))),
+        "valid": bool(reg.valid),
+        "reason": reg.reason,
+        "registration": {k: reg_doc[k] for k in ("method", "score", "winner", "hypotheses") if k in reg_doc},
+        "correspondences": [m.to_json() for m in corr.matches],
+        "scene_graphs": {"reference": reference.fusion.graph.to_json(), "source": source.fusion.graph.to_json()},
+        "inputs": {"reference": _input_json(reference), "source": _input_json(source)},
+        "timings_s": timings,
+        "backends": {"geometry": conf.geometry.backend, "segmentation": conf.segmentation.backend,
+                     "matcher": conf.matcher.backend, "descriptor": conf.registration.descriptor},
+    }

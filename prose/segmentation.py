@@ -1,0 +1,206 @@
+"""Stage 3, instance segmentation (method.md §3): per-frame instance label maps of one capture.
+
+Backends:
+- ``geometric`` (no weights, class-agnostic): the large planar structure (floor, walls, ceiling)
+  is removed from the downsampled cloud, the rest is split into connected components, and the
+  components are projected back into every frame through the 2D-3D index. Instances are named
+  ``"<colour> object"``.
+- ``provided``: label maps shipped with the capture (``masks/`` + ``instances.json``).
+- ``sam3``: text-prompted video segmentation (``prose.models``; GPU).
+
+All produce a :class:`Segmentation`; fusion consumes it unchanged. Artifact:
+``segmentation.npz`` (``label_maps``) + ``segmentation.json`` (instances, backend, planes).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from prose.capture import Capture, CaptureError
+from prose.config import SegmentationConfig
+from prose.geometry import Geometry
+
+SCHEMA_VERSION = 1
+
+
+@dataclass
+class Segmentation:
+    """label_maps: (F, H, W) int32 raw instance id per pixel, -1 = none (ids are this stage's own;
+    fusion assigns the canonical node ids). names / scores: per raw instance id."""
+
+    label_maps: np.ndarray
+    names: dict[int, str]
+    scores: dict[int, float]
+    backend: str
+    info: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "backend": self.backend,
+            "instances": [{"id": int(i), "name": self.names[i], "score": round(float(self.scores.get(i, 1.0)), 5)}
+                          for i in sorted(self.names)],
+            "info": self.info,
+        }
+
+    def save(self, directory: str | Path) -> None:
+        from prose.artifacts import write_json, write_npz
+
+        directory = Path(directory)
+        write_npz(directory / "segmentation.npz", compress=True, label_maps=self.label_maps)
+        write_json(directory / "segmentation.json", self.to_json())
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "Segmentation":
+        from prose.artifacts import read_npz
+
+        directory = Path(directory)
+        doc = json.loads((directory / "segmentation.json").read_text())
+        names = {int(d["id"]): d["name"] for d in doc["instances"]}
+        scores = {int(d["id"]): float(d["score"]) for d in doc["instances"]}
+        return cls(read_npz(directory / "segmentation.npz")["label_maps"], names, scores, doc["backend"], doc.get("info", {}))
+
+
+def check(capture: Capture, conf: SegmentationConfig) -> None:
+    """Refuse, before any stage runs, a capture the configured backend cannot segment."""
+    if conf.backend == "provided" and capture.masks is None:
+        raise CaptureError(f"{capture.path}: segmentation.backend='provided' but the capture ships no masks/ "
+                           "(frames[].mask_path and instances.json)")
+
+
+def run(conf: SegmentationConfig, capture: Capture, geometry: Geometry, prompts: list[str] | None = None) -> Segmentation:
+    """Segment one capture with the configured backend."""
+    check(capture, conf)
+    if conf.backend == "provided":
+        present = [int(i) for i in np.unique(capture.masks) if i >= 0]
+        names = {i: capture.instance_names.get(i, "object") for i in present}
+        return Segmentation(capture.masks.astype(np.int32), names, {i: 1.0 for i in names}, "provided")
+    if conf.backend == "sam3":
+        from prose.models import run_sam3  # lazy: torch and model code
+
+        return run_sam3(conf, capture, prompts or [])
+    return geometric(conf, geometry)
+
+
+# --------------------------------------------------------------------------- geometric backend
+
+
+def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
+    """Class-agnostic segmentation of the downsampled cloud, projected to per-frame label maps."""
+    pts = geometry.down_points
+    heights = pts @ geometry.up - geometry.floor_height
+    structural, planes = structural_mask(pts, heights, geometry.up, geometry.down_voxel, conf)
+    labels = np.full(len(pts), -1, np.int32)
+    keep = np.flatnonzero(~structural)
+    comp = connected_components(pts[keep], conf.cluster_voxel_m)
+    counts = np.bincount(comp)
+    # Instance ids by decreasing size, so the largest object is 0 in every run.
+    order = np.argsort(-counts, kind="stable")
+    order = order[counts[order] >= conf.min_instance_points]
+    remap = np.full(counts.size, -1, np.int32)
+    remap[order] = np.arange(order.size, dtype=np.int32)
+    labels[keep] = remap[comp]
+    n_frames, (height, width) = geometry.n_frames, geometry.image_size
+    pix = geometry.pixel_to_down()
+    maps = np.where(pix >= 0, labels[np.maximum(pix, 0)], -1).reshape(n_frames, height, width)
+    colors = mean_colors(labels, geometry.down_colors, order.size)
+    names = {i: f"{color_name(colors[i])} object" for i in range(order.size)}
+    info = {"planes": planes, "structural_points": int(structural.sum()), "instances": int(order.size)}
+    return Segmentation(maps.astype(np.int32), names, {i: 1.0 for i in names}, "geometric", info)
+
+
+def structural_mask(points: np.ndarray, heights: np.ndarray, up: np.ndarray, voxel: float,
+                    conf: SegmentationConfig) -> tuple[np.ndarray, list[dict]]:
+    """Points of floor, ceiling and walls: (Q,) bool, plus a description of each plane found.
+
+    Planes come out of a sequential RANSAC, largest first. A plane is structure when it is
+    horizontal at the lowest or highest surface of the capture, or vertical and both tall and
+    large; other planes (table tops, shelf sides) stay objects but leave the search pool.
+    """
+    import open3d as o3d
+
+    structural = np.zeros(len(points), bool)
+    pool = np.arange(len(points))
+    planes: list[dict] = []
+    h_lo, h_hi = np.percentile(heights, [0.5, 99.5]) if len(points) else (0.0, 0.0)
+    min_inliers = max(int(0.3 * conf.min_plane_area_m2 / voxel**2), 50)
+    for _ in range(conf.max_planes):
+        if pool.size < min_inliers:
+            break
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[pool].astype(np.float64)))
+        model, inl = pcd.segment_plane(conf.plane_distance_m, 3, conf.plane_iterations, probability=1.0)
+        inl = pool[np.asarray(inl, dtype=np.int64)]
+        if inl.size < min_inliers:
+            break
+        kind = _plane_kind(np.asarray(model[:3]), heights[inl], inl.size * voxel**2, up, h_lo, h_hi, conf)
+        planes.append({"normal": np.round(model[:3], 4).tolist(), "offset": round(float(model[3]), 4),
+                       "n_points": int(inl.size), "kind": kind})
+        if kind != "object":
+            structural[inl] = True
+        pool = np.setdiff1d(pool, inl, assume_unique=True)
+    return structural, planes
+
+
+def _plane_kind(normal: np.ndarray, h: np.ndarray, area: float, up: np.ndarray, h_lo: float, h_hi: float,
+                conf: SegmentationConfig) -> str:
+    cos_up = abs(float(normal @ up)) / np.linalg.norm(normal)
+    if cos_up > np.cos(np.radians(10)):
+        level = float(np.median(h))
+        if level - h_lo <= conf.horizontal_band_m:
+            return "floor"
+        if h_hi - level <= conf.horizontal_band_m:
+            return "ceiling"
+        return "object"
+    if cos_up < np.sin(np.radians(10)):
+        span = float(np.percentile(h, 98) - np.percentile(h, 2))
+        if span >= conf.min_wall_height_m and area >= conf.min_plane_area_m2:
+            return "wall"
+    return "object"
+
+
+def connected_components(points: np.ndarray, cell: float) -> np.ndarray:
+    """(N,) int32 component id of each point: 26-connected occupied cells of a ``cell`` grid."""
+    from scipy import ndimage
+
+    if len(points) == 0:
+        return np.zeros(0, np.int32)
+    grid = np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
+    occ = np.zeros(grid.max(axis=0) + 1, bool)
+    occ[grid[:, 0], grid[:, 1], grid[:, 2]] = True
+    lab, _ = ndimage.label(occ, structure=np.ones((3, 3, 3), bool))
+    return (lab[grid[:, 0], grid[:, 1], grid[:, 2]] - 1).astype(np.int32)
+
+
+def mean_colors(labels: np.ndarray, colors: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3) mean RGB in [0, 1] of the points of each label 0..n-1."""
+    sel = labels >= 0
+    cnt = np.maximum(np.bincount(labels[sel], minlength=n), 1)
+    return np.stack([np.bincount(labels[sel], weights=colors[sel, i] / 255.0, minlength=n) for i in range(3)], 1) / cnt[:, None]
+
+
+_HUES = [(15, "red"), (40, "orange"), (70, "yellow"), (165, "green"), (195, "cyan"), (255, "blue"),
+         (290, "purple"), (335, "pink"), (360, "red")]
+
+
+def color_name(rgb: np.ndarray) -> str:
+    """A basic colour word for an RGB triple in [0, 1] (names nodes when no VLM does)."""
+    r, g, b = (float(x) for x in rgb)
+    mx, mn = max(r, g, b), min(r, g, b)
+    sat = 0.0 if mx <= 0 else (mx - mn) / mx
+    if mx < 0.2:
+        return "black"
+    if sat < 0.18:
+        return "white" if mx > 0.8 else "gray"
+    if mx == r:
+        hue = (60 * (g - b) / (mx - mn)) % 360
+    elif mx == g:
+        hue = 60 * (b - r) / (mx - mn) + 120
+    else:
+        hue = 60 * (r - g) / (mx - mn) + 240
+    if 15 <= hue < 45 and mx < 0.65:
+        return "brown"
+    return next(name for edge, name in _HUES if hue < edge)

@@ -1,0 +1,56 @@
+"""Small builders shared by the unit tests (no rendering)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from prose.geometry import Geometry
+from prose.segmentation import Segmentation
+
+
+def box_surface(center, size, spacing=0.02, rng=None) -> np.ndarray:
+    """Points on the surface of an axis-aligned box, about ``spacing`` apart, (n, 3) float32."""
+    center, size = np.asarray(center, float), np.asarray(size, float)
+    faces = []
+    for axis in range(3):
+        a, b = [i for i in range(3) if i != axis]
+        ua = np.arange(-size[a] / 2, size[a] / 2 + 1e-9, spacing)
+        ub = np.arange(-size[b] / 2, size[b] / 2 + 1e-9, spacing)
+        ga, gb = np.meshgrid(ua, ub, indexing="ij")
+        for sign in (-1, 1):
+            p = np.zeros((ga.size, 3))
+            p[:, a], p[:, b], p[:, axis] = ga.ravel(), gb.ravel(), sign * size[axis] / 2
+            faces.append(p)
+    pts = np.concatenate(faces) + center
+    if rng is not None:
+        pts += rng.normal(0, 0.002, pts.shape)
+    return pts.astype(np.float32)
+
+
+def geometry_from_points(points: np.ndarray, n_frames: int, colors: np.ndarray | None = None,
+                         up=(0.0, 0.0, 1.0)) -> Geometry:
+    """A Geometry whose every frame is one row of pixels, pixel i seeing downsampled point i.
+
+    Lets a test paint per-frame label maps directly onto known 3D points.
+    """
+    q = len(points)
+    if colors is None:
+        colors = np.full((q, 3), 128, np.uint8)
+    pix = np.tile(np.arange(q, dtype=np.int32), n_frames)
+    return Geometry(
+        points=points.astype(np.float32), colors=colors, confidence=np.ones(q, np.float32),
+        point_frame=np.zeros(q, np.int32), point_pixel=np.arange(q, dtype=np.int32),
+        pixel_to_point=pix, point_to_down=np.arange(q, dtype=np.int32),
+        down_points=points.astype(np.float32), down_colors=colors, down_counts=np.ones(q, np.int32),
+        intrinsics=np.tile(np.eye(3), (n_frames, 1, 1)), cam_to_world=np.tile(np.eye(4), (n_frames, 1, 1)),
+        up=np.asarray(up, float), floor_height=0.0, image_size=(1, q), n_frames=n_frames,
+        down_voxel=0.02, up_source="bundle", metric=True, backend="test",
+    )
+
+
+def segmentation_from_rows(rows: list[np.ndarray], names: dict[int, str] | None = None) -> Segmentation:
+    """Label maps from one (Q,) int row per frame."""
+    maps = np.stack(rows).astype(np.int32)[:, None, :]
+    ids = sorted(int(i) for i in np.unique(maps) if i >= 0)
+    names = names or {i: f"thing{i}" for i in ids}
+    return Segmentation(maps, {i: names.get(i, "object") for i in ids}, {i: 1.0 for i in ids}, "test")
