@@ -51,11 +51,11 @@ class SegmentationConfig(_Conf):
 
     backend: Literal["geometric", "provided", "sam3"] = Field("geometric", description="'geometric' needs no weights (planes out, connected components); 'provided' uses masks shipped with the capture.")
     plane_distance_m: float = Field(0.03, gt=0, description="Inlier distance of structural plane RANSAC.")
-    plane_iterations: int = Field(600, gt=0, description="RANSAC iterations per plane.")
+    plane_iterations: int = Field(500, gt=0, description="RANSAC iterations per plane (seeded, vectorised).")
     max_planes: int = Field(12, ge=0, description="Most structural planes removed.")
-    min_plane_area_m2: float = Field(1.2, gt=0, description="A vertical plane must cover at least this area to count as a wall.")
-    min_wall_height_m: float = Field(1.2, gt=0, description="A vertical plane must span at least this height along up to count as a wall.")
-    horizontal_band_m: float = Field(0.15, ge=0, description="A horizontal plane is floor/ceiling only within this distance of the lowest/highest surface.")
+    min_plane_area_m2: float = Field(1.0, gt=0, description="A plane must cover at least this area to count as room structure.")
+    boundary_tolerance_m: float = Field(0.1, gt=0, description="Points further than this behind a plane are 'beyond' it.")
+    boundary_outlier_frac: float = Field(0.01, ge=0, le=1, description="A plane is room structure (floor, wall, ceiling) when at most this share of the cloud lies beyond it.")
     cluster_voxel_m: float = Field(0.04, gt=0, description="Grid size of the connected-component split of the non-structural points.")
     min_instance_points: int = Field(40, ge=1, description="Components with fewer downsampled points are discarded as clutter.")
     seed: int = 42

@@ -92,8 +92,7 @@ def run(conf: SegmentationConfig, capture: Capture, geometry: Geometry, prompts:
 def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     """Class-agnostic segmentation of the downsampled cloud, projected to per-frame label maps."""
     pts = geometry.down_points
-    heights = pts @ geometry.up - geometry.floor_height
-    structural, planes = structural_mask(pts, heights, geometry.up, geometry.down_voxel, conf)
+    structural, planes = structural_mask(pts, geometry.down_voxel, conf)
     labels = np.full(len(pts), -1, np.int32)
     keep = np.flatnonzero(~structural)
     comp = connected_components(pts[keep], conf.cluster_voxel_m)
@@ -113,53 +112,60 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     return Segmentation(maps.astype(np.int32), names, {i: 1.0 for i in names}, "geometric", info)
 
 
-def structural_mask(points: np.ndarray, heights: np.ndarray, up: np.ndarray, voxel: float,
-                    conf: SegmentationConfig) -> tuple[np.ndarray, list[dict]]:
-    """Points of floor, ceiling and walls: (Q,) bool, plus a description of each plane found.
+def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) -> tuple[np.ndarray, list[dict]]:
+    """Points of the room's boundary (floor, walls, ceiling): (Q,) bool, and each plane found.
 
-    Planes come out of a sequential RANSAC, largest first. A plane is structure when it is
-    horizontal at the lowest or highest surface of the capture, or vertical and both tall and
-    large; other planes (table tops, shelf sides) stay objects but leave the search pool.
+    Planes come out of a sequential RANSAC, largest first. A plane is structure when it is large
+    and bounds the capture: almost no point lies more than ``boundary_tolerance_m`` behind it.
+    A table top, a shelf side or a wardrobe front has the room on both sides and stays an object
+    (it still leaves the search pool, so smaller planes can be found).
     """
-    import open3d as o3d
-
+    rng = np.random.default_rng(conf.seed)
     structural = np.zeros(len(points), bool)
     pool = np.arange(len(points))
     planes: list[dict] = []
-    h_lo, h_hi = np.percentile(heights, [0.5, 99.5]) if len(points) else (0.0, 0.0)
-    min_inliers = max(int(0.3 * conf.min_plane_area_m2 / voxel**2), 50)
+    min_inliers = max(int(conf.min_plane_area_m2 / voxel**2), 50)
     for _ in range(conf.max_planes):
         if pool.size < min_inliers:
             break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[pool].astype(np.float64)))
-        model, inl = pcd.segment_plane(conf.plane_distance_m, 3, conf.plane_iterations, probability=1.0)
-        inl = pool[np.asarray(inl, dtype=np.int64)]
+        normal, offset = fit_plane_ransac(points[pool], conf.plane_distance_m, conf.plane_iterations, rng)
+        inl = pool[np.abs(points[pool] @ normal - offset) <= conf.plane_distance_m]
         if inl.size < min_inliers:
             break
-        kind = _plane_kind(np.asarray(model[:3]), heights[inl], inl.size * voxel**2, up, h_lo, h_hi, conf)
-        planes.append({"normal": np.round(model[:3], 4).tolist(), "offset": round(float(model[3]), 4),
-                       "n_points": int(inl.size), "kind": kind})
-        if kind != "object":
+        side = points @ normal - offset
+        behind = min((side < -conf.boundary_tolerance_m).mean(), (side > conf.boundary_tolerance_m).mean())
+        kind = "boundary" if behind <= conf.boundary_outlier_frac else "object"
+        planes.append({"normal": np.round(normal, 4).tolist(), "offset": round(float(offset), 4),
+                       "n_points": int(inl.size), "beyond_fraction": round(float(behind), 5), "kind": kind})
+        if kind == "boundary":
             structural[inl] = True
         pool = np.setdiff1d(pool, inl, assume_unique=True)
     return structural, planes
 
 
-def _plane_kind(normal: np.ndarray, h: np.ndarray, area: float, up: np.ndarray, h_lo: float, h_hi: float,
-                conf: SegmentationConfig) -> str:
-    cos_up = abs(float(normal @ up)) / np.linalg.norm(normal)
-    if cos_up > np.cos(np.radians(10)):
-        level = float(np.median(h))
-        if level - h_lo <= conf.horizontal_band_m:
-            return "floor"
-        if h_hi - level <= conf.horizontal_band_m:
-            return "ceiling"
-        return "object"
-    if cos_up < np.sin(np.radians(10)):
-        span = float(np.percentile(h, 98) - np.percentile(h, 2))
-        if span >= conf.min_wall_height_m and area >= conf.min_plane_area_m2:
-            return "wall"
-    return "object"
+def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator,
+                     max_score_points: int = 20_000) -> tuple[np.ndarray, float]:
+    """Dominant plane n·x = d of ``points`` (n unit): seeded, vectorised RANSAC scored on a
+    subsample, then a least-squares refit on the inliers of the whole set."""
+    sample = points if len(points) <= max_score_points else points[rng.choice(len(points), max_score_points, replace=False)]
+    tri = sample[rng.integers(0, len(sample), size=(iterations, 3))].astype(np.float64)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-9
+    normals, tri = normals[ok] / norm[ok, None], tri[ok]
+    offsets = np.einsum("ij,ij->i", normals, tri[:, 0])
+    counts = np.zeros(len(normals), np.int64)
+    for start in range(0, len(normals), 64):  # chunks bound the (hypotheses x points) matrix
+        d = np.abs(sample @ normals[start:start + 64].T - offsets[start:start + 64])
+        counts[start:start + 64] = (d <= threshold).sum(axis=0)
+    best = int(np.argmax(counts))
+    normal, offset = normals[best], offsets[best]
+    inliers = points[np.abs(points @ normal - offset) <= threshold].astype(np.float64)
+    if len(inliers) >= 3:
+        centre = inliers.mean(axis=0)
+        normal = np.linalg.svd(inliers - centre, full_matrices=False)[2][-1]
+        offset = float(normal @ centre)
+    return normal, float(offset)
 
 
 def connected_components(points: np.ndarray, cell: float) -> np.ndarray:

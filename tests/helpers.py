@@ -28,7 +28,7 @@ def box_surface(center, size, spacing=0.02, rng=None) -> np.ndarray:
 
 
 def geometry_from_points(points: np.ndarray, n_frames: int, colors: np.ndarray | None = None,
-                         up=(0.0, 0.0, 1.0)) -> Geometry:
+                         up=(0.0, 0.0, 1.0), voxel: float = 0.02) -> Geometry:
     """A Geometry whose every frame is one row of pixels, pixel i seeing downsampled point i.
 
     Lets a test paint per-frame label maps directly onto known 3D points.
@@ -44,7 +44,7 @@ def geometry_from_points(points: np.ndarray, n_frames: int, colors: np.ndarray |
         down_points=points.astype(np.float32), down_colors=colors, down_counts=np.ones(q, np.int32),
         intrinsics=np.tile(np.eye(3), (n_frames, 1, 1)), cam_to_world=np.tile(np.eye(4), (n_frames, 1, 1)),
         up=np.asarray(up, float), floor_height=0.0, image_size=(1, q), n_frames=n_frames,
-        down_voxel=0.02, up_source="bundle", metric=True, backend="test",
+        down_voxel=voxel, up_source="bundle", metric=True, backend="test",
     )
 
 

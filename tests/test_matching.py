@@ -1,0 +1,93 @@
+"""Appearance matcher: scores, one-to-one assignment, pairwise-distance consistency."""
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from prose import fusion, matching
+from prose.config import FusionConfig, MatcherConfig
+from prose.matching import consistent_subset
+from tests.helpers import box_surface, geometry_from_points, segmentation_from_rows
+
+# (centre, size, colour): distinct objects plus two identical "chairs".
+OBJECTS = [
+    ((1.0, 1.0, 0.40), (0.9, 0.6, 0.8), (150, 40, 40)),
+    ((3.0, 1.0, 0.75), (1.4, 0.8, 0.05), (120, 90, 50)),
+    ((4.5, 3.0, 0.90), (0.4, 0.4, 1.8), (40, 60, 160)),
+    ((0.8, 3.2, 0.25), (0.5, 0.5, 0.5), (40, 150, 60)),
+    ((2.0, 2.5, 0.45), (0.45, 0.45, 0.9), (200, 200, 200)),   # chair A
+    ((2.0, 3.6, 0.45), (0.45, 0.45, 0.9), (200, 200, 200)),   # chair B (identical)
+]
+
+
+def graph(objects, T=np.eye(4)):
+    pts, cols, labels = [], [], []
+    for i, (c, s, rgb) in enumerate(objects):
+        p = box_surface(c, s, 0.03)
+        pts.append(p)
+        cols.append(np.tile(np.array(rgb, np.uint8), (len(p), 1)))
+        labels.append(np.full(len(p), i))
+    pts = np.concatenate(pts) @ T[:3, :3].T + T[:3, 3]
+    up = T[:3, :3] @ [0, 0, 1.0]
+    geo = geometry_from_points(pts, 1, np.concatenate(cols), up=up)
+    geo.floor_height = float(T[:3, 3] @ up)  # floor z = 0 maps to this height along up
+    seg = segmentation_from_rows([np.concatenate(labels)])
+    return fusion.run(FusionConfig(), geo, seg).graph
+
+
+def centroid_index(g, centre, T=np.eye(4)):
+    target = T[:3, :3] @ np.asarray(centre) + T[:3, 3]
+    return min(g.nodes, key=lambda n: np.linalg.norm(n.centroid - target)).id
+
+
+def random_rigid(seed):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    T[:3, 3] = np.random.default_rng(seed).uniform(-3, 3, 3)
+    return T
+
+
+def test_matches_static_objects_across_frames():
+    G = random_rigid(1)  # source world = G * reference world
+    ref, src = graph(OBJECTS), graph(OBJECTS, G)
+    out = matching.run(MatcherConfig(), ref, src)
+    sel = out.selected_pairs
+    truth = {centroid_index(ref, c): centroid_index(src, c, G) for c, _, _ in OBJECTS}
+    assert len(sel) >= 5
+    assert all(truth[r] == s for r, s in sel)
+    assert len({r for r, _ in sel}) == len(sel) and len({s for _, s in sel}) == len(sel)  # one-to-one
+    assert all(0 <= m.score <= 1 for m in out.matches)
+
+
+def test_moved_object_is_not_selected():
+    G = random_rigid(2)
+    moved = list(OBJECTS)
+    c, s, rgb = moved[0]
+    moved[0] = ((c[0] + 1.5, c[1] + 0.8, c[2]), s, rgb)  # same look, new place
+    ref, src = graph(OBJECTS), graph(moved, G)
+    out = matching.run(MatcherConfig(), ref, src)
+    ref_moved = centroid_index(ref, OBJECTS[0][0])
+    assert ref_moved not in [r for r, _ in out.selected_pairs]
+    assert len(out.selected_pairs) >= 4
+
+
+def test_removed_object_and_empty_graphs():
+    G = random_rigid(3)
+    ref, src = graph(OBJECTS), graph(OBJECTS[1:], G)
+    out = matching.run(MatcherConfig(), ref, src)
+    assert centroid_index(ref, OBJECTS[0][0]) not in [r for r, _ in out.selected_pairs]
+    pts = box_surface((1, 1, 1), (1, 1, 1), 0.05)
+    nothing = fusion.run(FusionConfig(), geometry_from_points(pts, 1), segmentation_from_rows([np.full(len(pts), -1)])).graph
+    assert nothing.nodes == [] and nothing.edges == []
+    empty = matching.run(MatcherConfig(), ref, nothing)
+    assert empty.matches == [] and empty.selected_pairs == []
+
+
+def test_consistent_subset_drops_the_outlier_pair():
+    ref = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0], [2, 2, 0]], float)
+    src = ref + 10.0
+    src[3] = [15, 15, 15]  # one pair inconsistent with the others
+    keep = consistent_subset(ref, src, np.ones(4), 0.1, 0.0)
+    assert keep.tolist() == [True, True, True, False]
+    # Swapped twins: two pairs that agree with everything except each other -> the lower score goes.
+    keep = consistent_subset(ref[:2], src[:2] + [[0, 0, 0], [1.0, 0, 0]], np.array([0.9, 0.8]), 0.1, 0.0)
+    assert keep.tolist() == [True, False]
