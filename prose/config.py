@@ -38,7 +38,7 @@ class CaptureConfig(_Conf):
 class GeometryConfig(_Conf):
     """Stage 1: per-capture geometry (``prose.geometry``)."""
 
-    backend: Literal["rgbd", "vggt", "mapanything"] = Field("rgbd", description="'rgbd' back-projects the capture's own depth; the others run a geometry foundation model.")
+    backend: Literal["rgbd"] = Field("rgbd", description="'rgbd' back-projects the capture's own depth (model backends: VGGT / MapAnything, on GPU workers).")
     down_voxel_m: float = Field(0.02, gt=0, description="Voxel size of the downsampled cloud every later stage works on.")
     min_depth_m: float = Field(0.1, ge=0, description="Depth below this is invalid (sensor near limit).")
     gravity: Literal["auto", "bundle", "estimate"] = Field("auto", description="'auto' uses the bundle's gravity when present, else estimates it (method.md §1).")
@@ -49,7 +49,7 @@ class GeometryConfig(_Conf):
 class SegmentationConfig(_Conf):
     """Stage 3: instance segmentation (``prose.segmentation``)."""
 
-    backend: Literal["geometric", "provided", "sam3"] = Field("geometric", description="'geometric' needs no weights (planes out, connected components); 'provided' uses masks shipped with the capture.")
+    backend: Literal["geometric", "provided"] = Field("geometric", description="'geometric' needs no weights (planes out, connected components); 'provided' uses masks shipped with the capture.")
     plane_distance_m: float = Field(0.03, gt=0, description="Inlier distance of structural plane RANSAC.")
     plane_iterations: int = Field(500, gt=0, description="RANSAC iterations per plane (seeded, vectorised).")
     max_planes: int = Field(12, ge=0, description="Most structural planes removed.")
@@ -76,7 +76,7 @@ class FusionConfig(_Conf):
 class MatcherConfig(_Conf):
     """Stage 5: cross-capture correspondence (``prose.matching``)."""
 
-    backend: Literal["appearance", "vlm", "simulated"] = Field("appearance", description="'appearance' is the CPU stand-in for the VLM.")
+    backend: Literal["appearance"] = Field("appearance", description="'appearance' is the CPU stand-in for the VLM.")
     w_color: float = Field(0.45, ge=0, description="Weight of colour similarity in the appearance score.")
     w_shape: float = Field(0.35, ge=0, description="Weight of OBB-extent similarity.")
     w_height: float = Field(0.20, ge=0, description="Weight of height-above-floor similarity.")

@@ -1,8 +1,8 @@
 """Stage 1, geometry (method.md §1): one world-frame point cloud per capture with its 2D-3D index.
 
-Backends: ``rgbd`` back-projects the capture's own depth with its intrinsics and poses (no
-model). The model backends (``vggt``, ``mapanything``) live in ``prose.models`` and produce the
-same :class:`Geometry`.
+Backend ``rgbd`` back-projects the capture's own depth with its intrinsics and poses (no
+model). Model backends (VGGT, MapAnything) produce the same :class:`Geometry` through
+:func:`from_depth` from their predicted depth, intrinsics, poses and confidence.
 
 Artifact ``geometry.npz`` (all arrays of :class:`Geometry`) + ``geometry.json`` (scalars).
 """
@@ -96,18 +96,14 @@ def check(capture_kind: str, has_depth: bool, conf: GeometryConfig) -> None:
     if conf.backend == "rgbd" and not has_depth:
         raise CaptureError(
             f"this {capture_kind} capture is RGB-only (no depth, intrinsics and poses); geometry backend "
-            "'rgbd' needs them. Use geometry.backend='vggt' or 'mapanything' on a GPU worker, "
-            "or upload a capture bundle with depth"
+            "'rgbd' needs them. Upload a capture bundle with depth, or run a model geometry backend "
+            "(VGGT / MapAnything) on a GPU worker"
         )
 
 
 def run(conf: GeometryConfig, capture: Capture) -> Geometry:
     """Geometry of one capture with the configured backend."""
     check(capture.kind, capture.has_depth, conf)
-    if conf.backend != "rgbd":
-        from prose.models import run_geometry_model  # lazy: torch and model code
-
-        return run_geometry_model(conf, capture)
     return from_depth(capture, capture.depths, capture.intrinsics, capture.cam_to_world, conf,
                       confidence=None, metric=capture.metric, backend="rgbd")
 

@@ -1,7 +1,7 @@
 """Stage 5, cross-capture object correspondence (method.md §5).
 
-Backends: ``appearance`` (CPU stand-in for the VLM, below), ``vlm`` and ``simulated``
-(``prose.correspondence``). All return :class:`Correspondences`.
+Backend ``appearance`` is the CPU stand-in for the VLM matcher of method.md §5; every
+matcher returns :class:`Correspondences`.
 
 ``appearance`` scores every (reference, source) node pair by colour statistics (chromaticity
 and brightness histograms), OBB extents and height above the floor, assigns one-to-one with the
@@ -57,10 +57,7 @@ class Correspondences:
 
 
 def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph) -> Correspondences:
-    if conf.backend != "appearance":
-        from prose.correspondence import run as run_vlm  # the VLM stage (issue: VLM correspondence)
-
-        return run_vlm(conf, reference, source)
+    """Correspondences between two scene graphs with the configured matcher."""
     return appearance(conf, reference, source)
 
 

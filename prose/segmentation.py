@@ -6,9 +6,8 @@ Backends:
   components are projected back into every frame through the 2D-3D index. Instances are named
   ``"<colour> object"``.
 - ``provided``: label maps shipped with the capture (``masks/`` + ``instances.json``).
-- ``sam3``: text-prompted video segmentation (``prose.models``; GPU).
 
-All produce a :class:`Segmentation`; fusion consumes it unchanged. Artifact:
+A text-prompted model backend (SAM 3) produces the same label maps. All produce a :class:`Segmentation`; fusion consumes it unchanged. Artifact:
 ``segmentation.npz`` (``label_maps``) + ``segmentation.json`` (instances, backend, planes).
 """
 
@@ -72,17 +71,13 @@ def check(capture: Capture, conf: SegmentationConfig) -> None:
                            "(frames[].mask_path and instances.json)")
 
 
-def run(conf: SegmentationConfig, capture: Capture, geometry: Geometry, prompts: list[str] | None = None) -> Segmentation:
+def run(conf: SegmentationConfig, capture: Capture, geometry: Geometry) -> Segmentation:
     """Segment one capture with the configured backend."""
     check(capture, conf)
     if conf.backend == "provided":
         present = [int(i) for i in np.unique(capture.masks) if i >= 0]
         names = {i: capture.instance_names.get(i, "object") for i in present}
         return Segmentation(capture.masks.astype(np.int32), names, {i: 1.0 for i in names}, "provided")
-    if conf.backend == "sam3":
-        from prose.models import run_sam3  # lazy: torch and model code
-
-        return run_sam3(conf, capture, prompts or [])
     return geometric(conf, geometry)
 
 

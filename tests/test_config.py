@@ -1,0 +1,50 @@
+"""Configuration: method.md defaults, strict validation, presets and files."""
+
+import json
+
+import pytest
+
+from prose.config import ConfigError, PipelineConfig, build_config, load_config
+
+
+def test_defaults_are_the_methods_numbers():
+    c = PipelineConfig()
+    assert c.fusion.vote_voxel_m == 0.05 and c.fusion.absorb_ratio == 0.5
+    assert c.fusion.containment == 0.6 and c.fusion.chamfer_m == 0.03
+    assert c.fusion.knn == 5 and c.fusion.edge_radius_m == 1.0
+    assert c.registration.ransac_iterations == 10_000 and c.registration.inlier_threshold_m == 0.03
+    assert c.registration.seed == 42
+    assert c.capture.sample_interval_s == 0.5 and c.capture.default_depth_unit_scale == 0.001
+
+
+def test_overrides_merge_and_unknown_keys_fail():
+    c = build_config({"fusion": {"knn": 3}})
+    assert c.fusion.knn == 3 and c.fusion.edge_radius_m == 1.0
+    with pytest.raises(ConfigError, match=r"fusion\.kn: Extra inputs are not permitted"):
+        build_config({"fusion": {"kn": 3}})
+    with pytest.raises(ConfigError, match=r"registration\.inlier_threshold_m: Input should be greater than 0"):
+        build_config({"registration": {"inlier_threshold_m": -1}})
+    with pytest.raises(ConfigError, match="unknown preset 'nope'"):
+        build_config(preset="nope")
+    assert build_config(preset="provided-masks").segmentation.backend == "provided"
+
+
+def test_config_files(tmp_path):
+    good = tmp_path / "c.json"
+    good.write_text(json.dumps({"matcher": {"min_score": 0.4}}))
+    assert load_config(good).matcher.min_score == 0.4
+    bad = tmp_path / "bad.json"
+    bad.write_text("{nope")
+    with pytest.raises(ConfigError, match="bad.json: not valid JSON"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="missing.json: configuration file not found"):
+        load_config(tmp_path / "missing.json")
+    arr = tmp_path / "arr.json"
+    arr.write_text("[1]")
+    with pytest.raises(ConfigError, match="arr.json: top level must be a JSON object"):
+        load_config(arr)
+
+
+def test_fingerprint_tracks_content():
+    assert PipelineConfig().fingerprint() == PipelineConfig().fingerprint()
+    assert build_config({"fusion": {"knn": 4}}).fingerprint() != PipelineConfig().fingerprint()
