@@ -41,6 +41,7 @@ class GeometryConfig(_Conf):
     backend: Literal["rgbd"] = Field("rgbd", description="'rgbd' back-projects the capture's own depth (model backends: VGGT / MapAnything, on GPU workers).")
     down_voxel_m: float = Field(0.02, gt=0, description="Voxel size of the downsampled cloud every later stage works on.")
     min_depth_m: float = Field(0.1, ge=0, description="Depth below this is invalid (sensor near limit).")
+    max_depth_m: float = Field(4.0, gt=0, description="Depth beyond this is not used: RGB-D error grows with the square of range, and far walls add noise, not objects.")
     gravity: Literal["auto", "bundle", "estimate"] = Field("auto", description="'auto' uses the bundle's gravity when present, else estimates it (method.md §1).")
     plane_distance_m: float = Field(0.03, gt=0, description="Inlier distance of the support-plane search used to estimate gravity.")
     min_confidence: float = Field(0.0, ge=0, description="Model backends: drop points whose confidence is below this.")
@@ -54,9 +55,10 @@ class SegmentationConfig(_Conf):
     plane_iterations: int = Field(500, gt=0, description="RANSAC iterations per plane (seeded, vectorised).")
     max_planes: int = Field(12, ge=0, description="Most structural planes removed.")
     min_plane_area_m2: float = Field(1.0, gt=0, description="A plane must cover at least this area to count as room structure.")
-    boundary_tolerance_m: float = Field(0.1, gt=0, description="Points further than this behind a plane are 'beyond' it.")
+    boundary_tolerance_m: float = Field(0.1, gt=0, description="Points further than this behind a plane are 'beyond' it; points closer than this in front of a boundary plane are structure.")
     boundary_outlier_frac: float = Field(0.01, ge=0, le=1, description="A plane is room structure (floor, wall, ceiling) when at most this share of the cloud lies beyond it.")
     cluster_voxel_m: float = Field(0.04, gt=0, description="Grid size of the connected-component split of the non-structural points.")
+    min_cell_points: int = Field(2, ge=1, description="A grid cell joins a component only with at least this many downsampled points (filters range noise).")
     min_instance_points: int = Field(40, ge=1, description="Components with fewer downsampled points are discarded as clutter.")
     seed: int = 42
 
@@ -100,7 +102,13 @@ class RegistrationConfig(_Conf):
     min_instance_points: int = Field(30, ge=3, description="Pairs whose instances have fewer points make no hypothesis.")
     fallback_voxel_m: float = Field(0.05, gt=0, description="Voxel of the full-cloud FPFH fallback.")
     refine: bool = Field(True, description="Refit the winner on the correspondences of every pair it explains.")
+    gravity_hypotheses: bool = Field(True, description="Also make one gravity-constrained hypothesis per pair (yaw sweep + 4-DOF ICP under both captures' up axes); False is the method.md FPFH-only setting.")
+    icp: bool = Field(True, description="Finish with point-to-plane ICP on the whole clouds (kept only when the inlier ratio does not drop).")
+    icp_distances_m: tuple[float, ...] = Field((0.08, 0.04, 0.02), description="ICP correspondence distances, coarse to fine.")
+    icp_iterations: int = Field(30, ge=1, description="ICP iterations per distance.")
+    icp_voxel_m: float = Field(0.03, gt=0, description="Both clouds are downsampled to this for ICP.")
     support_distance_m: float = Field(0.2, gt=0, description="A matched pair supports a hypothesis when its T maps the source centroid this close to the reference centroid (tie-break, refinement).")
+    fallback_max_points: int = Field(20_000, ge=3, description="Full-cloud fallback: FPFH is matched at no more than this many points per cloud (a seeded random subset); bounds the 33-D nearest-neighbour search on large clouds.")
     fallback_threshold_factor: float = Field(1.5, gt=0, description="RANSAC inlier distance of the full-cloud fallback, in units of fallback_voxel_m.")
 
 

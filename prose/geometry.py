@@ -116,7 +116,7 @@ def from_depth(capture: Capture, depths: np.ndarray, intrinsics: np.ndarray, cam
     confidence: optional (F, H, W), pixels below ``conf.min_confidence`` are dropped.
     """
     n_frames, height, width = depths.shape
-    valid = (depths > conf.min_depth_m) & np.isfinite(depths)
+    valid = (depths > conf.min_depth_m) & (depths <= conf.max_depth_m) & np.isfinite(depths)
     if confidence is not None:
         valid &= confidence >= conf.min_confidence
     flat = np.flatnonzero(valid.reshape(-1))  # frame-major flat pixel ids
@@ -145,15 +145,31 @@ def backproject(depth: np.ndarray, u: np.ndarray, v: np.ndarray, frame: np.ndarr
                 intrinsics: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
     """World points (N, 3) float32 of pixels (u, v) in ``frame`` with z-depth ``depth`` (N,).
 
-    The ray of pixel (u, v) passes through (u + 0.5, v + 0.5): pixel centres, nerfstudio's convention.
+    The ray of pixel (u, v) passes through (u + 0.5, v + 0.5): pixel centres, nerfstudio's
+    convention. Works frame by frame (a loop over frames, vectorised over pixels) so no
+    per-point copy of K or of the pose is ever made.
     """
-    K = intrinsics[frame]
-    x = (u + 0.5 - K[:, 0, 2]) / K[:, 0, 0] * depth
-    y = (v + 0.5 - K[:, 1, 2]) / K[:, 1, 1] * depth
-    cam = np.stack([x, y, depth], axis=1)
-    R = cam_to_world[frame, :3, :3]
-    t = cam_to_world[frame, :3, 3]
-    return (np.einsum("nij,nj->ni", R, cam) + t).astype(np.float32)
+    order = None if np.all(frame[1:] >= frame[:-1]) else np.argsort(frame, kind="stable")
+    if order is not None:
+        depth, u, v, frame = depth[order], u[order], v[order], frame[order]
+    out = np.empty((len(depth), 3), np.float32)
+    cuts = np.flatnonzero(np.diff(frame)) + 1
+    for start, stop in zip(np.r_[0, cuts], np.r_[cuts, len(depth)]):
+        if start == stop:
+            continue
+        f = int(frame[start])
+        K, T = intrinsics[f], cam_to_world[f]
+        d = depth[start:stop].astype(np.float32)
+        cam = np.empty((stop - start, 3), np.float32)
+        cam[:, 0] = (u[start:stop] + 0.5 - K[0, 2]) / K[0, 0] * d
+        cam[:, 1] = (v[start:stop] + 0.5 - K[1, 2]) / K[1, 1] * d
+        cam[:, 2] = d
+        out[start:stop] = cam @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+    if order is not None:
+        restored = np.empty_like(out)
+        restored[order] = out
+        out = restored
+    return out
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:

@@ -90,8 +90,9 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     structural, planes = structural_mask(pts, geometry.down_voxel, conf)
     labels = np.full(len(pts), -1, np.int32)
     keep = np.flatnonzero(~structural)
-    comp = connected_components(pts[keep], conf.cluster_voxel_m)
-    counts = np.bincount(comp)
+    comp = connected_components(pts[keep], conf.cluster_voxel_m, conf.min_cell_points)
+    keep, comp = keep[comp >= 0], comp[comp >= 0]
+    counts = np.bincount(comp) if comp.size else np.zeros(0, np.int64)
     # Instance ids by decreasing size, so the largest object is 0 in every run.
     order = np.argsort(-counts, kind="stable")
     order = order[counts[order] >= conf.min_instance_points]
@@ -112,6 +113,7 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
 
     Planes come out of a sequential RANSAC, largest first. A plane is structure when it is large
     and bounds the capture: almost no point lies more than ``boundary_tolerance_m`` behind it.
+    Structure is then everything behind it or less than ``boundary_tolerance_m`` in front of it.
     A table top, a shelf side or a wardrobe front has the room on both sides and stays an object
     (it still leaves the search pool, so smaller planes can be found).
     """
@@ -128,12 +130,16 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
         if inl.size < min_inliers:
             break
         side = points @ normal - offset
-        behind = min((side < -conf.boundary_tolerance_m).mean(), (side > conf.boundary_tolerance_m).mean())
+        below, above = (side < -conf.boundary_tolerance_m).mean(), (side > conf.boundary_tolerance_m).mean()
+        behind = min(below, above)
         kind = "boundary" if behind <= conf.boundary_outlier_frac else "object"
         planes.append({"normal": np.round(normal, 4).tolist(), "offset": round(float(offset), 4),
                        "n_points": int(inl.size), "beyond_fraction": round(float(behind), 5), "kind": kind})
         if kind == "boundary":
-            structural[inl] = True
+            # Everything beyond the plane and within the band in front of it is structure: noisy
+            # far-range depth turns a wall into a slab several centimetres thick.
+            inward = side if below <= above else -side
+            structural |= inward <= conf.boundary_tolerance_m
         pool = np.setdiff1d(pool, inl, assume_unique=True)
     return structural, planes
 
@@ -163,17 +169,23 @@ def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int, rng:
     return normal, float(offset)
 
 
-def connected_components(points: np.ndarray, cell: float) -> np.ndarray:
-    """(N,) int32 component id of each point: 26-connected occupied cells of a ``cell`` grid."""
+def connected_components(points: np.ndarray, cell: float, min_cell_points: int = 1) -> np.ndarray:
+    """(N,) int32 component id of each point: 26-connected cells of a ``cell`` grid holding at
+    least ``min_cell_points`` points; points of sparser cells get -1.
+
+    Depth noise grows with range and scatters far surfaces into a thin haze of isolated points;
+    requiring a few points per cell keeps that haze from bridging separate objects.
+    """
     from scipy import ndimage
 
     if len(points) == 0:
         return np.zeros(0, np.int32)
     grid = np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
-    occ = np.zeros(grid.max(axis=0) + 1, bool)
-    occ[grid[:, 0], grid[:, 1], grid[:, 2]] = True
+    shape = grid.max(axis=0) + 1
+    flat = np.ravel_multi_index(grid.T, shape)
+    occ = (np.bincount(flat, minlength=int(np.prod(shape))) >= min_cell_points).reshape(shape)
     lab, _ = ndimage.label(occ, structure=np.ones((3, 3, 3), bool))
-    return (lab[grid[:, 0], grid[:, 1], grid[:, 2]] - 1).astype(np.int32)
+    return (lab.reshape(-1)[flat] - 1).astype(np.int32)
 
 
 def mean_colors(labels: np.ndarray, colors: np.ndarray, n: int) -> np.ndarray:

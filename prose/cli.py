@@ -1,0 +1,145 @@
+"""Command line: ``prose register | demo | synth | bench``.
+
+Exit codes: 0 success (a registration that ran but is not valid still exits 0 and says so in
+the result), 2 bad input or configuration (the message says which file and what is wrong).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from prose.capture import CaptureError
+from prose.config import PRESETS, ConfigError, load_config
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="JSON file with a partial PipelineConfig (see README)")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="named configuration preset")
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    from prose.pipeline import register_pair
+
+    conf = load_config(args.config, args.preset)
+    result = register_pair(conf, args.reference, args.source, artifacts=args.artifacts)
+    doc = result.document
+    text = json.dumps(doc, indent=1)
+    if args.output == "-":
+        print(text)
+    else:
+        Path(args.output).write_text(text + "\n")
+        status = "valid" if doc["valid"] else f"INVALID ({doc['reason']})"
+        print(f"{status}; {sum(m['selected'] for m in doc['correspondences'])} correspondences used; "
+              f"{doc['timings_s']['total']:.2f} s; wrote {args.output}")
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from prose.synth import SynthConfig, render_pair
+
+    overrides = json.loads(args.options) if args.options else {}
+    gt = render_pair(args.out, args.seed, SynthConfig(**overrides))
+    print(f"wrote {args.out}/reference, {args.out}/source and gt.json "
+          f"({len(gt['objects'])} objects, moved {gt['moved']}, removed {gt['removed']})")
+    return 0
+
+
+def _print_pair_report(result, gt: dict) -> None:
+    from prose.metrics import pair_error
+
+    doc = result.document
+    err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"],
+                     doc["transform"]["scale"])
+    print("estimated T (source -> reference):")
+    print(np.array2string(np.asarray(doc["transform"]["matrix"]), precision=4, suppress_small=True))
+    print(f"valid={doc['valid']} method={doc['registration']['method']} score={doc['registration']['score']:.3f}"
+          + (f" reason={doc['reason']}" if doc["reason"] else ""))
+    print(f"RRE {err.rre_deg:.3f} deg   RTE {err.rte_m * 100:.2f} cm   registered={err.registered}")
+    sg = doc["scene_graphs"]
+    used = sum(m["selected"] for m in doc["correspondences"])
+    print(f"scene graphs: reference {len(sg['reference']['nodes'])} nodes / {len(sg['reference']['edges'])} edges, "
+          f"source {len(sg['source']['nodes'])} nodes / {len(sg['source']['edges'])} edges; "
+          f"{len(doc['correspondences'])} correspondences, {used} selected")
+    print("timings (s):")
+    for key, value in doc["timings_s"].items():
+        if isinstance(value, dict):
+            print(f"  {key:<15}" + "  ".join(f"{k} {v:.2f}" for k, v in value.items()))
+        else:
+            print(f"  {key:<15}{value:.2f}")
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from prose.pipeline import register_pair
+    from prose.synth import render_pair
+
+    conf = load_config(args.config, args.preset)
+    with tempfile.TemporaryDirectory(prefix="prose-demo-") as tmp:
+        out = Path(args.out) if args.out else Path(tmp)
+        print(f"rendering synthetic pair (seed {args.seed}) into {out} ...")
+        gt = render_pair(out, args.seed)
+        result = register_pair(conf, out / "reference", out / "source", artifacts=out / "artifacts")
+        if args.output:
+            Path(args.output).write_text(json.dumps(result.document, indent=1) + "\n")
+        _print_pair_report(result, gt)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from prose.bench import run_bench
+
+    return run_bench(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="prose", description="PROSE: register two captures of the same indoor space.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("register", help="register SOURCE onto REFERENCE and write the result JSON")
+    p.add_argument("reference", help="capture bundle folder/.zip (or video / images with a model geometry backend)")
+    p.add_argument("source")
+    p.add_argument("-o", "--output", default="-", help="result JSON path ('-' = stdout)")
+    p.add_argument("--artifacts", help="also write every stage's artifacts into this folder")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("demo", help="render a synthetic pair, register it, print the errors and timings")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="keep the rendered pair and artifacts here (default: a temporary folder)")
+    p.add_argument("-o", "--output", help="also write the result JSON here")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("synth", help="render a synthetic pair of capture bundles with ground truth")
+    p.add_argument("out")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--options", help='JSON SynthConfig overrides, e.g. \'{"overlap": 0.3, "n_moved": 4}\'')
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("bench", help="benchmark on synthetic pairs: RR, RRE/RTE, VR, time per stage")
+    p.add_argument("--pairs", type=int, default=10)
+    p.add_argument("--seed", type=int, default=1000, help="seed of the first pair (pairs use seed, seed+1, ...)")
+    p.add_argument("--out", default="bench-out", help="folder for the JSON report and the rendered pairs")
+    p.add_argument("--keep", action="store_true", help="keep the rendered pairs")
+    p.add_argument("--synth-options", help="JSON SynthConfig overrides for every pair")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CaptureError, ConfigError) as exc:
+        print(f"prose: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

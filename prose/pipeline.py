@@ -1,0 +1,116 @@
+"""The PROSE chain, in process: each capture is parsed independently (geometry → segmentation →
+fusion), then correspondence and registration produce the result document (``prose.result``).
+
+Both uploads are probed and checked against the configured backends before any stage runs, so
+an input the configuration cannot handle fails at once, never half-way.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from prose import fusion, geometry, matching, registration, segmentation
+from prose.capture import Capture, load_capture, probe_capture
+from prose.config import PipelineConfig
+from prose.fusion import Fusion
+from prose.geometry import Geometry
+from prose.matching import Correspondences
+from prose.registration import Registration
+from prose.result import build_result
+from prose.segmentation import Segmentation
+
+ROLES = ("reference", "source")
+
+
+@dataclass
+class ParsedCapture:
+    """Everything one capture produced; ``fusion.graph`` is its scene graph."""
+
+    capture: Capture
+    geometry: Geometry
+    segmentation: Segmentation
+    fusion: Fusion
+
+
+@dataclass
+class PairResult:
+    reference: ParsedCapture
+    source: ParsedCapture
+    correspondences: Correspondences
+    registration: Registration
+    timings: dict
+    document: dict
+
+
+class Timer:
+    """Wall time per named stage, in seconds."""
+
+    def __init__(self) -> None:
+        self.timings: dict = {}
+
+    @contextmanager
+    def stage(self, *keys: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            node = self.timings
+            for k in keys[:-1]:
+                node = node.setdefault(k, {})
+            node[keys[-1]] = round(time.perf_counter() - start, 4)
+
+
+def check_inputs(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
+    """Probe every upload and refuse those the configured backends cannot use (raises CaptureError)."""
+    for path in paths.values():
+        info = probe_capture(path, conf.capture)
+        geometry.check(info.kind, info.has_depth, conf.geometry)
+
+
+def parse_capture(conf: PipelineConfig, capture: Capture, timer: Timer, role: str,
+                  artifacts: Path | None = None) -> ParsedCapture:
+    """Geometry, segmentation and fusion of one capture."""
+    segmentation.check(capture, conf.segmentation)
+    with timer.stage(role, "geometry"):
+        geo = geometry.run(conf.geometry, capture)
+    with timer.stage(role, "segmentation"):
+        seg = segmentation.run(conf.segmentation, capture, geo)
+    with timer.stage(role, "fusion"):
+        fused = fusion.run(conf.fusion, geo, seg)
+    if artifacts is not None:
+        with timer.stage(role, "write_artifacts"):
+            for artifact in (geo, seg, fused):
+                artifact.save(artifacts / role)
+    return ParsedCapture(capture, geo, seg, fused)
+
+
+def register_pair(conf: PipelineConfig, reference: str | Path, source: str | Path,
+                  artifacts: str | Path | None = None) -> PairResult:
+    """Register ``source`` onto ``reference``; returns every stage's output and the result document."""
+    timer = Timer()
+    paths = {"reference": reference, "source": source}
+    out = Path(artifacts) if artifacts is not None else None
+    with timer.stage("total"):
+        check_inputs(conf, paths)
+        parsed = {}
+        for role in ROLES:
+            with timer.stage(role, "load"):
+                capture = load_capture(paths[role], conf.capture, name=role)
+            parsed[role] = parse_capture(conf, capture, timer, role, out)
+        ref, src = parsed["reference"], parsed["source"]
+        with timer.stage("correspondence"):
+            corr = matching.run(conf.matcher, ref.fusion.graph, src.fusion.graph)
+        with timer.stage("registration"):
+            reg = registration.register(ref.fusion.graph, src.fusion.graph, ref.geometry.down_points,
+                                        src.geometry.down_points, corr.selected_pairs, conf.registration)
+    document = build_result(conf, ref, src, corr, reg, timer.timings)
+    if out is not None:
+        from prose.artifacts import write_json
+
+        write_json(out / "correspondence.json", corr.to_json())
+        write_json(out / "registration.json", reg.to_json())
+        write_json(out / "result.json", document)
+    return PairResult(ref, src, corr, reg, timer.timings, document)

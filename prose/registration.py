@@ -1,0 +1,677 @@
+"""Stage 6, registration (method.md §6): one pose hypothesis per matched pair, voted by inlier ratio.
+
+For every matched pair ``(A_i, A'_i)`` (reference node, source node) the two instances' fused
+points get FPFH descriptors, mutual-nearest-neighbour correspondences and a RANSAC rigid fit
+``T_i``. Each ``T_i`` is scored on its own by the fraction of the *whole* source cloud that lands
+near the reference cloud; the highest score wins, so a minority of wrong or moved-object pairs
+cannot win; equal scores go to the hypothesis that aligns more matched pairs (centroids within
+``support_distance_m``). The winner is then refitted on the correspondences of the pairs it
+aligns (iterated while the agreeing set changes; a refit is kept only when it does not score
+lower). When no hypothesis is usable (>= 3 RANSAC inliers, proper rotation, score >=
+``min_score``) the whole clouds are registered directly (FPFH at ``fallback_voxel_m`` + the same
+RANSAC with a ``fallback_threshold_factor * fallback_voxel_m`` threshold), held to the same
+``min_score``, and the result says why it ran. Otherwise the result is invalid (identity).
+
+Everything is deterministic for ``seed`` and does not depend on the thread count.
+
+Conventions: metres; ``T`` (4, 4) maps source points into the reference frame,
+``X_ref = R @ X_src + t``. The transform is rigid (``scale`` = 1); independently scaled
+reconstructions need Sim(3), which this module does not estimate yet.
+
+Artifact: ``registration.json`` = :meth:`Registration.to_json`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from prose.alignment import gravity_pair_hypothesis, icp_refine
+
+from prose.config import RegistrationConfig
+from prose.scene_graph import SceneGraph
+
+#: Residual matrix entries (hypotheses x correspondences) evaluated at once in RANSAC; bounds
+#: memory (~8 bytes each, a few temporaries) and does not change the result.
+RANSAC_CHUNK_ELEMENTS = 1 << 20
+
+#: Neighbour caps of the normal and FPFH searches (Open3D's usual 30 / 100).
+NORMAL_MAX_NN = 30
+FPFH_MAX_NN = 100
+
+#: Rotation part of a returned transform must be orthonormal with det +1 to this tolerance.
+_ROTATION_ATOL = 1e-6
+
+
+@dataclass
+class Hypothesis:
+    """One candidate transform.
+
+    reference_node / source_node: the matched pair that produced it (None for the full-cloud
+    fallback). n_correspondences: putative point correspondences (mutual NN of FPFH);
+    n_inliers: those within the RANSAC threshold under ``transform``. score: inlier ratio of the
+    whole source cloud (see :func:`inlier_ratio`). n_support: matched pairs whose centroids
+    ``transform`` aligns (tie-break). transform: (4, 4) float64, source -> reference.
+    kind: how it was made: "fpfh" (method.md §6), "gravity" (yaw sweep + 4-DOF ICP under the
+    two captures' up axes, :mod:`prose.alignment`) or "fallback" (full-cloud FPFH).
+    """
+
+    reference_node: int | None
+    source_node: int | None
+    n_correspondences: int
+    n_inliers: int
+    score: float
+    transform: np.ndarray
+    n_support: int = 0
+    kind: str = "fpfh"
+
+    def to_json(self) -> dict:
+        return {
+            "kind": self.kind,
+            "reference_node": None if self.reference_node is None else int(self.reference_node),
+            "source_node": None if self.source_node is None else int(self.source_node),
+            "n_correspondences": int(self.n_correspondences),
+            "n_inliers": int(self.n_inliers),
+            "score": float(self.score),
+            "n_support": int(self.n_support),
+            "transform": np.asarray(self.transform, float).tolist(),
+        }
+
+
+@dataclass
+class Registration:
+    """The result of :func:`register`.
+
+    transform: (4, 4) float64 source -> reference; identity when ``valid`` is False.
+    scale: 1.0 (rigid registration; the field is kept for Sim(3)).
+    reason: why the result is invalid, or why the full-cloud fallback ran; None otherwise.
+    method: "pairs" (a matched pair's hypothesis won), "fallback" (full-cloud FPFH) or "none".
+    winner: (reference_node, source_node) of the winning pair; None for fallback / none.
+    score: inlier ratio of ``transform``; when invalid, the best ratio any candidate reached.
+    hypotheses: every candidate scored, pairs first in input order, then the fallback if it ran.
+    supporting_pairs: matched pairs whose centroids the returned transform aligns.
+    refined: True when the winner was refitted on the supporting pairs' correspondences.
+    skipped: pairs that made no hypothesis, with why (too few points, correspondences...).
+    """
+
+    transform: np.ndarray
+    scale: float
+    valid: bool
+    reason: str | None
+    method: str
+    winner: tuple[int, int] | None
+    score: float
+    hypotheses: list[Hypothesis]
+    supporting_pairs: list[tuple[int, int]]
+    refined: bool = False
+    skipped: list[tuple[tuple[int, int], str]] = field(default_factory=list)
+    icp: bool = False
+
+    def to_json(self) -> dict:
+        return {
+            "transform": np.asarray(self.transform, float).tolist(),
+            "scale": float(self.scale),
+            "scale_estimated": False,  # rigid only; Sim(3) would set this
+            "valid": bool(self.valid),
+            "reason": self.reason,
+            "method": self.method,
+            "winner": None if self.winner is None else [int(v) for v in self.winner],
+            "score": float(self.score),
+            "refined": bool(self.refined),
+            "icp": bool(self.icp),
+            "hypotheses": [h.to_json() for h in self.hypotheses],
+            "supporting_pairs": [[int(a), int(b)] for a, b in self.supporting_pairs],
+            "skipped": [{"pair": [int(a), int(b)], "why": why} for (a, b), why in self.skipped],
+        }
+
+
+# --------------------------------------------------------------------------- pure helpers
+
+
+def _as_points(points, name: str) -> np.ndarray:
+    """(N, 3) finite float64 copy of ``points`` or ValueError naming the argument."""
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: expected an (N, 3) array of points, got shape {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"{name}: expected numbers, got dtype {arr.dtype}")
+    arr = arr.astype(np.float64)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: contains NaN or infinite coordinates")
+    return arr
+
+
+def kabsch_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Least-squares rigid transforms of many correspondence sets at once.
+
+    src, dst: (N, K, 3), ``dst[n, k]`` corresponds to ``src[n, k]``; weights: (N, K) >= 0 or None.
+    Returns (N, 4, 4) float64 with ``dst ~ R @ src + t`` and det(R) = +1: the sign of the smallest
+    singular direction is flipped when the plain SVD solution would be a reflection (planar or
+    mirrored data). Uses einsum (no BLAS) so results do not depend on the thread count.
+    """
+    src = np.asarray(src, np.float64)
+    dst = np.asarray(dst, np.float64)
+    if src.ndim != 3 or src.shape[-1] != 3 or src.shape != dst.shape:
+        raise ValueError(f"kabsch_batch: src and dst must both be (N, K, 3), got {src.shape} and {dst.shape}")
+    n, k, _ = src.shape
+    w = np.ones((n, k)) if weights is None else np.asarray(weights, np.float64)
+    if w.shape != (n, k) or (w < 0).any() or not np.isfinite(w).all():
+        raise ValueError(f"kabsch_batch: weights must be finite, non-negative, shape {(n, k)}")
+    total = w.sum(axis=1, keepdims=True)
+    if k == 0 or (total <= 0).any():
+        raise ValueError("kabsch_batch: every set needs at least one correspondence with positive weight")
+    w = w / total
+    c_src = np.einsum("nk,nki->ni", w, src)
+    c_dst = np.einsum("nk,nki->ni", w, dst)
+    cov = np.einsum("nk,nki,nkj->nij", w, src - c_src[:, None], dst - c_dst[:, None])
+    u, _, vt = np.linalg.svd(cov)
+    sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
+    sign[sign == 0] = 1.0
+    diag = np.ones((n, 3))
+    diag[:, 2] = sign
+    rot = np.einsum("nji,nj,nkj->nik", vt, diag, u)  # V diag(1, 1, s) U^T
+    out = np.tile(np.eye(4), (n, 1, 1))
+    out[:, :3, :3] = rot
+    out[:, :3, 3] = c_dst - np.einsum("nij,nj->ni", rot, c_src)
+    return out
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """(4, 4) proper rigid transform minimising sum w_k |R src_k + t - dst_k|^2.
+
+    src, dst: (K, 3) corresponding points, K >= 1 (K >= 3 non-collinear for a unique answer);
+    weights: (K,) >= 0 or None. Never returns a reflection.
+    """
+    src = _as_points(src, "kabsch src")
+    dst = _as_points(dst, "kabsch dst")
+    if src.shape != dst.shape:
+        raise ValueError(f"kabsch: src {src.shape} and dst {dst.shape} must have the same shape")
+    w = None if weights is None else np.asarray(weights, np.float64)[None]
+    return kabsch_batch(src[None], dst[None], w)[0]
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 ``R @ p + t`` for each row of ``points`` (element-wise, BLAS-free)."""
+    p = np.asarray(points, np.float64)
+    return np.einsum("ij,nj->ni", T[:3, :3], p) + T[:3, 3]
+
+
+def _draw_triplets(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+    """(count, 3) int64 triplets of distinct indices in [0, n), uniformly, drawn at once."""
+    a = rng.integers(0, n, count)
+    b = rng.integers(0, n - 1, count)
+    b += b >= a
+    c = rng.integers(0, n - 2, count)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    c += c >= lo
+    c += c >= hi
+    return np.stack([a, b, c], axis=1)
+
+
+def _plausible_triplets(ps: np.ndarray, pd: np.ndarray, threshold: float) -> np.ndarray:
+    """Mask of minimal samples worth fitting. ps, pd: (S, 3, 3) sampled source / target points.
+
+    Rejects collinear samples (triangle height below threshold / 2 on either side: the rotation
+    about their line is unconstrained) and samples whose side lengths differ by more than
+    2 * threshold (a rigid motion preserves lengths, so such a triplet holds an outlier; no
+    all-inlier triplet is ever rejected by this test).
+    """
+    masks = []
+    lengths = []
+    for p in (ps, pd):
+        edges = p[:, [1, 2, 0]] - p
+        length = np.sqrt((edges**2).sum(-1))
+        area2 = np.sqrt((np.cross(edges[:, 0], -edges[:, 2]) ** 2).sum(-1))
+        height = area2 / np.maximum(length.max(axis=1), 1e-12)
+        masks.append(height >= 0.5 * threshold)
+        lengths.append(length)
+    consistent = (np.abs(lengths[0] - lengths[1]) <= 2.0 * threshold).all(axis=1)
+    return masks[0] & masks[1] & consistent
+
+
+def _count_inliers(candidates: np.ndarray, src: np.ndarray, dst: np.ndarray, threshold: float) -> np.ndarray:
+    """(H,) int64 inlier counts of H candidate transforms over K correspondences, chunked.
+
+    The residuals of a whole chunk come from one broadcast product of the stacked rotations with
+    the points, written element-wise (no BLAS) so counts are identical for any thread count.
+    """
+    thr2 = threshold * threshold
+    counts = np.zeros(len(candidates), np.int64)
+    chunk = max(1, RANSAC_CHUNK_ELEMENTS // max(len(src), 1))
+    for start in range(0, len(candidates), chunk):
+        rot = candidates[start : start + chunk, :3, :3]
+        trans = candidates[start : start + chunk, :3, 3]
+        r2 = np.zeros((len(rot), len(src)))
+        for i in range(3):
+            diff = (
+                rot[:, i, 0, None] * src[None, :, 0]
+                + rot[:, i, 1, None] * src[None, :, 1]
+                + rot[:, i, 2, None] * src[None, :, 2]
+                + (trans[:, i, None] - dst[None, :, i])
+            )
+            r2 += diff * diff
+        counts[start : start + chunk] = (r2 <= thr2).sum(axis=1)
+    return counts
+
+
+def _inlier_mask(T: np.ndarray, src: np.ndarray, dst: np.ndarray, threshold: float) -> np.ndarray:
+    return ((transform_points(T, src) - dst) ** 2).sum(-1) <= threshold * threshold
+
+
+def ransac_rigid(
+    src_pts: np.ndarray, dst_pts: np.ndarray, iterations: int, threshold: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robust rigid fit over putative correspondences ``src_pts[k] <-> dst_pts[k]`` (K, 3).
+
+    All ``iterations`` 3-point minimal samples are drawn up front from
+    ``np.random.default_rng(seed)``; degenerate and length-inconsistent ones are rejected, the
+    rest are fitted with :func:`kabsch_batch` and counted in chunks. The candidate with most
+    inliers (first on ties) is refitted on its inliers while that does not lose inliers.
+    Returns ``(T (4, 4), inlier_mask (K,) bool)``; identity and an all-False mask when K < 3 or
+    no sample is usable. Deterministic for a seed, independent of chunking and thread count.
+    """
+    src = _as_points(src_pts, "ransac_rigid src_pts")
+    dst = _as_points(dst_pts, "ransac_rigid dst_pts")
+    if src.shape != dst.shape:
+        raise ValueError(f"ransac_rigid: src_pts {src.shape} and dst_pts {dst.shape} must have the same shape")
+    if threshold <= 0:
+        raise ValueError(f"ransac_rigid: threshold must be positive, got {threshold}")
+    none = (np.eye(4), np.zeros(len(src), bool))
+    if len(src) < 3 or iterations < 1:
+        return none
+    samples = _draw_triplets(np.random.default_rng(seed), len(src), int(iterations))
+    samples = samples[_plausible_triplets(src[samples], dst[samples], threshold)]
+    if len(samples) == 0:
+        return none
+    candidates = kabsch_batch(src[samples], dst[samples])
+    best = candidates[int(np.argmax(_count_inliers(candidates, src, dst, threshold)))]
+    mask = _inlier_mask(best, src, dst, threshold)
+    for _ in range(5):  # local refit: least squares on the inliers, kept while it does not lose any
+        if mask.sum() < 3:
+            break
+        refit = kabsch(src[mask], dst[mask])
+        refit_mask = _inlier_mask(refit, src, dst, threshold)
+        if refit_mask.sum() < mask.sum():
+            break
+        converged = np.array_equal(refit_mask, mask)
+        best, mask = refit, refit_mask
+        if converged:
+            break
+    return best, mask
+
+
+def fpfh_features(
+    points: np.ndarray, voxel: float, max_points: int | None = None, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """FPFH descriptors of a cloud (Open3D).
+
+    points: (N, 3). The cloud is voxel-downsampled at ``voxel``; normals come from a hybrid search
+    of radius 2 * voxel and are oriented away from the cloud's centroid (a rotation-invariant
+    rule, so both captures orient the same surface alike); FPFH uses radius 5 * voxel. When more
+    than ``max_points`` points remain, descriptors are computed only at a seeded random subset of
+    that many (each still over its full neighbourhood).
+    Returns ``(points_down (M, 3) float64, features (M, 33) float64)``; points whose descriptor
+    is all zero (no neighbours) are dropped. Fewer than 3 points give two empty arrays.
+    """
+    import open3d as o3d  # lazily: the pure helpers above do not need it
+
+    pts = _as_points(points, "fpfh_features points")
+    empty = (np.zeros((0, 3)), np.zeros((0, 33)))
+    if voxel <= 0:
+        raise ValueError(f"fpfh_features: voxel must be positive, got {voxel}")
+    if len(pts) < 3:
+        return empty
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    cloud = cloud.voxel_down_sample(voxel)
+    down = np.asarray(cloud.points)
+    if len(down) < 3:
+        return empty
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel, max_nn=NORMAL_MAX_NN))
+    normals = np.asarray(cloud.normals)
+    outward = np.einsum("ni,ni->n", down - down.mean(axis=0), normals) < 0
+    normals[outward] *= -1.0
+    cloud.normals = o3d.utility.Vector3dVector(normals)
+    keys = np.arange(len(down))
+    if max_points is not None and len(down) > max_points:
+        keys = np.sort(np.random.default_rng(seed).choice(len(down), int(max_points), replace=False))
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=FPFH_MAX_NN), keys.tolist()
+    )
+    feats = np.asarray(fpfh.data).T.astype(np.float64)
+    keep = np.isfinite(feats).all(axis=1) & (np.abs(feats).sum(axis=1) > 0)
+    return down[keys[keep]], feats[keep]
+
+
+def mutual_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
+    """(K, 2) int64 index pairs ``(i, j)`` where ``feat_b[j]`` is the nearest neighbour of
+    ``feat_a[i]`` and ``feat_a[i]`` the nearest of ``feat_b[j]`` (Euclidean, cKDTree both ways).
+
+    feat_a: (Na, D), feat_b: (Nb, D). Either empty gives (0, 2).
+    """
+    a = np.asarray(feat_a, np.float64)
+    b = np.asarray(feat_b, np.float64)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
+        raise ValueError(f"mutual_nearest: expected (Na, D) and (Nb, D) features, got {a.shape} and {b.shape}")
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((0, 2), np.int64)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise ValueError("mutual_nearest: features contain NaN or infinite values")
+    _, a_to_b = cKDTree(b, leafsize=32).query(a, k=1, workers=-1)
+    _, b_to_a = cKDTree(a, leafsize=32).query(b, k=1, workers=-1)
+    idx = np.arange(len(a))
+    mutual = b_to_a[a_to_b] == idx
+    return np.stack([idx[mutual], a_to_b[mutual]], axis=1).astype(np.int64)
+
+
+def inlier_ratio(T: np.ndarray, source_cloud: np.ndarray, reference_tree: cKDTree, distance: float) -> float:
+    """Fraction of ``source_cloud`` (N, 3) that lands within ``distance`` (inclusive) of a point
+    of ``reference_tree`` after applying ``T`` (source -> reference). 0.0 when either is empty."""
+    src = np.asarray(source_cloud, np.float64)
+    if len(src) == 0 or reference_tree.n == 0:
+        return 0.0
+    dist, _ = reference_tree.query(
+        transform_points(T, src), k=1, distance_upper_bound=np.nextafter(distance, np.inf), workers=-1
+    )
+    return float(np.count_nonzero(dist <= distance)) / len(src)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(M, 3) float64 centroids of the occupied cells of a ``voxel`` grid (numpy, deterministic)."""
+    pts = np.asarray(points, np.float64)
+    if len(pts) == 0:
+        return np.zeros((0, 3))
+    cells = np.floor(pts / voxel).astype(np.int64)
+    cells -= cells.min(axis=0)
+    span = cells.max(axis=0) + 1
+    if np.prod(span.astype(float)) < 2.0**62:  # one int64 key per cell: a 1-D unique is much faster
+        keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    else:
+        _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.stack([np.bincount(inverse, weights=pts[:, i], minlength=len(counts)) for i in range(3)], axis=1)
+    return sums / counts[:, None]
+
+
+def is_proper_rigid(T: np.ndarray) -> bool:
+    """True for a finite (4, 4) matrix with an orthonormal det +1 rotation and last row 0 0 0 1."""
+    T = np.asarray(T, np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        return False
+    rot = T[:3, :3]
+    return bool(
+        np.allclose(rot.T @ rot, np.eye(3), atol=_ROTATION_ATOL)
+        and abs(np.linalg.det(rot) - 1.0) < _ROTATION_ATOL
+        and np.allclose(T[3], [0, 0, 0, 1])
+    )
+
+
+def aligned_pairs(T: np.ndarray, ref_centroids: np.ndarray, src_centroids: np.ndarray, distance: float) -> np.ndarray:
+    """(P,) bool: pairs whose source centroid ``T`` maps within ``distance`` of the reference one."""
+    if len(src_centroids) == 0:
+        return np.zeros(0, bool)
+    return np.linalg.norm(transform_points(T, src_centroids) - ref_centroids, axis=1) <= distance
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+@dataclass
+class _PairEvidence:
+    """Putative correspondences of one pair, world frames: src (K, 3) source, dst (K, 3) reference."""
+
+    src: np.ndarray
+    dst: np.ndarray
+
+
+class _Scorer:
+    """Inlier-ratio voting: the whole source cloud at ``score_voxel_m`` against the reference."""
+
+    def __init__(self, reference_cloud: np.ndarray, source_cloud: np.ndarray, conf: RegistrationConfig):
+        self.tree = cKDTree(reference_cloud)
+        self.source = voxel_downsample(source_cloud, conf.score_voxel_m)
+        self.distance = conf.score_distance_m
+
+    def __call__(self, T: np.ndarray) -> float:
+        return inlier_ratio(T, self.source, self.tree, self.distance)
+
+
+def _check_pairs(pairs, reference: SceneGraph, source: SceneGraph) -> list[tuple[int, int]]:
+    """Pairs as int tuples, exact duplicates dropped; ValueError for ids absent from the graphs."""
+    ref_ids = {n.id for n in reference.nodes}
+    src_ids = {n.id for n in source.nodes}
+    out: list[tuple[int, int]] = []
+    for pair in pairs:
+        if len(pair) != 2:
+            raise ValueError(f"pairs: each pair must be (reference_node, source_node), got {pair!r}")
+        a, b = int(pair[0]), int(pair[1])
+        if a not in ref_ids or b not in src_ids:
+            raise ValueError(
+                f"pair ({a}, {b}): node {a if a not in ref_ids else b} is not in the "
+                f"{'reference' if a not in ref_ids else 'source'} scene graph; pairs must use fused node ids"
+            )
+        if (a, b) not in out:
+            out.append((a, b))
+    return out
+
+
+def _pair_hypothesis(
+    reference: SceneGraph, source: SceneGraph, pair: tuple[int, int], conf: RegistrationConfig
+) -> tuple[Hypothesis, _PairEvidence] | str:
+    """RANSAC hypothesis of one matched pair (score left at 0), or why it makes none."""
+    ref_pts = _as_points(reference.node_points(pair[0]), f"reference node {pair[0]} points")
+    src_pts = _as_points(source.node_points(pair[1]), f"source node {pair[1]} points")
+    smallest = min(len(ref_pts), len(src_pts))
+    if smallest < conf.min_instance_points:
+        return f"instance has {smallest} points (< min_instance_points {conf.min_instance_points})"
+    ref_down, ref_feat = fpfh_features(ref_pts, conf.descriptor_voxel_m)
+    src_down, src_feat = fpfh_features(src_pts, conf.descriptor_voxel_m)
+    corr = mutual_nearest(src_feat, ref_feat)
+    if len(corr) < 3:
+        return f"{len(corr)} mutual FPFH correspondences (< 3)"
+    evidence = _PairEvidence(src_down[corr[:, 0]], ref_down[corr[:, 1]])
+    T, mask = ransac_rigid(evidence.src, evidence.dst, conf.ransac_iterations, conf.inlier_threshold_m, conf.seed)
+    n_inliers = int(mask.sum())
+    if n_inliers < 3:
+        return f"RANSAC found no consistent alignment ({n_inliers} inliers of {len(corr)})"
+    return Hypothesis(pair[0], pair[1], len(corr), n_inliers, 0.0, T), evidence
+
+
+def _refine(
+    winner: Hypothesis, evidence: list[_PairEvidence], scorer: _Scorer, conf: RegistrationConfig
+) -> tuple[np.ndarray, float, bool]:
+    """Refit the winner on the supporting pairs' correspondences that agree with it (within the
+    RANSAC threshold under the winner's T); keep the refit only when it does not score lower."""
+    src = np.concatenate([e.src for e in evidence]) if evidence else np.zeros((0, 3))
+    dst = np.concatenate([e.dst for e in evidence]) if evidence else np.zeros((0, 3))
+    best_T, best_score, refined = winner.transform, winner.score, False
+    T = winner.transform
+    agree = _inlier_mask(T, src, dst, conf.inlier_threshold_m)
+    # Iterated: a refit over several instances spread through the room sharpens the rotation,
+    # which brings more of the far instances' correspondences under the threshold.
+    for _ in range(10):
+        if agree.sum() < 3:
+            break
+        T = kabsch(src[agree], dst[agree])
+        score = scorer(T)
+        if is_proper_rigid(T) and score >= best_score:
+            best_T, best_score, refined = T, score, True
+        new_agree = _inlier_mask(T, src, dst, conf.inlier_threshold_m)
+        if np.array_equal(new_agree, agree):
+            break
+        agree = new_agree
+    return best_T, best_score, refined
+
+
+def _fallback(reference_cloud: np.ndarray, source_cloud: np.ndarray, scorer: _Scorer, conf: RegistrationConfig) -> Hypothesis | None:
+    """Full-cloud FPFH + mutual NN + RANSAC (threshold scaled to the voxel); None when it finds
+    fewer than 3 correspondences or inliers."""
+    voxel = conf.fallback_voxel_m
+    ref_down, ref_feat = fpfh_features(reference_cloud, voxel, conf.fallback_max_points, conf.seed)
+    src_down, src_feat = fpfh_features(source_cloud, voxel, conf.fallback_max_points, conf.seed)
+    corr = mutual_nearest(src_feat, ref_feat)
+    if len(corr) < 3:
+        return None
+    T, mask = ransac_rigid(
+        src_down[corr[:, 0]], ref_down[corr[:, 1]], conf.ransac_iterations, conf.fallback_threshold_factor * voxel, conf.seed
+    )
+    if mask.sum() < 3:
+        return None
+    return Hypothesis(None, None, len(corr), int(mask.sum()), scorer(T), T)
+
+
+def _usable(h: Hypothesis, conf: RegistrationConfig) -> bool:
+    return h.n_inliers >= 3 and h.score >= conf.min_score and is_proper_rigid(h.transform)
+
+
+def select_winner(hypotheses: Sequence[Hypothesis], conf: RegistrationConfig) -> int | None:
+    """Index of the winning hypothesis, None when none is usable (>= 3 inliers, score >=
+    ``conf.min_score``, proper rigid transform). Highest inlier ratio wins; equal ratios (equal
+    inlier counts) go to the one that aligns more matched pairs, then to the earlier one."""
+    usable = [i for i, h in enumerate(hypotheses) if _usable(h, conf)]
+    if not usable:
+        return None
+    return max(usable, key=lambda i: (hypotheses[i].score, hypotheses[i].n_support))
+
+
+def _centroids(graph: SceneGraph, ids: list[int]) -> np.ndarray:
+    if not ids:
+        return np.zeros((0, 3))
+    return np.stack([np.asarray(graph.node(i).centroid, np.float64) for i in ids])
+
+
+def register(
+    reference: SceneGraph,
+    source: SceneGraph,
+    reference_cloud: np.ndarray,
+    source_cloud: np.ndarray,
+    pairs: Sequence[tuple[int, int]],
+    conf: RegistrationConfig,
+) -> Registration:
+    """Register ``source`` onto ``reference`` from matched node pairs (method.md §6).
+
+    reference / source: the two scene graphs (node ids are fused ids; node points world frame).
+    reference_cloud / source_cloud: (Q, 3) whole downsampled clouds, each in its capture's world
+    frame, used for voting and for the fallback. pairs: one-to-one (reference_node, source_node).
+    Degenerate input (no pairs, empty clouds, too few correspondences) gives an invalid or
+    fallback result, never an exception; malformed arrays and unknown node ids raise ValueError.
+    """
+    ref_cloud = _as_points(reference_cloud, "reference_cloud")
+    src_cloud = _as_points(source_cloud, "source_cloud")
+    pairs = _check_pairs(pairs, reference, source)
+    if len(ref_cloud) == 0 or len(src_cloud) == 0:
+        which = "reference_cloud" if len(ref_cloud) == 0 else "source_cloud"
+        return _invalid(f"{which} is empty: nothing to register", 0.0, [], [])
+    scorer = _Scorer(ref_cloud, src_cloud, conf)
+    hypotheses: list[Hypothesis] = []
+    evidence: list[_PairEvidence] = []
+    skipped: list[tuple[tuple[int, int], str]] = []
+    for pair in pairs:
+        made = _pair_hypothesis(reference, source, pair, conf)
+        if isinstance(made, str):
+            skipped.append((pair, made))
+            continue
+        for h, e in [made] + ([_gravity_hypothesis(reference, source, pair, conf)] if conf.gravity_hypotheses else []):
+            h.score = scorer(h.transform)
+            hypotheses.append(h)
+            evidence.append(e)
+    support = _Support(pairs, _centroids(reference, [a for a, _ in pairs]), _centroids(source, [b for _, b in pairs]), conf)
+    for h in hypotheses:
+        h.n_support = len(support(h.transform))
+    best = select_winner(hypotheses, conf)
+    if best is None:
+        return _register_fallback(ref_cloud, src_cloud, scorer, support, hypotheses, skipped, conf)
+    winner = hypotheses[best]
+    T, score, refined = winner.transform, winner.score, False
+    if conf.refine:
+        # The winner's own correspondences always take part (a partial view can move its
+        # centroid past the support distance), then those of every pair it aligns.
+        supporting = support(winner.transform)
+        used = [e for i, (h, e) in enumerate(zip(hypotheses, evidence))
+                if i == best or (h.reference_node, h.source_node) in supporting]
+        T, score, refined = _refine(winner, used, scorer, conf)
+    T, score, icp = _icp(T, score, ref_cloud, src_cloud, scorer, conf)
+    return Registration(
+        transform=T, scale=1.0, valid=True, reason=None, method="pairs",
+        winner=(winner.reference_node, winner.source_node), score=score, hypotheses=hypotheses,
+        supporting_pairs=support(T), refined=refined, skipped=skipped, icp=icp,
+    )
+
+
+def _gravity_hypothesis(reference: SceneGraph, source: SceneGraph, pair: tuple[int, int],
+                        conf: RegistrationConfig) -> tuple[Hypothesis, _PairEvidence]:
+    """Gravity-constrained hypothesis of one pair (score left at 0) with its nearest-neighbour
+    correspondences under the result, which the refinement can reuse."""
+    ref_pts = reference.node_points(pair[0]).astype(np.float64)
+    src_pts = source.node_points(pair[1]).astype(np.float64)
+    T, _ = gravity_pair_hypothesis(ref_pts, src_pts, reference.up, source.up, conf.inlier_threshold_m)
+    d, idx = cKDTree(ref_pts).query(transform_points(T, src_pts), distance_upper_bound=conf.inlier_threshold_m)
+    ok = np.isfinite(d)
+    return Hypothesis(pair[0], pair[1], len(src_pts), int(ok.sum()), 0.0, T, kind="gravity"), \
+        _PairEvidence(src_pts[ok], ref_pts[idx[ok]])
+
+
+def _icp(T: np.ndarray, score: float, ref_cloud: np.ndarray, src_cloud: np.ndarray, scorer: "_Scorer",
+         conf: RegistrationConfig) -> tuple[np.ndarray, float, bool]:
+    """Optional point-to-plane ICP on the whole clouds; kept only when the score does not drop."""
+    if not conf.icp:
+        return T, score, False
+    refined = icp_refine(T, ref_cloud, src_cloud, conf.icp_distances_m, conf.icp_iterations, conf.icp_voxel_m)
+    new = scorer(refined)
+    if is_proper_rigid(refined) and new >= score:
+        return refined, new, True
+    return T, score, False
+
+
+class _Support:
+    """Which matched pairs a transform aligns (centroids within ``support_distance_m``)."""
+
+    def __init__(self, pairs: list[tuple[int, int]], ref_centroids: np.ndarray, src_centroids: np.ndarray, conf: RegistrationConfig):
+        self.pairs, self.ref, self.src, self.distance = pairs, ref_centroids, src_centroids, conf.support_distance_m
+
+    def __call__(self, T: np.ndarray) -> list[tuple[int, int]]:
+        return [p for p, ok in zip(self.pairs, aligned_pairs(T, self.ref, self.src, self.distance)) if ok]
+
+
+def _why_fallback(pairs: list, hypotheses: list[Hypothesis], skipped: list, conf: RegistrationConfig) -> str:
+    if not pairs:
+        return "no matched pairs"
+    if not hypotheses:
+        more = ", ..." if len(skipped) > 1 else ""
+        return f"none of the {len(pairs)} matched pairs made a hypothesis ({skipped[0][1]}{more})"
+    best = max(hypotheses, key=lambda h: h.score)
+    return (
+        f"no pair hypothesis reached min_score {conf.min_score:g} (best {best.score:.3f} from pair "
+        f"({best.reference_node}, {best.source_node}) of {len(hypotheses)} hypotheses)"
+    )
+
+
+def _register_fallback(
+    ref_cloud: np.ndarray, src_cloud: np.ndarray, scorer: _Scorer, support: _Support,
+    hypotheses: list[Hypothesis], skipped: list, conf: RegistrationConfig,
+) -> Registration:
+    why = _why_fallback(support.pairs, hypotheses, skipped, conf)
+    fallback = _fallback(ref_cloud, src_cloud, scorer, conf)
+    if fallback is not None:
+        fallback.n_support = len(support(fallback.transform))
+        hypotheses = hypotheses + [fallback]
+    best_score = max((h.score for h in hypotheses), default=0.0)
+    if fallback is None or not _usable(fallback, conf):
+        detail = "fewer than 3 consistent correspondences" if fallback is None else (
+            f"best score {best_score:.3f} < min_score {conf.min_score:g}")
+        return _invalid(f"{why}; full-cloud fallback found no consistent alignment ({detail})", best_score, hypotheses, skipped)
+    return Registration(
+        transform=fallback.transform, scale=1.0, valid=True, reason=f"{why}; used the full-cloud fallback",
+        method="fallback", winner=None, score=fallback.score, hypotheses=hypotheses,
+        supporting_pairs=support(fallback.transform), skipped=skipped,
+    )
+
+
+def _invalid(reason: str, score: float, hypotheses: list[Hypothesis], skipped: list) -> Registration:
+    return Registration(
+        transform=np.eye(4), scale=1.0, valid=False, reason=reason, method="none", winner=None,
+        score=score, hypotheses=hypotheses, supporting_pairs=[], skipped=skipped,
+    )

@@ -1,0 +1,109 @@
+"""End to end on a rendered synthetic pair: CLI, result document, artifacts, input refusal."""
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from prose import cli
+from prose.fusion import Fusion
+from prose.geometry import Geometry
+from prose.metrics import pair_error
+from prose.scene_graph import SceneGraph
+from prose.segmentation import Segmentation
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pair")
+    assert cli.main(["synth", str(out), "--seed", "7"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def registered(pair):
+    result = pair / "result.json"
+    assert cli.main(["register", str(pair / "reference"), str(pair / "source"), "-o", str(result),
+                     "--artifacts", str(pair / "artifacts")]) == 0
+    return json.loads(result.read_text())
+
+
+def test_end_to_end_recovers_the_transform(pair, registered):
+    gt = json.loads((pair / "gt.json").read_text())
+    T_gt = np.asarray(gt["T_ref_src"])
+    assert np.degrees(np.arccos((np.trace(T_gt[:3, :3]) - 1) / 2)) > 20  # the source is in its own frame
+    err = pair_error(np.asarray(registered["transform"]["matrix"]), T_gt, registered["valid"])
+    assert registered["valid"] and registered["reason"] is None
+    assert err.rre_deg < 5.0 and err.rte_m < 0.2, err
+    assert registered["registration"]["method"] == "pairs"
+
+
+def test_result_document_schema(registered):
+    doc = registered
+    assert doc["schema"] == "prose.result/1"
+    T = np.asarray(doc["transform"]["matrix"])
+    assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1])
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_quat(doc["transform"]["rotation_quat_xyzw"]).as_matrix()
+    np.testing.assert_allclose(R, T[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(doc["transform"]["translation"], T[:3, 3])
+    assert doc["transform"]["scale"] == 1.0
+    assert set(doc["backends"]) == {"geometry", "segmentation", "matcher", "descriptor"}
+    for role in ("reference", "source"):
+        g = doc["scene_graphs"][role]
+        ids = [n["id"] for n in g["nodes"]]
+        assert ids == list(range(len(ids))) and len(ids) >= 5
+        assert {"id", "label", "centroid", "obb", "n_points", "frames"} <= set(g["nodes"][0])
+        assert all(e["source"] < e["target"] and e["relation"] in ("above", "below", "near") for e in g["edges"])
+        assert abs(np.linalg.norm(g["up"]) - 1) < 1e-6
+        for stage in ("load", "geometry", "segmentation", "fusion"):
+            assert doc["timings_s"][role][stage] >= 0
+    ref_ids = {n["id"] for n in doc["scene_graphs"]["reference"]["nodes"]}
+    src_ids = {n["id"] for n in doc["scene_graphs"]["source"]["nodes"]}
+    sel = [c for c in doc["correspondences"] if c["selected"]]
+    assert len(sel) >= 2
+    assert all(c["reference_node"] in ref_ids and c["source_node"] in src_ids for c in doc["correspondences"])
+    assert len({c["reference_node"] for c in sel}) == len(sel)  # one-to-one
+
+
+def test_artifacts_round_trip(pair, registered):
+    art = pair / "artifacts"
+    geo = Geometry.load(art / "reference")
+    assert geo.pixel_to_point.shape == (geo.n_frames * geo.image_size[0] * geo.image_size[1],)
+    seg = Segmentation.load(art / "reference")
+    fused = Fusion.load(art / "reference")
+    assert seg.label_maps.shape == fused.label_maps.shape == (geo.n_frames, *geo.image_size)
+    graph = SceneGraph.load(art / "reference")
+    assert graph.to_json() == registered["scene_graphs"]["reference"]
+    # Canonical ids: the fused label maps use exactly the graph's node ids.
+    assert set(np.unique(fused.label_maps)) - {-1} == {n.id for n in graph.nodes}
+    node = graph.nodes[0]
+    assert node.best_frame in node.frames
+    assert len(graph.node_points(node.id)) == node.n_points
+    for name in ("correspondence.json", "registration.json", "result.json"):
+        assert json.loads((art / name).read_text())
+
+
+def test_rgb_only_upload_fails_before_any_stage(pair, tmp_path, capsys):
+    images = tmp_path / "frames.zip"
+    with zipfile.ZipFile(images, "w") as z:
+        for i in range(3):
+            z.write(pair / "reference" / "images" / f"{i:06d}.jpg", f"{i:06d}.jpg")
+    out = tmp_path / "r.json"
+    assert cli.main(["register", str(pair / "reference"), str(images), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "RGB-only" in err and "'rgbd' needs them" in err
+    assert not out.exists()
+
+
+def test_bad_config_and_missing_input_exit_2(pair, tmp_path, capsys):
+    conf = tmp_path / "c.json"
+    conf.write_text(json.dumps({"registration": {"ransac_iterations": 0}}))
+    assert cli.main(["register", str(pair / "reference"), str(pair / "source"), "--config", str(conf)]) == 2
+    assert "registration.ransac_iterations" in capsys.readouterr().err
+    assert cli.main(["register", str(tmp_path / "nope"), str(pair / "source")]) == 2
+    assert "nope" in capsys.readouterr().err
