@@ -1,4 +1,4 @@
-"""Geometric alignment helpers for registration: gravity-constrained pair hypotheses and ICP.
+"""Geometric alignment for registration: gravity-constrained pair hypotheses and whole-cloud ICP.
 
 Both captures know their up axis (method.md §1), so once the two up vectors are aligned a
 rigid motion between them has 4 degrees of freedom: a yaw about up and a translation. A pair
@@ -69,32 +69,47 @@ def _icp_yaw(T: np.ndarray, src: np.ndarray, tree: cKDTree, ref: np.ndarray, up:
     return T
 
 
-def gravity_pair_hypothesis(ref_points: np.ndarray, src_points: np.ndarray, up_ref: np.ndarray,
-                            up_src: np.ndarray, threshold: float, n_yaw: int = 24,
-                            max_points: int = 400) -> tuple[np.ndarray, float]:
+def gravity_pair_hypotheses(ref_points: np.ndarray, src_points: np.ndarray, up_ref: np.ndarray,
+                            up_src: np.ndarray, threshold: float, n_yaw: int = 24, keep: int = 3,
+                            min_separation_deg: float = 30.0, max_points: int = 400) -> list[tuple[np.ndarray, float]]:
     """Align one matched instance pair under the gravity constraint.
 
     The source instance is tilted so its up matches the reference up, then every yaw of a
-    ``n_yaw`` sweep starts a short 4-DOF ICP from centroid alignment; the best start is refined
-    further. Returns the (4, 4) source -> reference transform and the fraction of the source
-    instance within ``threshold`` of the reference instance under it.
+    ``n_yaw`` sweep starts a short 4-DOF ICP from centroid alignment. A symmetric object (a
+    table, a round lamp) fits equally well at several yaws, and only the rest of the room can
+    tell them apart, so the best ``keep`` fits at least ``min_separation_deg`` apart are
+    refined and all returned, best first: (4, 4) source -> reference transform and the fraction
+    of the source instance within ``threshold`` of the reference instance under it.
     """
     R0 = np.eye(4)
     R0[:3, :3] = rotation_between(up_src, up_ref)
     src = _subsample(np.asarray(src_points, np.float64), max_points) @ R0[:3, :3].T
     ref = np.asarray(ref_points, np.float64)
     tree = cKDTree(ref)
-    best, best_fit = np.eye(4), -1.0
+    starts = []
     for k in range(n_yaw):
         T = np.eye(4)
         T[:3, :3] = axis_rotation(up_ref, 2 * np.pi * k / n_yaw)
         T[:3, 3] = ref.mean(axis=0) - T[:3, :3] @ src.mean(axis=0)
         T = _icp_yaw(T, src, tree, ref, up_ref, 4 * threshold, 3)
-        fit = _fit_fraction(T, src, tree, threshold)
-        if fit > best_fit:
-            best, best_fit = T, fit
-    best = _icp_yaw(best, src, tree, ref, up_ref, 2 * threshold, 10)
-    return best @ R0, _fit_fraction(best, src, tree, threshold)
+        starts.append((_fit_fraction(T, src, tree, threshold), k, T))
+    starts.sort(key=lambda s: (-s[0], s[1]))
+    chosen: list[np.ndarray] = []
+    for _, _, T in starts:
+        if all(_angle_deg(T, other) >= min_separation_deg for other in chosen):
+            chosen.append(T)
+        if len(chosen) == keep:
+            break
+    out = []
+    for T in chosen:
+        T = _icp_yaw(T, src, tree, ref, up_ref, 2 * threshold, 10)
+        out.append((T @ R0, _fit_fraction(T, src, tree, threshold)))
+    return sorted(out, key=lambda c: -c[1])
+
+
+def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def _fit_fraction(T: np.ndarray, src: np.ndarray, tree: cKDTree, threshold: float) -> float:
@@ -109,22 +124,60 @@ def _subsample(points: np.ndarray, n: int) -> np.ndarray:
     return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
 
 
-def icp_refine(T: np.ndarray, reference_cloud: np.ndarray, source_cloud: np.ndarray,
-               distances: tuple[float, ...], iterations: int, voxel: float) -> np.ndarray:
-    """Point-to-plane ICP of the whole clouds from ``T``, coarse to fine over ``distances``
-    (Open3D, deterministic). Returns the refined (4, 4) transform."""
-    import open3d as o3d
+class PointToPlaneICP:
+    """Point-to-plane ICP of a source cloud onto a reference cloud, in numpy (bit-reproducible:
+    no multi-threaded reductions, unlike Open3D's ICP).
 
-    reg = o3d.pipelines.registration
+    Both clouds are voxel-downsampled to ``voxel`` once; reference normals are estimated once
+    and the source is capped at ``max_points`` (evenly strided), so many starting transforms
+    can be refined cheaply.
+    """
 
-    def cloud(p: np.ndarray) -> "o3d.geometry.PointCloud":
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(p, np.float64)))
-        pcd = pcd.voxel_down_sample(voxel)
+    def __init__(self, reference_cloud: np.ndarray, source_cloud: np.ndarray, voxel: float, max_points: int = 8000):
+        import open3d as o3d
+
+        ref = _voxel_centroids(np.asarray(reference_cloud, np.float64), voxel)
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
-        return pcd
+        self.reference, self.normals = ref, np.asarray(pcd.normals)
+        self.tree = cKDTree(ref)
+        self.source = _subsample(_voxel_centroids(np.asarray(source_cloud, np.float64), voxel), max_points)
 
-    ref, src = cloud(reference_cloud), cloud(source_cloud)
-    criteria = reg.ICPConvergenceCriteria(max_iteration=iterations)
-    for distance in distances:
-        T = reg.registration_icp(src, ref, distance, T, reg.TransformationEstimationPointToPlane(), criteria).transformation
-    return np.asarray(T)
+    def __call__(self, T: np.ndarray, distances: tuple[float, ...], iterations: int) -> np.ndarray:
+        """Refine ``T`` (4, 4) coarse to fine over the correspondence ``distances``."""
+        T = np.asarray(T, np.float64).copy()
+        for distance in distances:
+            for _ in range(iterations):
+                step = self._step(T, distance)
+                if step is None:
+                    break
+                T = step @ T
+                if np.abs(step - np.eye(4)).max() < 1e-7:
+                    break
+        return T
+
+    def _step(self, T: np.ndarray, distance: float) -> np.ndarray | None:
+        """One Gauss-Newton step of the linearised point-to-plane error, or None (too few pairs)."""
+        p = _apply(T, self.source)
+        d, idx = self.tree.query(p, distance_upper_bound=distance)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            return None
+        p, q, n = p[ok], self.reference[idx[ok]], self.normals[idx[ok]]
+        J = np.concatenate([np.cross(p, n), n], axis=1)  # d(residual)/d(rotation vector, translation)
+        r = np.einsum("ij,ij->i", p - q, n)
+        x = np.linalg.lstsq(J.T @ J, -J.T @ r, rcond=None)[0]
+        step = np.eye(4)
+        angle = np.linalg.norm(x[:3])
+        step[:3, :3] = axis_rotation(x[:3] / angle, angle) if angle > 1e-12 else np.eye(3)
+        step[:3, 3] = x[3:]
+        return step
+
+
+def _voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Centroid of the points in each ``voxel`` cell (float64, deterministic order)."""
+    from prose.geometry import voxel_downsample
+
+    if len(points) == 0:
+        return points.reshape(0, 3)
+    return voxel_downsample(points, np.zeros((len(points), 3), np.uint8), voxel)[1].astype(np.float64)

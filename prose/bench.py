@@ -29,7 +29,7 @@ def run_one(seed: int, out: str, config_path: str | None, preset: str | None, sy
 
     pair_dir = Path(out) / f"pair-{seed}"
     t0 = time.perf_counter()
-    gt = render_pair(pair_dir, seed, SynthConfig(**synth_options))
+    gt = render_pair(pair_dir, seed, SynthConfig(**synth_options), overwrite=True)
     render_s = time.perf_counter() - t0
     result = register_pair(load_config(config_path, preset), pair_dir / "reference", pair_dir / "source")
     doc = result.document
@@ -74,7 +74,12 @@ def run_bench(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    synth_options = json.loads(args.synth_options) if args.synth_options else {}
+    from prose.cli import _json_option
+    from prose.config import validate
+    from prose.synth import SynthConfig
+
+    synth_options = _json_option(args.synth_options, "--synth-options")
+    validate(SynthConfig, synth_options, "synth configuration")  # fail before any pair runs
     rows = []
     # A fresh process per pair: peak memory is per pair, and nothing leaks between pairs.
     with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"), max_tasks_per_child=1) as pool:

@@ -40,11 +40,22 @@ def cmd_register(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_synth(args: argparse.Namespace) -> int:
-    from prose.synth import SynthConfig, render_pair
+def _json_option(text: str | None, flag: str) -> dict:
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{flag}: not valid JSON ({exc.msg})") from None
+    if not isinstance(value, dict):
+        raise ConfigError(f"{flag}: must be a JSON object")
+    return value
 
-    overrides = json.loads(args.options) if args.options else {}
-    gt = render_pair(args.out, args.seed, SynthConfig(**overrides))
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from prose.synth import main_synth
+
+    gt = main_synth(args.out, args.seed, overwrite=args.overwrite, **_json_option(args.options, "--options"))
     print(f"wrote {args.out}/reference, {args.out}/source and gt.json "
           f"({len(gt['objects'])} objects, moved {gt['moved']}, removed {gt['removed']})")
     return 0
@@ -119,6 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--options", help='JSON SynthConfig overrides, e.g. \'{"overlap": 0.3, "n_moved": 4}\'')
+    p.add_argument("--overwrite", action="store_true", help="replace a different pair already in OUT")
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser("bench", help="benchmark on synthetic pairs: RR, RRE/RTE, VR, time per stage")
@@ -136,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (CaptureError, ConfigError) as exc:
+    except (CaptureError, ConfigError, FileExistsError) as exc:
         print(f"prose: error: {exc}", file=sys.stderr)
         return 2
 

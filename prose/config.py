@@ -96,17 +96,21 @@ class RegistrationConfig(_Conf):
     ransac_iterations: int = Field(10_000, gt=0, description="RANSAC iterations per hypothesis.")
     inlier_threshold_m: float = Field(0.03, gt=0, description="RANSAC inlier distance.")
     seed: int = Field(42, description="RANSAC seed (fixed: results are reproducible).")
-    score_voxel_m: float = Field(0.05, gt=0, description="The whole source cloud is downsampled to this for voting.")
+    vote_on: Literal["objects+cloud", "objects", "cloud"] = Field("objects+cloud", description="What votes between hypotheses: 'cloud' = inlier ratio of the whole source cloud (method.md; fooled by a symmetric room), 'objects' = of the source's object points against the reference's, 'objects+cloud' = the geometric mean of both.")
+    score_voxel_m: float = Field(0.05, gt=0, description="The voting points are downsampled to this.")
     score_distance_m: float = Field(0.05, gt=0, description="A source point is an inlier of a hypothesis when it lands this close to the reference cloud.")
-    min_score: float = Field(0.08, ge=0, le=1, description="Hypotheses scoring below this are not usable; the full-cloud fallback runs.")
+    min_score: float = Field(0.2, ge=0, le=1, description="Hypotheses scoring below this (on the vote_on score) are not usable; the full-cloud fallback runs, and the result is invalid when it scores below this too.")
     min_instance_points: int = Field(30, ge=3, description="Pairs whose instances have fewer points make no hypothesis.")
     fallback_voxel_m: float = Field(0.05, gt=0, description="Voxel of the full-cloud FPFH fallback.")
     refine: bool = Field(True, description="Refit the winner on the correspondences of every pair it explains.")
     gravity_hypotheses: bool = Field(True, description="Also make one gravity-constrained hypothesis per pair (yaw sweep + 4-DOF ICP under both captures' up axes); False is the method.md FPFH-only setting.")
-    icp: bool = Field(True, description="Finish with point-to-plane ICP on the whole clouds (kept only when the inlier ratio does not drop).")
-    icp_distances_m: tuple[float, ...] = Field((0.08, 0.04, 0.02), description="ICP correspondence distances, coarse to fine.")
-    icp_iterations: int = Field(30, ge=1, description="ICP iterations per distance.")
-    icp_voxel_m: float = Field(0.03, gt=0, description="Both clouds are downsampled to this for ICP.")
+    gravity_candidates: int = Field(3, ge=1, description="Gravity hypotheses kept per pair: the best yaws at least 30° apart (symmetric objects fit at several).")
+    icp: bool = Field(True, description="Whole-cloud point-to-plane ICP: a coarse pass from the best hypotheses before voting, a fine pass on the winner (each kept only when the inlier ratio does not drop).")
+    icp_candidates: int = Field(4, ge=1, description="How many of the best-scoring hypotheses get the coarse ICP pass.")
+    icp_coarse_distances_m: tuple[float, ...] = Field((0.1, 0.05), description="Correspondence distances of the coarse pass.")
+    icp_distances_m: tuple[float, ...] = Field((0.05, 0.025), description="Correspondence distances of the fine pass on the winner.")
+    icp_iterations: int = Field(20, ge=1, description="ICP iterations per distance.")
+    icp_voxel_m: float = Field(0.05, gt=0, description="Both clouds are downsampled to this for ICP.")
     support_distance_m: float = Field(0.2, gt=0, description="A matched pair supports a hypothesis when its T maps the source centroid this close to the reference centroid (tie-break, refinement).")
     fallback_max_points: int = Field(20_000, ge=3, description="Full-cloud fallback: FPFH is matched at no more than this many points per cloud (a seeded random subset); bounds the 33-D nearest-neighbour search on large clouds.")
     fallback_threshold_factor: float = Field(1.5, gt=0, description="RANSAC inlier distance of the full-cloud fallback, in units of fallback_voxel_m.")
@@ -151,12 +155,16 @@ def build_config(overrides: dict[str, Any] | None = None, preset: str | None = N
         if preset not in PRESETS:
             raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
         data = _merge(data, PRESETS[preset])
-    data = _merge(data, overrides or {})
+    return validate(PipelineConfig, _merge(data, overrides or {}), "configuration")
+
+
+def validate(model: type[BaseModel], data: dict[str, Any], what: str):
+    """``model.model_validate(data)``, with :class:`ConfigError` naming each bad field."""
     try:
-        return PipelineConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
-        raise ConfigError(f"invalid configuration: {problems}") from None
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"invalid {what}: {problems}") from None
 
 
 def load_config(path: str | Path | None, preset: str | None = None) -> PipelineConfig:

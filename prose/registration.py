@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from prose.alignment import gravity_pair_hypothesis, icp_refine
+from prose.alignment import PointToPlaneICP, gravity_pair_hypotheses
 
 from prose.config import RegistrationConfig
 from prose.scene_graph import SceneGraph
@@ -57,6 +57,8 @@ class Hypothesis:
     ``transform`` aligns (tie-break). transform: (4, 4) float64, source -> reference.
     kind: how it was made: "fpfh" (method.md §6), "gravity" (yaw sweep + 4-DOF ICP under the
     two captures' up axes, :mod:`prose.alignment`) or "fallback" (full-cloud FPFH).
+    score_before_icp: set when a coarse ICP from this hypothesis raised its score (``transform``
+    and ``score`` are then the polished ones).
     """
 
     reference_node: int | None
@@ -67,6 +69,7 @@ class Hypothesis:
     transform: np.ndarray
     n_support: int = 0
     kind: str = "fpfh"
+    score_before_icp: float | None = None
 
     def to_json(self) -> dict:
         return {
@@ -77,6 +80,7 @@ class Hypothesis:
             "n_inliers": int(self.n_inliers),
             "score": float(self.score),
             "n_support": int(self.n_support),
+            "score_before_icp": None if self.score_before_icp is None else float(self.score_before_icp),
             "transform": np.asarray(self.transform, float).tolist(),
         }
 
@@ -439,6 +443,35 @@ class _Scorer:
         return inlier_ratio(T, self.source, self.tree, self.distance)
 
 
+class _CombinedScorer:
+    """Geometric mean of two inlier ratios: a hypothesis must explain both."""
+
+    def __init__(self, *scorers: _Scorer):
+        self.scorers = scorers
+
+    def __call__(self, T: np.ndarray) -> float:
+        return float(np.prod([s(T) for s in self.scorers]) ** (1.0 / len(self.scorers)))
+
+
+def _voting_scorer(reference: SceneGraph, source: SceneGraph, ref_cloud: np.ndarray, src_cloud: np.ndarray,
+                   conf: RegistrationConfig):
+    """The scorer that votes between hypotheses (``conf.vote_on``).
+
+    "cloud" is method.md's inlier ratio of the whole source cloud. It is fooled by symmetric
+    structure: a box room fits itself turned by 180°, and on a partial scan such a turn can
+    explain more of the cloud than the truth. "objects" scores the source's object points
+    against the reference's, which the furniture layout makes unambiguous, but alone it
+    credits any alignment of a single object. "objects+cloud", the default, is the geometric
+    mean of the two: the winner must place the objects and the room. Graphs without object
+    points fall back to "cloud".
+    """
+    cloud = _Scorer(ref_cloud, src_cloud, conf)
+    if conf.vote_on == "cloud" or not len(reference.points) or not len(source.points):
+        return cloud
+    objects = _Scorer(_as_points(reference.points, "reference node points"), _as_points(source.points, "source node points"), conf)
+    return objects if conf.vote_on == "objects" else _CombinedScorer(objects, cloud)
+
+
 def _check_pairs(pairs, reference: SceneGraph, source: SceneGraph) -> list[tuple[int, int]]:
     """Pairs as int tuples, exact duplicates dropped; ValueError for ids absent from the graphs."""
     ref_ids = {n.id for n in reference.nodes}
@@ -520,7 +553,7 @@ def _fallback(reference_cloud: np.ndarray, source_cloud: np.ndarray, scorer: _Sc
     )
     if mask.sum() < 3:
         return None
-    return Hypothesis(None, None, len(corr), int(mask.sum()), scorer(T), T)
+    return Hypothesis(None, None, len(corr), int(mask.sum()), scorer(T), T, kind="fallback")
 
 
 def _usable(h: Hypothesis, conf: RegistrationConfig) -> bool:
@@ -565,25 +598,31 @@ def register(
     if len(ref_cloud) == 0 or len(src_cloud) == 0:
         which = "reference_cloud" if len(ref_cloud) == 0 else "source_cloud"
         return _invalid(f"{which} is empty: nothing to register", 0.0, [], [])
-    scorer = _Scorer(ref_cloud, src_cloud, conf)
+    scorer = _voting_scorer(reference, source, ref_cloud, src_cloud, conf)
     hypotheses: list[Hypothesis] = []
     evidence: list[_PairEvidence] = []
     skipped: list[tuple[tuple[int, int], str]] = []
     for pair in pairs:
-        made = _pair_hypothesis(reference, source, pair, conf)
-        if isinstance(made, str):
-            skipped.append((pair, made))
-            continue
-        for h, e in [made] + ([_gravity_hypothesis(reference, source, pair, conf)] if conf.gravity_hypotheses else []):
-            h.score = scorer(h.transform)
-            hypotheses.append(h)
-            evidence.append(e)
+        made = [_pair_hypothesis(reference, source, pair, conf)]
+        if conf.gravity_hypotheses:
+            gravity = _gravity_hypotheses(reference, source, pair, conf)
+            made += [gravity] if isinstance(gravity, str) else gravity
+        for m in made:
+            if isinstance(m, str):
+                skipped.append((pair, m))
+                continue
+            m[0].score = scorer(m[0].transform)
+            hypotheses.append(m[0])
+            evidence.append(m[1])
+    icp = PointToPlaneICP(ref_cloud, src_cloud, conf.icp_voxel_m) if conf.icp else None
+    if icp is not None:
+        _polish(hypotheses, icp, scorer, conf)
     support = _Support(pairs, _centroids(reference, [a for a, _ in pairs]), _centroids(source, [b for _, b in pairs]), conf)
     for h in hypotheses:
         h.n_support = len(support(h.transform))
     best = select_winner(hypotheses, conf)
     if best is None:
-        return _register_fallback(ref_cloud, src_cloud, scorer, support, hypotheses, skipped, conf)
+        return _register_fallback(ref_cloud, src_cloud, scorer, support, hypotheses, skipped, icp, conf)
     winner = hypotheses[best]
     T, score, refined = winner.transform, winner.score, False
     if conf.refine:
@@ -593,33 +632,56 @@ def register(
         used = [e for i, (h, e) in enumerate(zip(hypotheses, evidence))
                 if i == best or (h.reference_node, h.source_node) in supporting]
         T, score, refined = _refine(winner, used, scorer, conf)
-    T, score, icp = _icp(T, score, ref_cloud, src_cloud, scorer, conf)
+    T, score, polished = _final_icp(T, score, icp, scorer, conf)
     return Registration(
         transform=T, scale=1.0, valid=True, reason=None, method="pairs",
         winner=(winner.reference_node, winner.source_node), score=score, hypotheses=hypotheses,
-        supporting_pairs=support(T), refined=refined, skipped=skipped, icp=icp,
+        supporting_pairs=support(T), refined=refined, skipped=skipped, icp=polished,
     )
 
 
-def _gravity_hypothesis(reference: SceneGraph, source: SceneGraph, pair: tuple[int, int],
-                        conf: RegistrationConfig) -> tuple[Hypothesis, _PairEvidence]:
-    """Gravity-constrained hypothesis of one pair (score left at 0) with its nearest-neighbour
-    correspondences under the result, which the refinement can reuse."""
+def _gravity_hypotheses(reference: SceneGraph, source: SceneGraph, pair: tuple[int, int],
+                        conf: RegistrationConfig) -> list[tuple[Hypothesis, _PairEvidence]] | str:
+    """Gravity-constrained hypotheses of one pair (scores left at 0), each with its
+    nearest-neighbour correspondences, which the refinement can reuse; or why it makes none."""
     ref_pts = reference.node_points(pair[0]).astype(np.float64)
     src_pts = source.node_points(pair[1]).astype(np.float64)
-    T, _ = gravity_pair_hypothesis(ref_pts, src_pts, reference.up, source.up, conf.inlier_threshold_m)
-    d, idx = cKDTree(ref_pts).query(transform_points(T, src_pts), distance_upper_bound=conf.inlier_threshold_m)
-    ok = np.isfinite(d)
-    return Hypothesis(pair[0], pair[1], len(src_pts), int(ok.sum()), 0.0, T, kind="gravity"), \
-        _PairEvidence(src_pts[ok], ref_pts[idx[ok]])
+    smallest = min(len(ref_pts), len(src_pts))
+    if smallest < conf.min_instance_points:
+        return f"gravity: instance has {smallest} points (< min_instance_points {conf.min_instance_points})"
+    tree = cKDTree(ref_pts)
+    out = []
+    for T, _ in gravity_pair_hypotheses(ref_pts, src_pts, reference.up, source.up, conf.inlier_threshold_m,
+                                        keep=conf.gravity_candidates):
+        d, idx = tree.query(transform_points(T, src_pts), distance_upper_bound=conf.inlier_threshold_m)
+        ok = np.isfinite(d)
+        out.append((Hypothesis(pair[0], pair[1], len(src_pts), int(ok.sum()), 0.0, T, kind="gravity"),
+                    _PairEvidence(src_pts[ok], ref_pts[idx[ok]])))
+    return out
 
 
-def _icp(T: np.ndarray, score: float, ref_cloud: np.ndarray, src_cloud: np.ndarray, scorer: "_Scorer",
-         conf: RegistrationConfig) -> tuple[np.ndarray, float, bool]:
-    """Optional point-to-plane ICP on the whole clouds; kept only when the score does not drop."""
-    if not conf.icp:
+def _polish(hypotheses: list[Hypothesis], icp: PointToPlaneICP, scorer: "_Scorer", conf: RegistrationConfig) -> None:
+    """Coarse whole-cloud ICP from the ``icp_candidates`` best hypotheses, in place.
+
+    A pair's own alignment can be off by a partial view's slide or a symmetric object's wrong
+    yaw; started from it, ICP on the whole room either closes in on the truth or does not, and
+    the inlier ratio then says which. Kept only where the score rises.
+    """
+    order = sorted(range(len(hypotheses)), key=lambda i: (-hypotheses[i].score, i))[: conf.icp_candidates]
+    for i in order:
+        h = hypotheses[i]
+        T = icp(h.transform, conf.icp_coarse_distances_m, conf.icp_iterations)
+        score = scorer(T)
+        if is_proper_rigid(T) and score > h.score:
+            h.score_before_icp, h.transform, h.score = h.score, T, score
+
+
+def _final_icp(T: np.ndarray, score: float, icp: PointToPlaneICP | None, scorer: "_Scorer",
+               conf: RegistrationConfig) -> tuple[np.ndarray, float, bool]:
+    """Fine point-to-plane ICP on the whole clouds; kept only when the score does not drop."""
+    if icp is None:
         return T, score, False
-    refined = icp_refine(T, ref_cloud, src_cloud, conf.icp_distances_m, conf.icp_iterations, conf.icp_voxel_m)
+    refined = icp(T, conf.icp_distances_m, conf.icp_iterations)
     new = scorer(refined)
     if is_proper_rigid(refined) and new >= score:
         return refined, new, True
@@ -651,11 +713,13 @@ def _why_fallback(pairs: list, hypotheses: list[Hypothesis], skipped: list, conf
 
 def _register_fallback(
     ref_cloud: np.ndarray, src_cloud: np.ndarray, scorer: _Scorer, support: _Support,
-    hypotheses: list[Hypothesis], skipped: list, conf: RegistrationConfig,
+    hypotheses: list[Hypothesis], skipped: list, icp: PointToPlaneICP | None, conf: RegistrationConfig,
 ) -> Registration:
     why = _why_fallback(support.pairs, hypotheses, skipped, conf)
     fallback = _fallback(ref_cloud, src_cloud, scorer, conf)
     if fallback is not None:
+        if icp is not None:
+            _polish([fallback], icp, scorer, conf)
         fallback.n_support = len(support(fallback.transform))
         hypotheses = hypotheses + [fallback]
     best_score = max((h.score for h in hypotheses), default=0.0)
@@ -663,10 +727,11 @@ def _register_fallback(
         detail = "fewer than 3 consistent correspondences" if fallback is None else (
             f"best score {best_score:.3f} < min_score {conf.min_score:g}")
         return _invalid(f"{why}; full-cloud fallback found no consistent alignment ({detail})", best_score, hypotheses, skipped)
+    T, score, polished = _final_icp(fallback.transform, fallback.score, icp, scorer, conf)
     return Registration(
-        transform=fallback.transform, scale=1.0, valid=True, reason=f"{why}; used the full-cloud fallback",
-        method="fallback", winner=None, score=fallback.score, hypotheses=hypotheses,
-        supporting_pairs=support(fallback.transform), skipped=skipped,
+        transform=T, scale=1.0, valid=True, reason=f"{why}; used the full-cloud fallback",
+        method="fallback", winner=None, score=score, hypotheses=hypotheses,
+        supporting_pairs=support(T), skipped=skipped, icp=polished,
     )
 
 

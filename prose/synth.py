@@ -33,11 +33,11 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 import open3d as o3d
 from PIL import Image
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
 from prose.artifacts import write_json
 from prose.capture import GL_TO_CV
-from prose.config import ConfigError, _Conf
+from prose.config import _Conf, validate
 
 GT_VERSION = 1
 FRAME_INTERVAL_S = 0.5  # one frame every 0.5 s: the method's reference sampling interval
@@ -1048,9 +1048,4 @@ def render_pair(out_dir: str | Path, seed: int, conf: SynthConfig | None = None,
 
 def main_synth(out: str | Path, seed: int, overwrite: bool = False, **overrides: Any) -> dict[str, Any]:
     """CLI entry (``prose synth OUT --seed N``): ``overrides`` are SynthConfig fields."""
-    try:
-        conf = SynthConfig.model_validate(overrides)
-    except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'synth'}: {e['msg']}" for e in exc.errors())
-        raise ConfigError(f"invalid synth configuration: {problems}") from None
-    return render_pair(out, seed, conf, overwrite=overwrite)
+    return render_pair(out, seed, validate(SynthConfig, overrides, "synth configuration"), overwrite=overwrite)

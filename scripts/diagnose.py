@@ -48,7 +48,11 @@ def main() -> None:
         print(f"  {ok} ref {m.reference_node:3d}({gr}) src {m.source_node:3d}({gs}) score {m.score:.3f} selected {m.selected}")
     print("--- hypotheses")
     for h in res.registration.hypotheses:
-        print("  ", json.dumps(h.to_json())[:200])
+        he = pair_error(h.transform, np.asarray(gt["T_ref_src"]), True)
+        print(f"   {h.kind:8s} pair ({h.reference_node}, {h.source_node}) corr {h.n_correspondences} inliers {h.n_inliers} "
+              f"score {h.score:.3f} support {h.n_support}  RRE {he.rre_deg:.1f} RTE {he.rte_m:.2f}")
+    for pair, why in res.registration.skipped:
+        print(f"   skipped {pair}: {why}")
     e = pair_error(res.registration.transform, np.asarray(gt["T_ref_src"]), res.registration.valid)
     print(f"method {res.registration.method} valid {e.valid} RRE {e.rre_deg:.2f} RTE {e.rte_m:.3f} reason {res.registration.reason}")
     print(json.dumps(res.timings))

@@ -63,7 +63,12 @@ def test_index_round_trip_and_invalid_pixels():
     geo = geometry.run(GeometryConfig(), capture_of(depths, poses, gravity=np.array([0, 0, -1.0])))
     assert geo.pixel_to_point.shape == (2 * H * W,)
     valid = geo.pixel_to_point >= 0
-    assert valid.sum() == len(geo.points) == np.isfinite(depths).sum() - (depths[np.isfinite(depths)] <= 0.1).sum()
+    conf = GeometryConfig()
+    with np.errstate(invalid="ignore"):
+        usable = np.isfinite(depths) & (depths > conf.min_depth_m) & (depths <= conf.max_depth_m)
+    assert 0 < usable.sum() < depths.size  # the far part of the floor lies beyond max_depth_m
+    np.testing.assert_array_equal(valid, usable.reshape(-1))
+    assert valid.sum() == len(geo.points)
     assert not valid.reshape(2, H, W)[0, :3].any() and not valid.reshape(2, H, W)[1, 5, 7]
     flat = np.flatnonzero(valid)
     idx = geo.pixel_to_point[flat]

@@ -59,7 +59,7 @@ def test_result_document_schema(registered):
         assert ids == list(range(len(ids))) and len(ids) >= 5
         assert {"id", "label", "centroid", "obb", "n_points", "frames"} <= set(g["nodes"][0])
         assert all(e["source"] < e["target"] and e["relation"] in ("above", "below", "near") for e in g["edges"])
-        assert abs(np.linalg.norm(g["up"]) - 1) < 1e-6
+        assert abs(np.linalg.norm(g["up"]) - 1) < 5e-5  # serialised to 5 decimals
         for stage in ("load", "geometry", "segmentation", "fusion"):
             assert doc["timings_s"][role][stage] >= 0
     ref_ids = {n["id"] for n in doc["scene_graphs"]["reference"]["nodes"]}

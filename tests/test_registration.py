@@ -428,7 +428,10 @@ def test_wrong_pair_loses_to_correct_pairs(room):
     wrong = (2, 104)  # the table matched to the L-shaped unit
     result = run(room, [wrong, (3, 103), (6, 106)])
     assert result.valid and result.winner in [(3, 103), (6, 106)]
-    scores = {(h.reference_node, h.source_node): h.score for h in result.hypotheses}
+    scores: dict = {}
+    for h in result.hypotheses:  # a pair may make several hypotheses (FPFH, gravity): its best counts
+        key = (h.reference_node, h.source_node)
+        scores[key] = max(scores.get(key, 0.0), h.score)
     assert scores[wrong] < CONF.min_score < scores[result.winner]
     assert wrong not in result.supporting_pairs
     assert_accurate(result.transform, room.T_gt)
@@ -454,7 +457,7 @@ def test_tiny_instance_is_skipped_gracefully(room):
     source = add_node(room.source, 150, transform_points(np.linalg.inv(room.T_gt), tiny))
     result = register(reference, source, room.reference_cloud, room.source_cloud, [(50, 150), (6, 106)], CONF)
     assert result.valid and result.winner == (6, 106)
-    assert [p for p, _ in result.skipped] == [(50, 150)] and "12 points" in result.skipped[0][1]
+    assert {p for p, _ in result.skipped} == {(50, 150)} and all("12 points" in why for _, why in result.skipped)
     assert all(h.reference_node != 50 for h in result.hypotheses)
     only_tiny = register(reference, source, room.reference_cloud, room.source_cloud, [(50, 150)], CONF)
     assert only_tiny.method == "fallback" and "made a hypothesis" in only_tiny.reason
@@ -510,3 +513,20 @@ def test_to_json_is_json_safe_and_reports_hypothesis_scores(room):
     assert [h["score"] for h in doc["hypotheses"]] == [h.score for h in result.hypotheses]
     assert {(h["reference_node"], h["source_node"]) for h in doc["hypotheses"]} == {(2, 104), (3, 103), (6, 106)}
     assert doc["supporting_pairs"] == [list(p) for p in result.supporting_pairs]
+
+
+def test_method_exact_configuration_round_trip(room):
+    """method.md §6 as published: FPFH hypotheses only, whole-cloud vote, no ICP."""
+    method = RegistrationConfig(gravity_hypotheses=False, icp=False, vote_on="cloud", min_score=0.08)
+    result = register(room.reference, room.source, room.reference_cloud, room.source_cloud, [(3, 103), (6, 106)], method)
+    assert result.valid and result.method == "pairs" and not result.icp
+    assert {h.kind for h in result.hypotheses} == {"fpfh"}
+    assert_accurate(result.transform, room.T_gt)
+
+
+def test_default_adds_gravity_hypotheses_and_icp(room):
+    result = run(room, [(3, 103), (6, 106)])
+    kinds = [h.kind for h in result.hypotheses]
+    assert kinds.count("fpfh") == 2 and 2 <= kinds.count("gravity") <= 2 * CONF.gravity_candidates
+    assert result.valid and result.icp
+    assert_accurate(result.transform, room.T_gt, rre_deg=1.0, rte_m=0.03)

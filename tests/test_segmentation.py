@@ -34,8 +34,8 @@ def room():
         "red": box_surface((1.0, 1.0, 0.25), (0.4, 0.4, 0.5), SPACING),
         "green": box_surface((4.0, 1.0, 0.3), (0.5, 0.4, 0.6), SPACING),
         "blue": box_surface((4.0, 3.0, 0.2), (0.4, 0.6, 0.4), SPACING),
-        # A tall, wide bookcase 5 cm from the wall: its front is a big vertical plane, not a wall.
-        "bookcase": box_surface((1.2, 3.75, 0.95), (1.2, 0.3, 1.9), SPACING),
+        # A tall, wide bookcase 15 cm from the wall: its front is a big vertical plane, not a wall.
+        "bookcase": box_surface((1.2, 3.7, 0.95), (1.2, 0.3, 1.9), SPACING),
     }
     palette = {"table": (120, 80, 40), "red": (200, 30, 30), "green": (30, 180, 40), "blue": (30, 40, 200),
                "bookcase": (230, 230, 225)}
