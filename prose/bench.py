@@ -87,7 +87,7 @@ def run_bench(args: argparse.Namespace) -> int:
             row = pool.submit(run_one, seed, str(out), args.config, args.preset, synth_options, args.keep).result()
             rows.append(row)
             print(f"pair {seed}: registered={row['registered']} RRE {row['rre_deg']:.2f}° RTE {row['rte_m'] * 100:.1f} cm "
-                  f"method={row['method']} used {row['n_selected']} pairs, total {row['timings_s']['total']:.1f} s, "
+                  f"method={row['method']} {row['n_selected']} supporting pairs, total {row['timings_s']['total']:.1f} s, "
                   f"peak {row['peak_rss_mb']:.0f} MB", flush=True)
     summary = summarize([PairError(r["rre_deg"], r["rte_m"], r["valid"]) for r in rows])
     times = stage_times(rows)

@@ -35,7 +35,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     else:
         Path(args.output).write_text(text + "\n")
         status = "valid" if doc["valid"] else f"INVALID ({doc['reason']})"
-        print(f"{status}; {sum(m['selected'] for m in doc['correspondences'])} correspondences used; "
+        print(f"{status}; {sum(m['selected'] for m in doc['correspondences'])} correspondences support it; "
               f"{doc['timings_s']['total']:.2f} s; wrote {args.output}")
     return 0
 
@@ -76,7 +76,7 @@ def _print_pair_report(result, gt: dict) -> None:
     used = sum(m["selected"] for m in doc["correspondences"])
     print(f"scene graphs: reference {len(sg['reference']['nodes'])} nodes / {len(sg['reference']['edges'])} edges, "
           f"source {len(sg['source']['nodes'])} nodes / {len(sg['source']['edges'])} edges; "
-          f"{len(doc['correspondences'])} correspondences, {used} selected")
+          f"{len(doc['correspondences'])} correspondences, {used} supporting the transform")
     print("timings (s):")
     for key, value in doc["timings_s"].items():
         if isinstance(value, dict):

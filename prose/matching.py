@@ -7,8 +7,11 @@ matcher returns :class:`Correspondences`.
 and brightness histograms), OBB extents and height above the floor, assigns one-to-one with the
 Hungarian algorithm, and keeps the largest subset whose pairwise centroid distances agree in
 both captures (distances are invariant to the unknown rigid motion; a moved object or a
-swapped twin breaks them). Every assigned pair is reported with its score; ``selected`` marks
-the pairs handed to registration.
+swapped twin breaks them). Every assigned pair is reported with its score and whether it is in
+that consistent set. All of them go to registration, consistent ones first: the voting there
+is robust to wrong pairs, while with only two or three pairs a wrong set can be consistent by
+chance and a right one can be broken by a partial view's shifted centroid. After registration
+``selected`` marks the pairs that support the returned transform.
 
 Artifact ``correspondence.json``: :meth:`Correspondences.to_json`.
 """
@@ -33,12 +36,14 @@ class Match:
     reference_label: str
     source_label: str
     score: float
-    selected: bool
+    consistent: bool
+    selected: bool = False
 
     def to_json(self) -> dict:
         return {"reference_node": int(self.reference_node), "source_node": int(self.source_node),
                 "reference_label": self.reference_label, "source_label": self.source_label,
-                "score": round(float(self.score), 5), "selected": bool(self.selected)}
+                "score": round(float(self.score), 5), "consistent": bool(self.consistent),
+                "selected": bool(self.selected)}
 
 
 @dataclass
@@ -48,8 +53,20 @@ class Correspondences:
     info: dict = field(default_factory=dict)
 
     @property
+    def candidate_pairs(self) -> list[tuple[int, int]]:
+        """Every assigned pair, the consistent ones first (then by score): registration's input."""
+        ordered = sorted(self.matches, key=lambda m: (not m.consistent, -m.score))
+        return [(m.reference_node, m.source_node) for m in ordered]
+
+    @property
     def selected_pairs(self) -> list[tuple[int, int]]:
         return [(m.reference_node, m.source_node) for m in self.matches if m.selected]
+
+    def mark_selected(self, supporting: list[tuple[int, int]]) -> None:
+        """``selected`` = the pair supports the transform registration returned."""
+        keep = {tuple(p) for p in supporting}
+        for m in self.matches:
+            m.selected = (m.reference_node, m.source_node) in keep
 
     def to_json(self) -> dict:
         return {"schema_version": SCHEMA_VERSION, "backend": self.backend,

@@ -105,7 +105,8 @@ def register_pair(conf: PipelineConfig, reference: str | Path, source: str | Pat
             corr = matching.run(conf.matcher, ref.fusion.graph, src.fusion.graph)
         with timer.stage("registration"):
             reg = registration.register(ref.fusion.graph, src.fusion.graph, ref.geometry.down_points,
-                                        src.geometry.down_points, corr.selected_pairs, conf.registration)
+                                        src.geometry.down_points, corr.candidate_pairs, conf.registration)
+        corr.mark_selected(reg.supporting_pairs if reg.valid else [])
     document = build_result(conf, ref, src, corr, reg, timer.timings)
     if out is not None:
         from prose.artifacts import write_json

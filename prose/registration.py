@@ -622,8 +622,11 @@ def register(
         h.n_support = len(support(h.transform))
     best = select_winner(hypotheses, conf)
     if best is None:
-        return _register_fallback(ref_cloud, src_cloud, scorer, support, hypotheses, skipped, icp, conf)
+        return _register_fallback(reference, source, ref_cloud, src_cloud, scorer, support, hypotheses, skipped, icp, conf)
     winner = hypotheses[best]
+    ambiguous = _ambiguity(winner, hypotheses, src_cloud.mean(axis=0), conf)
+    if ambiguous:
+        return _invalid(ambiguous, winner.score, hypotheses, skipped)
     T, score, refined = winner.transform, winner.score, False
     if conf.refine:
         # The winner's own correspondences always take part (a partial view can move its
@@ -636,8 +639,26 @@ def register(
     return Registration(
         transform=T, scale=1.0, valid=True, reason=None, method="pairs",
         winner=(winner.reference_node, winner.source_node), score=score, hypotheses=hypotheses,
-        supporting_pairs=support(T), refined=refined, skipped=skipped, icp=polished,
+        supporting_pairs=supporting_pairs(T, pairs, reference, source, conf), refined=refined,
+        skipped=skipped, icp=polished,
     )
+
+
+def supporting_pairs(T: np.ndarray, pairs: Sequence[tuple[int, int]], reference: SceneGraph, source: SceneGraph,
+                     conf: RegistrationConfig, min_overlap: float = 0.3) -> list[tuple[int, int]]:
+    """The matched pairs that ``T`` lays onto each other: centroids within
+    ``support_distance_m``, or at least ``min_overlap`` of the source instance's points within
+    ``score_distance_m`` of the reference instance (partial views shift centroids)."""
+    out = []
+    for a, b in pairs:
+        ref_pts, src_pts = reference.node_points(a), source.node_points(b)
+        if len(ref_pts) == 0 or len(src_pts) == 0:
+            continue
+        moved = transform_points(T, src_pts.astype(np.float64))
+        close = np.linalg.norm(moved.mean(axis=0) - ref_pts.mean(axis=0)) <= conf.support_distance_m
+        if close or inlier_ratio(np.eye(4), moved, cKDTree(ref_pts), conf.score_distance_m) >= min_overlap:
+            out.append((a, b))
+    return out
 
 
 def _gravity_hypotheses(reference: SceneGraph, source: SceneGraph, pair: tuple[int, int],
@@ -658,6 +679,31 @@ def _gravity_hypotheses(reference: SceneGraph, source: SceneGraph, pair: tuple[i
         out.append((Hypothesis(pair[0], pair[1], len(src_pts), int(ok.sum()), 0.0, T, kind="gravity"),
                     _PairEvidence(src_pts[ok], ref_pts[idx[ok]])))
     return out
+
+
+def _ambiguity(winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.ndarray,
+               conf: RegistrationConfig) -> str | None:
+    """Why the winner cannot be trusted, or None.
+
+    A shapeless or symmetric scene lets several different transforms score about the same; the
+    top score alone would then pick one at random. The winner must beat every hypothesis that
+    disagrees with it (rotations 5° or more apart, or the source centre placed 0.2 m or more
+    apart: what would count as a different registration) by the factor ``min_margin``.
+    """
+    rival = None
+    for h in hypotheses:
+        if h is winner:
+            continue
+        delta = h.transform @ np.linalg.inv(winner.transform)
+        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+        moved = np.linalg.norm(transform_points(h.transform, centre[None]) - transform_points(winner.transform, centre[None]))
+        if (angle >= 5.0 or moved >= 0.2) and (rival is None or h.score > rival.score):
+            rival = h
+    if rival is None or winner.score >= conf.min_margin * rival.score:
+        return None
+    return (f"ambiguous: the best hypothesis (score {winner.score:.3f}, pair {winner.reference_node}-{winner.source_node}) "
+            f"is within {conf.min_margin:g}x of a disagreeing one (score {rival.score:.3f}, pair "
+            f"{rival.reference_node}-{rival.source_node}); the scene does not tell them apart")
 
 
 def _polish(hypotheses: list[Hypothesis], icp: PointToPlaneICP, scorer: "_Scorer", conf: RegistrationConfig) -> None:
@@ -712,7 +758,7 @@ def _why_fallback(pairs: list, hypotheses: list[Hypothesis], skipped: list, conf
 
 
 def _register_fallback(
-    ref_cloud: np.ndarray, src_cloud: np.ndarray, scorer: _Scorer, support: _Support,
+    reference: SceneGraph, source: SceneGraph, ref_cloud: np.ndarray, src_cloud: np.ndarray, scorer: _Scorer, support: _Support,
     hypotheses: list[Hypothesis], skipped: list, icp: PointToPlaneICP | None, conf: RegistrationConfig,
 ) -> Registration:
     why = _why_fallback(support.pairs, hypotheses, skipped, conf)
@@ -727,11 +773,14 @@ def _register_fallback(
         detail = "fewer than 3 consistent correspondences" if fallback is None else (
             f"best score {best_score:.3f} < min_score {conf.min_score:g}")
         return _invalid(f"{why}; full-cloud fallback found no consistent alignment ({detail})", best_score, hypotheses, skipped)
+    ambiguous = _ambiguity(fallback, hypotheses, src_cloud.mean(axis=0), conf)
+    if ambiguous:
+        return _invalid(f"{why}; full-cloud fallback {ambiguous}", fallback.score, hypotheses, skipped)
     T, score, polished = _final_icp(fallback.transform, fallback.score, icp, scorer, conf)
     return Registration(
         transform=T, scale=1.0, valid=True, reason=f"{why}; used the full-cloud fallback",
         method="fallback", winner=None, score=score, hypotheses=hypotheses,
-        supporting_pairs=support(T), skipped=skipped, icp=polished,
+        supporting_pairs=supporting_pairs(T, support.pairs, reference, source, conf), skipped=skipped, icp=polished,
     )
 
 

@@ -9,7 +9,7 @@
  "registration": {"method": "pairs" | "fallback" | "none", "score": float, "winner": [ref, src] | null,
                   "hypotheses": [...]},
  "correspondences": [{"reference_node", "source_node", "reference_label", "source_label",
-                      "score", "selected"}],
+                      "score", "consistent", "selected"}],
  "scene_graphs": {"reference": SceneGraph, "source": SceneGraph},
  "inputs": {"reference": {...}, "source": {...}},
  "timings_s": {"reference": {"load", "geometry", "segmentation", "fusion"}, "source": {...},

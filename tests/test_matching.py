@@ -19,6 +19,10 @@ OBJECTS = [
 ]
 
 
+def consistent(out):
+    return [(m.reference_node, m.source_node) for m in out.matches if m.consistent]
+
+
 def graph(objects, T=np.eye(4)):
     pts, cols, labels = [], [], []
     for i, (c, s, rgb) in enumerate(objects):
@@ -50,7 +54,8 @@ def test_matches_static_objects_across_frames():
     G = random_rigid(1)  # source world = G * reference world
     ref, src = graph(OBJECTS), graph(OBJECTS, G)
     out = matching.run(MatcherConfig(), ref, src)
-    sel = out.selected_pairs
+    sel = consistent(out)
+    assert [p for p in out.candidate_pairs[: len(sel)]] == sorted(sel, key=lambda p: -next(m.score for m in out.matches if (m.reference_node, m.source_node) == p))
     truth = {centroid_index(ref, c): centroid_index(src, c, G) for c, _, _ in OBJECTS}
     assert len(sel) >= 5
     assert all(truth[r] == s for r, s in sel)
@@ -58,7 +63,7 @@ def test_matches_static_objects_across_frames():
     assert all(0 <= m.score <= 1 for m in out.matches)
 
 
-def test_moved_object_is_not_selected():
+def test_moved_object_is_not_consistent():
     G = random_rigid(2)
     moved = list(OBJECTS)
     c, s, rgb = moved[0]
@@ -66,20 +71,20 @@ def test_moved_object_is_not_selected():
     ref, src = graph(OBJECTS), graph(moved, G)
     out = matching.run(MatcherConfig(), ref, src)
     ref_moved = centroid_index(ref, OBJECTS[0][0])
-    assert ref_moved not in [r for r, _ in out.selected_pairs]
-    assert len(out.selected_pairs) >= 4
+    assert ref_moved not in [r for r, _ in consistent(out)]
+    assert len(consistent(out)) >= 4
 
 
 def test_removed_object_and_empty_graphs():
     G = random_rigid(3)
     ref, src = graph(OBJECTS), graph(OBJECTS[1:], G)
     out = matching.run(MatcherConfig(), ref, src)
-    assert centroid_index(ref, OBJECTS[0][0]) not in [r for r, _ in out.selected_pairs]
+    assert centroid_index(ref, OBJECTS[0][0]) not in [r for r, _ in consistent(out)]
     pts = box_surface((1, 1, 1), (1, 1, 1), 0.05)
     nothing = fusion.run(FusionConfig(), geometry_from_points(pts, 1), segmentation_from_rows([np.full(len(pts), -1)])).graph
     assert nothing.nodes == [] and nothing.edges == []
     empty = matching.run(MatcherConfig(), ref, nothing)
-    assert empty.matches == [] and empty.selected_pairs == []
+    assert empty.matches == [] and empty.candidate_pairs == []
 
 
 def test_consistent_subset_drops_the_outlier_pair():

@@ -471,12 +471,19 @@ def test_wrong_pairs_and_featureless_clouds_are_invalid_with_a_reason():
 
     reference, reference_cloud = make_graph(blobs(0), rng.uniform(0, 5, (3000, 3)))
     source, source_cloud = make_graph(blobs(100), rng.uniform(0, 5, (3000, 3)))
-    result = register(reference, source, reference_cloud, source_cloud, [(1, 102), (2, 103), (3, 101)], CONF)
+    pairs = [(1, 102), (2, 103), (3, 101)]
+    # Default: blobs align with blobs at many poses, all scoring alike -> refused as ambiguous.
+    result = register(reference, source, reference_cloud, source_cloud, pairs, CONF)
     assert not result.valid and result.method == "none" and result.winner is None
     np.testing.assert_array_equal(result.transform, np.eye(4))
-    assert "full-cloud fallback found no consistent alignment" in result.reason
-    assert "best score" in result.reason and result.score < CONF.min_score
+    assert result.reason.startswith("ambiguous: the best hypothesis") and "does not tell them apart" in result.reason
     assert result.supporting_pairs == []
+    # method.md setting: FPFH finds nothing usable, and neither does the full-cloud fallback.
+    method = RegistrationConfig(gravity_hypotheses=False, icp=False, vote_on="cloud", min_score=0.08)
+    result = register(reference, source, reference_cloud, source_cloud, pairs, method)
+    assert not result.valid and result.method == "none"
+    assert "full-cloud fallback found no consistent alignment" in result.reason
+    assert "best score" in result.reason and result.score < method.min_score
 
 
 def test_degenerate_input_never_raises(room):
