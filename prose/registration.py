@@ -687,8 +687,9 @@ def _ambiguity(winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.
 
     A shapeless or symmetric scene lets several different transforms score about the same; the
     top score alone would then pick one at random. The winner must beat every hypothesis that
-    disagrees with it (rotations 5° or more apart, or the source centre placed 0.2 m or more
-    apart: what would count as a different registration) by the factor ``min_margin``.
+    is a different answer (rotations 10° or more apart, or the source centre placed 1 m or more
+    apart) by the factor ``min_margin``. Smaller offsets are the same answer seen through a
+    partial view (an instance slid along itself), not a rival.
     """
     rival = None
     for h in hypotheses:
@@ -697,7 +698,7 @@ def _ambiguity(winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.
         delta = h.transform @ np.linalg.inv(winner.transform)
         angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
         moved = np.linalg.norm(transform_points(h.transform, centre[None]) - transform_points(winner.transform, centre[None]))
-        if (angle >= 5.0 or moved >= 0.2) and (rival is None or h.score > rival.score):
+        if (angle >= 10.0 or moved >= 1.0) and (rival is None or h.score > rival.score):
             rival = h
     if rival is None or winner.score >= conf.min_margin * rival.score:
         return None
