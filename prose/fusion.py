@@ -97,8 +97,11 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
         raise ValueError(f"label maps {segmentation.label_maps.shape} do not match the geometry "
                          f"({n_frames}, {height}, {width})")
     pix = geometry.pixel_to_down()
-    raw = segmentation.label_maps.reshape(-1)
-    n_raw = int(raw.max()) + 1 if raw.size else 0
+    # Segmenter ids can be anything (ADT's are 64-bit); work on dense ids 0..n_raw-1.
+    flat = segmentation.label_maps.reshape(-1)
+    raw_ids = np.unique(flat[flat >= 0])
+    raw = np.where(flat >= 0, np.searchsorted(raw_ids, flat), -1)
+    n_raw = len(raw_ids)
     point, label, weight = lift_observations(pix, raw, n_raw)
     vox = np.unique(voxel_keys(geometry.down_points[point], conf.vote_voxel_m), return_inverse=True)[1]
     voted = voxel_majority(vox, label, weight)[vox]
@@ -119,8 +122,8 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
     n_nodes = int(node_of_label.max()) + 1 if node_of_label.size else 0
     obs_node = lookup[point]
     graph = build_graph(conf, geometry, upt, lookup[upt], frame_areas(label_maps, n_nodes),
-                        _node_names(obs_node, label, weight, segmentation, n_nodes, n_raw))
-    provenance = {n.id: [int(r) for r in np.flatnonzero(node_of_label[root] == n.id)] for n in graph.nodes}
+                        _node_names(obs_node, label, weight, segmentation, n_nodes, raw_ids))
+    provenance = {n.id: [int(raw_ids[r]) for r in np.flatnonzero(node_of_label[root] == n.id)] for n in graph.nodes}
     stats = {"raw_instances": int(np.unique(label).size), "absorbed": n_absorbed, "merged": n_merged,
              "nodes": len(graph.nodes), "edges": len(graph.edges), "observations": int(point.size)}
     return Fusion(graph, label_maps, provenance, stats)
@@ -231,19 +234,21 @@ def frame_areas(label_maps: np.ndarray, n_nodes: int) -> np.ndarray:
     return np.bincount(frame[sel] * n_nodes + flat[sel], minlength=n_frames * n_nodes).reshape(n_frames, n_nodes)
 
 
-def _node_names(obs_node, label, weight, segmentation: Segmentation, n_nodes: int, n_raw: int):
-    """Per node: (name of the raw instance with most pixels in it, pixel-weighted mean score)."""
+def _node_names(obs_node, label, weight, segmentation: Segmentation, n_nodes: int, raw_ids: np.ndarray):
+    """Per node: (name of the raw instance with most pixels in it, pixel-weighted mean score).
+    ``label`` holds dense ids; ``raw_ids`` maps them back to the segmenter's."""
+    n_raw = len(raw_ids)
     sel = obs_node >= 0
     key = obs_node[sel] * n_raw + label[sel]
     ukey, inv = np.unique(key, return_inverse=True)
     w = np.bincount(inv, weights=weight[sel])
     node, raw = ukey // n_raw, ukey % n_raw
-    scores = np.array([segmentation.scores.get(int(r), 1.0) for r in range(n_raw)])
+    scores = np.array([segmentation.scores.get(int(r), 1.0) for r in raw_ids])
     out = []
     for i in range(n_nodes):
         mine = node == i
         best = raw[mine][np.argmax(w[mine])]
-        out.append((segmentation.names.get(int(best), "object"), float(np.average(scores[raw[mine]], weights=w[mine]))))
+        out.append((segmentation.names.get(int(raw_ids[best]), "object"), float(np.average(scores[raw[mine]], weights=w[mine]))))
     return out
 
 

@@ -68,12 +68,12 @@ def check_inputs(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
     for path in paths.values():
         info = probe_capture(path, conf.capture)
         geometry.check(info.kind, info.has_depth, conf.geometry)
+        segmentation.check(str(path), info.has_masks, conf.segmentation)
 
 
 def parse_capture(conf: PipelineConfig, capture: Capture, timer: Timer, role: str,
                   artifacts: Path | None = None) -> ParsedCapture:
     """Geometry, segmentation and fusion of one capture."""
-    segmentation.check(capture, conf.segmentation)
     with timer.stage(role, "geometry"):
         geo = geometry.run(conf.geometry, capture)
     with timer.stage(role, "segmentation"):

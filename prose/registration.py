@@ -647,16 +647,19 @@ def register(
 def supporting_pairs(T: np.ndarray, pairs: Sequence[tuple[int, int]], reference: SceneGraph, source: SceneGraph,
                      conf: RegistrationConfig, min_overlap: float = 0.3) -> list[tuple[int, int]]:
     """The matched pairs that ``T`` lays onto each other: centroids within
-    ``support_distance_m``, or at least ``min_overlap`` of the source instance's points within
-    ``score_distance_m`` of the reference instance (partial views shift centroids)."""
+    ``support_distance_m``, or at least ``min_overlap`` of either instance's points within
+    ``score_distance_m`` of the other (each capture may have seen only part of the object,
+    which shifts centroids)."""
     out = []
     for a, b in pairs:
-        ref_pts, src_pts = reference.node_points(a), source.node_points(b)
+        ref_pts, src_pts = reference.node_points(a).astype(np.float64), source.node_points(b).astype(np.float64)
         if len(ref_pts) == 0 or len(src_pts) == 0:
             continue
-        moved = transform_points(T, src_pts.astype(np.float64))
+        moved = transform_points(T, src_pts)
         close = np.linalg.norm(moved.mean(axis=0) - ref_pts.mean(axis=0)) <= conf.support_distance_m
-        if close or inlier_ratio(np.eye(4), moved, cKDTree(ref_pts), conf.score_distance_m) >= min_overlap:
+        overlap = max(inlier_ratio(np.eye(4), moved, cKDTree(ref_pts), conf.score_distance_m),
+                      inlier_ratio(np.eye(4), ref_pts, cKDTree(moved), conf.score_distance_m))
+        if close or overlap >= min_overlap:
             out.append((a, b))
     return out
 

@@ -64,16 +64,16 @@ class Segmentation:
         return cls(read_npz(directory / "segmentation.npz")["label_maps"], names, scores, doc["backend"], doc.get("info", {}))
 
 
-def check(capture: Capture, conf: SegmentationConfig) -> None:
+def check(path: str, has_masks: bool, conf: SegmentationConfig) -> None:
     """Refuse, before any stage runs, a capture the configured backend cannot segment."""
-    if conf.backend == "provided" and capture.masks is None:
-        raise CaptureError(f"{capture.path}: segmentation.backend='provided' but the capture ships no masks/ "
+    if conf.backend == "provided" and not has_masks:
+        raise CaptureError(f"{path}: segmentation.backend='provided' but the capture ships no masks/ "
                            "(frames[].mask_path and instances.json)")
 
 
 def run(conf: SegmentationConfig, capture: Capture, geometry: Geometry) -> Segmentation:
     """Segment one capture with the configured backend."""
-    check(capture, conf)
+    check(capture.path, capture.masks is not None, conf)
     if conf.backend == "provided":
         present = [int(i) for i in np.unique(capture.masks) if i >= 0]
         names = {i: capture.instance_names.get(i, "object") for i in present}

@@ -173,3 +173,18 @@ def test_knn_edges_k_radius_and_relations():
     assert edges[0].distance == pytest.approx(np.hypot(0.1, 0.8))
     # Gravity is whatever the capture says: the same stack with up = -z flips the relation.
     assert knn_edges(stack, np.array([0, 0, -1.0]), 5, 1.0)[0].relation == "above"
+
+
+def test_sparse_segmenter_ids():
+    """Shipped masks can use any ids: fusion works on dense ids (no per-id arrays sized by the
+    largest id) and reports the originals."""
+    pts, a, b = two_objects()
+    big = [2_000_000_000, 1_500_000_007]
+    rows = [rows_for(len(pts), [(a, big[0]), (b, big[1])])]
+    seg = segmentation_from_rows(rows, {big[0]: "sofa", big[1]: "lamp"})
+    seg.scores[big[1]] = 0.5
+    out = fusion.run(CONF, geometry_from_points(pts, 1), seg)
+    by_label = {n.label: n for n in out.graph.nodes}
+    assert set(by_label) == {"sofa", "lamp"}
+    assert out.provenance[by_label["sofa"].id] == [big[0]]
+    assert by_label["lamp"].score == pytest.approx(0.5)

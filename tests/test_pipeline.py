@@ -107,3 +107,27 @@ def test_bad_config_and_missing_input_exit_2(pair, tmp_path, capsys):
     assert "registration.ransac_iterations" in capsys.readouterr().err
     assert cli.main(["register", str(tmp_path / "nope"), str(pair / "source")]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_provided_masks_register_and_are_required(pair, tmp_path, capsys):
+    out = tmp_path / "provided.json"
+    assert cli.main(["register", str(pair / "reference"), str(pair / "source"), "-o", str(out),
+                     "--preset", "provided-masks"]) == 0
+    doc = json.loads(out.read_text())
+    gt = json.loads((pair / "gt.json").read_text())
+    err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"])
+    assert doc["backends"]["segmentation"] == "provided"
+    assert err.registered, err
+    labels = {n["label"] for n in doc["scene_graphs"]["reference"]["nodes"]}
+    assert labels <= {o["category"] for o in gt["objects"]}  # nodes carry the shipped names
+    # A bundle without masks is refused before any stage runs.
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(pair / "source", bare)
+    meta = json.loads((bare / "transforms.json").read_text())
+    for frame in meta["frames"]:
+        frame.pop("mask_path", None)
+    (bare / "transforms.json").write_text(json.dumps(meta))
+    assert cli.main(["register", str(pair / "reference"), str(bare), "--preset", "provided-masks"]) == 2
+    assert "segmentation.backend='provided' but the capture ships no masks" in capsys.readouterr().err

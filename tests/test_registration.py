@@ -537,3 +537,17 @@ def test_default_adds_gravity_hypotheses_and_icp(room):
     assert kinds.count("fpfh") == 2 and 2 <= kinds.count("gravity") <= 2 * CONF.gravity_candidates
     assert result.valid and result.icp
     assert_accurate(result.transform, room.T_gt, rre_deg=1.0, rte_m=0.03)
+
+
+def test_supporting_pairs_by_overlap_either_way(room):
+    from prose.registration import supporting_pairs
+
+    # Cut the reference instance to a corner: its centroid moves, but it still lies on the source one.
+    pts = room.reference.node_points(3)
+    corner = pts[np.linalg.norm(pts - pts.min(axis=0), axis=1) < 0.35]
+    reference = add_node(room.reference, 60, corner)
+    src_centre = transform_points(room.T_gt, room.source.node_points(103).astype(np.float64)).mean(axis=0)
+    assert np.linalg.norm(corner.mean(axis=0) - src_centre) > CONF.support_distance_m  # overlap decides
+    pairs = [(3, 103), (60, 103), (2, 104)]
+    assert supporting_pairs(room.T_gt, pairs, reference, room.source, CONF) == [(3, 103), (60, 103)]
+    assert supporting_pairs(np.eye(4), pairs, reference, room.source, CONF) == []
