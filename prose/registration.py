@@ -628,7 +628,9 @@ def register(
     if ambiguous:
         return _invalid(ambiguous, winner.score, hypotheses, skipped)
     T, score, refined = winner.transform, winner.score, False
-    if conf.refine:
+    # ICP on the whole clouds supersedes the refit on pair correspondences, which (scored by a
+    # 5 cm inlier ratio) can trade a centimetre-accurate winner for a slightly worse fit.
+    if conf.refine and icp is None:
         # The winner's own correspondences always take part (a partial view can move its
         # centroid past the support distance), then those of every pair it aligns.
         supporting = support(winner.transform)

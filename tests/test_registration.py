@@ -397,15 +397,20 @@ def test_select_winner_prefers_score_then_support():
 # --------------------------------------------------------------------------- synthetic round trips
 
 
-def test_correct_pairs_register_accurately_and_refine_helps(room):
+def test_correct_pairs_register_accurately_icp_or_refit(room):
     result = run(room, correct_pairs(range(1, 7)))
     assert result.valid and result.method == "pairs" and result.reason is None
     assert result.scale == 1.0 and result.winner in correct_pairs(range(1, 7))
     assert_accurate(result.transform, room.T_gt, rre_deg=0.5, rte_m=0.02)
     assert len(result.supporting_pairs) >= 5
-    unrefined = run(room, correct_pairs(range(1, 7)), RegistrationConfig(refine=False))
-    assert result.refined and not unrefined.refined
-    assert result.score >= unrefined.score
+    assert result.icp and not result.refined  # ICP supersedes the correspondence refit
+    # Without ICP the refit runs, and never lowers the score.
+    no_icp = RegistrationConfig(icp=False)
+    refined = run(room, correct_pairs(range(1, 7)), no_icp)
+    unrefined = run(room, correct_pairs(range(1, 7)), no_icp.model_copy(update={"refine": False}))
+    assert refined.refined and not unrefined.refined
+    assert refined.score >= unrefined.score
+    assert_accurate(refined.transform, room.T_gt, rre_deg=0.5, rte_m=0.02)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
