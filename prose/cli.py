@@ -94,7 +94,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else Path(tmp)
         print(f"rendering synthetic pair (seed {args.seed}) into {out} ...")
         gt = render_pair(out, args.seed)
-        result = register_pair(conf, out / "reference", out / "source", artifacts=out / "artifacts")
+        # Stage artifacts only when the caller keeps the folder.
+        result = register_pair(conf, out / "reference", out / "source", artifacts=out / "artifacts" if args.out else None)
         if args.output:
             Path(args.output).write_text(json.dumps(result.document, indent=1) + "\n")
         _print_pair_report(result, gt)

@@ -93,6 +93,7 @@ class RegistrationConfig(_Conf):
 
     descriptor: Literal["fpfh"] = "fpfh"
     descriptor_voxel_m: float = Field(0.025, gt=0, description="Instance points are downsampled to this before FPFH.")
+    descriptor_max_points: int = Field(3000, ge=3, description="FPFH is computed at no more than this many points per instance (a seeded subset; large instances like sofas otherwise dominate the time).")
     ransac_iterations: int = Field(10_000, gt=0, description="RANSAC iterations per hypothesis.")
     inlier_threshold_m: float = Field(0.03, gt=0, description="RANSAC inlier distance.")
     seed: int = Field(42, description="RANSAC seed (fixed: results are reproducible).")
@@ -110,7 +111,8 @@ class RegistrationConfig(_Conf):
     icp_candidates: int = Field(6, ge=1, description="How many of the best-scoring hypotheses get the coarse ICP pass.")
     icp_coarse_distances_m: tuple[float, ...] = Field((0.1, 0.05), description="Correspondence distances of the coarse pass.")
     icp_distances_m: tuple[float, ...] = Field((0.05, 0.025), description="Correspondence distances of the fine pass on the winner.")
-    icp_iterations: int = Field(20, ge=1, description="ICP iterations per distance.")
+    icp_iterations: int = Field(15, ge=1, description="ICP iterations per distance.")
+    icp_max_points: int = Field(5000, ge=6, description="ICP uses at most this many source points (evenly strided).")
     icp_voxel_m: float = Field(0.05, gt=0, description="Both clouds are downsampled to this for ICP.")
     support_distance_m: float = Field(0.2, gt=0, description="A matched pair supports a hypothesis when its T maps the source centroid this close to the reference centroid (tie-break, refinement).")
     fallback_max_points: int = Field(20_000, ge=3, description="Full-cloud fallback: FPFH is matched at no more than this many points per cloud (a seeded random subset); bounds the 33-D nearest-neighbour search on large clouds.")

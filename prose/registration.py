@@ -500,8 +500,8 @@ def _pair_hypothesis(
     smallest = min(len(ref_pts), len(src_pts))
     if smallest < conf.min_instance_points:
         return f"instance has {smallest} points (< min_instance_points {conf.min_instance_points})"
-    ref_down, ref_feat = fpfh_features(ref_pts, conf.descriptor_voxel_m)
-    src_down, src_feat = fpfh_features(src_pts, conf.descriptor_voxel_m)
+    ref_down, ref_feat = fpfh_features(ref_pts, conf.descriptor_voxel_m, conf.descriptor_max_points, conf.seed)
+    src_down, src_feat = fpfh_features(src_pts, conf.descriptor_voxel_m, conf.descriptor_max_points, conf.seed)
     corr = mutual_nearest(src_feat, ref_feat)
     if len(corr) < 3:
         return f"{len(corr)} mutual FPFH correspondences (< 3)"
@@ -614,7 +614,7 @@ def register(
             m[0].score = scorer(m[0].transform)
             hypotheses.append(m[0])
             evidence.append(m[1])
-    icp = PointToPlaneICP(ref_cloud, src_cloud, conf.icp_voxel_m) if conf.icp else None
+    icp = PointToPlaneICP(ref_cloud, src_cloud, conf.icp_voxel_m, conf.icp_max_points) if conf.icp else None
     if icp is not None:
         _polish(hypotheses, icp, scorer, conf)
     support = _Support(pairs, _centroids(reference, [a for a, _ in pairs]), _centroids(source, [b for _, b in pairs]), conf)

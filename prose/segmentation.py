@@ -73,8 +73,8 @@ def check(path: str, has_masks: bool, conf: SegmentationConfig) -> None:
 
 def run(conf: SegmentationConfig, capture: Capture, geometry: Geometry) -> Segmentation:
     """Segment one capture with the configured backend."""
-    check(capture.path, capture.masks is not None, conf)
     if conf.backend == "provided":
+        check(capture.path, capture.masks is not None, conf)
         present = [int(i) for i in np.unique(capture.masks) if i >= 0]
         names = {i: capture.instance_names.get(i, "object") for i in present}
         return Segmentation(capture.masks.astype(np.int32), names, {i: 1.0 for i in names}, "provided")
