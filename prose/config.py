@@ -104,6 +104,7 @@ class RegistrationConfig(_Conf):
     min_margin: float = Field(1.2, ge=1, description="The winner must score this many times more than any hypothesis that is a different answer (≥ 10° or ≥ 1 m apart), else the result is invalid as ambiguous.")
     min_instance_points: int = Field(30, ge=3, description="Pairs whose instances have fewer points make no hypothesis.")
     fallback_voxel_m: float = Field(0.05, gt=0, description="Voxel of the full-cloud FPFH fallback.")
+    fallback_below_score: float = Field(0.3, ge=0, le=1, description="The full-cloud fallback also competes when the best pair hypothesis scores below this (every matched pair may be wrong).")
     refine: bool = Field(True, description="Refit the winner on the correspondences of every pair it explains (when icp is off; ICP supersedes it).")
     gravity_hypotheses: bool = Field(True, description="Also make one gravity-constrained hypothesis per pair (yaw sweep + 4-DOF ICP under both captures' up axes); False is the method.md FPFH-only setting.")
     gravity_candidates: int = Field(3, ge=1, description="Gravity hypotheses kept per pair: the best yaws at least 30° apart (symmetric objects fit at several).")

@@ -599,21 +599,7 @@ def register(
         which = "reference_cloud" if len(ref_cloud) == 0 else "source_cloud"
         return _invalid(f"{which} is empty: nothing to register", 0.0, [], [])
     scorer = _voting_scorer(reference, source, ref_cloud, src_cloud, conf)
-    hypotheses: list[Hypothesis] = []
-    evidence: list[_PairEvidence] = []
-    skipped: list[tuple[tuple[int, int], str]] = []
-    for pair in pairs:
-        made = [_pair_hypothesis(reference, source, pair, conf)]
-        if conf.gravity_hypotheses:
-            gravity = _gravity_hypotheses(reference, source, pair, conf)
-            made += [gravity] if isinstance(gravity, str) else gravity
-        for m in made:
-            if isinstance(m, str):
-                skipped.append((pair, m))
-                continue
-            m[0].score = scorer(m[0].transform)
-            hypotheses.append(m[0])
-            evidence.append(m[1])
+    hypotheses, evidence, skipped = _make_hypotheses(reference, source, pairs, scorer, conf)
     icp = PointToPlaneICP(ref_cloud, src_cloud, conf.icp_voxel_m, conf.icp_max_points) if conf.icp else None
     if icp is not None:
         _polish(hypotheses, icp, scorer, conf)
@@ -621,8 +607,11 @@ def register(
     for h in hypotheses:
         h.n_support = len(support(h.transform))
     best = select_winner(hypotheses, conf)
-    if best is None:
-        return _register_fallback(reference, source, ref_cloud, src_cloud, scorer, support, hypotheses, skipped, icp, conf)
+    if best is None or hypotheses[best].score < conf.fallback_below_score:
+        # No pair, or only weak ones: the full-cloud fallback competes (all pairs may be wrong).
+        fallback = _register_fallback(reference, source, ref_cloud, src_cloud, scorer, support, hypotheses, skipped, icp, conf)
+        if best is None or (fallback.valid and fallback.score > hypotheses[best].score):
+            return fallback
     winner = hypotheses[best]
     ambiguous = _ambiguity(winner, hypotheses, src_cloud.mean(axis=0), conf)
     if ambiguous:
@@ -644,6 +633,28 @@ def register(
         supporting_pairs=supporting_pairs(T, pairs, reference, source, conf), refined=refined,
         skipped=skipped, icp=polished,
     )
+
+
+def _make_hypotheses(reference: SceneGraph, source: SceneGraph, pairs: list[tuple[int, int]], scorer,
+                     conf: RegistrationConfig):
+    """Every pair's hypotheses (FPFH, then gravity-constrained ones), scored; with their
+    correspondences and the (pair, why) of those that could not be made."""
+    hypotheses: list[Hypothesis] = []
+    evidence: list[_PairEvidence] = []
+    skipped: list[tuple[tuple[int, int], str]] = []
+    for pair in pairs:
+        made = [_pair_hypothesis(reference, source, pair, conf)]
+        if conf.gravity_hypotheses:
+            gravity = _gravity_hypotheses(reference, source, pair, conf)
+            made += [gravity] if isinstance(gravity, str) else gravity
+        for m in made:
+            if isinstance(m, str):
+                skipped.append((pair, m))
+                continue
+            m[0].score = scorer(m[0].transform)
+            hypotheses.append(m[0])
+            evidence.append(m[1])
+    return hypotheses, evidence, skipped
 
 
 def supporting_pairs(T: np.ndarray, pairs: Sequence[tuple[int, int]], reference: SceneGraph, source: SceneGraph,
@@ -757,8 +768,9 @@ def _why_fallback(pairs: list, hypotheses: list[Hypothesis], skipped: list, conf
         more = ", ..." if len(skipped) > 1 else ""
         return f"none of the {len(pairs)} matched pairs made a hypothesis ({skipped[0][1]}{more})"
     best = max(hypotheses, key=lambda h: h.score)
+    floor = f"min_score {conf.min_score:g}" if best.score < conf.min_score else f"fallback_below_score {conf.fallback_below_score:g}"
     return (
-        f"no pair hypothesis reached min_score {conf.min_score:g} (best {best.score:.3f} from pair "
+        f"no pair hypothesis reached {floor} (best {best.score:.3f} from pair "
         f"({best.reference_node}, {best.source_node}) of {len(hypotheses)} hypotheses)"
     )
 

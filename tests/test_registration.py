@@ -556,3 +556,10 @@ def test_supporting_pairs_by_overlap_either_way(room):
     pairs = [(3, 103), (60, 103), (2, 104)]
     assert supporting_pairs(room.T_gt, pairs, reference, room.source, CONF) == [(3, 103), (60, 103)]
     assert supporting_pairs(np.eye(4), pairs, reference, room.source, CONF) == []
+
+
+def test_all_pairs_wrong_the_fallback_competes_and_wins(room):
+    result = run(room, [(2, 104), (4, 102)])  # every matched pair is wrong
+    assert result.valid and result.method == "fallback"
+    assert "used the full-cloud fallback" in result.reason
+    assert_accurate(result.transform, room.T_gt)
