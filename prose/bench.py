@@ -20,8 +20,10 @@ import numpy as np
 STAGES = ("load", "geometry", "segmentation", "fusion")
 
 
-def run_one(seed: int, out: str, config_path: str | None, preset: str | None, synth_options: dict, keep: bool) -> dict:
-    """Render pair ``seed`` into ``out``, register it; errors, timings and peak RSS (MB)."""
+def run_one(seed: int, out: str, config_path: str | None, preset: str | None, synth_options: dict, keep: bool,
+            baselines: bool = False) -> dict:
+    """Render pair ``seed`` into ``out``, register it; errors, timings and peak RSS (MB), and
+    with ``baselines`` the errors of the scene-level baselines on the same clouds."""
     from prose.config import load_config
     from prose.metrics import pair_error
     from prose.pipeline import register_pair
@@ -35,6 +37,8 @@ def run_one(seed: int, out: str, config_path: str | None, preset: str | None, sy
     doc = result.document
     err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"],
                      doc["transform"]["scale"])
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # PROSE's own peak
+    others = run_baselines(result, np.asarray(gt["T_ref_src"])) if baselines else {}
     if not keep:
         shutil.rmtree(pair_dir, ignore_errors=True)
     return {
@@ -43,8 +47,39 @@ def run_one(seed: int, out: str, config_path: str | None, preset: str | None, sy
         "n_selected": sum(m["selected"] for m in doc["correspondences"]),
         "nodes": [len(doc["scene_graphs"][r]["nodes"]) for r in ("reference", "source")],
         "render_s": round(render_s, 3), "timings_s": doc["timings_s"],
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_rss_mb": peak_mb, "baselines": others,
     }
+
+
+def run_baselines(result, T_gt: np.ndarray) -> dict:
+    """Errors of every scene-level baseline on the pair's downsampled clouds."""
+    from prose.baselines import BASELINES, run_baseline
+    from prose.metrics import pair_error
+
+    out = {}
+    for name in BASELINES:
+        t0 = time.perf_counter()
+        b = run_baseline(name, result.reference.geometry.down_points, result.source.geometry.down_points)
+        err = pair_error(b.transform, T_gt, b.valid)
+        out[name] = {"valid": err.valid, "registered": err.registered, "rre_deg": err.rre_deg, "rte_m": err.rte_m,
+                     "time_s": round(time.perf_counter() - t0, 3)}
+    return out
+
+
+def method_table(rows: list[dict]) -> str:
+    """RR / VR / median errors of PROSE and of each baseline, on the same pairs."""
+    from prose.metrics import PairError, summarize
+
+    methods = {"PROSE": [PairError(r["rre_deg"], r["rte_m"], r["valid"]) for r in rows]}
+    for name in rows[0]["baselines"]:
+        methods[name] = [PairError(r["baselines"][name]["rre_deg"], r["baselines"][name]["rte_m"],
+                                   r["baselines"][name]["valid"]) for r in rows]
+    lines = ["| method | RR | VR | median RRE (°) | median RTE (cm) |", "|---|---|---|---|---|"]
+    for name, errors in methods.items():
+        s = summarize(errors)
+        lines.append(f"| {name} | {s['RR'] * 100:.0f} % | {s['VR'] * 100:.0f} % | {s['RRE_median_deg']:.2f} | "
+                     f"{s['RTE_median_m'] * 100:.1f} |")
+    return "\n".join(lines)
 
 
 def stage_times(rows: list[dict]) -> dict[str, float]:
@@ -84,7 +119,8 @@ def run_bench(args: argparse.Namespace) -> int:
     # A fresh process per pair: peak memory is per pair, and nothing leaks between pairs.
     with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn"), max_tasks_per_child=1) as pool:
         for seed in range(args.seed, args.seed + args.pairs):
-            row = pool.submit(run_one, seed, str(out), args.config, args.preset, synth_options, args.keep).result()
+            row = pool.submit(run_one, seed, str(out), args.config, args.preset, synth_options, args.keep,
+                              args.baselines).result()
             rows.append(row)
             print(f"pair {seed}: registered={row['registered']} RRE {row['rre_deg']:.2f}° RTE {row['rte_m'] * 100:.1f} cm "
                   f"method={row['method']} {row['n_selected']} supporting pairs, total {row['timings_s']['total']:.1f} s, "
@@ -95,6 +131,9 @@ def run_bench(args: argparse.Namespace) -> int:
     table = format_table(summary, times, peak)
     print()
     print(table)
+    if args.baselines:
+        print()
+        print(method_table(rows))
     (out / "bench.json").write_text(json.dumps({"summary": summary, "stage_times_s": times, "peak_rss_mb": peak,
                                                 "synth_options": synth_options, "pairs": rows}, indent=1) + "\n")
     print(f"\nwrote {out / 'bench.json'}")

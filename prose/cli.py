@@ -140,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="bench-out", help="folder for the JSON report and the rendered pairs")
     p.add_argument("--keep", action="store_true", help="keep the rendered pairs")
     p.add_argument("--synth-options", help="JSON SynthConfig overrides for every pair")
+    p.add_argument("--baselines", action="store_true",
+                   help="also run the scene-level baselines (Open3D FPFH + RANSAC, + ICP) on the same clouds")
     _add_config_args(p)
     p.set_defaults(func=cmd_bench)
     return parser

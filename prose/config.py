@@ -101,7 +101,7 @@ class RegistrationConfig(_Conf):
     score_voxel_m: float = Field(0.05, gt=0, description="The voting points are downsampled to this.")
     score_distance_m: float = Field(0.05, gt=0, description="A source point is an inlier of a hypothesis when it lands this close to the reference cloud.")
     min_score: float = Field(0.1, ge=0, le=1, description="Hypotheses scoring below this (on the vote_on score) are not usable; the full-cloud fallback runs, and the result is invalid when it scores below this too.")
-    min_margin: float = Field(1.2, ge=1, description="The winner must score this many times more than any hypothesis that is a different answer (≥ 10° or ≥ 1 m apart), else the result is invalid as ambiguous.")
+    min_margin: float = Field(1.1, ge=1, description="The winner must score this many times more than any hypothesis that is a different answer (≥ 10° or ≥ 1 m apart), else the result is invalid as ambiguous.")
     min_instance_points: int = Field(30, ge=3, description="Pairs whose instances have fewer points make no hypothesis.")
     fallback_voxel_m: float = Field(0.05, gt=0, description="Voxel of the full-cloud FPFH fallback.")
     fallback_below_score: float = Field(0.3, ge=0, le=1, description="The full-cloud fallback also competes when the best pair hypothesis scores below this (every matched pair may be wrong).")
