@@ -12,6 +12,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from prose.geometry import voxel_centroids
+from prose.metrics import rotation_error_deg
+
 
 def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     """(3, 3) rotation by ``angle`` radians about the unit ``axis`` (right hand)."""
@@ -96,7 +99,7 @@ def gravity_pair_hypotheses(ref_points: np.ndarray, src_points: np.ndarray, up_r
     starts.sort(key=lambda s: (-s[0], s[1]))
     chosen: list[np.ndarray] = []
     for _, _, T in starts:
-        if all(_angle_deg(T, other) >= min_separation_deg for other in chosen):
+        if all(rotation_error_deg(T[:3, :3], other[:3, :3]) >= min_separation_deg for other in chosen):
             chosen.append(T)
         if len(chosen) == keep:
             break
@@ -105,11 +108,6 @@ def gravity_pair_hypotheses(ref_points: np.ndarray, src_points: np.ndarray, up_r
         T = _icp_yaw(T, src, tree, ref, up_ref, 2 * threshold, 10)
         out.append((T @ R0, _fit_fraction(T, src, tree, threshold)))
     return sorted(out, key=lambda c: -c[1])
-
-
-def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
-    cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def _fit_fraction(T: np.ndarray, src: np.ndarray, tree: cKDTree, threshold: float) -> float:
@@ -136,12 +134,12 @@ class PointToPlaneICP:
     def __init__(self, reference_cloud: np.ndarray, source_cloud: np.ndarray, voxel: float, max_points: int = 8000):
         import open3d as o3d
 
-        ref = _voxel_centroids(np.asarray(reference_cloud, np.float64), voxel)
+        ref = voxel_centroids(reference_cloud, voxel)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
         self.reference, self.normals = ref, np.asarray(pcd.normals)
         self.tree = cKDTree(ref)
-        self.source = _subsample(_voxel_centroids(np.asarray(source_cloud, np.float64), voxel), max_points)
+        self.source = _subsample(voxel_centroids(source_cloud, voxel), max_points)
 
     def __call__(self, T: np.ndarray, distances: tuple[float, ...], iterations: int) -> np.ndarray:
         """Refine ``T`` (4, 4) coarse to fine over the correspondence ``distances``."""
@@ -172,12 +170,3 @@ class PointToPlaneICP:
         step[:3, :3] = axis_rotation(x[:3] / angle, angle) if angle > 1e-12 else np.eye(3)
         step[:3, 3] = x[3:]
         return step
-
-
-def _voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Centroid of the points in each ``voxel`` cell (float64, deterministic order)."""
-    from prose.geometry import voxel_downsample
-
-    if len(points) == 0:
-        return points.reshape(0, 3)
-    return voxel_downsample(points, np.zeros((len(points), 3), np.uint8), voxel)[1].astype(np.float64)

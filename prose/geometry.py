@@ -191,12 +191,25 @@ def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float):
     """
     _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
     inverse = inverse.astype(np.int32)
-    q = counts.size
-    sums = np.stack([np.bincount(inverse, weights=points[:, i], minlength=q) for i in range(3)], axis=1)
-    csum = np.stack([np.bincount(inverse, weights=colors[:, i], minlength=q) for i in range(3)], axis=1)
-    down = (sums / counts[:, None]).astype(np.float32)
-    down_colors = np.clip(np.round(csum / counts[:, None]), 0, 255).astype(np.uint8)
+    down = _cell_means(points, inverse, counts).astype(np.float32)
+    down_colors = np.clip(np.round(_cell_means(colors, inverse, counts)), 0, 255).astype(np.uint8)
     return inverse, down, down_colors, counts.astype(np.int32)
+
+
+def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(M, 3) float64 centroids of the occupied ``voxel`` cells of ``points`` (sorted by cell)."""
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return points
+    _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
+    return _cell_means(points, inverse.ravel(), counts)
+
+
+def _cell_means(values: np.ndarray, inverse: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(Q, 3) float64 mean of ``values`` (N, 3) per cell ``inverse`` (N,)."""
+    q = counts.size
+    sums = np.stack([np.bincount(inverse, weights=values[:, i], minlength=q) for i in range(3)], axis=1)
+    return sums / counts[:, None]
 
 
 def camera_down(cam_to_world: np.ndarray) -> np.ndarray:

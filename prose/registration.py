@@ -32,6 +32,8 @@ from scipy.spatial import cKDTree
 from prose.alignment import PointToPlaneICP, gravity_pair_hypotheses
 
 from prose.config import RegistrationConfig
+from prose.geometry import voxel_centroids
+from prose.metrics import rotation_error_deg
 from prose.scene_graph import SceneGraph
 
 #: Residual matrix entries (hypotheses x correspondences) evaluated at once in RANSAC; bounds
@@ -384,20 +386,7 @@ def inlier_ratio(T: np.ndarray, source_cloud: np.ndarray, reference_tree: cKDTre
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """(M, 3) float64 centroids of the occupied cells of a ``voxel`` grid (numpy, deterministic)."""
-    pts = np.asarray(points, np.float64)
-    if len(pts) == 0:
-        return np.zeros((0, 3))
-    cells = np.floor(pts / voxel).astype(np.int64)
-    cells -= cells.min(axis=0)
-    span = cells.max(axis=0) + 1
-    if np.prod(span.astype(float)) < 2.0**62:  # one int64 key per cell: a 1-D unique is much faster
-        keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
-        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    else:
-        _, inverse, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    sums = np.stack([np.bincount(inverse, weights=pts[:, i], minlength=len(counts)) for i in range(3)], axis=1)
-    return sums / counts[:, None]
+    return voxel_centroids(_as_points(points, "voxel_downsample points"), voxel)
 
 
 def is_proper_rigid(T: np.ndarray) -> bool:
@@ -711,8 +700,7 @@ def _ambiguity(winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.
     for h in hypotheses:
         if h is winner:
             continue
-        delta = h.transform @ np.linalg.inv(winner.transform)
-        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+        angle = rotation_error_deg(h.transform[:3, :3], winner.transform[:3, :3])
         moved = np.linalg.norm(transform_points(h.transform, centre[None]) - transform_points(winner.transform, centre[None]))
         if (angle >= 10.0 or moved >= 1.0) and (rival is None or h.score > rival.score):
             rival = h
