@@ -109,11 +109,10 @@ def run_bench(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    from prose.cli import _json_option
-    from prose.config import validate
+    from prose.config import json_object, validate
     from prose.synth import SynthConfig
 
-    synth_options = _json_option(args.synth_options, "--synth-options")
+    synth_options = json_object(args.synth_options, "--synth-options")
     validate(SynthConfig, synth_options, "synth configuration")  # fail before any pair runs
     rows = []
     # A fresh process per pair: peak memory is per pair, and nothing leaks between pairs.

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from prose.capture import CaptureError
-from prose.config import PRESETS, ConfigError, load_config
+from prose.config import PRESETS, ConfigError, json_object, load_config
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -40,22 +40,10 @@ def cmd_register(args: argparse.Namespace) -> int:
     return 0
 
 
-def _json_option(text: str | None, flag: str) -> dict:
-    if not text:
-        return {}
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{flag}: not valid JSON ({exc.msg})") from None
-    if not isinstance(value, dict):
-        raise ConfigError(f"{flag}: must be a JSON object")
-    return value
-
-
 def cmd_synth(args: argparse.Namespace) -> int:
     from prose.synth import main_synth
 
-    gt = main_synth(args.out, args.seed, overwrite=args.overwrite, **_json_option(args.options, "--options"))
+    gt = main_synth(args.out, args.seed, overwrite=args.overwrite, **json_object(args.options, "--options"))
     print(f"wrote {args.out}/reference, {args.out}/source and gt.json "
           f"({len(gt['objects'])} objects, moved {gt['moved']}, removed {gt['removed']})")
     return 0

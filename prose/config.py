@@ -175,6 +175,19 @@ def validate(model: type[BaseModel], data: dict[str, Any], what: str):
         raise ConfigError(f"invalid {what}: {problems}") from None
 
 
+def json_object(text: str | None, what: str) -> dict[str, Any]:
+    """A JSON object given on the command line (``None`` / empty -> {}); ConfigError otherwise."""
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{what}: not valid JSON ({exc.msg})") from None
+    if not isinstance(value, dict):
+        raise ConfigError(f"{what}: must be a JSON object")
+    return value
+
+
 def load_config(path: str | Path | None, preset: str | None = None) -> PipelineConfig:
     """Read a JSON configuration file (a partial :class:`PipelineConfig`)."""
     if path is None:

@@ -451,7 +451,7 @@ class _Layout:
 
     def _sample(self, obj: _Object, mode: str):
         """A candidate (pose, support id) for ``mode``, or None when the mode has no candidate."""
-        rng, (lx, ly, lz) = self.rng, self.size
+        rng, (lx, ly, _) = self.rng, self.size
         if mode in ("wall", "picture"):
             return self._sample_wall(obj, mode)
         if mode == "free":
