@@ -259,6 +259,10 @@ class FakeOpenAI:
 class _Handler(BaseHTTPRequestHandler):
     fake: FakeOpenAI
     protocol_version = "HTTP/1.1"
+    # TCP_NODELAY, as real servers (uvicorn, vLLM) set it: http.server writes the headers and
+    # the body in separate sends, and with Nagle on, the body waits for the client's delayed
+    # ACK of the headers (40 ms on Linux), a per-request cost no real deployment pays.
+    disable_nagle_algorithm = True
 
     def log_message(self, format, *args) -> None:  # keep the test output clean
         pass
