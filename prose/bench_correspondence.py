@@ -117,8 +117,9 @@ def run_bench(args: argparse.Namespace) -> int:
             r = pool.submit(run_pair, seed, str(out), args.config, args.preset, synth_options, rows, args.keep).result()
             results.append(r)
             full = r["rows"][rows[0]]
-            print(f"pair {seed}: nodes {r['nodes']}, {len(r['truth'])} GT pairs; {rows[0]}: {full['hits']}/{full['predicted']} "
-                  f"correct, registered={full['registered']}", flush=True)
+            counts = full["correspondence"]
+            print(f"pair {seed}: nodes {r['nodes']}, {len(r['truth'])} GT pairs; {rows[0]}: {counts['n_correct']}/"
+                  f"{counts['n_predicted']} correct, registered={full['registered']}", flush=True)
     text = table(results, rows)
     print()
     print(text)

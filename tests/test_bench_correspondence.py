@@ -1,6 +1,7 @@
 """The ablation benchmark's rows and table (the benchmark itself is `make bench-vlm`)."""
 
 import argparse
+import json
 
 import pytest
 
@@ -36,3 +37,19 @@ def test_unknown_rows_are_refused_before_any_pair(tmp_path):
                               seed=0, config=None, preset=None, keep=False)
     with pytest.raises(ConfigError, match="no such row"):
         run_bench(args)
+
+
+def test_one_pair_end_to_end(tmp_path, capsys):
+    args = argparse.Namespace(synth_options=None, rows="full method,without verification", out=str(tmp_path),
+                              pairs=1, seed=1000, config=None, preset="provided-masks", keep=False)
+    assert run_bench(args) == 0
+    doc = json.loads((tmp_path / "bench-correspondence.json").read_text())
+    (pair,) = doc["pairs"]
+    full, raw = pair["rows"]["full method"], pair["rows"]["without verification"]
+    assert full["correspondence"]["n_gt"] == len(pair["truth"]) > 0
+    assert full["correspondence"]["n_predicted"] <= raw["correspondence"]["n_predicted"]  # verification only removes
+    assert full["n_rounds"] == 4 and raw["n_rounds"] == 2
+    out = capsys.readouterr().out
+    c = full["correspondence"]
+    assert f"pair 1000: nodes {pair['nodes']}, {c['n_gt']} GT pairs; full method: {c['n_correct']}/{c['n_predicted']} correct" in out
+    assert "| without verification |" in doc["table"] and not list(tmp_path.glob("pair-*"))
