@@ -100,7 +100,9 @@ class Query:
     schema of the expected answer (sent as structured output when the server supports it, and
     used to validate the parsed answer); ``kind``: one of :data:`QUERY_KINDS`; ``context``: what a
     simulated VLM needs to answer (for example ``{"markers": {"3": ["source", 12]}}``), JSON-able
-    and never sent to a server; ``system``: optional system message.
+    and never sent to a server; ``system``: optional system message. ``on_sent``: optional, called
+    (once, with no arguments) as soon as the request is on the wire, so a caller can hold other
+    work until then; a VLM without a wire calls it when it starts answering.
     """
 
     prompt: str
@@ -110,7 +112,14 @@ class Query:
     context: dict = field(default_factory=dict)
     system: str | None = None
     max_tokens: int = 1024
+    on_sent: Callable[[], None] | None = field(default=None, repr=False, compare=False)
     _encoded: dict = field(default_factory=dict, init=False, repr=False, compare=False)  # see encoded_body
+
+    def sent(self) -> None:
+        """Call ``on_sent`` (the first time only)."""
+        callback, self.on_sent = self.on_sent, None
+        if callback is not None:
+            callback()
 
     def __post_init__(self) -> None:
         if self.kind not in QUERY_KINDS:
@@ -528,7 +537,7 @@ class OpenAICompatibleVLM:
         while True:
             attempts += 1
             with_format = self.structured and query.schema is not None
-            outcome = await self._attempt(self.encoded_body(query), with_format)
+            outcome = await self._attempt(self.encoded_body(query), with_format, query)
             if outcome.payload is not None:
                 return self._reply(query, outcome, attempts)
             if outcome.fallback:
@@ -550,9 +559,14 @@ class OpenAICompatibleVLM:
             return min(retry_after, self.conf.backoff_max_s)
         return self._rng.uniform(0.0, min(self.conf.backoff_max_s, self.conf.backoff_s * 2.0 ** retry))
 
-    async def _attempt(self, body: bytes, with_format: bool) -> _Outcome:
-        """One HTTP attempt with the encoded ``body``; ``with_format``: it carries response_format."""
+    async def _attempt(self, body: bytes, with_format: bool, query: Query | None = None) -> _Outcome:
+        """One HTTP attempt with the encoded ``body``; ``with_format``: it carries response_format;
+        ``query.sent()`` is called once the body is written (httpcore's trace extension)."""
         import httpx
+
+        async def tracer(event: str, info: dict) -> None:
+            if event == "http11.send_request_body.complete" and query is not None:
+                query.sent()
 
         async with self._semaphore:
             shard = self._shard()
@@ -560,7 +574,8 @@ class OpenAICompatibleVLM:
             start = time.monotonic()
             try:
                 async with asyncio.timeout(self.conf.timeout_s):
-                    resp = await self._clients[shard].post(self.url, content=body, headers=self._headers())
+                    resp = await self._clients[shard].post(self.url, content=body, headers=self._headers(),
+                                                           extensions={"trace": tracer})
             except TimeoutError:
                 return _Outcome(error=f"no answer within vlm.timeout_s={self.conf.timeout_s} s", retryable=True)
             except httpx.TimeoutException as exc:

@@ -3,9 +3,10 @@ cross-bin pass, two-question verification and one-to-one resolution. Backends ``
 OpenAI-compatible server, ``prose.vlm``) and ``simulated`` (``prose.vlm_sim``) run this same code
 and differ only in who answers the queries.
 
-Rounds, each sent as one concurrent batch (the client bounds its own concurrency), so the wall
-time of the stage is about four VLM latencies plus rendering, whatever the number of bins or
-candidates:
+Four kinds of query. No request waits for more than the one answer it depends on (the client
+bounds its own concurrency), so every chain of dependent requests is at most four long and the
+wall time of the stage is about four VLM latencies plus rendering, whatever the number of bins or
+candidates (``VLMMatcher.match`` gives the order):
 
 1. **bins** — one query per queried height bin (``prose.height_bins``): a REF crop grid, a SRC
    crop grid and the context image (``prose.set_of_marks``), REF markers ``1..N`` and SRC
@@ -221,11 +222,14 @@ class Ask:
     reply: Reply | None = None
     error: str | None = None
     parsed: dict = field(default_factory=dict)
+    phase: str = ""
+    span: tuple[float, float] = (0.0, 0.0)  # sent, answered: seconds from the start of the queries
 
     def record(self) -> dict:
         return {"name": self.name, "kind": self.query.kind, "prompt": self.query.prompt,
                 "markers": {str(m): [r, n] for m, (r, n) in sorted(self.markers.items())},
                 "pair": list(self.pair) if self.pair else None, "images": self.files,
+                "sent_s": round(self.span[0], 4), "answered_s": round(self.span[1], 4),
                 "reply": self.reply.record() if self.reply is not None else None, "error": self.error, **self.parsed}
 
 
@@ -241,8 +245,8 @@ class VLMMatcher:
             self.renderer = Renderer(reference, source, conf.crop_px, conf.crop_padding, conf.image_pixels, long_side)
         self.quality, self.long_side = quality, long_side
         self.images: dict[str, Image] = {}  # artifact file name -> encoded image
-        self.rounds: list[dict] = []
         self.asks: list[Ask] = []
+        self.t0 = time.perf_counter()
 
     def _encode(self, name: str, rgb: np.ndarray) -> Image:
         if name not in self.images:
@@ -315,49 +319,82 @@ class VLMMatcher:
             encode(query)
         return query
 
-    async def ask_round(self, name: str, asks: list[Ask]) -> None:
-        """Send every query of one round at once; failures are recorded on their Ask."""
-        if not asks:
-            return
+    async def ask(self, phase: str, ask: Ask) -> Ask:
+        """Send one query; a failure for good is recorded on the Ask (a bug propagates)."""
         t0 = time.perf_counter()
-        results = await asyncio.gather(*(self.vlm.ask(a.query) for a in asks), return_exceptions=True)
-        for a, r in zip(asks, results):
-            if isinstance(r, Reply):
-                a.reply = r
-            elif isinstance(r, VLMError):
-                a.error = str(r)
-            else:  # a bug, not a server problem: surface it
-                raise r
-        self.asks.extend(asks)
-        self.rounds.append({"name": name, "queries": len(asks), "failed": sum(a.error is not None for a in asks),
-                            "wall_s": round(time.perf_counter() - t0, 4)})
+        try:
+            ask.reply = await self.vlm.ask(ask.query)
+        except VLMError as exc:
+            ask.error = str(exc)
+        finally:
+            ask.query.sent()  # whoever waits for it to go out waits no longer
+        ask.phase, ask.span = phase, (t0 - self.t0, time.perf_counter() - self.t0)
+        self.asks.append(ask)
+        return ask
 
     async def match(self) -> Correspondences:
-        """All rounds; the candidates, their verification and the one-to-one result."""
+        """All queries; the candidates, their verification and the one-to-one result.
+
+        Every bin query goes out at once. When the last has answered, the cross-bin query goes
+        out first: it heads the longest chain of dependent requests (bins, cross_bin,
+        verify_same, verify_different). Once it is on the wire, the bin candidates' verification
+        starts (their pair images render while it is out), and each cross-bin candidate's when
+        that query answers. A candidate's "different?" follows its own "same?" at once, without
+        waiting for the other candidates'. Without the cross-bin pass, a bin's candidates are
+        verified as soon as that bin answers."""
+        self.t0 = time.perf_counter()
         ref_ids = np.array([n.id for n in self.graphs["reference"].nodes], int)
         src_ids = np.array([n.id for n in self.graphs["source"].nodes], int)
         bins = self.bins()
         groups = [self.group_ask(f"bin-{b.index}", "bin", ref_ids[b.reference].tolist(), src_ids[b.source].tolist())
                   for b in bins if b.queried]
         groups = [a for a in groups if a is not None]
-        await self.ask_round("bins", groups)
-        if groups and all(a.error is not None for a in groups):
-            raise VLMError(f"every bin query failed; the first: {groups[0].error}")
         cands: dict[tuple[int, int], Candidate] = {}
-        self.collect(groups, cands)
-        if self.conf.cross_bin:
-            cross = self.cross_bin_ask(ref_ids, src_ids, cands)
-            if cross is not None:
-                await self.ask_round("cross_bin", [cross])
-                self.collect([cross], cands)
-                groups.append(cross)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                held: list[Candidate] = []  # verified once the cross-bin query is on the wire
+
+                def verify_all(new: list[Candidate]) -> None:
+                    for c in new:
+                        tg.create_task(self.verify(c))
+
+                async def group_query(phase: str, a: Ask) -> None:
+                    await self.ask(phase, a)
+                    new = self.collect([a], cands)
+                    held.extend(new) if phase == "bins" and self.conf.cross_bin else verify_all(new)
+
+                await asyncio.gather(*(group_query("bins", a) for a in groups))
+                if groups and all(a.error is not None for a in groups):
+                    raise VLMError(f"every bin query failed; the first: {groups[0].error}")
+                cross = self.cross_bin_ask(ref_ids, src_ids, cands) if self.conf.cross_bin else None
+                if cross is not None:
+                    groups.append(cross)
+                    on_wire = asyncio.Event()
+                    cross.query.on_sent = on_wire.set
+                    tg.create_task(group_query("cross_bin", cross))
+                    await on_wire.wait()
+                verify_all(held)
+        except BaseExceptionGroup as group:  # a failure inside the stage: surface it as itself
+            raise group.exceptions[0] from None
         candidates = [cands[k] for k in sorted(cands)]
         for c in candidates:
             c.shown = sum(1 for a in groups if {("reference", c.reference_node), ("source", c.source_node)}
                           <= set(a.markers.values()))
-        await self.verify(candidates)
         resolve_one_to_one(candidates)
         return self.correspondences(bins, candidates, ref_ids, src_ids)
+
+    def phases(self) -> list[dict]:
+        """Per kind of query (ROUNDS order): how many, how many failed, and when the first went out
+        and the last answered (seconds from the start of the queries; phases overlap)."""
+        out = []
+        for name in ROUNDS:
+            asks = [a for a in self.asks if a.phase == name]
+            if asks:
+                first, last = min(a.span[0] for a in asks), max(a.span[1] for a in asks)
+                out.append({"name": name, "queries": len(asks), "failed": sum(a.error is not None for a in asks),
+                            "first_sent_s": round(first, 4), "last_answered_s": round(last, 4),
+                            "wall_s": round(last - first, 4)})
+        return out
 
     def cross_bin_ask(self, ref_ids: np.ndarray, src_ids: np.ndarray, cands: dict) -> Ask | None:
         """The catch-all query over nodes no bin query returned (largest first, capped per capture)."""
@@ -371,8 +408,10 @@ class VLMMatcher:
         return self.group_ask("cross-bin", "cross_bin", rest_ref, rest_src)
 
     @staticmethod
-    def collect(asks: list[Ask], cands: dict[tuple[int, int], Candidate]) -> None:
-        """Read the candidate pairs of answered group queries into ``cands`` (keyed by node pair)."""
+    def collect(asks: list[Ask], cands: dict[tuple[int, int], Candidate]) -> list[Candidate]:
+        """Read the candidate pairs of answered group queries into ``cands`` (keyed by node pair);
+        the candidates that were not there before."""
+        new = []
         for a in asks:
             if a.reply is None:
                 a.parsed = {"candidates": [], "rejected": [{"why": f"query failed: {a.error}"}]}
@@ -383,33 +422,30 @@ class VLMMatcher:
                 pairs, rejected = read_pairs(a.reply.value, a.markers)
             a.parsed = {"candidates": [list(p) for p in pairs], "rejected": rejected}
             for p in pairs:
-                cands.setdefault(p, Candidate(*p)).proposed_by.append(a.name)
+                if p not in cands:
+                    cands[p] = Candidate(*p)
+                    new.append(cands[p])
+                cands[p].proposed_by.append(a.name)
+        return new
 
-    async def verify(self, candidates: list[Candidate]) -> None:
-        """'Same?' for every candidate, then 'different?' for those answered yes (per conf.verify)."""
+    async def verify(self, c: Candidate) -> None:
+        """'Same?' for one candidate, then 'different?' when answered yes (per conf.verify)."""
         if self.conf.verify == "none":
-            for c in candidates:
-                c.verified = True
+            c.verified = True
             return
-        same = [self.verify_ask(c, "verify_same") for c in candidates]
-        await self.ask_round("verify_same", same)
-        for c, a in zip(candidates, same):
-            c.same = read_verdict(a.reply, "same")
-            a.parsed = {"answer": c.same}
-            c.why = {None: "'same?' answer unreadable (rejected)", False: "answered not the same object"}.get(c.same)
-        survivors = [c for c in candidates if c.same is True]
-        if self.conf.verify == "same":
-            for c in survivors:
-                c.verified = True
+        a = await self.ask("verify_same", self.verify_ask(c, "verify_same"))
+        c.same = read_verdict(a.reply, "same")
+        a.parsed = {"answer": c.same}
+        c.why = {None: "'same?' answer unreadable (rejected)", False: "answered not the same object"}.get(c.same)
+        if c.same is not True or self.conf.verify == "same":
+            c.verified = c.same is True
             return
-        different = [self.verify_ask(c, "verify_different") for c in survivors]
-        await self.ask_round("verify_different", different)
-        for c, a in zip(survivors, different):
-            c.different = read_verdict(a.reply, "different")
-            a.parsed = {"answer": c.different}
-            c.verified = c.different is False
-            c.why = {None: "'different?' answer unreadable (rejected)",
-                     True: "answered different objects (disagrees with 'same?')"}.get(c.different)
+        a = await self.ask("verify_different", self.verify_ask(c, "verify_different"))
+        c.different = read_verdict(a.reply, "different")
+        a.parsed = {"answer": c.different}
+        c.verified = c.different is False
+        c.why = {None: "'different?' answer unreadable (rejected)",
+                 True: "answered different objects (disagrees with 'same?')"}.get(c.different)
 
     def correspondences(self, bins: list[HeightBin], candidates: list[Candidate], ref_ids, src_ids) -> Correspondences:
         ref, src = self.graphs["reference"], self.graphs["source"]
@@ -421,8 +457,11 @@ class VLMMatcher:
         matches = [Match(c.reference_node, c.source_node, ref.node(c.reference_node).label,
                          src.node(c.source_node).label, c.support, bool(ok)) for c, ok in zip(kept, consistent)]
         matches.sort(key=lambda m: (-m.score, m.reference_node))
-        info = {"vlm": getattr(self.vlm, "name", type(self.vlm).__name__), "n_rounds": len(self.rounds),
-                "rounds": self.rounds, "render_s": round(self.render_s, 4),
+        order = {name: i for i, name in enumerate(ROUNDS)}
+        self.asks.sort(key=lambda a: (order[a.phase], a.pair or (), a.name))  # answers come in any order
+        rounds = self.phases()
+        info = {"vlm": getattr(self.vlm, "name", type(self.vlm).__name__), "n_rounds": len(rounds),
+                "rounds": rounds, "render_s": round(self.render_s, 4),
                 "render_cpu_s": round(self.render_cpu_s, 4),
                 "bins": [b.to_json(ref_ids, src_ids) for b in bins],
                 "queries": [a.record() for a in self.asks],

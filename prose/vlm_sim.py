@@ -131,6 +131,7 @@ class SimulatedVLM:
         return a.gt is not None and a.gt == b.gt
 
     async def ask(self, query: Query) -> Reply:
+        query.sent()  # no wire: the query is "out" as soon as it is asked
         if self.conf.latency_s > 0:
             await asyncio.sleep(self.conf.latency_s)
         rng = _stream(self.conf.seed, query)

@@ -11,12 +11,14 @@ after it arrived; it pairs the listed reference and source numbers in order (wro
 here: they still go through both verification rounds) and confirms every pair. The client uses
 the default ``vlm`` settings (``--max-concurrency`` overrides the cap).
 
-Printed: every round (queries, wall time), rendering (node views, crops, grids, context frames,
-pair images, JPEG, base64 and the JSON request bodies: the stage's own clock), network (the sum of the rounds' wall times),
-other (total minus both: client set-up, parsing, bookkeeping), the total wall time of
+Printed: every kind of query (how many, when the first went out and the last answered, in
+seconds from the start of the queries: the kinds overlap, since a candidate's verification
+starts as soon as it can), the longest chain of dependent requests, rendering (node views,
+crops, grids, context frames, pair images, JPEG, base64 and the JSON request bodies: the stage's
+own clock, also where it overlaps requests in flight), the total wall time of
 ``prose.vlm_matching.run``, and PASS when total <= 4 L + rendering (exit 1 on FAIL). Then, for
-scale, the same rounds with tiny text-only queries and no stage: what the HTTP client and
-server alone cost here. Before the clock starts, one tiny request warms the process: it loads
+scale, four barrier-separated rounds of the same request counts with tiny text-only queries and
+no stage: what the HTTP client and server alone cost here. Before the clock starts, one tiny request warms the process: it loads
 the HTTP stack's lazily imported modules (httpx, httpcore, anyio), which a process pays once,
 not per stage; its time is printed too.
 """
@@ -101,6 +103,17 @@ async def bare_rounds(vconf: VLMConfig, counts: list[int]) -> list[float]:
     return out
 
 
+def longest_chain(queries: list[dict]) -> list[str]:
+    """The kinds along the longest chain of requests each sent only after the one before had
+    answered (from the recorded send and answer times)."""
+    order = sorted(queries, key=lambda q: q["sent_s"])
+    best: dict[int, list[str]] = {}
+    for i, q in enumerate(order):
+        before = [best[j] for j in range(i) if order[j]["answered_s"] <= q["sent_s"]]
+        best[i] = max(before, key=len, default=[]) + [q["kind"]]
+    return max(best.values(), key=len, default=[])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nodes", type=int, default=40)
@@ -131,22 +144,25 @@ def main(argv=None) -> int:
     proc.join(timeout=10)
     info = corr.info
     rounds, render = info["rounds"], info["render_s"]
-    network = sum(r["wall_s"] for r in rounds)
     retried = sum(1 for q in info["queries"] if q["reply"] and q["reply"]["attempts"] > 1)
     bound = 4 * args.latency + render
     print(f"2 x {args.nodes} nodes, L = {args.latency:.2f} s per request, vlm.max_concurrency = "
           f"{vconf.max_concurrency}, peak {peak} requests in flight at the server")
     for r in rounds:
-        print(f"  round {r['name']:<17} {r['queries']:>3} queries  {r['failed']} failed  {r['wall_s']:.2f} s")
+        print(f"  {r['name']:<17} {r['queries']:>3} queries  {r['failed']} failed  first sent {r['first_sent_s']:.2f} s"
+              f"  last answered {r['last_answered_s']:.2f} s")
     for e in sorted({q["error"] for q in info["queries"] if q["error"]})[:3]:
         print(f"  error: {e[:300]}")
-    print(f"rounds {len(rounds)}, requests {sum(r['queries'] for r in rounds)} ({retried} retried)")
-    print(f"rendering {render:.2f} s ({info['render_cpu_s']:.2f} s CPU), network {network:.2f} s "
-          f"({len(rounds)} L = {len(rounds) * args.latency:.2f} s), other {total - render - network:.2f} s")
+    chain = longest_chain(info["queries"])
+    print(f"requests {sum(r['queries'] for r in rounds)} ({retried} retried); longest chain of dependent requests: "
+          f"{len(chain)} ({' -> '.join(chain)})")
+    print(f"rendering {render:.2f} s ({info['render_cpu_s']:.2f} s CPU), the rest {total - render:.2f} s "
+          f"(4 L = {4 * args.latency:.2f} s)")
     print(f"total {total:.2f} s; bound 4 L + rendering = {bound:.2f} s: {'PASS' if total <= bound else 'FAIL'}")
     print(f"not counted: one warm-up request before the clock, {warm:.2f} s (L + the HTTP stack's imports)")
-    print(f"for scale, the same rounds with tiny text-only queries, no stage ({received - 1 - sum(r['queries'] for r in rounds)}"
-          " requests): " + ", ".join(f"{b:.2f}" for b in bare) + f" s, total {sum(bare):.2f} s")
+    print(f"for scale, four rounds with a barrier between them and the same request counts, tiny text-only "
+          f"queries, no stage ({received - 1 - sum(r['queries'] for r in rounds)} requests): "
+          + ", ".join(f"{b:.2f}" for b in bare) + f" s, total {sum(bare):.2f} s")
     return 0 if total <= bound else 1
 
 

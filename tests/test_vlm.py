@@ -190,6 +190,28 @@ def test_truncated_and_malformed_bodies_are_retried():
     assert isinstance(err, VLMError) and "unreadable response body" in str(err) and "oops" in str(err)
 
 
+def test_on_sent_fires_once_when_the_request_is_on_the_wire():
+    # The server answers 0.4 s after the request arrived: on_sent must come before that, and
+    # only once although the first attempt is answered 503 and retried.
+    events = []
+
+    async def go(url):
+        async with OpenAICompatibleVLM(conf_for(url)) as vlm:
+            t0 = asyncio.get_running_loop().time()
+            query = listing_query(on_sent=lambda: events.append(asyncio.get_running_loop().time() - t0))
+            reply = await vlm.ask(query)
+            return reply, asyncio.get_running_loop().time() - t0
+
+    script = [Reply(status=503, headers={"Retry-After": "0"}), Reply(text='["lamp"]', delay_s=0.4)]
+    with FakeOpenAI(script) as server:
+        reply, answered = asyncio.run(go(server.base_url))
+    assert reply.attempts == 2 and reply.value == ["lamp"]
+    assert len(events) == 1 and events[0] < 0.3 and answered >= 0.4
+    with FakeOpenAI() as server:  # a query without on_sent is fine too
+        (reply,) = ask(conf_for(server.base_url))
+    assert reply.value == []
+
+
 def test_concurrency_cap():
     with FakeOpenAI(lambda req: Reply(text='["x"]', delay_s=0.15)) as server:
         replies = ask(conf_for(server.base_url, max_concurrency=3), *[listing_query() for _ in range(10)])

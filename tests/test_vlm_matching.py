@@ -30,15 +30,16 @@ class ScriptedVLM:
 
     name = "scripted"
 
-    def __init__(self, truth, hallucinate=None, broken=(), fail=()):
+    def __init__(self, truth, hallucinate=None, broken=(), fail=(), delay=0.01):
         self.truth, self.hallucinate, self.broken, self.fail = set(truth), hallucinate, set(broken), set(fail)
-        self.queries, self.in_flight, self.peak = [], 0, 0
+        self.queries, self.in_flight, self.peak, self.delay = [], 0, 0, delay
 
     async def ask(self, query):
         self.queries.append(query)
+        query.sent()
         self.in_flight += 1
         self.peak = max(self.peak, self.in_flight)
-        await asyncio.sleep(0.01)
+        await asyncio.sleep(self.delay)
         self.in_flight -= 1
         if query.kind in self.fail:
             raise VLMError("server down")
@@ -132,6 +133,31 @@ def test_stage_finds_truth_in_four_concurrent_rounds(tmp_path):
         assert q["reply"]["text"]
     assert info["images_written"] is True
     json.dumps(info, allow_nan=False)
+
+
+def test_queries_pipeline_along_the_longest_chain():
+    # Bins, then the cross-bin query first; the bin candidates' verification goes out while it is
+    # out, and each "different?" follows its own "same?" without waiting for the others.
+    corr = run(ScriptedVLM(TRUTH, hallucinate=(4, 4), delay=0.25))
+    assert final(corr) == TRUTH
+    q = {a["name"]: a for a in corr.info["queries"]}
+    bins = [a for a in q.values() if a["kind"] == "bin"]
+    cross = q["cross-bin"]
+    assert cross["sent_s"] >= max(a["answered_s"] for a in bins)
+    from_bins = [c for c in corr.info["candidates"] if c["proposed_by"] != ["cross-bin"]]
+    assert {(c["reference_node"], c["source_node"]) for c in from_bins} == TRUTH - {(3, 2)} | {(4, 4)}
+    for c in from_bins:
+        same = q[f"verify_same-r{c['reference_node']}-s{c['source_node']}"]
+        different = q[f"verify_different-r{c['reference_node']}-s{c['source_node']}"]
+        assert cross["sent_s"] <= same["sent_s"] < cross["answered_s"]
+        assert same["answered_s"] <= different["sent_s"] < q["verify_same-r3-s2"]["answered_s"]
+    assert q["verify_same-r3-s2"]["sent_s"] >= cross["answered_s"]
+    assert q["verify_different-r3-s2"]["sent_s"] >= q["verify_same-r3-s2"]["answered_s"]
+    phases = {p["name"]: p for p in corr.info["rounds"]}
+    assert [p["queries"] for p in phases.values()] == [len(bins), 1, 5, 5]
+    assert phases["verify_same"]["first_sent_s"] < phases["cross_bin"]["last_answered_s"]  # they overlap
+    # the recorded order does not depend on which answer came first
+    assert [a["name"] for a in corr.info["queries"]][-2:] == ["verify_different-r3-s2", "verify_different-r4-s4"]
 
 
 def test_bin_prompt_lists_ids_and_rules():
