@@ -38,7 +38,7 @@ import threading
 import time
 from collections import Counter
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -224,12 +224,13 @@ class Ask:
     parsed: dict = field(default_factory=dict)
     phase: str = ""
     span: tuple[float, float] = (0.0, 0.0)  # sent, answered: seconds from the start of the queries
+    after: list[str] = field(default_factory=list)  # the queries whose answers this one needed
 
     def record(self) -> dict:
         return {"name": self.name, "kind": self.query.kind, "prompt": self.query.prompt,
                 "markers": {str(m): [r, n] for m, (r, n) in sorted(self.markers.items())},
                 "pair": list(self.pair) if self.pair else None, "images": self.files,
-                "sent_s": round(self.span[0], 4), "answered_s": round(self.span[1], 4),
+                "sent_s": round(self.span[0], 4), "answered_s": round(self.span[1], 4), "after": self.after,
                 "reply": self.reply.record() if self.reply is not None else None, "error": self.error, **self.parsed}
 
 
@@ -368,6 +369,7 @@ class VLMMatcher:
                     raise VLMError(f"every bin query failed; the first: {groups[0].error}")
                 cross = self.cross_bin_ask(ref_ids, src_ids, cands) if self.conf.cross_bin else None
                 if cross is not None:
+                    cross.after = [a.name for a in groups]
                     groups.append(cross)
                     on_wire = asyncio.Event()
                     cross.query.on_sent = on_wire.set
@@ -433,14 +435,17 @@ class VLMMatcher:
         if self.conf.verify == "none":
             c.verified = True
             return
-        a = await self.ask("verify_same", self.verify_ask(c, "verify_same"))
+        a = self.verify_ask(c, "verify_same")
+        a.after = c.proposed_by[:1]  # the answer that proposed it (others may propose it later)
+        await self.ask("verify_same", a)
         c.same = read_verdict(a.reply, "same")
         a.parsed = {"answer": c.same}
         c.why = {None: "'same?' answer unreadable (rejected)", False: "answered not the same object"}.get(c.same)
         if c.same is not True or self.conf.verify == "same":
             c.verified = c.same is True
             return
-        a = await self.ask("verify_different", self.verify_ask(c, "verify_different"))
+        a = replace(self.verify_ask(c, "verify_different"), after=[a.name])
+        await self.ask("verify_different", a)
         c.different = read_verdict(a.reply, "different")
         a.parsed = {"answer": c.different}
         c.verified = c.different is False

@@ -104,14 +104,18 @@ async def bare_rounds(vconf: VLMConfig, counts: list[int]) -> list[float]:
 
 
 def longest_chain(queries: list[dict]) -> list[str]:
-    """The kinds along the longest chain of requests each sent only after the one before had
-    answered (from the recorded send and answer times)."""
-    order = sorted(queries, key=lambda q: q["sent_s"])
-    best: dict[int, list[str]] = {}
-    for i, q in enumerate(order):
-        before = [best[j] for j in range(i) if order[j]["answered_s"] <= q["sent_s"]]
-        best[i] = max(before, key=len, default=[]) + [q["kind"]]
-    return max(best.values(), key=len, default=[])
+    """The kinds along the longest chain of queries each of which needed the answer of the one
+    before (the stage records what each query waited for as ``after``)."""
+    by_name = {q["name"]: q for q in queries}
+    depth: dict[str, list[str]] = {}
+
+    def chain(name: str) -> list[str]:
+        if name not in depth:
+            q = by_name[name]
+            depth[name] = max((chain(n) for n in q["after"]), key=len, default=[]) + [q["kind"]]
+        return depth[name]
+
+    return max((chain(n) for n in by_name), key=len, default=[])
 
 
 def main(argv=None) -> int:

@@ -152,6 +152,10 @@ def test_queries_pipeline_along_the_longest_chain():
         assert cross["sent_s"] <= same["sent_s"] < cross["answered_s"]
         assert same["answered_s"] <= different["sent_s"] < q["verify_same-r3-s2"]["answered_s"]
     assert q["verify_same-r3-s2"]["sent_s"] >= cross["answered_s"]
+    assert cross["after"] == sorted(a["name"] for a in bins) and all(a["after"] == [] for a in bins)
+    assert q["verify_same-r3-s2"]["after"] == ["cross-bin"]
+    assert q["verify_different-r3-s2"]["after"] == ["verify_same-r3-s2"]
+    assert all(len(q[f"verify_same-r{c['reference_node']}-s{c['source_node']}"]["after"]) == 1 for c in from_bins)
     assert q["verify_different-r3-s2"]["sent_s"] >= q["verify_same-r3-s2"]["answered_s"]
     phases = {p["name"]: p for p in corr.info["rounds"]}
     assert [p["queries"] for p in phases.values()] == [len(bins), 1, 5, 5]
