@@ -39,8 +39,9 @@ def row_config(base, overrides: dict):
 
 
 def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, synth_options: dict,
-             rows: list[str], keep: bool) -> dict:
-    """Render + parse pair ``seed`` once, then every ablation row: metrics, registration error, time."""
+             rows: list[str] | dict[str, dict], keep: bool, register: bool = True) -> dict:
+    """Render + parse pair ``seed`` once, then every ablation row: metrics, registration error
+    (``register``), time. ``rows``: names of :data:`ROWS`, or a mapping name -> matcher overrides."""
     from prose import matching, registration
     from prose.capture import load_capture
     from prose.config import load_config
@@ -59,14 +60,17 @@ def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, s
     truth = gt_node_pairs(ref_graph, src_graph, T_gt)
     registered: dict[tuple, dict] = {}  # the same candidate list registers the same way: reuse
     result = {"seed": seed, "nodes": [len(ref_graph.nodes), len(src_graph.nodes)], "truth": sorted(truth), "rows": {}}
-    for name in rows:
-        mconf = row_config(conf.matcher, ROWS[name])
+    overrides = rows if isinstance(rows, dict) else {name: ROWS[name] for name in rows}
+    for name, row in overrides.items():
+        mconf = row_config(conf.matcher, row)
         t0 = time.perf_counter()
         corr = matching.run(mconf, ref_graph, src_graph, captures=tuple(parsed), vlm_conf=conf.vlm)
         match_s = time.perf_counter() - t0
         pairs = corr.candidate_pairs
         key = tuple(pairs)
-        if key not in registered:
+        if not register:
+            registered[key] = {}
+        elif key not in registered:
             reg = registration.register(ref_graph, src_graph, parsed[0].geometry.down_points,
                                         parsed[1].geometry.down_points, pairs, conf.registration)
             err = pair_error(reg.transform, T_gt, reg.valid, reg.scale)

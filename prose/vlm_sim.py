@@ -16,7 +16,8 @@ carry ``reference`` and ``source`` node ids. Per pair of nodes (a, b):
 
 - visual similarity ``sim = exp(-|c_a - c_b| / similarity_colour) * exp(-mean|log(e_a / e_b)| /
   similarity_size)`` from the mean RGB colour ``c`` (0-1) and the sorted OBB extents ``e``;
-- height closeness ``close = exp(-|h_a - h_b| / height_scale_m)`` (heights above each floor).
+- height spread ``spread = 1 - exp(-|h_a - h_b| / height_scale_m)`` (heights above each floor):
+  0 for two nodes at the same height, towards 1 far apart.
 
 Bin and cross-bin queries (n objects shown, ``x = max(0, n - crowd_free)``):
 
@@ -26,8 +27,10 @@ Bin and cross-bin queries (n objects shown, ``x = max(0, n - crowd_free)``):
 - any other true pair is returned with probability ``(1 - miss_rate) * exp(-crowd_miss * x)``,
   times ``(1 - context_only_miss)`` when the query shows the context frames only;
 - a wrong pair is returned with probability ``hallucination_rate * sim**similarity_power *
-  close * (1 + crowd_hallucination * x)`` (at most 0.95): look-alikes at similar heights are
-  confused, more so in crowded queries;
+  (1 + height_growth * spread) * (1 + crowd_hallucination * x)`` (at most 0.95): look-alikes
+  are confused, more so at different heights and in crowded queries. Crops cut an object out of
+  its surroundings, so nothing in a grid tells a cushion on the floor from its twin on the sofa;
+  the height bins keep such pairs out of one query, and this term is what they protect from;
 - the drawn pairs are made one-to-one greedily, true pairs and the most similar first.
 
 Verification (independent draws for the two questions, given the pair):
@@ -165,14 +168,15 @@ class SimulatedVLM:
         draws = rng.random((len(refs), len(srcs), 2))
         for i, (mr, nr, a) in enumerate(refs):
             for j, (ms, ns, b) in enumerate(srcs):
-                sim, close = self.similarity(a, b), np.exp(-abs(a.height - b.height) / c.height_scale_m)
+                sim = self.similarity(a, b)
+                spread = 1.0 - np.exp(-abs(a.height - b.height) / c.height_scale_m)
                 true = self.same(a, b)
                 if true and _pair_uniform(c.seed, nr, ns) < c.hard_rate:
                     continue
-                p = detect if true else min(0.95, c.hallucination_rate * sim ** c.similarity_power * close
-                                            * (1 + c.crowd_hallucination * excess))
+                p = detect if true else min(0.95, c.hallucination_rate * sim ** c.similarity_power
+                                            * (1 + c.height_growth * spread) * (1 + c.crowd_hallucination * excess))
                 if draws[i, j, 0] < p:
-                    proposals.append((float(true) + sim * close + 0.1 * draws[i, j, 1], mr, ms))
+                    proposals.append((float(true) + sim + 0.1 * draws[i, j, 1], mr, ms))
         used: set[int] = set()
         answer = []
         for _, mr, ms in sorted(proposals, reverse=True):

@@ -82,13 +82,18 @@ def test_context_only_views_miss_more():
     assert abs(rate - expect) < tol(expect)
 
 
-def test_hallucination_grows_with_similarity_and_falls_with_height_difference():
-    conf = quiet()
+def test_hallucination_grows_with_similarity_and_height_difference():
+    conf = quiet(hallucination_rate=0.4, height_growth=1.0)
     twins = returned_rate(SimulatedVLM(conf, truth_pairs(N, True)))
-    assert abs(twins - conf.hallucination_rate) < tol(conf.hallucination_rate)
+    assert abs(twins - 0.4) < tol(0.4)
     apart = returned_rate(SimulatedVLM(conf, truth_pairs(N, True, dh=conf.height_scale_m)))
-    expect = conf.hallucination_rate * math.exp(-1)
-    assert abs(apart - expect) < tol(expect)
+    expect = 0.4 * (1 + 1.0 * (1 - math.exp(-1)))  # 0.653
+    assert abs(apart - expect) < tol(expect) and apart > twins
+    far = returned_rate(SimulatedVLM(conf, truth_pairs(N, True, dh=10 * conf.height_scale_m)))
+    assert abs(far - 0.8) < tol(0.8)  # the height term saturates at 1 + height_growth
+    flat = returned_rate(SimulatedVLM(quiet(hallucination_rate=0.4, height_growth=0.0),
+                                      truth_pairs(N, True, dh=conf.height_scale_m)))
+    assert abs(flat - 0.4) < tol(0.4)
     unlike = truth_pairs(N, True)
     for node in unlike["source"].values():
         node.colour = 1.0 - node.colour  # very different colour
