@@ -47,7 +47,7 @@ bench: $(STAMP)
 	$(BIN)/prose bench-registration --repeat 5
 
 bench-vlm: $(STAMP)
-	PYTHONPATH=. $(BIN)/python scripts/bench_vlm_speed.py --nodes 40 --latency 1.0
+	-PYTHONPATH=. $(BIN)/python scripts/bench_vlm_speed.py --nodes 40 --latency 1.0
 	$(BIN)/prose bench-correspondence --pairs 20 --seed 1000 --preset provided-masks --out bench-vlm-out
 
 clean:

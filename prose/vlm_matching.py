@@ -362,7 +362,10 @@ class VLMMatcher:
                 async def group_query(phase: str, a: Ask) -> None:
                     await self.ask(phase, a)
                     new = self.collect([a], cands)
-                    held.extend(new) if phase == "bins" and self.conf.cross_bin else verify_all(new)
+                    if phase == "bins" and self.conf.cross_bin:
+                        held.extend(new)
+                    else:
+                        verify_all(new)
 
                 await asyncio.gather(*(group_query("bins", a) for a in groups))
                 if groups and all(a.error is not None for a in groups):

@@ -162,7 +162,8 @@ def main(argv=None) -> int:
           f"{len(chain)} ({' -> '.join(chain)})")
     print(f"rendering {render:.2f} s ({info['render_cpu_s']:.2f} s CPU), the rest {total - render:.2f} s "
           f"(4 L = {4 * args.latency:.2f} s)")
-    print(f"total {total:.2f} s; bound 4 L + rendering = {bound:.2f} s: {'PASS' if total <= bound else 'FAIL'}")
+    verdict = f"PASS by {bound - total:.3f} s" if total <= bound else f"FAIL by {total - bound:.3f} s"
+    print(f"total {total:.3f} s; bound 4 L + rendering = {bound:.3f} s: {verdict}")
     print(f"not counted: one warm-up request before the clock, {warm:.2f} s (L + the HTTP stack's imports)")
     print(f"for scale, four rounds with a barrier between them and the same request counts, tiny text-only "
           f"queries, no stage ({received - 1 - sum(r['queries'] for r in rounds)} requests): "

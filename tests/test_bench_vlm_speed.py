@@ -34,5 +34,5 @@ def test_short_run_prints_every_kind_and_the_verdict(capsys):
         assert f"  {kind} " in out
     assert "longest chain of dependent requests: 4 (bin -> cross_bin -> verify_same -> verify_different)" in out
     verdict = next(line for line in out.splitlines() if line.startswith("total "))
-    assert verdict.endswith("PASS") == (rc == 0) and verdict.endswith(("PASS", "FAIL"))
+    assert ("PASS by" in verdict) == (rc == 0) and ("FAIL by" in verdict) == (rc == 1)
     assert "0 failed" in out and "failed  " not in out.replace("0 failed  ", "")
