@@ -38,7 +38,7 @@ import threading
 import time
 from collections import Counter
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -222,9 +222,13 @@ class Ask:
     reply: Reply | None = None
     error: str | None = None
     parsed: dict = field(default_factory=dict)
-    phase: str = ""
     span: tuple[float, float] = (0.0, 0.0)  # sent, answered: seconds from the start of the queries
     after: list[str] = field(default_factory=list)  # the queries whose answers this one needed
+
+    @property
+    def phase(self) -> str:
+        """The entry of ROUNDS this query counts under."""
+        return "bins" if self.query.kind == "bin" else self.query.kind
 
     def record(self) -> dict:
         return {"name": self.name, "kind": self.query.kind, "prompt": self.query.prompt,
@@ -302,7 +306,7 @@ class VLMMatcher:
                       SYSTEM, max_tokens=512)
         return Ask(name, self._prepared(query), markers, files=files)
 
-    def verify_ask(self, cand: Candidate, kind: str) -> Ask:
+    def verify_ask(self, cand: Candidate, kind: str, after: tuple[str, ...] | list[str] = ()) -> Ask:
         pair = (cand.reference_node, cand.source_node)
         file = f"{IMAGE_DIR}/pair-r{pair[0]}-s{pair[1]}.jpg"
         with self.rendering():
@@ -310,7 +314,7 @@ class VLMMatcher:
             query = Query(verify_prompt(kind), kind, [image], SAME_SCHEMA if kind == "verify_same" else DIFFERENT_SCHEMA,
                           {"reference": pair[0], "source": pair[1]}, SYSTEM, max_tokens=32)
             query = self._prepared(query)
-        return Ask(f"{kind}-r{pair[0]}-s{pair[1]}", query, pair=pair, files=[file])
+        return Ask(f"{kind}-r{pair[0]}-s{pair[1]}", query, pair=pair, files=[file], after=list(after))
 
     def _prepared(self, query: Query) -> Query:
         """``query`` with its request body encoded now (clients that can: ``encoded_body``), so
@@ -320,7 +324,7 @@ class VLMMatcher:
             encode(query)
         return query
 
-    async def ask(self, phase: str, ask: Ask) -> Ask:
+    async def ask(self, ask: Ask) -> Ask:
         """Send one query; a failure for good is recorded on the Ask (a bug propagates)."""
         t0 = time.perf_counter()
         try:
@@ -329,7 +333,7 @@ class VLMMatcher:
             ask.error = str(exc)
         finally:
             ask.query.sent()  # whoever waits for it to go out waits no longer
-        ask.phase, ask.span = phase, (t0 - self.t0, time.perf_counter() - self.t0)
+        ask.span = (t0 - self.t0, time.perf_counter() - self.t0)
         self.asks.append(ask)
         return ask
 
@@ -359,15 +363,15 @@ class VLMMatcher:
                     for c in new:
                         tg.create_task(self.verify(c))
 
-                async def group_query(phase: str, a: Ask) -> None:
-                    await self.ask(phase, a)
+                async def group_query(a: Ask) -> None:
+                    await self.ask(a)
                     new = self.collect([a], cands)
-                    if phase == "bins" and self.conf.cross_bin:
+                    if a.query.kind == "bin" and self.conf.cross_bin:
                         held.extend(new)
                     else:
                         verify_all(new)
 
-                await asyncio.gather(*(group_query("bins", a) for a in groups))
+                await asyncio.gather(*(group_query(a) for a in groups))
                 if groups and all(a.error is not None for a in groups):
                     raise VLMError(f"every bin query failed; the first: {groups[0].error}")
                 cross = self.cross_bin_ask(ref_ids, src_ids, cands) if self.conf.cross_bin else None
@@ -376,7 +380,7 @@ class VLMMatcher:
                     groups.append(cross)
                     on_wire = asyncio.Event()
                     cross.query.on_sent = on_wire.set
-                    tg.create_task(group_query("cross_bin", cross))
+                    tg.create_task(group_query(cross))
                     await on_wire.wait()
                 verify_all(held)
         except BaseExceptionGroup as group:  # a failure inside the stage: surface it as itself
@@ -438,17 +442,17 @@ class VLMMatcher:
         if self.conf.verify == "none":
             c.verified = True
             return
-        a = self.verify_ask(c, "verify_same")
-        a.after = c.proposed_by[:1]  # the answer that proposed it (others may propose it later)
-        await self.ask("verify_same", a)
+        # after: the answer that proposed it (others may propose it later)
+        a = self.verify_ask(c, "verify_same", c.proposed_by[:1])
+        await self.ask(a)
         c.same = read_verdict(a.reply, "same")
         a.parsed = {"answer": c.same}
         c.why = {None: "'same?' answer unreadable (rejected)", False: "answered not the same object"}.get(c.same)
         if c.same is not True or self.conf.verify == "same":
             c.verified = c.same is True
             return
-        a = replace(self.verify_ask(c, "verify_different"), after=[a.name])
-        await self.ask("verify_different", a)
+        a = self.verify_ask(c, "verify_different", [a.name])
+        await self.ask(a)
         c.different = read_verdict(a.reply, "different")
         a.parsed = {"answer": c.different}
         c.verified = c.different is False
