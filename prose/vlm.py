@@ -565,8 +565,11 @@ class OpenAICompatibleVLM:
         import httpx
 
         async def tracer(event: str, info: dict) -> None:
-            if event == "http11.send_request_body.complete" and query is not None:
+            if event == "http11.send_request_body.complete":
                 query.sent()
+
+        # traced only when someone waits for the send: httpcore calls the hook on every event
+        extensions = {"trace": tracer} if query is not None and query.on_sent is not None else {}
 
         async with self._semaphore:
             shard = self._shard()
@@ -575,7 +578,7 @@ class OpenAICompatibleVLM:
             try:
                 async with asyncio.timeout(self.conf.timeout_s):
                     resp = await self._clients[shard].post(self.url, content=body, headers=self._headers(),
-                                                           extensions={"trace": tracer})
+                                                           extensions=extensions)
             except TimeoutError:
                 return _Outcome(error=f"no answer within vlm.timeout_s={self.conf.timeout_s} s", retryable=True)
             except httpx.TimeoutException as exc:
