@@ -6,16 +6,15 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from prose.client import wait_until_up  # noqa: E402
 from service.redis_embedded import EmbeddedRedis, free_port  # noqa: E402
 
 
@@ -30,22 +29,8 @@ def api_process(tmp: Path, *uvicorn_args: str, timeout_s: float = 30.0) -> Itera
                                 str(port), "--log-level", "warning", *uvicorn_args], env=env, cwd=ROOT)
         url = f"http://127.0.0.1:{port}"
         try:
-            _wait_healthy(url, api, timeout_s)
+            wait_until_up(url, "/healthz", api, timeout_s)
             yield url, api
         finally:
             api.terminate()
             api.wait(10)
-
-
-def _wait_healthy(url: str, api: subprocess.Popen, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if api.poll() is not None:
-            raise RuntimeError(f"the API exited with code {api.returncode} before answering {url}/healthz")
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError(f"the API did not answer {url}/healthz within {timeout_s:.0f} s")

@@ -28,6 +28,30 @@ class ServiceError(RuntimeError):
         self.status, self.problem = status, problem or {}
 
 
+class ServiceUnavailable(RuntimeError):
+    """A service process exited, or did not answer, before it was up."""
+
+
+def wait_until_up(url: str, path: str = "/healthz", process=None, timeout_s: float = 30.0,
+                  interval_s: float = 0.2) -> None:
+    """Poll ``GET url + path`` until it answers 200 (``/healthz``: the API runs; ``/readyz``: it
+    can also take jobs). ``process``: the ``subprocess.Popen`` serving it; its exit ends the wait
+    at once. Raises :class:`ServiceUnavailable` with what happened."""
+    target = url.rstrip("/") + path
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            raise ServiceUnavailable(f"the service process exited with code {process.returncode} "
+                                     f"before GET {target} answered 200")
+        try:
+            if httpx.get(target, timeout=max(1.0, interval_s)).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(interval_s)
+    raise ServiceUnavailable(f"GET {target} did not answer 200 within {timeout_s:.0f} s")
+
+
 class Client:
     def __init__(self, url: str, api_key: str | None = None, timeout_s: float = 60.0):
         headers = {"X-API-Key": api_key} if api_key else {}

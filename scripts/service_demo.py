@@ -14,36 +14,16 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 
-from prose.client import Client, ServiceError
+from prose.client import Client, ServiceError, ServiceUnavailable, wait_until_up
 from prose.metrics import pair_error
 from prose.synth import SynthConfig, render_pair
 from service.redis_embedded import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-class DemoError(RuntimeError):
-    """The service did not start or answer; the message says what to look at."""
-
-
-def wait_ready(url: str, proc: subprocess.Popen, timeout_s: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise DemoError(f"prose serve exited with code {proc.returncode}")
-        try:
-            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.5)
-    raise DemoError(f"the service was not ready (GET /readyz) after {timeout_s:.0f} s")
 
 
 def stop(proc: subprocess.Popen, grace_s: float = 30.0) -> None:
@@ -80,8 +60,8 @@ def main() -> int:
         gt = render_pair(tmp / "pair", 0, SynthConfig(width=320, height=240, n_frames=12))
         zips = {r: shutil.make_archive(str(tmp / r), "zip", tmp / "pair" / r) for r in ("reference", "source")}
         try:
-            wait_ready(url, serve)
-        except DemoError as exc:
+            wait_until_up(url, "/readyz", serve, timeout_s=120.0, interval_s=0.5)
+        except ServiceUnavailable as exc:
             log.flush()
             tail = log_path.read_text(errors="replace").splitlines()[-20:]
             print(f"service demo: error: {exc}; the last lines of its log:\n" + "\n".join(tail), file=sys.stderr)

@@ -15,6 +15,7 @@ import httpx
 import pytest
 import redis
 
+from prose.client import wait_until_up
 from prose.synth import SynthConfig, render_pair
 from service.redis_embedded import EmbeddedRedis, free_port
 from workers.worker import WorkerPool
@@ -72,19 +73,6 @@ class Service:
             time.sleep(0.1)
 
 
-def _wait_http(url: str, proc: subprocess.Popen, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"the API process exited with {proc.returncode}")
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                return
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    raise RuntimeError("the API did not come up")
-
-
 def start_service(tmp: Path, env: dict | None = None, workers: list[list[str]] | None = None,
                   hold_s: dict[str, float] | None = None) -> Service:
     """Redis + API subprocess (+ a worker pool when ``workers``), all sharing one store."""
@@ -106,7 +94,7 @@ def start_service(tmp: Path, env: dict | None = None, workers: list[list[str]] |
                            env=full_env, cwd=ROOT, stdout=api_log, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
     try:
-        _wait_http(url, api)
+        wait_until_up(url, "/healthz", api, timeout_s=30.0, interval_s=0.1)
     except RuntimeError:
         stop_service_parts(api, pool, red)
         raise
