@@ -33,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from prose.synth import SynthConfig, render_pair  # noqa: E402
+from prose.eval.synth import SynthConfig, render_pair  # noqa: E402
 from bench.api_process import api_process  # noqa: E402
 
 

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.capture import CaptureError
+from prose.io.capture import CaptureError
 from prose.config import PRESETS, ConfigError, json_object, load_config
-from prose.segmentation import SegmentationError
-from prose.vlm import VLMError
+from prose.stages.segmentation import SegmentationError
+from prose.models.vlm import VLMError
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -46,7 +46,7 @@ def cmd_register(args: argparse.Namespace) -> int:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from prose.synth import main_synth
+    from prose.eval.synth import main_synth
 
     gt = main_synth(args.out, args.seed, overwrite=args.overwrite, **json_object(args.options, "--options"))
     print(f"wrote {args.out}/reference, {args.out}/source and gt.json "
@@ -55,7 +55,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _print_pair_report(result, gt: dict) -> None:
-    from prose.metrics import pair_error
+    from prose.eval.metrics import pair_error
 
     doc = result.document
     err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"],
@@ -80,7 +80,7 @@ def _print_pair_report(result, gt: dict) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from prose.pipeline import register_pair
-    from prose.synth import render_pair
+    from prose.eval.synth import render_pair
 
     conf = load_config(args.config, args.preset)
     with tempfile.TemporaryDirectory(prefix="prose-demo-") as tmp:
@@ -96,7 +96,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_import_adt(args: argparse.Namespace) -> int:
-    from prose.adt import main_import_adt
+    from prose.io.adt import main_import_adt
 
     summary = main_import_adt(args.sequence, args.out, overwrite=args.overwrite, **json_object(args.options, "--options"))
     for b in summary["bundles"]:
@@ -107,13 +107,13 @@ def cmd_import_adt(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from prose.bench import run_bench
+    from prose.eval.bench import run_bench
 
     return run_bench(args)
 
 
 def cmd_bench_correspondence(args: argparse.Namespace) -> int:
-    from prose.bench_correspondence import run_bench
+    from prose.eval.bench_correspondence import run_bench
 
     return run_bench(args)
 
@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="difficulty levels (README, Benchmark); 'adt' runs only the --adt pairs")
     p.add_argument("--pairs", type=int, default=10, help="synthetic pairs per difficulty level")
     p.add_argument("--seed", type=int, default=1000, help="seed of the first pair (pairs use seed, seed+1, ...)")
-    p.add_argument("--methods", help="comma-separated subset of the methods (default: all; see prose.bench.METHODS)")
+    p.add_argument("--methods", help="comma-separated subset of the methods (default: all; see prose.eval.bench.METHODS)")
     p.add_argument("--adt", help="folder of real pairs: every pair.json under it (README, Benchmark)")
     p.add_argument("--out", default="bench-out", help="folder for bench.json, bench.md, the plots and the rendered pairs")
     p.add_argument("--keep", action="store_true", help="keep the rendered pairs")
@@ -192,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(func=cmd_bench_correspondence)
 
-    from prose.bench_registration import add_parser as add_bench_registration
+    from prose.eval.bench_registration import add_parser as add_bench_registration
 
     add_bench_registration(sub)
     return parser

@@ -25,7 +25,7 @@ class _Conf(BaseModel):
 
 
 class CaptureConfig(_Conf):
-    """How uploads are read (``prose.capture``)."""
+    """How uploads are read (``prose.io.capture``)."""
 
     sample_interval_s: float = Field(0.5, gt=0, description="Keep one frame every this many seconds (videos, and bundles with timestamps).")
     max_frames: int = Field(2000, ge=2, description="Refuse captures with more frames than this after sampling.")
@@ -55,7 +55,7 @@ class GeometryModelConfig(_Conf):
 
 
 class GeometryConfig(_Conf):
-    """Stage 1: per-capture geometry (``prose.geometry``)."""
+    """Stage 1: per-capture geometry (``prose.stages.geometry``)."""
 
     backend: Literal["rgbd", "vggt", "vggt_omega", "mapanything"] = Field("rgbd", description="'rgbd' back-projects the capture's own depth; 'vggt' (VGGT-1B), 'vggt_omega', 'mapanything' run a geometry model on RGB-only captures (GPU workers, prose[gpu] + the model package).")
     down_voxel_m: float = Field(0.02, gt=0, description="Voxel size of the downsampled cloud every later stage works on.")
@@ -91,7 +91,7 @@ class Sam3SegmentationConfig(_Conf):
 
 
 class SegmentationConfig(_Conf):
-    """Stage 3: instance segmentation (``prose.segmentation``)."""
+    """Stage 3: instance segmentation (``prose.stages.segmentation``)."""
 
     backend: Literal["geometric", "provided", "sam3"] = Field("geometric", description="'geometric' needs no weights (planes out, connected components); 'provided' uses masks shipped with the capture; 'sam3' prompts SAM 3 with the listed object names (GPU worker, see the sam3 section).")
     sam3: Sam3SegmentationConfig = Field(Sam3SegmentationConfig(), description="Settings of the 'sam3' backend.")
@@ -108,7 +108,7 @@ class SegmentationConfig(_Conf):
 
 
 class FusionConfig(_Conf):
-    """Stage 4: per-instance fusion and scene graph (``prose.fusion``), method.md §4."""
+    """Stage 4: per-instance fusion and scene graph (``prose.stages.fusion``), method.md §4."""
 
     vote_voxel_m: float = Field(0.05, gt=0, description="Voxel of the majority vote and of the containment test.")
     absorb_ratio: float = Field(0.5, gt=0, le=1, description="Merge an instance into another when at least this share of its points was relabelled to it.")
@@ -120,7 +120,7 @@ class FusionConfig(_Conf):
 
 
 class SimulatorConfig(_Conf):
-    """Error model of the simulated VLM (``prose.vlm_sim``; the module docstring states it).
+    """Error model of the simulated VLM (``prose.eval.vlm_sim``; the module docstring states it).
     Defaults calibrated on synthetic seeds 7000-7009 (provided masks) (README, "VLM correspondence")."""
 
     seed: int = Field(0, description="Seed of every simulated answer (each answer is a function of the seed and the query only).")
@@ -147,7 +147,7 @@ class SimulatorConfig(_Conf):
 
 
 class MatcherConfig(_Conf):
-    """Stage 5: cross-capture correspondence (``prose.matching``; VLM backends: ``prose.vlm_matching``)."""
+    """Stage 5: cross-capture correspondence (``prose.stages.correspondence.matching``; VLM backends: ``prose.stages.correspondence.vlm_matching``)."""
 
     backend: Literal["appearance", "vlm", "simulated"] = Field("appearance", description="'appearance' is the CPU stand-in for the VLM; 'vlm' asks the VLM server of the vlm section (method.md §5); 'simulated' asks the same queries to a ground-truth simulator (synthetic captures with GT masks).")
     bins: int = Field(5, ge=1, description="K: equal-count height quantile bins over both graphs' pooled node heights.")
@@ -168,7 +168,7 @@ class MatcherConfig(_Conf):
     min_score: float = Field(0.55, ge=0, le=1, description="Assigned pairs below this score are not reported.")
     consistency_tol_m: float = Field(0.15, gt=0, description="Pairwise centroid distances must agree within this (plus the relative term).")
     consistency_rel: float = Field(0.1, ge=0, description="Relative part of the pairwise-distance tolerance.")
-    scale_range: tuple[float, float] = Field((0.2, 5.0), description="Non-metric pairs: the relative scales (reference units per source unit) the appearance matcher searches (prose.matching.search_scale).")
+    scale_range: tuple[float, float] = Field((0.2, 5.0), description="Non-metric pairs: the relative scales (reference units per source unit) the appearance matcher searches (prose.stages.correspondence.matching.search_scale).")
     scale_step: float = Field(0.04, gt=0, le=1, description="Step of that search, in log scale (0.04: about 4 %).")
 
     @model_validator(mode="after")
@@ -180,9 +180,9 @@ class MatcherConfig(_Conf):
 
 
 class RegistrationConfig(_Conf):
-    """Stage 6: registration (``prose.registration``), method.md §6."""
+    """Stage 6: registration (``prose.stages.registration.core``), method.md §6."""
 
-    descriptor: Literal["fpfh", "fcgf", "geotransformer"] = Field("fpfh", description="Local descriptor of the pair hypotheses (prose.descriptors): 'fpfh' needs no weights; 'fcgf' / 'geotransformer' are slots for the learned ones (checked at start).")
+    descriptor: Literal["fpfh", "fcgf", "geotransformer"] = Field("fpfh", description="Local descriptor of the pair hypotheses (prose.stages.registration.descriptors): 'fpfh' needs no weights; 'fcgf' / 'geotransformer' are slots for the learned ones (checked at start).")
     descriptor_weights: str | None = Field(None, description="Checkpoint of a learned descriptor (fcgf, geotransformer); unused by fpfh.")
     estimate_scale: Literal["auto", "always", "never"] = Field("auto", description="Sim(3): 'auto' estimates the relative scale when either capture is non-metric (method.md §1), 'always' on every pair, 'never' keeps scale 1.")
     ransac_confidence: float = Field(0.999, gt=0, le=1, description="RANSAC stops once this confidence of having drawn an all-inlier sample is reached (adaptive bound from the best inlier ratio; 1 = always run ransac_iterations).")
@@ -219,7 +219,7 @@ class RegistrationConfig(_Conf):
 
 
 class VLMConfig(_Conf):
-    """The VLM server used by listing and correspondence (``prose.vlm``): any OpenAI-compatible
+    """The VLM server used by listing and correspondence (``prose.models.vlm``): any OpenAI-compatible
     ``/v1/chat/completions`` endpoint. The API key is read from the environment variable named
     by ``api_key_env`` and never stored or logged."""
 
@@ -247,7 +247,7 @@ STRUCTURAL_CLASSES = ("wall", "floor", "ceiling", "ground", "room", "corner", "p
 
 
 class ListingConfig(_Conf):
-    """Stage 2: object listing by a VLM (``prose.listing``), method.md §2."""
+    """Stage 2: object listing by a VLM (``prose.stages.listing``), method.md §2."""
 
     backend: Literal["off", "vlm"] = Field("off", description="'vlm' asks the vlm section's server for the object names of each capture; 'off' skips the stage (the geometric segmentation needs no names).")
     frames: int = Field(16, ge=1, description="Frames sent per capture, in total (evenly spaced over the capture).")

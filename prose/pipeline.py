@@ -1,5 +1,5 @@
 """The PROSE chain, in process: each capture is parsed independently (geometry → segmentation →
-fusion), then correspondence and registration produce the result document (``prose.result``).
+fusion), then correspondence and registration produce the result document (``prose.io.result``).
 
 Both uploads are probed and checked against the configured backends before any stage runs, so
 an input the configuration cannot handle fails at once, never half-way.
@@ -12,16 +12,20 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from prose import descriptors, fusion, geometry, listing, matching, registration, segmentation
-from prose.capture import Capture, load_capture, probe_capture
+from prose.stages.registration import descriptors, core as registration
+
+from prose.stages import fusion, geometry, listing, segmentation
+
+from prose.stages.correspondence import matching
+from prose.io.capture import Capture, load_capture, probe_capture
 from prose.config import ConfigError, PipelineConfig
-from prose.fusion import Fusion
-from prose.geometry import Geometry
-from prose.listing import Listing
-from prose.matching import Correspondences
-from prose.registration import Registration
-from prose.result import build_result
-from prose.segmentation import Segmentation
+from prose.stages.fusion import Fusion
+from prose.stages.geometry import Geometry
+from prose.stages.listing import Listing
+from prose.stages.correspondence.matching import Correspondences
+from prose.stages.registration.core import Registration
+from prose.io.result import build_result
+from prose.stages.segmentation import Segmentation
 
 ROLES = ("reference", "source")
 
@@ -124,7 +128,7 @@ def register_pair(conf: PipelineConfig, reference: str | Path, source: str | Pat
         corr.mark_selected(reg.supporting_pairs if reg.valid else [])
     document = build_result(conf, ref, src, corr, reg, timer.timings)
     if out is not None:
-        from prose.artifacts import write_json
+        from prose.io.artifacts import write_json
 
         write_json(out / "correspondence.json", corr.to_json())
         write_json(out / "registration.json", reg.to_json())

@@ -21,9 +21,9 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-from prose.bench_correspondence import run_pair
+from prose.eval.bench_correspondence import run_pair
 from prose.config import SimulatorConfig
-from prose.metrics import CorrespondenceCounts, summarize_correspondence
+from prose.eval.metrics import CorrespondenceCounts, summarize_correspondence
 
 PAPER = {"NP": 70.4, "NR": 49.6, "F1": 56.9}
 

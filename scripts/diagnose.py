@@ -10,7 +10,7 @@ import sys
 import numpy as np
 
 from prose.config import load_config
-from prose.metrics import pair_error
+from prose.eval.metrics import pair_error
 from prose.pipeline import register_pair
 
 

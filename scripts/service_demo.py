@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from prose.client import Client, ServiceError, ServiceUnavailable, wait_until_up
-from prose.metrics import pair_error
-from prose.synth import SynthConfig, render_pair
+from prose.eval.metrics import pair_error
+from prose.eval.synth import SynthConfig, render_pair
 from service.redis_embedded import free_port
 
 ROOT = Path(__file__).resolve().parents[1]

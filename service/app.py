@@ -26,18 +26,18 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from prose.capture import CaptureError
+from prose.io.capture import CaptureError
 from prose.config import ConfigError, build_config, json_object
 from service import models
-from service.jobs import TERMINAL, JobRecords
-from service.metrics import RedisCollector
+from jobs.records import TERMINAL, JobRecords
+from jobs.metrics import RedisCollector
 from service.problems import ProblemError, patch_openapi, problem_response, responses
-from service.settings import Settings
-from service.store import LocalStore
-from service.submission import Conflict, NotFound, Upload, create_job, new_id
+from jobs.settings import Settings
+from jobs.store import LocalStore
+from jobs.submission import Conflict, NotFound, Upload, create_job, new_id
 from service.uploads import BadRequest, TooLarge, UnsupportedMedia, read_form
-from service.webhooks import CallbackRefused, check_callback_url
-from workers.chain import QUEUES
+from jobs.webhooks import CallbackRefused, check_callback_url
+from jobs.planning import QUEUES
 from workers.run import cancel_stage_jobs
 
 log = logging.getLogger("prose.api")
@@ -456,7 +456,7 @@ def _routes(app: FastAPI) -> None:
                                error={"type": "urn:prose:problem:canceled", "title": "Canceled", "status": 409,
                                       "detail": "the job was canceled by DELETE /jobs/{id}"})
             await run_in_threadpool(cancel_stage_jobs, app.state.redis, rec)
-            from service.webhooks import enqueue_delivery
+            from jobs.webhooks import enqueue_delivery
 
             enqueue_delivery(app.state.redis, job_id)
         if app.state.settings.retention == "delete":

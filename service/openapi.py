@@ -14,7 +14,7 @@ DEFAULT_PATH = Path(__file__).resolve().parents[1] / "openapi" / "openapi.json"
 
 def spec_text() -> str:
     from service.app import create_app
-    from service.settings import Settings
+    from jobs.settings import Settings
 
     spec = create_app(Settings(redis_url=None)).openapi()
     return json.dumps(spec, indent=2, sort_keys=True, ensure_ascii=False) + "\n"

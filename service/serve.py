@@ -8,7 +8,7 @@ import logging
 import os
 import sys
 
-from service.settings import Settings
+from jobs.settings import Settings
 
 
 def is_loopback(host: str) -> bool:

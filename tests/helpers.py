@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from prose.geometry import Geometry
-from prose.segmentation import Segmentation
+from prose.stages.geometry import Geometry
+from prose.stages.segmentation import Segmentation
 
 
 def box_surface(center, size, spacing=0.02, rng=None) -> np.ndarray:
@@ -65,7 +65,7 @@ def marked_scene(objects, n_frames: int = 2, size=(96, 128)):
     """
     from types import SimpleNamespace
 
-    from prose.scene_graph import OBB, Node, SceneGraph
+    from prose.stages.scene_graph import OBB, Node, SceneGraph
 
     h, w = size
     images = np.full((n_frames, h, w, 3), 200, np.uint8)

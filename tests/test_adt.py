@@ -1,4 +1,4 @@
-"""ADT import (prose.adt): bundles checked against the sequence's own ground truth.
+"""ADT import (prose.io.adt): bundles checked against the sequence's own ground truth.
 
 The end-to-end half runs on the real tiny ADT sequence (shared/data/adt_test_sequence in the
 checkout or a folder above it, or $PROSE_ADT_SEQUENCE) and needs projectaria-tools (skipped
@@ -23,8 +23,8 @@ import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from prose import geometry, segmentation
-from prose.adt import (
+from prose.stages import geometry, segmentation
+from prose.io.adt import (
     ADTError,
     ADTImportConfig,
     Instance,
@@ -36,7 +36,7 @@ from prose.adt import (
     split_windows,
     write_sequence,
 )
-from prose.capture import CaptureConfig, load_capture, sample_by_time
+from prose.io.capture import CaptureConfig, load_capture, sample_by_time
 from prose.cli import main
 from prose.config import GeometryConfig, SegmentationConfig
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.alignment import axis_rotation, fit_yaw_translation, gravity_pair_hypotheses, PointToPlaneICP, rotation_between
+from prose.stages.registration.alignment import axis_rotation, fit_yaw_translation, gravity_pair_hypotheses, PointToPlaneICP, rotation_between
 from tests.helpers import box_surface
 
 

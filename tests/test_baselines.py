@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from prose.baselines import BASELINES, run_baseline
-from prose.metrics import pair_error
+from prose.eval.baselines import BASELINES, run_baseline
+from prose.eval.metrics import pair_error
 from tests.test_registration import make_pair
 
 

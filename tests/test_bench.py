@@ -9,11 +9,11 @@ import types
 import numpy as np
 import pytest
 
-from prose import bench
-from prose.baselines import available, run_baseline
+from prose.eval import bench
+from prose.eval.baselines import available, run_baseline
 from prose.cli import main
 from prose.config import ConfigError
-from prose.metrics import pair_error
+from prose.eval.metrics import pair_error
 from tests.test_registration import make_pair
 
 TINY = '{"n_frames": 4, "width": 128, "height": 96}'
@@ -146,9 +146,9 @@ def test_adt_pairs_read_pair_json(tmp_path):
 
 
 def test_adt_source_is_put_in_a_frame_of_its_own(tmp_path):
-    from prose.capture import load_capture
+    from prose.io.capture import load_capture
     from prose.config import CaptureConfig
-    from prose.synth import SynthConfig, render_pair
+    from prose.eval.synth import SynthConfig, render_pair
 
     gt = render_pair(tmp_path / "seq", 3, SynthConfig(n_frames=2, width=32, height=24))
     (tmp_path / "seq" / "pair.json").write_text(json.dumps({"pairs": [
@@ -217,7 +217,7 @@ def test_teaser_real_module_registers_a_clean_room():
 
 
 def test_mutual_nn_keeps_only_two_way_nearest():
-    from prose.baselines import mutual_nn
+    from prose.eval.baselines import mutual_nn
 
     a = np.array([[0.0], [1.0], [5.0]])
     b = np.array([[0.1], [0.9], [1.05]])

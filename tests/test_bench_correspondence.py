@@ -5,9 +5,9 @@ import json
 
 import pytest
 
-from prose.bench_correspondence import ROWS, row_config, run_bench, table
+from prose.eval.bench_correspondence import ROWS, row_config, run_bench, table
 from prose.config import ConfigError, MatcherConfig
-from prose.metrics import correspondence_counts
+from prose.eval.metrics import correspondence_counts
 
 
 def test_rows_switch_one_component_each():

@@ -1,4 +1,4 @@
-"""Tests of ``prose.capture``: every upload format of docs/formats.md and every refusal.
+"""Tests of ``prose.io.capture``: every upload format of docs/formats.md and every refusal.
 
 Bundles are built here, in ``tmp_path``, with known poses, intrinsics, depth and masks, so each
 test can assert the loaded arrays against the values it wrote.
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from prose.capture import (
+from prose.io.capture import (
     GL_TO_CV,
     Capture,
     CaptureError,
@@ -586,7 +586,7 @@ def test_symlink_out_of_folder_bundle(bundle: Path, tmp_path: Path) -> None:
 
 
 def test_oversized_metadata(bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("prose.capture._MAX_JSON_BYTES", 100)
+    monkeypatch.setattr("prose.io.capture._MAX_JSON_BYTES", 100)
     with fails("room/transforms.json", "larger than the 100 accepted for metadata"):
         probe_capture(bundle)
 

@@ -1,11 +1,11 @@
-"""Descriptor back-ends (prose.descriptors): FPFH through the protocol, learned slots refuse at start."""
+"""Descriptor back-ends (prose.stages.registration.descriptors): FPFH through the protocol, learned slots refuse at start."""
 
 import numpy as np
 import pytest
 
-from prose import descriptors
+from prose.stages.registration import descriptors
 from prose.config import ConfigError, RegistrationConfig, build_config
-from prose.descriptors import DescriptorUnavailable
+from prose.stages.registration.descriptors import DescriptorUnavailable
 from tests.helpers import box_surface
 
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose import fusion
+from prose.stages import fusion
 from prose.config import FusionConfig
-from prose.fusion import knn_edges, near_duplicates, pca_obb, voxel_majority
+from prose.stages.fusion import knn_edges, near_duplicates, pca_obb, voxel_majority
 from tests.helpers import box_surface, geometry_from_points, segmentation_from_rows
 
 CONF = FusionConfig()
@@ -84,7 +84,7 @@ def _dup_inputs(offset_z):
     """Two instances on two parallel patches offset_z apart inside the same 5 cm voxel layer."""
     p0, p1 = patch(z=0.501), patch(z=0.501 + offset_z)
     pts = np.concatenate([p0, p1])
-    from prose.geometry import voxel_keys
+    from prose.stages.geometry import voxel_keys
 
     vox = np.unique(voxel_keys(pts, 0.05), return_inverse=True)[1]
     label = np.repeat([0, 1], len(p0))
@@ -98,7 +98,7 @@ def test_near_duplicates_chamfer_gate():
 
 def test_near_duplicates_containment_gate():
     pts = patch()
-    from prose.geometry import voxel_keys
+    from prose.stages.geometry import voxel_keys
 
     vox = np.unique(voxel_keys(pts, 0.05), return_inverse=True)[1]
     x = pts[:, 0]

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose import geometry
-from prose.capture import Capture, CaptureError
+from prose.stages import geometry
+from prose.io.capture import Capture, CaptureError
 from prose.config import GeometryConfig
-from prose.geometry import backproject, estimate_up, voxel_downsample
+from prose.stages.geometry import backproject, estimate_up, voxel_downsample
 from tests.helpers import box_surface
 
 H, W = 24, 32

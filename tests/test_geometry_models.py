@@ -7,15 +7,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose import geometry, pipeline
-from prose.capture import Capture, CaptureError, load_capture
+from prose.stages import geometry
+
+from prose import pipeline
+from prose.io.capture import Capture, CaptureError, load_capture
 from prose.config import ConfigError, GeometryConfig, build_config
 from prose.models import geometry_math as gm
 from prose.models.base import Prediction
 from prose.models.mapanything import MapAnythingAdapter
 from prose.models.reconstruction import moved, stitch, window_size
 from prose.models.vggt import VGGT_1B, VGGT_OMEGA, VGGTAdapter
-from prose.synth import SynthConfig, render_pair
+from prose.eval.synth import SynthConfig, render_pair
 
 
 # --------------------------------------------------------------------------- pose encoding

@@ -4,7 +4,7 @@ membership, ties, tiny graphs and bins that hold one capture only."""
 import numpy as np
 import pytest
 
-from prose.height_bins import bin_edges, height_bins, single_bin
+from prose.stages.correspondence.height_bins import bin_edges, height_bins, single_bin
 
 
 def members(b):

@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 from PIL import Image as PILImage
 
-from prose import listing, pipeline
-from prose.capture import Capture
+from prose.stages import listing
+
+from prose import pipeline
+from prose.io.capture import Capture
 from prose.config import ConfigError, ListingConfig, VLMConfig, build_config
-from prose.listing import (PROMPT_ADDITIONS, Listing, ListingError, build_prompt, merge_names, normalize_name,
+from prose.stages.listing import (PROMPT_ADDITIONS, Listing, ListingError, build_prompt, merge_names, normalize_name,
                            select_frames, sharpness, split_batches)
 from tests.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 

@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose import fusion, matching
+from prose.stages import fusion
+
+from prose.stages.correspondence import matching
 from prose.config import FusionConfig, MatcherConfig
-from prose.matching import consistent_subset
+from prose.stages.correspondence.matching import consistent_subset
 from tests.helpers import box_surface, geometry_from_points, segmentation_from_rows
 
 # (centre, size, colour): distinct objects plus two identical "chairs".
@@ -114,7 +116,7 @@ def test_metric_pair_is_matched_at_scale_one_without_search():
 
 
 def test_scaled_copy_of_the_source_gives_the_same_pairs():
-    from prose.registration import scale_graph
+    from prose.stages.registration.core import scale_graph
 
     G = random_rigid(4)
     ref, src = graph(OBJECTS), graph(OBJECTS, G)

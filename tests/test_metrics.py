@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.metrics import PairError, pair_error, rotation_error_deg, summarize
+from prose.eval.metrics import PairError, pair_error, rotation_error_deg, summarize
 
 
 def rigid(deg_about_z, t):
@@ -44,12 +44,12 @@ def test_summary_counts_invalid_pairs_as_failures():
 
 # ----------------------------------------------------------------------------- correspondence
 
-from prose.metrics import (  # noqa: E402
+from prose.eval.metrics import (  # noqa: E402
     CorrespondenceCounts, TextModelUnavailable, TextSimilarity, anchor_recall, correspondence_counts,
     gt_node_pairs, listing_counts, listing_ground_truth, node_iou_matrix, overlap_counts, summarize_correspondence,
     summarize_listing, symmetric_iou,
 )
-from prose.scene_graph import OBB, Node, SceneGraph  # noqa: E402
+from prose.stages.scene_graph import OBB, Node, SceneGraph  # noqa: E402
 
 
 def test_symmetric_iou_counts_points_strictly_closer_than_r():

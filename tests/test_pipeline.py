@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from prose import cli
-from prose.fusion import Fusion
-from prose.geometry import Geometry
-from prose.metrics import pair_error
-from prose.scene_graph import SceneGraph
-from prose.segmentation import Segmentation
+from prose.stages.fusion import Fusion
+from prose.stages.geometry import Geometry
+from prose.eval.metrics import pair_error
+from prose.stages.scene_graph import SceneGraph
+from prose.stages.segmentation import Segmentation
 
 pytestmark = pytest.mark.slow
 

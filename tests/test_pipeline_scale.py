@@ -1,16 +1,16 @@
-"""End to end on a non-metric rendered pair: the source rendered at 2x (prose.synth
+"""End to end on a non-metric rendered pair: the source rendered at 2x (prose.eval.synth
 ``source_scale``) goes through geometry's camera-height prior, the appearance matcher's scale
 search and Sim(3) registration, and the result document comes back in the captures' frames."""
 
 import numpy as np
 import pytest
 
-from prose import geometry
-from prose.capture import load_capture
+from prose.stages import geometry
+from prose.io.capture import load_capture
 from prose.config import build_config
-from prose.metrics import pair_error
+from prose.eval.metrics import pair_error
 from prose.pipeline import register_pair
-from prose.synth import SynthConfig, render_pair
+from prose.eval.synth import SynthConfig, render_pair
 
 pytestmark = pytest.mark.slow
 

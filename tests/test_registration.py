@@ -1,4 +1,4 @@
-"""Tests of prose.registration: pure helpers alone, then synthetic round trips (kornia style).
+"""Tests of prose.stages.registration.core: pure helpers alone, then synthetic round trips (kornia style).
 
 The synthetic scene is a room (floor + three walls, sampled as points) holding box, L-shaped,
 chair-like and table-like objects. The source capture samples the same surfaces again (new
@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from prose.config import RegistrationConfig
-from prose.registration import (
+from prose.stages.registration.core import (
     Registration,
     fpfh_features,
     inlier_ratio,
@@ -32,7 +32,7 @@ from prose.registration import (
     transform_points,
     voxel_downsample,
 )
-from prose.scene_graph import OBB, Node, SceneGraph
+from prose.stages.scene_graph import OBB, Node, SceneGraph
 
 CONF = RegistrationConfig()
 
@@ -300,7 +300,7 @@ def test_ransac_recovers_transform_with_60_percent_outliers():
 
 
 def test_ransac_is_deterministic_and_independent_of_chunking(monkeypatch):
-    import prose.registration as registration
+    import prose.stages.registration.core as registration
 
     # Pure outliers and few iterations: the answer is whatever the samples make of noise, so it
     # changes with the samples drawn -- and must not change for a fixed seed.
@@ -320,7 +320,7 @@ import sys
 sys.path.insert(0, sys.argv[1])
 import numpy as np
 from test_registration import ransac_problem, make_pair, correct_pairs, CONF
-from prose.registration import ransac_rigid, kabsch, register
+from prose.stages.registration.core import ransac_rigid, kabsch, register
 s, d, _, _ = ransac_problem(seed=2)
 w = np.random.default_rng(0).uniform(0.5, 2.0, len(s))
 pair = make_pair(0)
@@ -363,7 +363,7 @@ def mask_agreement(mask: np.ndarray, truth: np.ndarray) -> float:
 
 
 def test_ransac_iterations_needed_matches_the_formula():
-    from prose.registration import ransac_iterations_needed
+    from prose.stages.registration.core import ransac_iterations_needed
 
     # log(1 - 0.99) / log(1 - 0.5^3) = -4.60517 / -0.133531 = 34.4875
     assert ransac_iterations_needed(0.5, 0.99) == pytest.approx(34.4875, abs=1e-3)
@@ -389,7 +389,7 @@ def test_umeyama_recovers_a_similarity_and_respects_weights():
     src = rng.normal(size=(40, 3))
     dst = transform_points(S, src)
     np.testing.assert_allclose(kabsch(src, dst, with_scale=True), S, atol=1e-10)
-    from prose.registration import similarity_scale
+    from prose.stages.registration.core import similarity_scale
 
     assert similarity_scale(kabsch(src, dst, with_scale=True)) == pytest.approx(2.5, abs=1e-12)
     assert similarity_scale(kabsch(src, dst)) == pytest.approx(1.0, abs=1e-12)  # rigid unless asked
@@ -465,7 +465,7 @@ def test_fpfh_features_shapes_and_tiny_input():
 
 
 def test_select_winner_prefers_score_then_support():
-    from prose.registration import Hypothesis, select_winner
+    from prose.stages.registration.core import Hypothesis, select_winner
 
     def hyp(score, support, inliers=10):
         return Hypothesis(1, 2, 20, inliers, score, np.eye(4), n_support=support)
@@ -626,7 +626,7 @@ def test_default_adds_gravity_hypotheses_and_icp(room):
 
 
 def test_supporting_pairs_by_overlap_either_way(room):
-    from prose.registration import supporting_pairs
+    from prose.stages.registration.core import supporting_pairs
 
     # Cut the reference instance to a corner: its centroid moves, but it still lies on the source one.
     pts = room.reference.node_points(3)
@@ -651,8 +651,8 @@ def test_all_pairs_wrong_the_fallback_competes_and_wins(room):
 
 def similarity_errors(result: Registration, T_gt: np.ndarray) -> tuple[float, float, float]:
     """(RRE degrees, RTE metres, relative scale error) of a similarity result."""
-    from prose.metrics import pair_error
-    from prose.registration import similarity_scale
+    from prose.eval.metrics import pair_error
+    from prose.stages.registration.core import similarity_scale
 
     err = pair_error(result.transform, T_gt, True, result.scale)
     return err.rre_deg, err.rte_m, abs(result.scale / similarity_scale(T_gt) - 1.0)
@@ -697,7 +697,7 @@ def test_metric_pair_keeps_scale_exactly_one(room):
 
 
 def test_estimate_scale_ignores_wrong_pairs():
-    from prose.registration import estimate_scale
+    from prose.stages.registration.core import estimate_scale
 
     rng = np.random.default_rng(3)
     centres = rng.uniform(0, 6, (12, 3))
@@ -732,7 +732,7 @@ class _FixedDescriptor:
 
 @pytest.mark.parametrize("n", [0, 1])
 def test_no_or_one_correspondence_skips_the_pair_and_fails_with_a_reason(monkeypatch, room, n):
-    from prose import descriptors
+    from prose.stages.registration import descriptors
 
     monkeypatch.setattr(descriptors, "build", lambda conf: _FixedDescriptor(n))
     conf = CONF.model_copy(update={"gravity_hypotheses": False})

@@ -1,6 +1,6 @@
 """Registration's early exit (RegistrationConfig.early_exit_score / early_exit_support).
 
-Cases from ``prose.bench_registration.build_case`` at a small size: a furnished room, the source
+Cases from ``prose.eval.bench_registration.build_case`` at a small size: a furnished room, the source
 a cropped partial view in its own frame, some pairs wrong (a cyclic swap of the first ones, so
 they come first) and some objects moved.
 """
@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from prose.bench_registration import build_case
+from prose.eval.bench_registration import build_case
 from prose.config import RegistrationConfig
-from prose.metrics import pair_error
-from prose.registration import register
+from prose.eval.metrics import pair_error
+from prose.stages.registration.core import register
 
 FULL = RegistrationConfig(early_exit_score=None)
 

@@ -1,4 +1,4 @@
-"""Sim(3) registration on rendered non-metric pairs (prose.synth ``source_scale``).
+"""Sim(3) registration on rendered non-metric pairs (prose.eval.synth ``source_scale``).
 
 Registration alone is under test: the pairs come from the ground-truth instance masks, not from
 the appearance matcher (tests/test_pipeline_scale.py runs the whole chain).
@@ -7,18 +7,18 @@ the appearance matcher (tests/test_pipeline_scale.py runs the whole chain).
 import numpy as np
 import pytest
 
-from prose.capture import load_capture
+from prose.io.capture import load_capture
 from prose.config import build_config
-from prose.metrics import pair_error
+from prose.eval.metrics import pair_error
 from prose.pipeline import Timer, parse_capture
-from prose.registration import register
-from prose.result import to_capture_frames
-from prose.synth import SynthConfig, render_pair
+from prose.stages.registration.core import register
+from prose.io.result import to_capture_frames
+from prose.eval.synth import SynthConfig, render_pair
 
 pytestmark = pytest.mark.slow
 
 #: Small renders keep the test fast. The source's geometry is brought near metres by the
-#: camera-height prior (prose.geometry.depth_scale_prior), so the default depth cut-off applies.
+#: camera-height prior (prose.stages.geometry.depth_scale_prior), so the default depth cut-off applies.
 SMALL = dict(width=320, height=240, n_frames=20)
 CONF = build_config({"segmentation": {"backend": "provided"}})
 
@@ -62,7 +62,7 @@ def test_rendered_non_metric_pair_recovers_scale_and_transform(tmp_path, scale):
 
 
 def test_pipeline_passes_the_captures_metric_flags(tmp_path, monkeypatch):
-    from prose import registration
+    from prose.stages.registration import core as registration
     from prose.pipeline import register_pair
 
     render_pair(tmp_path, 4, SynthConfig(width=160, height=120, n_frames=8, source_scale=2.0))

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from prose import segmentation
-from prose.capture import Capture, CaptureError
+from prose.stages import segmentation
+from prose.io.capture import Capture, CaptureError
 from prose.config import SegmentationConfig
-from prose.segmentation import color_name, connected_components, fit_plane_ransac
+from prose.stages.segmentation import color_name, connected_components, fit_plane_ransac
 from tests.helpers import box_surface, geometry_from_points
 
 SPACING = 0.04
@@ -122,7 +122,7 @@ def test_provided_masks_from_a_bundle_on_disk(tmp_path):
     label maps with the shipped ids; an id instances.json does not name is an "object"."""
     from PIL import Image
 
-    from prose.capture import load_capture
+    from prose.io.capture import load_capture
     from tests.test_capture import H, W, write_bundle, write_json
 
     write_bundle(tmp_path / "b", masks=True)

@@ -9,11 +9,13 @@ import types
 import numpy as np
 import pytest
 
-from prose import pipeline, segmentation
-from prose.capture import Capture
+from prose import pipeline
+
+from prose.stages import segmentation
+from prose.io.capture import Capture
 from prose.config import ConfigError, PipelineConfig, Sam3SegmentationConfig, SegmentationConfig, build_config
 from prose.models import sam3 as sam3_model
-from prose.segmentation import (FrameMasks, SegmentationError, label_map, link_instances, plan_windows,
+from prose.stages.segmentation import (FrameMasks, SegmentationError, label_map, link_instances, plan_windows,
                                 prompt_names, track_in_windows)
 
 # --------------------------------------------------------------------------- label maps

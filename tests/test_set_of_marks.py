@@ -4,7 +4,7 @@ budget, context frames (REF above SRC) and side-by-side pair images."""
 import numpy as np
 import pytest
 
-from prose.set_of_marks import (DIM, OUTLINE, CaptureView, Renderer, fill_speckles, fit_scale, grid_shape,
+from prose.stages.correspondence.set_of_marks import (DIM, OUTLINE, CaptureView, Renderer, fill_speckles, fit_scale, grid_shape,
                                 label_anchors)
 from tests.helpers import marked_scene
 

@@ -1,4 +1,4 @@
-"""Synthetic pairs (prose.synth): the ground truth must be exactly what the bundles show.
+"""Synthetic pairs (prose.eval.synth): the ground truth must be exactly what the bundles show.
 
 Bundles are read back here with the loader's conventions (docs/formats.md), independently of
 the generator, so a wrong convention in either place fails a test. Renders are tiny (<= 320x240,
@@ -16,7 +16,7 @@ from PIL import Image
 from scipy.spatial import cKDTree
 
 from prose.config import ConfigError
-from prose.synth import SynthConfig, _furnish_room, _Layout, _rects_overlap, main_synth, render_pair
+from prose.eval.synth import SynthConfig, _furnish_room, _Layout, _rects_overlap, main_synth, render_pair
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 SMALL = dict(width=160, height=120, n_frames=6)
@@ -349,7 +349,7 @@ def test_config_is_validated(tmp_path):
 
 def test_bundles_load_with_the_capture_loader(default_small):
     """The project's own loader reads the bundles as this file's reader does."""
-    from prose.capture import load_capture
+    from prose.io.capture import load_capture
 
     out, gt = default_small
     for name in ("reference", "source"):

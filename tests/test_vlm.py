@@ -9,7 +9,7 @@ import pytest
 from PIL import Image as PILImage
 
 from prose.config import VLMConfig
-from prose.vlm import (POOL_SHARD_CONNECTIONS, Image, OpenAICompatibleVLM, Query, VLMError, make_vlm,
+from prose.models.vlm import (POOL_SHARD_CONNECTIONS, Image, OpenAICompatibleVLM, Query, VLMError, make_vlm,
                        parse_json_answer, retry_after_s, schema_error, strip_think)
 from tests.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 

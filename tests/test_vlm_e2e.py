@@ -8,14 +8,14 @@ import json
 import numpy as np
 import pytest
 
-from prose.capture import load_capture
+from prose.io.capture import load_capture
 from prose.config import build_config
-from prose.metrics import pair_error
+from prose.eval.metrics import pair_error
 from prose.pipeline import ROLES, Timer, parse_capture, register_pair
-from prose.set_of_marks import CaptureView
-from prose.synth import SynthConfig, render_pair
-from prose.vlm_matching import Candidate, VLMMatcher
-from prose.vlm_sim import node_objects
+from prose.stages.correspondence.set_of_marks import CaptureView
+from prose.eval.synth import SynthConfig, render_pair
+from prose.stages.correspondence.vlm_matching import Candidate, VLMMatcher
+from prose.eval.vlm_sim import node_objects
 from tests.fake_openai import FakeOpenAI, message_images, message_text
 
 pytestmark = pytest.mark.slow

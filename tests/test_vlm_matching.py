@@ -7,10 +7,10 @@ import json
 
 import pytest
 
-from prose import matching
+from prose.stages.correspondence import matching
 from prose.config import MatcherConfig, VLMConfig
-from prose.vlm import Reply, VLMError
-from prose.vlm_matching import (Candidate, markers_for, read_pairs, read_verdict, resolve_one_to_one)
+from prose.models.vlm import Reply, VLMError
+from prose.stages.correspondence.vlm_matching import (Candidate, markers_for, read_pairs, read_verdict, resolve_one_to_one)
 from tests.helpers import marked_scene
 
 RED, GREEN, BLUE, GREY, YELLOW = (200, 30, 30), (30, 180, 40), (40, 60, 200), (120, 120, 120), (230, 220, 40)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from prose.config import SimulatorConfig
-from prose.vlm import Query
-from prose.vlm_sim import NodeTruth, SimulatedVLM, node_objects
+from prose.models.vlm import Query
+from prose.eval.vlm_sim import NodeTruth, SimulatedVLM, node_objects
 from tests.helpers import marked_scene
 
 N = 1500  # queries per measured rate

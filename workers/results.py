@@ -10,12 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.artifacts import write_json
-from prose.fusion import Fusion
-from prose.geometry import Geometry
+from prose.io.artifacts import write_json
+from prose.stages.fusion import Fusion
+from prose.stages.geometry import Geometry
 from prose.pipeline import ParsedCapture
-from prose.result import build_result, graph_in_capture_frame
-from prose.stage_io import load_capture_meta, load_correspondences
+from prose.io.result import build_result, graph_in_capture_frame
+from prose.io.stage_io import load_capture_meta, load_correspondences
 from workers.stages import ROLES, StageContext
 
 #: Result-document timing names of the capture stages (``load`` is what the CLI calls decode).
@@ -24,7 +24,7 @@ _TIMING_NAMES = {"decode": "load", "geometry": "geometry", "listing": "listing",
 
 
 class _StoredRegistration:
-    """``registration.json`` seen through the attributes :func:`prose.result.build_result` reads."""
+    """``registration.json`` seen through the attributes :func:`prose.io.result.build_result` reads."""
 
     def __init__(self, doc: dict):
         self._doc = doc

@@ -20,10 +20,10 @@ from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
 
 from prose.config import build_config
-from service.jobs import TERMINAL, JobRecords, job_key, now_iso
-from service.metrics import record_stage
-from service.settings import get_settings
-from service.store import LocalStore
+from jobs.records import TERMINAL, JobRecords, job_key, now_iso
+from jobs.metrics import record_stage
+from jobs.settings import get_settings
+from jobs.store import LocalStore
 from workers.stages import BY_NAME, StageContext
 
 log = logging.getLogger("prose.worker")
@@ -168,6 +168,6 @@ def cancel_stage_jobs(conn, rec: dict, keep: str | None = None) -> list[str]:
 
 
 def _notify(conn, job_id: str) -> None:
-    from service.webhooks import enqueue_delivery
+    from jobs.webhooks import enqueue_delivery
 
     enqueue_delivery(conn, job_id)

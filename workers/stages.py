@@ -22,15 +22,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from prose import fusion, geometry, listing, matching, registration, segmentation
-from prose.capture import load_capture
+from prose.stages import fusion, geometry, listing, segmentation
+
+from prose.stages.correspondence import matching
+
+from prose.stages.registration import core as registration
+from prose.io.capture import load_capture
 from prose.config import PipelineConfig
-from prose.fusion import Fusion
-from prose.geometry import Geometry
-from prose.listing import Listing
+from prose.stages.fusion import Fusion
+from prose.stages.geometry import Geometry
+from prose.stages.listing import Listing
 from prose.pipeline import ParsedCapture
-from prose.segmentation import Segmentation
-from prose.stage_io import (load_capture_artifact, load_correspondences, save_capture,
+from prose.stages.segmentation import Segmentation
+from prose.io.stage_io import (load_capture_artifact, load_correspondences, save_capture,
                             save_correspondences)
 
 ROLES = ("reference", "source")
@@ -136,7 +140,7 @@ def run_registration(ctx: StageContext) -> None:
                                 metric=(geos[0].metric, geos[1].metric))
     corr.mark_selected(reg.supporting_pairs if reg.valid else [])
     save_correspondences(corr, ctx.out)
-    from prose.artifacts import write_json
+    from prose.io.artifacts import write_json
 
     write_json(ctx.out / "registration.json", reg.to_json())
     ctx.info.update(valid=bool(reg.valid), method=reg.method)

@@ -23,7 +23,7 @@ from typing import Iterable
 
 import numpy as np
 
-from prose.capture import Capture
+from prose.io.capture import Capture
 from prose.config import ConfigError, GeometryModelConfig
 from prose.models.base import ModelSpec, Prediction
 from prose.models.geometry_math import (align_cameras, frames_for_memory, plan_windows, robust_umeyama,
@@ -137,10 +137,10 @@ def camera_height_scale(pred: Prediction, height_m: float, stride: int = 8,
 
     The prediction is first brought near metres (median depth 2 m) so the metre-based gravity
     estimator works; up = ``up`` (unit (3,), the prediction's world frame) when given, else
-    :func:`prose.geometry.estimate_up`; floor = 1st percentile of point heights. Returns the
+    :func:`prose.stages.geometry.estimate_up`; floor = 1st percentile of point heights. Returns the
     factor and a report; factor 2 m / median depth when no floor is found.
     """
-    from prose.geometry import estimate_up
+    from prose.stages.geometry import estimate_up
 
     width = pred.depth.shape[2]
     pts = [unproject(pred.depth[f], pred.intrinsics[f], pred.cam_to_world[f], np.flatnonzero(pred.valid[f].reshape(-1))[::stride], width)

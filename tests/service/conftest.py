@@ -16,7 +16,7 @@ import pytest
 import redis
 
 from prose.client import wait_until_up
-from prose.synth import SynthConfig, render_pair
+from prose.eval.synth import SynthConfig, render_pair
 from service.redis_embedded import EmbeddedRedis, free_port
 from workers.worker import WorkerPool
 

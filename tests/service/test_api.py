@@ -20,7 +20,7 @@ from rq.exceptions import NoSuchJobError
 from rq.job import Job
 from rq.serializers import JSONSerializer
 
-from prose.metrics import pair_error
+from prose.eval.metrics import pair_error
 from service import models
 from tests.service.conftest import start_service, stop_service, wait_workers
 

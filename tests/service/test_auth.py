@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.redis_embedded import free_port
-from service.settings import Settings
+from jobs.settings import Settings
 from tests.service.conftest import ROOT, start_service, stop_service
 
 KEY_A, KEY_B = "key-alpha-0123456789", "key-bravo-9876543210"

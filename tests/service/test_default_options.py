@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from service.jobs import JobRecords
-from service.settings import Settings
+from jobs.records import JobRecords
+from jobs.settings import Settings
 from tests.service.conftest import start_service, stop_service
 
 DEFAULTS = {"vlm": {"base_url": "http://vlm:8000/v1", "model": "served-model", "max_images_per_request": 4}}

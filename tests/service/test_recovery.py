@@ -9,8 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from prose.metrics import pair_error
-from service.metrics import stage_runs
+from prose.eval.metrics import pair_error
+from jobs.metrics import stage_runs
 from tests.service.conftest import start_service, stop_service, wait_workers
 
 

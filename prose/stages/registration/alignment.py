@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from prose.geometry import voxel_centroids
-from prose.metrics import rotation_error_deg
+from prose.stages.geometry import voxel_centroids
+from prose.eval.metrics import rotation_error_deg
 
 
 def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:

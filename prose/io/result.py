@@ -16,7 +16,7 @@
                "correspondence", "registration", "total"},
  "backends": {"geometry", "segmentation", "matcher", "descriptor"}}
 ```
-Scene graphs follow ``prose.scene_graph.SceneGraph.to_json``. Node ids are the fused ids.
+Scene graphs follow ``prose.stages.scene_graph.SceneGraph.to_json``. Node ids are the fused ids.
 The transform and the scene graphs are in the captures' own frames: where geometry rescaled a
 non-metric RGB-D bundle (``inputs.*.capture_scale`` != 1, the camera-height prior), they are
 mapped back (the registration artifact stays in the rescaled geometry frames).
@@ -33,9 +33,9 @@ from prose import __version__
 from prose.config import PipelineConfig
 
 if TYPE_CHECKING:
-    from prose.matching import Correspondences
+    from prose.stages.correspondence.matching import Correspondences
     from prose.pipeline import ParsedCapture
-    from prose.registration import Registration
+    from prose.stages.registration.core import Registration
 
 SCHEMA = "prose.result/1"
 
@@ -74,7 +74,7 @@ def graph_in_capture_frame(parsed: "ParsedCapture") -> dict:
     """The capture's scene graph JSON in its own frame (lengths divided by ``capture_scale``)."""
     graph, f = parsed.fusion.graph, parsed.geometry.capture_scale
     if f != 1.0:
-        from prose.registration import scale_graph
+        from prose.stages.registration.core import scale_graph
 
         graph = scale_graph(graph, 1.0 / f)
     return graph.to_json()

@@ -16,9 +16,9 @@ from redis import Redis
 
 from prose.config import PipelineConfig
 from prose.pipeline import check_inputs
-from service.jobs import JobRecords, now_iso, timestamp
-from service.settings import Settings
-from workers.chain import build_plan, enqueue_plan
+from jobs.records import JobRecords, now_iso, timestamp
+from jobs.settings import Settings
+from jobs.planning import build_plan, enqueue_plan
 from workers.stages import CAPTURE_STAGES
 
 

@@ -149,7 +149,7 @@ class SceneGraph:
         )
 
     def save(self, directory: str | Path) -> None:
-        from prose.artifacts import write_json, write_npz
+        from prose.io.artifacts import write_json, write_npz
 
         directory = Path(directory)
         write_npz(directory / "scene_graph.npz", points=self.points, colors=self.colors, point_node=self.point_node)
@@ -157,7 +157,7 @@ class SceneGraph:
 
     @classmethod
     def load(cls, directory: str | Path) -> "SceneGraph":
-        from prose.artifacts import read_npz
+        from prose.io.artifacts import read_npz
 
         directory = Path(directory)
         arrays = read_npz(directory / "scene_graph.npz")

@@ -35,8 +35,8 @@ import open3d as o3d
 from PIL import Image
 from pydantic import Field, model_validator
 
-from prose.artifacts import write_json
-from prose.capture import GL_TO_CV
+from prose.io.artifacts import write_json
+from prose.io.capture import GL_TO_CV
 from prose.config import _Conf, validate
 
 GT_VERSION = 1
@@ -61,7 +61,7 @@ _AMBIENT, _HEADLIGHT = 0.3, 0.2  # the headlight keeps walls facing away from bo
 
 
 class SynthConfig(_Conf):
-    """One synthetic pair (``prose.synth``); the whole configuration is recorded in gt.json."""
+    """One synthetic pair (``prose.eval.synth``); the whole configuration is recorded in gt.json."""
 
     width: int = Field(640, ge=16, le=4096, description="Image width in pixels.")
     height: int = Field(480, ge=16, le=4096, description="Image height in pixels.")

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from prose.fusion import pca_obb
-from prose.geometry import voxel_centroids
-from prose.scene_graph import Node, SceneGraph
+from prose.stages.fusion import pca_obb
+from prose.stages.geometry import voxel_centroids
+from prose.stages.scene_graph import Node, SceneGraph
 
 #: Furniture as unions of boxes (lo, hi) in the object frame, z up, resting on z = 0.
 SHAPES = {
@@ -167,7 +167,7 @@ def build_case(seed: int = 0, n_objects: int = 40, n_points: int = 300_000, scal
 
 def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], object]:
     """Register ``case`` ``repeat`` times; per-run phase timings (s) and the last result."""
-    from prose.registration import register
+    from prose.stages.registration.core import register
 
     metric = (True, bool(np.isclose(np.linalg.det(case.T_gt[:3, :3]), 1.0)))
     runs, result = [], None
@@ -181,7 +181,7 @@ def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], object
 
 def run_bench_registration(args: argparse.Namespace) -> int:
     from prose.config import load_config
-    from prose.metrics import pair_error
+    from prose.eval.metrics import pair_error
 
     conf = load_config(args.config, args.preset).registration
     t0 = time.perf_counter()

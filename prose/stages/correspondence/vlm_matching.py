@@ -1,6 +1,6 @@
 """Stage 5 with a VLM (method.md §5): height bins, shared-namespace Set-of-Marks queries, the
 cross-bin pass, two-question verification and one-to-one resolution. Backends ``vlm`` (an
-OpenAI-compatible server, ``prose.vlm``) and ``simulated`` (``prose.vlm_sim``) run this same code
+OpenAI-compatible server, ``prose.models.vlm``) and ``simulated`` (``prose.eval.vlm_sim``) run this same code
 and differ only in who answers the queries.
 
 Four kinds of query. No request waits for more than the one answer it depends on (the client
@@ -8,8 +8,8 @@ bounds its own concurrency), so every chain of dependent requests is at most fou
 wall time of the stage is about four VLM latencies plus rendering, whatever the number of bins or
 candidates (``VLMMatcher.match`` gives the order):
 
-1. **bins** — one query per queried height bin (``prose.height_bins``): a REF crop grid, a SRC
-   crop grid and the context image (``prose.set_of_marks``), REF markers ``1..N`` and SRC
+1. **bins** — one query per queried height bin (``prose.stages.correspondence.height_bins``): a REF crop grid, a SRC
+   crop grid and the context image (``prose.stages.correspondence.set_of_marks``), REF markers ``1..N`` and SRC
    markers ``N+1..N+M``; the answer is a JSON array of ``{"ref": id, "src": id}``;
 2. **cross_bin** — one catch-all query over the nodes no bin query returned (at most
    ``cross_bin_max_nodes`` per capture, the largest by fused points first: big, well-observed
@@ -21,7 +21,7 @@ candidates (``VLMMatcher.match`` gives the order):
 Answers are read strictly (fail closed): an answer that is not the requested JSON rejects the
 whole query; an item with an unlisted id, an id of the wrong capture or an id used twice is
 dropped; a verification answer without the boolean rejects the pair. A query that fails for good
-(:class:`~prose.vlm.VLMError`) counts as no answer; when every bin query fails, the stage raises.
+(:class:`~prose.models.vlm.VLMError`) counts as no answer; when every bin query fails, the stage raises.
 
 One-to-one: verified pairs are ranked by the share of the queries showing both nodes that
 proposed them; a node keeps its best-supported partner, and equally supported rivals for a node
@@ -45,11 +45,11 @@ from typing import Any
 import numpy as np
 
 from prose.config import MatcherConfig, VLMConfig
-from prose.height_bins import HeightBin, height_bins, single_bin
-from prose.matching import Correspondences, Match, consistent_subset
-from prose.scene_graph import SceneGraph
-from prose.set_of_marks import CaptureView, Renderer
-from prose.vlm import VLM, Image, Query, Reply, VLMError
+from prose.stages.correspondence.height_bins import HeightBin, height_bins, single_bin
+from prose.stages.correspondence.matching import Correspondences, Match, consistent_subset
+from prose.stages.scene_graph import SceneGraph
+from prose.stages.correspondence.set_of_marks import CaptureView, Renderer
+from prose.models.vlm import VLM, Image, Query, Reply, VLMError
 
 ROUNDS = ("bins", "cross_bin", "verify_same", "verify_different")
 IMAGE_DIR = "correspondence"
@@ -485,7 +485,7 @@ class VLMMatcher:
         return Correspondences(matches, self.conf.backend, info)
 
     def write_images(self, directory: Path) -> None:
-        from prose.artifacts import write_bytes
+        from prose.io.artifacts import write_bytes
 
         for name, image in self.images.items():
             write_bytes(directory / name, image.data)
@@ -494,13 +494,13 @@ class VLMMatcher:
 def make_backend_vlm(conf: MatcherConfig, vlm_conf: VLMConfig, reference, source) -> VLM:
     """The VLM of the configured backend: the simulator (from the captures' ground truth) or the server client."""
     if conf.backend == "simulated":
-        from prose.vlm_sim import SimulatedVLM
+        from prose.eval.vlm_sim import SimulatedVLM
 
         return SimulatedVLM.from_captures(conf.simulator, reference, source)
     try:
-        from prose.vlm import make_vlm
+        from prose.models.vlm import make_vlm
     except ImportError:
-        raise VLMError("the OpenAI-compatible VLM client (prose.vlm.make_vlm) is not part of this build; "
+        raise VLMError("the OpenAI-compatible VLM client (prose.models.vlm.make_vlm) is not part of this build; "
                        "use matcher.backend 'simulated' or 'appearance'") from None
     return make_vlm(vlm_conf)
 

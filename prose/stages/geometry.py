@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.capture import Capture, CaptureError
+from prose.io.capture import Capture, CaptureError
 from prose.config import GeometryConfig
 
 SCHEMA_VERSION = 1
@@ -81,7 +81,7 @@ class Geometry:
         return out
 
     def save(self, directory: str | Path) -> None:
-        from prose.artifacts import write_json, write_npz
+        from prose.io.artifacts import write_json, write_npz
 
         directory = Path(directory)
         d = asdict(self)
@@ -92,7 +92,7 @@ class Geometry:
 
     @classmethod
     def load(cls, directory: str | Path) -> "Geometry":
-        from prose.artifacts import read_npz
+        from prose.io.artifacts import read_npz
 
         directory = Path(directory)
         meta = json.loads((directory / "geometry.json").read_text())

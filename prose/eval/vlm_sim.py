@@ -10,7 +10,7 @@ no object (a fragment of structure, or a blend of several objects). A pair is *t
 when both nodes are the same GT object — also when that object was moved between the captures,
 as a person looking at the crops would say.
 
-Each answer reads :attr:`prose.vlm.Query.context` (never sent to a server): bin and cross-bin
+Each answer reads :attr:`prose.models.vlm.Query.context` (never sent to a server): bin and cross-bin
 queries carry ``markers`` (marker -> [capture, node id]) and ``views``; verification queries
 carry ``reference`` and ``source`` node ids. Per pair of nodes (a, b):
 
@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from prose.config import SimulatorConfig
-from prose.vlm import Query, Reply
+from prose.models.vlm import Query, Reply
 
 
 @dataclass
@@ -105,7 +105,7 @@ def _pair_uniform(seed: int, reference: int, source: int) -> float:
 
 
 class SimulatedVLM:
-    """Implements the :class:`prose.vlm.VLM` protocol from ground truth (module docstring)."""
+    """Implements the :class:`prose.models.vlm.VLM` protocol from ground truth (module docstring)."""
 
     name = "simulated"
 

@@ -14,9 +14,9 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from prose.artifacts import read_npz, write_json, write_npz
-from prose.capture import Capture
-from prose.matching import Correspondences, Match
+from prose.io.artifacts import read_npz, write_json, write_npz
+from prose.io.capture import Capture
+from prose.stages.correspondence.matching import Correspondences, Match
 
 SCHEMA_VERSION = 1
 _CAPTURE_ARRAYS = ("depths", "intrinsics", "cam_to_world", "timestamps", "gravity", "masks")

@@ -1,7 +1,7 @@
 """Stage 5, cross-capture object correspondence (method.md §5).
 
 Backend ``appearance`` is the CPU stand-in for the VLM matcher of method.md §5; backends
-``vlm`` and ``simulated`` are that matcher (``prose.vlm_matching``). Every matcher returns
+``vlm`` and ``simulated`` are that matcher (``prose.stages.correspondence.vlm_matching``). Every matcher returns
 :class:`Correspondences`.
 
 ``appearance`` scores every (reference, source) node pair by colour statistics (chromaticity
@@ -33,7 +33,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from prose.config import MatcherConfig
-from prose.scene_graph import SceneGraph
+from prose.stages.scene_graph import SceneGraph
 
 SCHEMA_VERSION = 1
 
@@ -89,7 +89,7 @@ def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures
     ``metric``: the captures' metric flags (``Geometry.metric``, reference then source); the
     ``appearance`` backend searches the relative scale when either is False.
 
-    The VLM backends (``vlm``, ``simulated``; ``prose.vlm_matching``) render from the captures:
+    The VLM backends (``vlm``, ``simulated``; ``prose.stages.correspondence.vlm_matching``) render from the captures:
     ``captures`` = (reference, source) ``prose.pipeline.ParsedCapture``; ``vlm_conf``: the
     ``vlm`` section; ``vlm``: an answering VLM to use instead of the backend's own; ``artifacts``:
     the folder the rendered images go to (written only when given).
@@ -98,7 +98,7 @@ def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures
         return appearance(conf, reference, source, metric)
     if captures is None:
         raise ValueError(f"matcher backend {conf.backend!r} renders the captures' frames: pass captures=(reference, source)")
-    from prose import vlm_matching
+    from prose.stages.correspondence import vlm_matching
     from prose.config import VLMConfig
 
     return vlm_matching.run(conf, vlm_conf or VLMConfig(), *captures, vlm=vlm, artifacts=artifacts)

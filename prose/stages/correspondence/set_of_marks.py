@@ -30,8 +30,8 @@ from PIL import Image as PILImage
 from PIL import ImageDraw, ImageFont
 from scipy import ndimage
 
-from prose.fusion import frame_areas
-from prose.scene_graph import SceneGraph
+from prose.stages.fusion import frame_areas
+from prose.stages.scene_graph import SceneGraph
 
 OUTLINE = np.array([255, 230, 0], np.uint8)  # bright yellow: visible on most materials
 HALO = (0, 0, 0)

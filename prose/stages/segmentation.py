@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.capture import Capture, CaptureError
+from prose.io.capture import Capture, CaptureError
 from prose.config import Sam3SegmentationConfig, SegmentationConfig
-from prose.geometry import Geometry
+from prose.stages.geometry import Geometry
 
 SCHEMA_VERSION = 1
 
@@ -53,7 +53,7 @@ class Segmentation:
         }
 
     def save(self, directory: str | Path) -> None:
-        from prose.artifacts import write_json, write_npz
+        from prose.io.artifacts import write_json, write_npz
 
         directory = Path(directory)
         write_npz(directory / "segmentation.npz", compress=True, label_maps=self.label_maps)
@@ -61,7 +61,7 @@ class Segmentation:
 
     @classmethod
     def load(cls, directory: str | Path) -> "Segmentation":
-        from prose.artifacts import read_npz
+        from prose.io.artifacts import read_npz
 
         directory = Path(directory)
         doc = json.loads((directory / "segmentation.json").read_text())

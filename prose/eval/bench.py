@@ -66,7 +66,7 @@ SUITES: dict[str, tuple[Level, ...]] = {"default": (DEFAULT,), "graded": _GRADED
 @dataclass(frozen=True)
 class Method:
     """``kind`` "prose": the pipeline with ``config`` merged onto the run's configuration;
-    ``kind`` "baseline": :func:`prose.baselines.run_baseline` ``baseline``."""
+    ``kind`` "baseline": :func:`prose.eval.baselines.run_baseline` ``baseline``."""
 
     kind: str
     config: dict = field(default_factory=dict)
@@ -91,7 +91,7 @@ def method_config(config_path: str | None, preset: str | None, override: dict):
 
 def unavailable(name: str, config_path: str | None = None, preset: str | None = None) -> str | None:
     """None when method ``name`` can run here, else why not."""
-    from prose.baselines import available
+    from prose.eval.baselines import available
 
     method = METHODS[name]
     if method.kind == "baseline":
@@ -159,7 +159,7 @@ def random_frame(seed: int) -> np.ndarray:
 
 def rotation_angle_deg(T: np.ndarray) -> float:
     """Rotation angle of the (4, 4) or (3, 3) rigid ``T``, degrees."""
-    from prose.metrics import rotation_error_deg
+    from prose.eval.metrics import rotation_error_deg
 
     return rotation_error_deg(np.asarray(T)[:3, :3], np.eye(3))
 
@@ -201,11 +201,11 @@ def _peak_mb() -> float:
 def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dict:
     """Render a synthetic pair (ADT pairs exist already), load both captures and compute their
     geometry once; the downsampled clouds go to ``DIR/clouds.npz`` for the baselines."""
-    from prose import geometry
-    from prose.artifacts import write_npz
-    from prose.capture import load_capture
+    from prose.stages import geometry
+    from prose.io.artifacts import write_npz
+    from prose.io.capture import load_capture
     from prose.config import load_config
-    from prose.synth import SynthConfig, render_pair
+    from prose.eval.synth import SynthConfig, render_pair
 
     conf = load_config(config_path, preset)
     times, info = {}, {}
@@ -236,7 +236,7 @@ def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dic
 def run_prose(pair: dict, override: dict, config_path: str | None, preset: str | None) -> dict:
     """PROSE on one pair: errors, per-stage seconds, peak RSS, correspondence counts (every
     reported correspondence, and those supporting the returned transform)."""
-    from prose.metrics import correspondence_counts, gt_node_pairs, pair_error
+    from prose.eval.metrics import correspondence_counts, gt_node_pairs, pair_error
     from prose.pipeline import register_pair
 
     result = register_pair(method_config(config_path, preset, override), pair["reference"], pair["source"])
@@ -258,7 +258,7 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
 
 def _capture_frame_graph(parsed):
     """The parsed capture's scene graph in the capture's own frame (the frame of T_ref_src)."""
-    from prose.registration import scale_graph
+    from prose.stages.registration.core import scale_graph
 
     f = parsed.geometry.capture_scale
     return parsed.fusion.graph if f == 1.0 else scale_graph(parsed.fusion.graph, 1.0 / f)
@@ -266,9 +266,9 @@ def _capture_frame_graph(parsed):
 
 def run_scene_baseline(pair: dict, name: str) -> dict:
     """A scene-level baseline on the pair's prepared clouds."""
-    from prose.artifacts import read_npz
-    from prose.baselines import run_baseline
-    from prose.metrics import pair_error
+    from prose.io.artifacts import read_npz
+    from prose.eval.baselines import run_baseline
+    from prose.eval.metrics import pair_error
 
     clouds = read_npz(Path(pair["dir"]) / "clouds.npz")
     t0 = time.perf_counter()
@@ -350,9 +350,9 @@ def _progress(record: dict) -> str:
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    from prose.artifacts import write_json
+    from prose.io.artifacts import write_json
     from prose.config import json_object, validate
-    from prose.synth import SynthConfig
+    from prose.eval.synth import SynthConfig
 
     out = Path(args.out)
     synth_options = json_object(args.synth_options, "--synth-options")
@@ -415,7 +415,7 @@ def build_report(records: list[dict], status: dict[str, str | None], suite: str)
 def summarize_method(records: list[dict], method: str) -> dict:
     """Registration summary (RR, VR, RRE / RTE mean and median), mean seconds per stage, the
     largest peak RSS, and for PROSE the correspondence summary (NP, NR, F1, CR)."""
-    from prose.metrics import CorrespondenceCounts, PairError, summarize, summarize_correspondence
+    from prose.eval.metrics import CorrespondenceCounts, PairError, summarize, summarize_correspondence
 
     rows = [r["methods"][method] for r in records if method in r["methods"]]
     out = summarize([PairError(x["rre_deg"], x["rte_m"], x["valid"]) for x in rows])
@@ -499,7 +499,7 @@ def format_report(report: dict) -> str:
 
 def _axis_values(report: dict, axis: str, key: str) -> list[tuple[float, str]]:
     """(value of SynthConfig field ``key``, level) for the synthetic levels on ``axis``."""
-    from prose.synth import SynthConfig
+    from prose.eval.synth import SynthConfig
 
     default = getattr(SynthConfig(), key)
     out = {}

@@ -45,13 +45,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from prose.alignment import PointToPlaneICP, gravity_pair_hypotheses
+from prose.stages.registration.alignment import PointToPlaneICP, gravity_pair_hypotheses
 
-from prose import descriptors
+from prose.stages.registration import descriptors
 from prose.config import RegistrationConfig
-from prose.geometry import voxel_centroids, voxel_keys
-from prose.metrics import rotation_error_deg
-from prose.scene_graph import SceneGraph
+from prose.stages.geometry import voxel_centroids, voxel_keys
+from prose.eval.metrics import rotation_error_deg
+from prose.stages.scene_graph import SceneGraph
 
 #: Residual matrix entries (hypotheses x correspondences) evaluated at once in RANSAC; bounds
 #: memory (~8 bytes each, a few temporaries) and does not change the result.
@@ -78,7 +78,7 @@ class Hypothesis:
     whole source cloud (see :func:`inlier_ratio`). n_support: matched pairs whose centroids
     ``transform`` aligns (tie-break). transform: (4, 4) float64, source -> reference.
     kind: how it was made: "fpfh" (method.md §6), "gravity" (yaw sweep + 4-DOF ICP under the
-    two captures' up axes, :mod:`prose.alignment`) or "fallback" (full-cloud FPFH).
+    two captures' up axes, :mod:`prose.stages.registration.alignment`) or "fallback" (full-cloud FPFH).
     score_before_icp: set when a coarse ICP from this hypothesis raised its score (``transform``
     and ``score`` are then the polished ones). scores: the inlier ratios the vote combined
     ("cloud": whole source cloud, method.md; "objects": object points), for the artifact.

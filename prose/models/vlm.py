@@ -37,7 +37,7 @@ if TYPE_CHECKING:
 
     from prose.config import VLMConfig
 
-log = logging.getLogger("prose.vlm")
+log = logging.getLogger("prose.models.vlm")
 
 #: Query kinds; the simulated VLM dispatches on these.
 QUERY_KINDS = ("listing", "bin", "cross_bin", "verify_same", "verify_different")

@@ -1,7 +1,7 @@
 """Stage 4, per-instance fusion and the scene graph (method.md §4), vectorised.
 
-Inputs: the capture's :class:`~prose.geometry.Geometry` (2D-3D index, downsampled cloud) and a
-:class:`~prose.segmentation.Segmentation` (raw per-frame label maps, any backend). Steps:
+Inputs: the capture's :class:`~prose.stages.geometry.Geometry` (2D-3D index, downsampled cloud) and a
+:class:`~prose.stages.segmentation.Segmentation` (raw per-frame label maps, any backend). Steps:
 
 1. lift every masked pixel to its downsampled 3D point and pool all frames; a point seen with
    one raw label in several frames is one *observation* weighted by its pixel count;
@@ -17,7 +17,7 @@ Containment is measured on each instance's *raw* observations: after the vote ev
 carries one label, so voted instances never share a voxel.
 
 Artifact: ``fusion.npz`` (``label_maps`` (F,H,W) int32 fused node ids, -1 none),
-``fusion.json`` (counts per step, node provenance), plus the scene graph (``prose.scene_graph``).
+``fusion.json`` (counts per step, node provenance), plus the scene graph (``prose.stages.scene_graph``).
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from prose.config import FusionConfig
-from prose.geometry import Geometry, voxel_keys
-from prose.scene_graph import OBB, Edge, Node, SceneGraph
-from prose.segmentation import Segmentation
+from prose.stages.geometry import Geometry, voxel_keys
+from prose.stages.scene_graph import OBB, Edge, Node, SceneGraph
+from prose.stages.segmentation import Segmentation
 
 SCHEMA_VERSION = 1
 
@@ -49,7 +49,7 @@ class Fusion:
     stats: dict
 
     def save(self, directory: str | Path) -> None:
-        from prose.artifacts import write_json, write_npz
+        from prose.io.artifacts import write_json, write_npz
 
         directory = Path(directory)
         self.graph.save(directory)
@@ -59,7 +59,7 @@ class Fusion:
 
     @classmethod
     def load(cls, directory: str | Path) -> "Fusion":
-        from prose.artifacts import read_npz
+        from prose.io.artifacts import read_npz
 
         directory = Path(directory)
         doc = json.loads((directory / "fusion.json").read_text())

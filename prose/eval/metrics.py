@@ -128,7 +128,7 @@ def node_iou_matrix(reference: Sequence[np.ndarray], source_aligned: Sequence[np
 def gt_node_pairs(reference, source, T_ref_src: np.ndarray, radius: float = MATCH_RADIUS_M,
                   threshold: float = MATCH_IOU) -> set[tuple[int, int]]:
     """Ground-truth (reference node id, source node id) pairs of two scene graphs
-    (:class:`prose.scene_graph.SceneGraph`, each in its own world frame): IoU > ``threshold``
+    (:class:`prose.stages.scene_graph.SceneGraph`, each in its own world frame): IoU > ``threshold``
     after mapping the source points into the reference frame with ``T_ref_src`` (4, 4)."""
     T = np.asarray(T_ref_src, float)
     ref_pts = [reference.node_points(n.id) for n in reference.nodes]

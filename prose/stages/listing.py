@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.capture import Capture
+from prose.io.capture import Capture
 from prose.config import ListingConfig, VLMConfig
-from prose.vlm import VLM, Image, Query, VLMError, make_vlm
+from prose.models.vlm import VLM, Image, Query, VLMError, make_vlm
 
 SCHEMA_VERSION = 1
 
@@ -261,7 +261,7 @@ class Listing:
                 "prompt": self.prompt, "batches": self.batches, "failures": self.failures, "dropped": self.dropped}
 
     def save(self, directory: str | Path) -> None:
-        from prose.artifacts import write_json
+        from prose.io.artifacts import write_json
 
         write_json(Path(directory) / "listing.json", self.to_json())
 

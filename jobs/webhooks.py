@@ -68,10 +68,10 @@ def enqueue_delivery(conn, job_id: str) -> None:
     url = conn.hget(f"prose:job:{job_id}", "callback_url")
     if not url:
         return
-    from service.settings import get_settings
-    from workers.chain import queue
+    from jobs.settings import get_settings
+    from jobs.planning import queue
 
-    queue(conn, "cpu").enqueue("service.webhooks.deliver", args=(job_id,), job_id=f"{job_id}-webhook",
+    queue(conn, "cpu").enqueue("jobs.webhooks.deliver", args=(job_id,), job_id=f"{job_id}-webhook",
                                job_timeout=get_settings().stage_timeout("webhook"), result_ttl=3600)
 
 
@@ -89,8 +89,8 @@ def deliver(job_id: str) -> dict:
     """RQ job: POST the signed completion message, retrying with doubling delays."""
     from rq import get_current_job
 
-    from service.jobs import JobRecords
-    from service.settings import get_settings
+    from jobs.records import JobRecords
+    from jobs.settings import get_settings
 
     settings = get_settings()
     conn = get_current_job().connection

@@ -3,7 +3,7 @@
 ``import_adt(sequence_dir, out, conf)`` reads one ADT sequence (``video.vrs``,
 ``depth_images.vrs``, ``segmentations.vrs``, ``aria_trajectory.csv``, ``instances.json``,
 ``metadata.json``) through ``projectaria_tools`` (the ``aria`` extra, imported only here) and
-writes capture bundles that ``prose.capture.load_capture`` reads: RGB, metric depth, poses,
+writes capture bundles that ``prose.io.capture.load_capture`` reads: RGB, metric depth, poses,
 gravity and the ground-truth instance masks as a ``provided`` segmentation.
 
 Camera. The Aria RGB camera (stream ``214-1``) is a Fisheye624 camera mounted on its side. Every
@@ -23,7 +23,7 @@ keeps the same values; it is written as uint16 millimetres.
 Frames. The RGB capture times whose depth, segmentation and pose lie within ``max_sync_ms`` of
 them are candidates (ADT renders its ground truth at the trajectory's times, about 0.1 ms after
 the RGB capture time); they are sampled one every ``interval_s`` exactly as the bundle loader
-samples (``prose.capture.sample_by_time``), so loading the bundle keeps every frame.
+samples (``prose.io.capture.sample_by_time``), so loading the bundle keeps every frame.
 
 Instances. The room shell (ADT category ``shelter``, e.g. ``ApartmentEnv``: walls, floor,
 ceiling) and people are structure: mask value 0. The other ADT object instances get small ids
@@ -48,8 +48,8 @@ import numpy as np
 from PIL import Image
 from pydantic import Field
 
-from prose.artifacts import write_json
-from prose.capture import GL_TO_CV, CaptureError, sample_by_time
+from prose.io.artifacts import write_json
+from prose.io.capture import GL_TO_CV, CaptureError, sample_by_time
 from prose.config import _Conf, validate
 
 PAIR_VERSION = 1

@@ -19,7 +19,7 @@ import math
 import redis
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 
-log = logging.getLogger("prose.metrics")
+log = logging.getLogger("prose.eval.metrics")
 BUCKETS = (0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0, math.inf)
 _STAGE_HIST = "prose:metrics:stage_duration"
 _STAGE_RUNS = "prose:metrics:stage_runs"

@@ -11,7 +11,7 @@ them by mutual nearest neighbour and fits RANSAC. Back-ends:
   says so. Nothing here imports torch unless such a back-end is configured.
 
 All radii are metric: a non-metric capture must be brought to the reference's scale first
-(``prose.registration`` does it when it estimates Sim(3)).
+(``prose.stages.registration.core`` does it when it estimates Sim(3)).
 """
 
 from __future__ import annotations

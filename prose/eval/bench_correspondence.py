@@ -1,5 +1,5 @@
 """``prose bench-correspondence``: the ablation of the VLM correspondence stage (method.md §5)
-on synthetic pairs, with the simulated VLM (``prose.vlm_sim``) answering the real queries.
+on synthetic pairs, with the simulated VLM (``prose.eval.vlm_sim``) answering the real queries.
 
 Every pair is rendered once and parsed once (geometry, segmentation, fusion with the configured
 backends); each ablation row then runs the matcher and registration on the same parsed captures.
@@ -42,12 +42,13 @@ def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, s
              rows: list[str] | dict[str, dict], keep: bool, register: bool = True) -> dict:
     """Render + parse pair ``seed`` once, then every ablation row: metrics, registration error
     (``register``), time. ``rows``: names of :data:`ROWS`, or a mapping name -> matcher overrides."""
-    from prose import matching, registration
-    from prose.capture import load_capture
+    from prose.stages.correspondence import matching
+    from prose.stages.registration import core as registration
+    from prose.io.capture import load_capture
     from prose.config import load_config
-    from prose.metrics import correspondence_counts, gt_node_pairs, pair_error
+    from prose.eval.metrics import correspondence_counts, gt_node_pairs, pair_error
     from prose.pipeline import Timer, parse_capture
-    from prose.synth import SynthConfig, render_pair
+    from prose.eval.synth import SynthConfig, render_pair
 
     pair_dir = Path(out) / f"pair-{seed}"
     gt = render_pair(pair_dir, seed, SynthConfig(**synth_options))
@@ -88,7 +89,7 @@ def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, s
 
 def table(results: list[dict], rows: list[str]) -> str:
     """Markdown table: NP / NR / F1 / CR (percent) and RR per ablation row."""
-    from prose.metrics import CorrespondenceCounts, summarize_correspondence
+    from prose.eval.metrics import CorrespondenceCounts, summarize_correspondence
 
     lines = ["| variant | NP | NR | F1 | CR | RR | candidates NP | queries / pair |", "|---|---|---|---|---|---|---|---|"]
     for name in rows:
@@ -103,7 +104,7 @@ def table(results: list[dict], rows: list[str]) -> str:
 
 def run_bench(args: argparse.Namespace) -> int:
     from prose.config import json_object, validate
-    from prose.synth import SynthConfig
+    from prose.eval.synth import SynthConfig
 
     synth_options = json_object(args.synth_options, "--synth-options")
     validate(SynthConfig, synth_options, "synth configuration")
