@@ -120,7 +120,7 @@ def register_pair(conf: PipelineConfig, reference: str | Path, source: str | Pat
         ref, src = parsed["reference"], parsed["source"]
         with timer.stage("correspondence"):
             corr = matching.run(conf.matcher, ref.fusion.graph, src.fusion.graph, captures=(ref, src),
-                                vlm_conf=conf.vlm, artifacts=out, metric=(ref.geometry.metric, src.geometry.metric))
+                                vlm_conf=conf.vlm, metric=(ref.geometry.metric, src.geometry.metric))
         with timer.stage("registration"):
             reg = registration.register(ref.fusion.graph, src.fusion.graph, ref.geometry.down_points,
                                         src.geometry.down_points, corr.candidate_pairs, conf.registration,
@@ -130,7 +130,7 @@ def register_pair(conf: PipelineConfig, reference: str | Path, source: str | Pat
     if out is not None:
         from prose.io.artifacts import write_json
 
-        write_json(out / "correspondence.json", corr.to_json())
+        corr.save(out)
         write_json(out / "registration.json", reg.to_json())
         write_json(out / "result.json", document)
     return PairResult(ref, src, corr, reg, timer.timings, document)

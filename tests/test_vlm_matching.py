@@ -64,10 +64,10 @@ def captures():
     return marked_scene(REF)[3], marked_scene(SRC)[3]
 
 
-def run(vlm, artifacts=None, **conf):
+def run(vlm, **conf):
     ref, src = captures()
     return matching.run(MatcherConfig(backend="vlm", **conf), ref.fusion.graph, src.fusion.graph,
-                        captures=(ref, src), vlm_conf=VLMConfig(), vlm=vlm, artifacts=artifacts)
+                        captures=(ref, src), vlm_conf=VLMConfig(), vlm=vlm)
 
 
 def final(corr):
@@ -114,7 +114,7 @@ def test_one_to_one_keeps_best_supported_and_drops_equal_rivals():
 
 def test_stage_finds_truth_in_four_concurrent_rounds(tmp_path):
     vlm = ScriptedVLM(TRUTH, hallucinate=(4, 4))
-    corr = run(vlm, artifacts=tmp_path)
+    corr = run(vlm)
     assert final(corr) == TRUTH
     info = corr.info
     assert [r["name"] for r in info["rounds"]] == ["bins", "cross_bin", "verify_same", "verify_different"]
@@ -127,11 +127,14 @@ def test_stage_finds_truth_in_four_concurrent_rounds(tmp_path):
     halluc = next(c for c in info["candidates"] if (c["reference_node"], c["source_node"]) == (4, 4))
     assert halluc["same"] is True and halluc["different"] is True and not halluc["kept"]
     assert sorted(map(tuple, info["final"])) == sorted(TRUTH)
-    # the images exist next to the artifact, and every query names its own
+    # the saved artifact holds every image a query names, and loads back the same
+    corr.save(tmp_path)
     for q in info["queries"]:
         assert q["images"] and all((tmp_path / f).is_file() for f in q["images"])
         assert q["reply"]["text"]
-    assert info["images_written"] is True
+    assert info["images"] == sorted(corr.images) and len(corr.images) >= 3
+    loaded = type(corr).load(tmp_path)
+    assert loaded.images == corr.images and loaded.to_json() == corr.to_json()
     json.dumps(info, allow_nan=False)
 
 

@@ -126,8 +126,8 @@ def run_correspondence(ctx: StageContext) -> None:
                          for r, f in zip(ROLES, fused))
     metric = tuple(bool(json.loads((ctx.inputs("geometry", r) / "geometry.json").read_text())["metric"]) for r in ROLES)
     corr = matching.run(ctx.conf.matcher, fused[0].graph, fused[1].graph, captures=captures,
-                        vlm_conf=ctx.conf.vlm, artifacts=ctx.out, metric=metric)
-    save_correspondences(corr, ctx.out)
+                        vlm_conf=ctx.conf.vlm, metric=metric)
+    corr.save(ctx.out)
     ctx.info.update(n_matches=len(corr.matches))
 
 

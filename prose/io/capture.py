@@ -28,8 +28,13 @@ import numpy as np
 from PIL import Image
 
 from prose.config import CaptureConfig
+from prose.io.artifacts import read_npz, write_json, write_npz
 
 #: OpenGL camera axes (x right, y up, z back) -> OpenCV (x right, y down, z forward).
+#: Version of the decode artifact (``Capture.save``).
+ARTIFACT_VERSION = 1
+_OPTIONAL_ARRAYS = ("depths", "intrinsics", "cam_to_world", "timestamps", "gravity", "masks")
+
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".webm")
@@ -112,6 +117,30 @@ class Capture:
     @property
     def has_depth(self) -> bool:
         return self.depths is not None and self.intrinsics is not None and self.cam_to_world is not None
+
+    def save(self, directory: str | Path) -> None:
+        """The decode stage's artifact: ``capture.npz`` (images and whichever of the optional arrays
+        the capture has) + ``capture.json`` (names, kind, metric, frame names, instance names)."""
+        directory = Path(directory)
+        arrays = {"images": self.images}
+        arrays.update({k: getattr(self, k) for k in _OPTIONAL_ARRAYS if getattr(self, k) is not None})
+        write_npz(directory / "capture.npz", **arrays)
+        write_json(directory / "capture.json", {
+            "schema_version": ARTIFACT_VERSION, "name": self.name, "path": self.path, "kind": self.kind,
+            "frame_names": list(self.frame_names), "metric": bool(self.metric),
+            "instance_names": {str(k): v for k, v in self.instance_names.items()},
+            "n_frames": self.n_frames, "image_size": list(self.image_size), "arrays": sorted(arrays),
+        })
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "Capture":
+        """The :class:`Capture` written by :meth:`save`."""
+        directory = Path(directory)
+        meta = json.loads((directory / "capture.json").read_text())
+        arrays = read_npz(directory / "capture.npz")
+        return cls(meta["name"], meta["path"], meta["kind"], arrays["images"], list(meta["frame_names"]),
+                   instance_names={int(k): v for k, v in meta["instance_names"].items()}, metric=meta["metric"],
+                   **{k: arrays.get(k) for k in _OPTIONAL_ARRAYS})
 
 
 @dataclass(frozen=True)

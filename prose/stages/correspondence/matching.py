@@ -27,15 +27,21 @@ Artifact ``correspondence.json``: :meth:`Correspondences.to_json`.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from prose.config import MatcherConfig
+from prose.io.artifacts import write_bytes, write_json
 from prose.stages.scene_graph import SceneGraph
 
 SCHEMA_VERSION = 1
+ARTIFACT = "correspondence.json"
+#: Folder of the VLM matcher's rendered images inside the artifact.
+IMAGE_DIR = "correspondence"
 
 
 @dataclass
@@ -60,6 +66,8 @@ class Correspondences:
     matches: list[Match]
     backend: str
     info: dict = field(default_factory=dict)
+    #: Rendered images (JPEG bytes) by path relative to the artifact (``correspondence/<name>.jpg``).
+    images: dict[str, bytes] = field(default_factory=dict, repr=False)
 
     @property
     def candidate_pairs(self) -> list[tuple[int, int]]:
@@ -81,9 +89,31 @@ class Correspondences:
         return {"schema_version": SCHEMA_VERSION, "backend": self.backend,
                 "matches": [m.to_json() for m in self.matches], "info": self.info}
 
+    @classmethod
+    def from_json(cls, doc: dict) -> "Correspondences":
+        matches = [Match(int(m["reference_node"]), int(m["source_node"]), m["reference_label"], m["source_label"],
+                         float(m["score"]), bool(m["consistent"]), bool(m.get("selected", False)))
+                   for m in doc["matches"]]
+        return cls(matches, doc["backend"], doc.get("info", {}))
+
+    def save(self, directory: str | Path) -> None:
+        """``correspondence.json`` and, when the VLM matcher rendered them, its Set-of-Marks
+        images (``correspondence/*.jpg``) in ``directory``."""
+        directory = Path(directory)
+        for name, data in self.images.items():
+            write_bytes(directory / name, data)
+        write_json(directory / ARTIFACT, self.to_json())
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "Correspondences":
+        directory = Path(directory)
+        corr = cls.from_json(json.loads((directory / ARTIFACT).read_text()))
+        corr.images = {f"{IMAGE_DIR}/{p.name}": p.read_bytes() for p in sorted((directory / IMAGE_DIR).glob("*.jpg"))}
+        return corr
+
 
 def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures=None, vlm_conf=None,
-        vlm=None, artifacts=None, metric: tuple[bool, bool] = (True, True)) -> Correspondences:
+        vlm=None, metric: tuple[bool, bool] = (True, True)) -> Correspondences:
     """Correspondences between two scene graphs with the configured matcher.
 
     ``metric``: the captures' metric flags (``Geometry.metric``, reference then source); the
@@ -91,8 +121,8 @@ def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures
 
     The VLM backends (``vlm``, ``simulated``; ``prose.stages.correspondence.vlm_matching``) render from the captures:
     ``captures`` = (reference, source) ``prose.pipeline.ParsedCapture``; ``vlm_conf``: the
-    ``vlm`` section; ``vlm``: an answering VLM to use instead of the backend's own; ``artifacts``:
-    the folder the rendered images go to (written only when given).
+    ``vlm`` section; ``vlm``: an answering VLM to use instead of the backend's own. The rendered
+    images travel in ``Correspondences.images``.
     """
     if conf.backend == "appearance":
         return appearance(conf, reference, source, metric)
@@ -101,7 +131,7 @@ def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures
     from prose.stages.correspondence import vlm_matching
     from prose.config import VLMConfig
 
-    return vlm_matching.run(conf, vlm_conf or VLMConfig(), *captures, vlm=vlm, artifacts=artifacts)
+    return vlm_matching.run(conf, vlm_conf or VLMConfig(), *captures, vlm=vlm)
 
 
 def appearance(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph,

@@ -46,13 +46,12 @@ import numpy as np
 
 from prose.config import MatcherConfig, VLMConfig
 from prose.stages.correspondence.height_bins import HeightBin, height_bins, single_bin
-from prose.stages.correspondence.matching import Correspondences, Match, consistent_subset
+from prose.stages.correspondence.matching import IMAGE_DIR, Correspondences, Match, consistent_subset
 from prose.stages.scene_graph import SceneGraph
 from prose.stages.correspondence.set_of_marks import CaptureView, Renderer
 from prose.models.vlm import VLM, Image, Query, Reply, VLMError
 
 ROUNDS = ("bins", "cross_bin", "verify_same", "verify_different")
-IMAGE_DIR = "correspondence"
 
 BIN_SCHEMA = {"type": "array", "items": {"type": "object", "additionalProperties": False, "required": ["ref", "src"],
                                          "properties": {"ref": {"type": "integer"}, "src": {"type": "integer"}}}}
@@ -479,16 +478,10 @@ class VLMMatcher:
                 "queries": [a.record() for a in self.asks],
                 "candidates": [c.to_json() for c in candidates],
                 "final": [[c.reference_node, c.source_node] for c in kept],
-                "images_written": False,
+                "images": sorted(self.images),
                 "settings": self.conf.model_dump(mode="json", exclude={"simulator"})
                 if self.conf.backend != "simulated" else self.conf.model_dump(mode="json")}
         return Correspondences(matches, self.conf.backend, info)
-
-    def write_images(self, directory: Path) -> None:
-        from prose.io.artifacts import write_bytes
-
-        for name, image in self.images.items():
-            write_bytes(directory / name, image.data)
 
 
 def make_backend_vlm(conf: MatcherConfig, vlm_conf: VLMConfig, reference, source) -> VLM:
@@ -528,12 +521,11 @@ def run_coroutine(coro):
     return box["value"]
 
 
-def run(conf: MatcherConfig, vlm_conf: VLMConfig, reference, source, vlm: VLM | None = None,
-        artifacts: str | Path | None = None) -> Correspondences:
+def run(conf: MatcherConfig, vlm_conf: VLMConfig, reference, source, vlm: VLM | None = None) -> Correspondences:
     """Correspondences of two parsed captures (``prose.pipeline.ParsedCapture``) by VLM queries.
 
-    ``vlm``: who answers (default: the configured backend's, built here and closed after);
-    ``artifacts``: write the rendered images under ``artifacts/correspondence/``.
+    ``vlm``: who answers (default: the configured backend's, built here and closed after). The
+    rendered images are returned in ``Correspondences.images`` (written by its ``save``).
     """
     t0, c0 = time.perf_counter(), time.process_time()
     # The views find each node's pixels in every frame (which frame shows it best): rendering.
@@ -553,7 +545,5 @@ def run(conf: MatcherConfig, vlm_conf: VLMConfig, reference, source, vlm: VLM | 
                 await close()
 
     matcher, corr = run_coroutine(go())
-    if artifacts is not None:
-        matcher.write_images(Path(artifacts))
-        corr.info["images_written"] = True
+    corr.images = {name: image.data for name, image in matcher.images.items()}
     return corr

@@ -37,10 +37,12 @@ Artifact: ``registration.json`` = :meth:`Registration.to_json`.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -49,6 +51,7 @@ from prose.stages.registration.alignment import PointToPlaneICP, gravity_pair_hy
 
 from prose.stages.registration import descriptors
 from prose.config import RegistrationConfig
+from prose.io.artifacts import write_json
 from prose.stages.geometry import voxel_centroids, voxel_keys
 from prose.eval.metrics import rotation_error_deg
 from prose.stages.scene_graph import SceneGraph
@@ -66,6 +69,9 @@ RANSAC_BLOCK = 500
 
 #: Rotation part of a returned transform must be orthonormal with det +1 to this tolerance.
 _ROTATION_ATOL = 1e-6
+
+#: The stage's artifact file.
+ARTIFACT = "registration.json"
 
 
 @dataclass
@@ -108,6 +114,14 @@ class Hypothesis:
             "scores": {k: float(v) for k, v in self.scores.items()},
             "transform": np.asarray(self.transform, float).tolist(),
         }
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "Hypothesis":
+        return cls(reference_node=doc["reference_node"], source_node=doc["source_node"],
+                   n_correspondences=int(doc["n_correspondences"]), n_inliers=int(doc["n_inliers"]),
+                   score=float(doc["score"]), transform=np.asarray(doc["transform"], float),
+                   n_support=int(doc["n_support"]), kind=doc["kind"], score_before_icp=doc["score_before_icp"],
+                   scores=dict(doc["scores"]))
 
 
 @dataclass
@@ -164,6 +178,27 @@ class Registration:
             "skipped": [{"pair": [int(a), int(b)], "why": why} for (a, b), why in self.skipped],
             "timings_s": {k: round(float(v), 4) for k, v in self.timings_s.items()},
         }
+
+    @classmethod
+    def from_json(cls, doc: dict) -> "Registration":
+        """The inverse of :meth:`to_json`."""
+        return cls(
+            transform=np.asarray(doc["transform"], float), scale=float(doc["scale"]), valid=bool(doc["valid"]),
+            reason=doc["reason"], method=doc["method"],
+            winner=None if doc["winner"] is None else (int(doc["winner"][0]), int(doc["winner"][1])),
+            score=float(doc["score"]), hypotheses=[Hypothesis.from_json(h) for h in doc["hypotheses"]],
+            supporting_pairs=[(int(a), int(b)) for a, b in doc["supporting_pairs"]], refined=bool(doc["refined"]),
+            skipped=[((int(s["pair"][0]), int(s["pair"][1])), s["why"]) for s in doc["skipped"]],
+            icp=bool(doc["icp"]), scale_estimated=bool(doc["scale_estimated"]), scale_info=doc["scale_info"],
+            timings_s=dict(doc["timings_s"]))
+
+    def save(self, directory: str | Path) -> None:
+        """``registration.json`` in ``directory``."""
+        write_json(Path(directory) / ARTIFACT, self.to_json())
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "Registration":
+        return cls.from_json(json.loads((Path(directory) / ARTIFACT).read_text()))
 
 
 # --------------------------------------------------------------------------- pure helpers
