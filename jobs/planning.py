@@ -15,9 +15,8 @@ from rq import Queue, Retry
 from rq.serializers import JSONSerializer
 
 from prose.config import PipelineConfig
-from workers.stages import BY_NAME, CAPTURE_STAGES, PAIR_STAGES, ROLES, StageSpec, capture_keys, pair_keys
+from prose.chain import BY_NAME, CAPTURE_STAGES, PAIR_STAGES, QUEUES, ROLES, Stage, capture_keys, pair_keys
 
-QUEUES = ("gpu", "vlm", "cpu")
 STAGE_FUNC = "workers.run.run_stage"
 
 
@@ -25,14 +24,14 @@ def rq_id(job_id: str, stage: str, role: str | None) -> str:
     return f"{job_id}-{role or 'pair'}-{stage}"
 
 
-def _entry(job_id: str, spec: StageSpec, role: str | None, key: str | None, state: str, **progress: Any) -> dict:
+def _entry(job_id: str, spec: Stage, role: str | None, key: str | None, state: str, **progress: Any) -> dict:
     return {"stage": spec.name, "role": role, "queue": spec.queue, "rq_id": rq_id(job_id, spec.name, role),
             "key": key, "enqueue": state == "pending", "depends_on": [],
             "progress": {"stage": spec.name, "role": role, "queue": spec.queue, "state": state, "attempts": 0,
                          "skipped": key is None and spec.shared, **progress}}
 
 
-def _dependencies(spec: StageSpec, role: str | None, by_id: dict[tuple[str, str | None], dict]) -> list[str]:
+def _dependencies(spec: Stage, role: str | None, by_id: dict[tuple[str, str | None], dict]) -> list[str]:
     """RQ ids this stage waits for: its needs that are enqueued; a disabled or reused need passes
     its own needs on."""
     out: list[str] = []

@@ -15,11 +15,10 @@ from pathlib import Path
 from redis import Redis
 
 from prose.config import PipelineConfig
-from prose.pipeline import check_inputs
+from prose.chain import CAPTURE_STAGES, capture_keys, check
 from jobs.records import JobRecords, now_iso, timestamp
 from jobs.settings import Settings
 from jobs.planning import build_plan, enqueue_plan
-from workers.stages import CAPTURE_STAGES
 
 
 class Conflict(RuntimeError):
@@ -47,8 +46,6 @@ def scan_for(records: JobRecords, scan_id: str, owner: str, conf: PipelineConfig
         raise NotFound(f"scan {scan_id!r} not found")
     if rec["status"] != "succeeded":
         raise Conflict(f"scan {scan_id} is {rec['status']}; it can be used once it has succeeded")
-    from workers.stages import capture_keys
-
     digest = rec["digests"]["reference"]
     wanted, stored = capture_keys(conf, digest), rec["keys"]["reference"]
     differ = [s.name for s in CAPTURE_STAGES if wanted[s.name] != stored.get(s.name)]
@@ -63,7 +60,7 @@ def create_job(conn: Redis, settings: Settings, job_id: str, kind: str, owner: s
     """Check, record and enqueue one job; returns its record. Raises CaptureError (bad upload),
     NotFound / Conflict (scans) or redis errors (queue unavailable)."""
     records = JobRecords(conn, settings.job_ttl_s)
-    check_inputs(conf, {role: u.path for role, u in uploads.items()})
+    check(conf, {role: u.path for role, u in uploads.items()})
     digests = {role: u.digest for role, u in uploads.items()}
     scan_keys = {}
     for role, scan_id in scans.items():

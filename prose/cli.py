@@ -29,7 +29,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_register(args: argparse.Namespace) -> int:
-    from prose.pipeline import register_pair
+    from prose.chain import register_pair
 
     conf = load_config(args.config, args.preset)
     result = register_pair(conf, args.reference, args.source, artifacts=args.artifacts)
@@ -79,7 +79,7 @@ def _print_pair_report(result, gt: dict) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from prose.pipeline import register_pair
+    from prose.chain import register_pair
     from prose.eval.synth import render_pair
 
     conf = load_config(args.config, args.preset)

@@ -11,7 +11,7 @@ import numpy as np
 
 from prose.config import load_config
 from prose.eval.metrics import pair_error
-from prose.pipeline import register_pair
+from prose.chain import register_pair
 
 
 def node_gt(parsed) -> dict[int, tuple[int, float]]:

@@ -32,7 +32,7 @@ def test_bench_on_one_tiny_pair_writes_tables_json_and_plots(tmp_path, capsys):
     assert set(pair["prepare"]["timings_s"]) == {"render", "reference_load", "reference_geometry",
                                                 "source_load", "source_geometry"}
     prose = pair["methods"]["prose-appearance"]
-    assert list(prose["timings_s"]) == ["load", "geometry", "segmentation", "fusion", "correspondence", "registration"]
+    assert list(prose["timings_s"]) == ["decode", "geometry", "segmentation", "fusion", "correspondence", "registration"]
     assert all(v >= 0 for v in prose["timings_s"].values()) and prose["total_s"] >= sum(prose["timings_s"].values()) - 0.05
     assert prose["peak_rss_mb"] > 50
     c = prose["correspondence"]

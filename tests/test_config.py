@@ -56,17 +56,17 @@ def test_foundation_preset_is_refused_at_start_on_a_machine_without_gpu_or_weigh
     needs no model), the geometry model for an RGB-only capture."""
     import types
 
-    from prose import pipeline
+    from prose import chain
 
     conf = build_config(preset="foundation")
     assert (conf.geometry.backend, conf.listing.backend, conf.segmentation.backend, conf.matcher.backend) == \
         ("vggt", "vlm", "sam3", "vlm")
     paths = {"reference": tmp_path / "ref", "source": tmp_path / "src"}
-    monkeypatch.setattr(pipeline, "probe_capture", lambda path, c: types.SimpleNamespace(
+    monkeypatch.setattr(chain, "probe_capture", lambda path, c: types.SimpleNamespace(
         kind="bundle", has_depth=True, has_masks=False))
     with pytest.raises(ConfigError, match=r"segmentation\.sam3\.(model|device)"):
-        pipeline.check_inputs(conf, paths)
-    monkeypatch.setattr(pipeline, "probe_capture", lambda path, c: types.SimpleNamespace(
+        chain.check(conf, paths)
+    monkeypatch.setattr(chain, "probe_capture", lambda path, c: types.SimpleNamespace(
         kind="video", has_depth=False, has_masks=False))
     with pytest.raises(ConfigError, match=r"geometry\.model\.(weights|device)"):
-        pipeline.check_inputs(conf, paths)
+        chain.check(conf, paths)

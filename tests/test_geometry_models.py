@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from prose.stages import geometry
 
-from prose import pipeline
+from prose import chain
 from prose.io.capture import Capture, CaptureError, load_capture
 from prose.config import ConfigError, GeometryConfig, build_config
 from prose.models import geometry_math as gm
@@ -428,7 +428,7 @@ def test_rgb_only_upload_fails_before_any_stage(tmp_path, monkeypatch):
     monkeypatch.setattr(geometry, "run", lambda *a, **k: pytest.fail("a stage ran"))
     conf = build_config({"geometry": {"backend": "vggt", "model": {"weights": "/nonexistent/vggt.pt"}}})
     with pytest.raises(ConfigError, match="geometry.model.weights"):
-        pipeline.register_pair(conf, tmp_path, tmp_path)
+        chain.register_pair(conf, tmp_path, tmp_path)
 
 
 def test_rgbd_capture_skips_the_model_without_weights(synth_pair):

@@ -1,6 +1,7 @@
 """Object listing (method.md §2): frame choice, batching, names, prompt, and full runs against a
 fake OpenAI-compatible server."""
 
+import types
 import io
 import json
 
@@ -10,7 +11,7 @@ from PIL import Image as PILImage
 
 from prose.stages import listing
 
-from prose import pipeline
+from prose import chain
 from prose.io.capture import Capture
 from prose.config import ConfigError, ListingConfig, VLMConfig, build_config
 from prose.stages.listing import (PROMPT_ADDITIONS, Listing, ListingError, build_prompt, merge_names, normalize_name,
@@ -185,29 +186,24 @@ def test_no_usable_list_fails_naming_server_model_and_last_error():
 
 
 def test_pipeline_runs_listing_only_when_enabled(tmp_path, monkeypatch):
-    class Done:  # stand-ins for the later stages: this test is about the wiring
-        def save(self, directory):
-            pass
+    class Done:  # stand-ins for the later stages' outputs: this test is about the wiring
+        down_points, names, graph = (), {}, types.SimpleNamespace(nodes=())
 
-    monkeypatch.setattr(pipeline.geometry, "run", lambda conf, capture: Done())
+    monkeypatch.setattr(chain.geometry, "run", lambda conf, capture: Done())
     prompted = []  # the names each segmentation call was prompted with
-    monkeypatch.setattr(pipeline.segmentation, "run", lambda conf, capture, geo, names=None: prompted.append(names) or Done())
-    monkeypatch.setattr(pipeline.fusion, "run", lambda conf, geo, seg: Done())
+    monkeypatch.setattr(chain.segmentation, "run", lambda conf, capture, geo, names=None: prompted.append(names) or Done())
+    monkeypatch.setattr(chain.fusion, "run", lambda conf, geo, seg: Done())
     capture = coded_capture(4)
     with FakeOpenAI(lambda req: '["desk", "monitor"]') as server:
-        off = pipeline.parse_capture(build_config(), capture, pipeline.Timer(), "reference", tmp_path / "off")
-        assert off.listing is None and len(server.received) == 0
+        chain.parse_capture(build_config(), capture)
+        assert len(server.received) == 0
         conf = build_config({"listing": {"backend": "vlm", "frames": 4}, "vlm": {"base_url": server.base_url}})
-        timer = pipeline.Timer()
-        on = pipeline.parse_capture(conf, capture, timer, "reference", tmp_path / "on")
-    assert on.listing.names == ["desk", "monitor"] and len(server.received) == 1
+        chain.parse_capture(conf, capture)
+    assert len(server.received) == 1
     assert prompted == [None, ["desk", "monitor"]]  # the listed names reach segmentation (SAM 3's prompts)
-    assert timer.timings["reference"]["listing"] >= 0
-    assert Listing.load(tmp_path / "on" / "reference").names == ["desk", "monitor"]
-    assert not (tmp_path / "off" / "reference" / "listing.json").exists()
 
 
 def test_sam3_without_listing_is_refused_before_any_stage(tmp_path):
     conf = build_config({"segmentation": {"backend": "sam3"}})
     with pytest.raises(ConfigError, match=r"segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend is 'off'"):
-        pipeline.check_inputs(conf, {"reference": tmp_path / "never-read", "source": tmp_path / "never-read"})
+        chain.check(conf, {"reference": tmp_path / "never-read", "source": tmp_path / "never-read"})

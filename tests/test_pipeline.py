@@ -6,7 +6,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from prose import cli
+from prose import chain, cli
+from prose.config import build_config
+from prose.io.capture import Capture
+from prose.io.result import Result
+from prose.stages.correspondence.matching import Correspondences
 from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
 from prose.eval.metrics import pair_error
@@ -60,7 +64,7 @@ def test_result_document_schema(registered):
         assert {"id", "label", "centroid", "obb", "n_points", "frames"} <= set(g["nodes"][0])
         assert all(e["source"] < e["target"] and e["relation"] in ("above", "below", "near") for e in g["edges"])
         assert abs(np.linalg.norm(g["up"]) - 1) < 5e-5  # serialised to 5 decimals
-        for stage in ("load", "geometry", "segmentation", "fusion"):
+        for stage in ("decode", "geometry", "segmentation", "fusion"):
             assert doc["timings_s"][role][stage] >= 0
     ref_ids = {n["id"] for n in doc["scene_graphs"]["reference"]["nodes"]}
     src_ids = {n["id"] for n in doc["scene_graphs"]["source"]["nodes"]}
@@ -70,22 +74,54 @@ def test_result_document_schema(registered):
     assert len({c["reference_node"] for c in sel}) == len(sel)  # one-to-one
 
 
-def test_artifacts_round_trip(pair, registered):
+def stage_dirs(pair) -> dict:
+    """Where `prose register --artifacts` keeps each stage's output: the service's keys."""
+    conf = build_config()
+    digests = {role: chain.upload_digest(pair / role) for role in chain.ROLES}
+    keys = chain.plan_keys(conf, digests)
     art = pair / "artifacts"
-    geo = Geometry.load(art / "reference")
+    return {(s, r): art / s / k for r, ks in keys.items() for s, k in ks.items() if k is not None}
+
+
+def test_artifacts_round_trip(pair, registered):
+    art, dirs = pair / "artifacts", stage_dirs(pair)
+    assert sorted(p.name for p in art.iterdir() if p.is_dir()) == [
+        "correspondence", "decode", "fusion", "geometry", "registration", "segmentation"]
+    assert all(d.is_dir() for d in dirs.values())
+    capture = Capture.load(dirs[("decode", "reference")])
+    geo = Geometry.load(dirs[("geometry", "reference")])
+    assert capture.images.shape[:3] == (geo.n_frames, *geo.image_size)
     assert geo.pixel_to_point.shape == (geo.n_frames * geo.image_size[0] * geo.image_size[1],)
-    seg = Segmentation.load(art / "reference")
-    fused = Fusion.load(art / "reference")
+    seg = Segmentation.load(dirs[("segmentation", "reference")])
+    fused = Fusion.load(dirs[("fusion", "reference")])
     assert seg.label_maps.shape == fused.label_maps.shape == (geo.n_frames, *geo.image_size)
-    graph = SceneGraph.load(art / "reference")
+    graph = fused.graph
     assert graph.to_json() == registered["scene_graphs"]["reference"]
     # Canonical ids: the fused label maps use exactly the graph's node ids.
     assert set(np.unique(fused.label_maps)) - {-1} == {n.id for n in graph.nodes}
     node = graph.nodes[0]
     assert node.best_frame in node.frames
     assert len(graph.node_points(node.id)) == node.n_points
-    for name in ("correspondence.json", "registration.json", "result.json"):
-        assert json.loads((art / name).read_text())
+    corr = Correspondences.load(dirs[("correspondence", "pair")])
+    assert {(m.reference_node, m.source_node) for m in corr.matches} == {
+        (c["reference_node"], c["source_node"]) for c in registered["correspondences"]}
+    result = Result.load(art)  # the job folder's files, as the service's finalize writes them
+    assert result.document == registered
+    assert set(result.registration.supporting_pairs) == {
+        (c["reference_node"], c["source_node"]) for c in registered["correspondences"] if c["selected"]}
+    points, colors = result.clouds["reference"]
+    assert points.shape == (len(geo.down_points), 3) and colors.dtype == np.uint8
+
+
+def test_artifacts_folder_is_reused_by_a_rerun(pair, registered, monkeypatch):
+    """A second run on the same inputs and configuration loads every stage instead of computing
+    it (the geometry, segmentation, fusion, matching and registration functions are not called)."""
+    for module, name in ((chain.geometry, "run"), (chain.segmentation, "run"), (chain.fusion, "run"),
+                         (chain.matching, "run"), (chain.registration, "register")):
+        monkeypatch.setattr(module, name, lambda *a, **k: pytest.fail("a finished stage ran again"))
+    again = chain.register_pair(build_config(), pair / "reference", pair / "source", artifacts=pair / "artifacts")
+    assert again.document["transform"] == registered["transform"]
+    assert again.document["correspondences"] == registered["correspondences"]
 
 
 def test_rgb_only_upload_fails_before_any_stage(pair, tmp_path, capsys):

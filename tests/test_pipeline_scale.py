@@ -9,7 +9,7 @@ from prose.stages import geometry
 from prose.io.capture import load_capture
 from prose.config import build_config
 from prose.eval.metrics import pair_error
-from prose.pipeline import register_pair
+from prose.chain import register_pair
 from prose.eval.synth import SynthConfig, render_pair
 
 pytestmark = pytest.mark.slow

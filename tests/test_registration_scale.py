@@ -10,7 +10,7 @@ import pytest
 from prose.io.capture import load_capture
 from prose.config import build_config
 from prose.eval.metrics import pair_error
-from prose.pipeline import Timer, parse_capture
+from prose.chain import parse_capture, register_pair
 from prose.stages.registration.core import register
 from prose.io.result import to_capture_frames
 from prose.eval.synth import SynthConfig, render_pair
@@ -40,8 +40,7 @@ def gt_pairs(ref, src, gt: dict) -> list[tuple[int, int]]:
 @pytest.mark.parametrize("scale", [0.5, 0.75, 1.5, 2.0])
 def test_rendered_non_metric_pair_recovers_scale_and_transform(tmp_path, scale):
     gt = render_pair(tmp_path, 3, SynthConfig(**SMALL, source_scale=scale))
-    timer = Timer()
-    parsed = {role: parse_capture(CONF, load_capture(tmp_path / role, CONF.capture, name=role), timer, role)
+    parsed = {role: parse_capture(CONF, load_capture(tmp_path / role, CONF.capture, name=role), role)
               for role in ("reference", "source")}
     ref, src = parsed["reference"], parsed["source"]
     assert ref.geometry.metric and not src.geometry.metric  # the bundle's flag reaches Geometry
@@ -63,7 +62,6 @@ def test_rendered_non_metric_pair_recovers_scale_and_transform(tmp_path, scale):
 
 def test_pipeline_passes_the_captures_metric_flags(tmp_path, monkeypatch):
     from prose.stages.registration import core as registration
-    from prose.pipeline import register_pair
 
     render_pair(tmp_path, 4, SynthConfig(width=160, height=120, n_frames=8, source_scale=2.0))
     seen = []

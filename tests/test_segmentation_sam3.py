@@ -9,7 +9,7 @@ import types
 import numpy as np
 import pytest
 
-from prose import pipeline
+from prose import chain
 
 from prose.stages import segmentation
 from prose.io.capture import Capture
@@ -296,10 +296,10 @@ def test_missing_torchvision_named():
 def test_pipeline_refuses_a_sam3_setup_before_any_stage(tmp_path, monkeypatch):
     conf = PipelineConfig(segmentation={"backend": "sam3", "sam3": {"model": str(tmp_path / "missing")}},
                           listing={"backend": "vlm"})
-    monkeypatch.setattr(pipeline, "probe_capture", lambda path, c: types.SimpleNamespace(
+    monkeypatch.setattr(chain, "probe_capture", lambda path, c: types.SimpleNamespace(
         kind="bundle", has_depth=True, has_masks=False))
     with pytest.raises(ConfigError, match=r"segmentation.sam3.model='.*missing': no such checkpoint directory"):
-        pipeline.check_inputs(conf, {"reference": tmp_path / "a", "source": tmp_path / "b"})
+        chain.check(conf, {"reference": tmp_path / "a", "source": tmp_path / "b"})
 
 
 def test_load_fails_at_start_not_mid_way(tmp_path, monkeypatch):

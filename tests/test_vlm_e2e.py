@@ -11,7 +11,7 @@ import pytest
 from prose.io.capture import load_capture
 from prose.config import build_config
 from prose.eval.metrics import pair_error
-from prose.pipeline import ROLES, Timer, parse_capture, register_pair
+from prose.chain import ROLES, parse_capture, register_pair
 from prose.stages.correspondence.set_of_marks import CaptureView
 from prose.eval.synth import SynthConfig, render_pair
 from prose.stages.correspondence.vlm_matching import Candidate, VLMMatcher
@@ -66,7 +66,7 @@ def build_script(conf, parsed, truth):
 def test_pipeline_with_the_vlm_matcher_over_http(pair, tmp_path):
     out, gt = pair
     conf = build_config({"matcher": {"backend": "vlm"}, "segmentation": {"backend": "provided"}})
-    parsed = [parse_capture(conf, load_capture(out / role, conf.capture, name=role), Timer(), role) for role in ROLES]
+    parsed = [parse_capture(conf, load_capture(out / role, conf.capture, name=role), role) for role in ROLES]
     truth = true_pairs(parsed, gt)
     answers, found = build_script(conf, parsed, truth)
     assert len(found) >= 3
@@ -92,5 +92,9 @@ def test_pipeline_with_the_vlm_matcher_over_http(pair, tmp_path):
     assert err.registered, err
     doc = json.loads((tmp_path / "correspondence.json").read_text())
     assert sorted(map(tuple, doc["info"]["final"])) == sorted(found)
-    assert all((tmp_path / f).is_file() for q in doc["info"]["queries"] for f in q["images"])
+    (stage_dir,) = (tmp_path / "correspondence").iterdir()  # the stage's artifact, under its key
+    assert all((stage_dir / f).is_file() for q in doc["info"]["queries"] for f in q["images"])
+    # the result's folder carries the Set-of-Marks images too
+    assert {f"set_of_marks_{f.split('/')[-1]}" for q in doc["info"]["queries"] for f in q["images"]} == {
+        p.name for p in tmp_path.glob("set_of_marks_*.jpg")}
     assert all(q["reply"]["model"] for q in doc["info"]["queries"])

@@ -24,7 +24,7 @@ from jobs.records import TERMINAL, JobRecords, job_key, now_iso
 from jobs.metrics import record_stage
 from jobs.settings import get_settings
 from jobs.store import LocalStore
-from workers.stages import BY_NAME, StageContext
+from prose.chain import BY_NAME, Stage, StageInputs
 
 log = logging.getLogger("prose.worker")
 
@@ -48,19 +48,24 @@ def _fault_hold(stage: str) -> None:
         time.sleep(float(seconds))
 
 
-def _resolver(store: LocalStore, plan: list[dict]):
+def _loader(store: LocalStore, plan: list[dict]):
+    """``(stage, role) -> output`` of a job's earlier stages, read from the store by their keys
+    (each artifact loaded once per stage run)."""
     keys = {(e["stage"], e["role"]): e["key"] for e in plan}
+    loaded: dict[tuple[str, str | None], object] = {}
 
-    def inputs(stage: str, role: str | None) -> Path:
-        key = keys.get((stage, role))
-        if key is None:
-            raise RuntimeError(f"stage {stage!r} ({role or 'pair'}) has no artifact in this job")
-        path = store.stage_dir(stage, key)
-        if not path.is_dir():
-            raise RuntimeError(f"artifact of stage {stage!r} ({role or 'pair'}) is missing from the store ({path})")
-        return path
+    def load(stage: str, role: str | None):
+        if (stage, role) not in loaded:
+            key = keys.get((stage, role))
+            if key is None:
+                raise RuntimeError(f"stage {stage!r} ({role or 'pair'}) has no artifact in this job")
+            path = store.stage_dir(stage, key)
+            if not path.is_dir():
+                raise RuntimeError(f"the artifact of stage {stage!r} ({role or 'pair'}) is missing from the store")
+            loaded[(stage, role)] = BY_NAME[stage].output.load(path)
+        return loaded[(stage, role)]
 
-    return inputs, keys
+    return load, keys
 
 
 def run_stage(job_id: str, stage: str, role: str | None) -> dict:
@@ -99,23 +104,39 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
     return {"stage": stage, "role": role, "cached": cached, "duration_s": duration}
 
 
-def _execute(spec, rec: dict, role: str | None, store: LocalStore) -> tuple[dict, bool]:
+def _execute(stage: Stage, rec: dict, role: str | None, store: LocalStore) -> tuple[dict, bool]:
     conf = build_config(rec["options"])
-    inputs, keys = _resolver(store, rec["plan"])
-    key = keys[(spec.name, role)]
-    if spec.shared and store.has_stage(spec.name, key):
+    load, keys = _loader(store, rec["plan"])
+    key = keys[(stage.name, role)]
+    if stage.shared and store.has_stage(stage.name, key):
         return {}, True
-    _fault_hold(spec.name)
-    upload = Path(_upload_path(rec, role)) if spec.name == "decode" else None
-    if spec.shared:
-        with store.publish_stage(spec.name, key) as out:
-            ctx = StageContext(conf, role, out, inputs, upload, rec)
-            spec.run(ctx)
+    _fault_hold(stage.name)
+    upload = Path(_upload_path(rec, role)) if stage.name == "decode" else None
+    if stage.shared:
+        inputs = StageInputs(conf, role, load, rec["kind"], upload)
+        with store.publish_stage(stage.name, key) as out:
+            stage.run(inputs).save(out)
     else:
         rec = JobRecords(get_current_job().connection).get(rec["id"]) or rec  # fresh timings
-        ctx = StageContext(conf, role, store.job_dir(rec["id"], create=True), inputs, upload, rec)
-        spec.run(ctx)
-    return ctx.info, False
+        inputs = StageInputs(conf, role, load, rec["kind"], upload, timings(rec))
+        stage.run(inputs).save(store.job_dir(rec["id"], create=True))
+    return inputs.info, False
+
+
+def timings(rec: dict) -> dict:
+    """Seconds per stage from the job's progress (``timings_s`` of the result document):
+    ``{role: {stage: s}}`` for capture stages, ``{stage: s}`` for pair stages, and ``total``
+    (since submission)."""
+    out: dict = {}
+    for entry in rec["progress"]:
+        if entry.get("duration_s") is None or entry.get("skipped") or entry["stage"] == "finalize":
+            continue
+        if entry["role"] is None:
+            out[entry["stage"]] = entry["duration_s"]
+        else:
+            out.setdefault(entry["role"], {})[entry["stage"]] = entry["duration_s"]
+    out["total"] = round(time.time() - float(rec["created_at_ts"]), 4)
+    return out
 
 
 def _upload_path(rec: dict, role: str) -> str:

@@ -36,7 +36,7 @@ import numpy as np
 
 from prose.config import ConfigError
 
-CAPTURE_STAGES = ("load", "geometry", "segmentation", "fusion")
+CAPTURE_STAGES = ("decode", "geometry", "segmentation", "fusion")
 
 
 @dataclass(frozen=True)
@@ -237,7 +237,7 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
     """PROSE on one pair: errors, per-stage seconds, peak RSS, correspondence counts (every
     reported correspondence, and those supporting the returned transform)."""
     from prose.eval.metrics import correspondence_counts, gt_node_pairs, pair_error
-    from prose.pipeline import register_pair
+    from prose.chain import register_pair
 
     result = register_pair(method_config(config_path, preset, override), pair["reference"], pair["source"])
     doc = result.document

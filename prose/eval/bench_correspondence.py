@@ -47,14 +47,13 @@ def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, s
     from prose.io.capture import load_capture
     from prose.config import load_config
     from prose.eval.metrics import correspondence_counts, gt_node_pairs, pair_error
-    from prose.pipeline import Timer, parse_capture
+    from prose.chain import parse_capture
     from prose.eval.synth import SynthConfig, render_pair
 
     pair_dir = Path(out) / f"pair-{seed}"
     gt = render_pair(pair_dir, seed, SynthConfig(**synth_options))
     conf = load_config(config_path, preset)
-    timer = Timer()
-    parsed = [parse_capture(conf, load_capture(pair_dir / role, conf.capture, name=role), timer, role)
+    parsed = [parse_capture(conf, load_capture(pair_dir / role, conf.capture, name=role), role)
               for role in ("reference", "source")]
     ref_graph, src_graph = (p.fusion.graph for p in parsed)
     T_gt = np.asarray(gt["T_ref_src"])

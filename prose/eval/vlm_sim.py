@@ -114,7 +114,7 @@ class SimulatedVLM:
 
     @classmethod
     def from_captures(cls, conf: SimulatorConfig, reference, source) -> "SimulatedVLM":
-        """From two ``prose.pipeline.ParsedCapture`` whose captures carry GT masks."""
+        """From two ``prose.stages.parsed.ParsedCapture`` whose captures carry GT masks."""
         truth = {}
         for role, parsed in (("reference", reference), ("source", source)):
             if parsed.capture.masks is None:

@@ -28,7 +28,7 @@ import numpy as np
 from PIL import Image
 
 from prose.config import CaptureConfig
-from prose.io.artifacts import read_npz, write_json, write_npz
+from prose.io.artifacts import read_npy, write_json, write_npy
 
 #: OpenGL camera axes (x right, y up, z back) -> OpenCV (x right, y down, z forward).
 #: Version of the decode artifact (``Capture.save``).
@@ -119,12 +119,13 @@ class Capture:
         return self.depths is not None and self.intrinsics is not None and self.cam_to_world is not None
 
     def save(self, directory: str | Path) -> None:
-        """The decode stage's artifact: ``capture.npz`` (images and whichever of the optional arrays
-        the capture has) + ``capture.json`` (names, kind, metric, frame names, instance names)."""
+        """The decode stage's artifact: ``capture.json`` (name, kind, metric, frame and instance
+        names, which arrays are present) and one ``<array>.npy`` per array the capture has."""
         directory = Path(directory)
         arrays = {"images": self.images}
         arrays.update({k: getattr(self, k) for k in _OPTIONAL_ARRAYS if getattr(self, k) is not None})
-        write_npz(directory / "capture.npz", **arrays)
+        for key, array in arrays.items():
+            write_npy(directory / f"{key}.npy", array)
         write_json(directory / "capture.json", {
             "schema_version": ARTIFACT_VERSION, "name": self.name, "path": self.path, "kind": self.kind,
             "frame_names": list(self.frame_names), "metric": bool(self.metric),
@@ -134,10 +135,10 @@ class Capture:
 
     @classmethod
     def load(cls, directory: str | Path) -> "Capture":
-        """The :class:`Capture` written by :meth:`save`."""
+        """The :class:`Capture` written by :meth:`save`, its arrays memory-mapped (read-only)."""
         directory = Path(directory)
         meta = json.loads((directory / "capture.json").read_text())
-        arrays = read_npz(directory / "capture.npz")
+        arrays = {key: read_npy(directory / f"{key}.npy") for key in meta["arrays"]}
         return cls(meta["name"], meta["path"], meta["kind"], arrays["images"], list(meta["frame_names"]),
                    instance_names={int(k): v for k, v in meta["instance_names"].items()}, metric=meta["metric"],
                    **{k: arrays.get(k) for k in _OPTIONAL_ARRAYS})

@@ -12,32 +12,42 @@
                       "score", "consistent", "selected"}],
  "scene_graphs": {"reference": SceneGraph, "source": SceneGraph},
  "inputs": {"reference": {...}, "source": {...}},
- "timings_s": {"reference": {"load", "geometry", "segmentation", "fusion"}, "source": {...},
-               "correspondence", "registration", "total"},
+ "timings_s": {"reference": {"decode", "geometry", ["listing",] "segmentation", "fusion"},
+               "source": {...}, "correspondence", "registration", "total"},
  "backends": {"geometry", "segmentation", "matcher", "descriptor"}}
 ```
 Scene graphs follow ``prose.stages.scene_graph.SceneGraph.to_json``. Node ids are the fused ids.
 The transform and the scene graphs are in the captures' own frames: where geometry rescaled a
 non-metric RGB-D bundle (``inputs.*.capture_scale`` != 1, the camera-height prior), they are
 mapped back (the registration artifact stays in the rescaled geometry frames).
+
+The finalize stage's output is a :class:`Result` (a registration) or a :class:`ScanResult` (one
+capture parsed for reuse); ``save`` writes the files a job folder (or ``prose register
+--artifacts``) holds: ``result.json``, ``<role>_scene_graph.json``, ``<role>_cloud.ply`` (the
+downsampled cloud in the capture's own frame), ``correspondence.json`` and ``registration.json``
+(with ``selected`` marks), and the VLM matcher's ``set_of_marks_*.jpg``; a scan writes
+``scan.json``, ``reference_scene_graph.json`` and ``reference_cloud.ply``.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from prose import __version__
 from prose.config import PipelineConfig
-
-if TYPE_CHECKING:
-    from prose.stages.correspondence.matching import Correspondences
-    from prose.pipeline import ParsedCapture
-    from prose.stages.registration.core import Registration
+from prose.io.artifacts import write_bytes, write_json
+from prose.io.ply import read_ply, write_ply
+from prose.stages.correspondence.matching import Correspondences
+from prose.stages.parsed import ParsedCapture
+from prose.stages.registration.core import Registration, scale_graph
 
 SCHEMA = "prose.result/1"
+ROLES = ("reference", "source")
 
 
 def transform_json(matrix: np.ndarray, scale: float = 1.0, scale_estimated: bool = False) -> dict:
@@ -53,14 +63,16 @@ def transform_json(matrix: np.ndarray, scale: float = 1.0, scale_estimated: bool
     }
 
 
-def _input_json(parsed: "ParsedCapture") -> dict:
+def input_json(parsed: ParsedCapture) -> dict:
+    """The ``inputs.<role>`` block: what the capture was and how much geometry it gave."""
     cap, geo = parsed.capture, parsed.geometry
     return {"kind": cap.kind, "n_frames": cap.n_frames, "image_size": list(cap.image_size),
             "metric": bool(geo.metric), "capture_scale": geo.capture_scale, "n_points": int(len(geo.points)),
             "n_points_downsampled": int(len(geo.down_points)), "fusion": parsed.fusion.stats}
 
 
-def to_capture_frames(matrix: np.ndarray, scale: float, reference_scale: float, source_scale: float) -> tuple[np.ndarray, float]:
+def to_capture_frames(matrix: np.ndarray, scale: float, reference_scale: float,
+                      source_scale: float) -> tuple[np.ndarray, float]:
     """A source -> reference similarity between the geometries (``[[s R, t], [0, 1]]``) expressed
     between the captures' own frames, given each geometry's ``capture_scale`` f (geometry =
     capture x f): ``diag(1/f_ref) @ T @ diag(f_src)``, scale ``s f_src / f_ref``."""
@@ -70,22 +82,26 @@ def to_capture_frames(matrix: np.ndarray, scale: float, reference_scale: float, 
     return out, float(scale) * source_scale / reference_scale
 
 
-def graph_in_capture_frame(parsed: "ParsedCapture") -> dict:
+def graph_in_capture_frame(parsed: ParsedCapture) -> dict:
     """The capture's scene graph JSON in its own frame (lengths divided by ``capture_scale``)."""
-    graph, f = parsed.fusion.graph, parsed.geometry.capture_scale
-    if f != 1.0:
-        from prose.stages.registration.core import scale_graph
-
-        graph = scale_graph(graph, 1.0 / f)
-    return graph.to_json()
+    graph, f = parsed.graph, parsed.geometry.capture_scale
+    return (graph if f == 1.0 else scale_graph(graph, 1.0 / f)).to_json()
 
 
-def build_result(conf: PipelineConfig, reference: "ParsedCapture", source: "ParsedCapture",
-                 corr: "Correspondences", reg: "Registration", timings: dict) -> dict:
+def cloud_in_capture_frame(parsed: ParsedCapture) -> tuple[np.ndarray, np.ndarray]:
+    """The downsampled cloud (points, colours) in the capture's own frame."""
+    geo = parsed.geometry
+    return geo.down_points / np.float32(geo.capture_scale), geo.down_colors
+
+
+def build_result(conf: PipelineConfig, reference: ParsedCapture, source: ParsedCapture,
+                 corr: Correspondences, reg: Registration, timings: dict) -> dict:
+    """The ``prose.result/1`` document (module docstring)."""
     reg_doc = reg.to_json()
     matrix, scale = reg.transform, reg.scale
     if reg.valid:
-        matrix, scale = to_capture_frames(matrix, scale, reference.geometry.capture_scale, source.geometry.capture_scale)
+        matrix, scale = to_capture_frames(matrix, scale, reference.geometry.capture_scale,
+                                          source.geometry.capture_scale)
     return {
         "schema": SCHEMA,
         "prose_version": __version__,
@@ -95,8 +111,73 @@ def build_result(conf: PipelineConfig, reference: "ParsedCapture", source: "Pars
         "registration": {k: reg_doc[k] for k in ("method", "score", "winner", "hypotheses") if k in reg_doc},
         "correspondences": [m.to_json() for m in corr.matches],
         "scene_graphs": {"reference": graph_in_capture_frame(reference), "source": graph_in_capture_frame(source)},
-        "inputs": {"reference": _input_json(reference), "source": _input_json(source)},
+        "inputs": {"reference": input_json(reference), "source": input_json(source)},
         "timings_s": timings,
         "backends": {"geometry": conf.geometry.backend, "segmentation": conf.segmentation.backend,
                      "matcher": conf.matcher.backend, "descriptor": conf.registration.descriptor},
     }
+
+
+@dataclass
+class Result:
+    """A registration's outputs: the document and the files beside it (module docstring).
+    ``clouds``: role -> (points, colours) in the capture's own frame."""
+
+    document: dict
+    clouds: dict[str, tuple[np.ndarray, np.ndarray]]
+    correspondences: Correspondences
+    registration: Registration
+    images: dict[str, bytes] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def build(cls, conf: PipelineConfig, parsed: dict[str, ParsedCapture], corr: Correspondences,
+              reg: Registration, timings: dict) -> "Result":
+        """``selected`` marks the correspondences that support the returned transform."""
+        corr.mark_selected(reg.supporting_pairs if reg.valid else [])
+        document = build_result(conf, parsed["reference"], parsed["source"], corr, reg, timings)
+        images = {f"set_of_marks_{Path(name).name}": data for name, data in corr.images.items()}
+        return cls(document, {r: cloud_in_capture_frame(parsed[r]) for r in ROLES}, corr, reg, images)
+
+    def save(self, directory: str | Path) -> None:
+        directory = Path(directory)
+        for role in ROLES:
+            write_ply(directory / f"{role}_cloud.ply", *self.clouds[role])
+            write_json(directory / f"{role}_scene_graph.json", self.document["scene_graphs"][role])
+        write_json(directory / "correspondence.json", self.correspondences.to_json())
+        self.registration.save(directory)
+        for name, data in self.images.items():
+            write_bytes(directory / name, data)
+        write_json(directory / "result.json", self.document)
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "Result":
+        directory = Path(directory)
+        corr = Correspondences.from_json(json.loads((directory / "correspondence.json").read_text()))
+        images = {p.name: p.read_bytes() for p in sorted(directory.glob("set_of_marks_*.jpg"))}
+        return cls(json.loads((directory / "result.json").read_text()),
+                   {r: read_ply(directory / f"{r}_cloud.ply") for r in ROLES}, corr,
+                   Registration.load(directory), images)
+
+
+@dataclass
+class ScanResult:
+    """A scan's outputs: ``scan.json`` (the scene graph and what the capture was) and the cloud."""
+
+    document: dict
+    cloud: tuple[np.ndarray, np.ndarray]
+
+    @classmethod
+    def build(cls, parsed: ParsedCapture) -> "ScanResult":
+        info = {k: v for k, v in input_json(parsed).items() if k not in ("n_points", "capture_scale")}
+        return cls({"scene_graph": graph_in_capture_frame(parsed), "input": info}, cloud_in_capture_frame(parsed))
+
+    def save(self, directory: str | Path) -> None:
+        directory = Path(directory)
+        write_ply(directory / "reference_cloud.ply", *self.cloud)
+        write_json(directory / "reference_scene_graph.json", self.document["scene_graph"])
+        write_json(directory / "scan.json", self.document)
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "ScanResult":
+        directory = Path(directory)
+        return cls(json.loads((directory / "scan.json").read_text()), read_ply(directory / "reference_cloud.ply"))

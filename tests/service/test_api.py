@@ -110,7 +110,7 @@ def test_registration_end_to_end(done_job, pair):
     assert states[("reference", "listing")]["skipped"] is True  # no listing section / backend off
     assert states[("reference", "geometry")]["queue"] == "gpu" and states[(None, "registration")]["queue"] == "cpu"
     assert set(doc["timings_s"]) == {"reference", "source", "correspondence", "registration", "total"}
-    assert set(doc["timings_s"]["source"]) == {"load", "geometry", "segmentation", "fusion"}
+    assert set(doc["timings_s"]["source"]) == {"decode", "geometry", "segmentation", "fusion"}
 
 
 def test_result_and_artifacts(svc, done_job):

@@ -120,7 +120,7 @@ def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures
     ``appearance`` backend searches the relative scale when either is False.
 
     The VLM backends (``vlm``, ``simulated``; ``prose.stages.correspondence.vlm_matching``) render from the captures:
-    ``captures`` = (reference, source) ``prose.pipeline.ParsedCapture``; ``vlm_conf``: the
+    ``captures`` = (reference, source) ``prose.stages.parsed.ParsedCapture``; ``vlm_conf``: the
     ``vlm`` section; ``vlm``: an answering VLM to use instead of the backend's own. The rendered
     images travel in ``Correspondences.images``.
     """

@@ -522,7 +522,7 @@ def run_coroutine(coro):
 
 
 def run(conf: MatcherConfig, vlm_conf: VLMConfig, reference, source, vlm: VLM | None = None) -> Correspondences:
-    """Correspondences of two parsed captures (``prose.pipeline.ParsedCapture``) by VLM queries.
+    """Correspondences of two parsed captures (``prose.stages.parsed.ParsedCapture``) by VLM queries.
 
     ``vlm``: who answers (default: the configured backend's, built here and closed after). The
     rendered images are returned in ``Correspondences.images`` (written by its ``save``).

@@ -1,0 +1,348 @@
+"""The PROSE chain, declared once: every stage, what it reads, what it writes, which queue runs
+it and which configuration sections it depends on (:data:`STAGES`).
+
+Two runners execute this one table:
+
+- in process (``prose register``, :func:`register_pair`): the stages in table order, their outputs
+  kept in memory and, with an artifact folder, saved to and reused from ``<folder>/<stage>/<key>/``;
+- as queued jobs (the service): one RQ job per stage and capture (``workers.run.run_stage``),
+  reading and writing the same keys in the shared store.
+
+Each stage's runner takes a :class:`StageInputs` and returns its output object, which has
+``save(directory)`` / ``load(directory)`` (``docs/artifacts.md``). ``scope="capture"`` stages run
+once per capture and read the same capture's earlier outputs; ``scope="pair"`` stages read both
+captures' outputs and earlier pair stages. A stage's key hashes its name, its configuration
+sections and its inputs' keys (an upload's digest for ``decode``), so the same inputs and
+configuration give the same key, wherever they ran.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from prose.config import ConfigError, PipelineConfig
+from prose.io.artifacts import ArtifactCache
+from prose.io.capture import Capture, load_capture, probe_capture
+from prose.io.result import ROLES, Result, ScanResult
+from prose.stages import fusion, geometry, listing, segmentation
+from prose.stages.correspondence import matching
+from prose.stages.correspondence.matching import Correspondences
+from prose.stages.fusion import Fusion
+from prose.stages.geometry import Geometry
+from prose.stages.listing import Listing
+from prose.stages.parsed import ParsedCapture
+from prose.stages.registration import core as registration
+from prose.stages.registration import descriptors
+from prose.stages.registration.core import Registration
+from prose.stages.segmentation import Segmentation
+
+Queue = Literal["gpu", "vlm", "cpu"]
+#: The queues of the table: ``gpu`` (geometry and segmentation models), ``vlm`` (stages that wait
+#: on the VLM server), ``cpu`` (everything else).
+QUEUES: tuple[Queue, ...] = ("gpu", "vlm", "cpu")
+Kind = Literal["registration", "scan"]
+#: Bump when a runner's output format changes, so older artifacts are not reused.
+KEY_VERSION = "2"
+
+
+@dataclass
+class StageInputs:
+    """What a runner sees: the configuration, its capture (``role``; None for pair stages), the
+    outputs of earlier stages (``get``), and, for ``decode``, the upload; ``info`` is reported
+    with the stage's progress; ``timings`` (finalize) are the seconds each stage took."""
+
+    conf: PipelineConfig
+    role: str | None
+    load: Callable[[str, str | None], Any]
+    kind: Kind = "registration"
+    upload: Path | None = None
+    timings: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+    def get(self, stage: str, role: str | None = None) -> Any:
+        """The output of ``stage`` for ``role`` (default: this stage's own capture)."""
+        return self.load(stage, role or self.role)
+
+    def parsed(self, role: str) -> ParsedCapture:
+        return ParsedCapture(self.get("decode", role), self.get("geometry", role), self.get("fusion", role))
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    queue: Queue
+    scope: Literal["capture", "pair"]
+    needs: tuple[str, ...]
+    config: tuple[str, ...]          # PipelineConfig sections whose fingerprint enters the key
+    output: type | None              # has save(dir) / load(dir); None: never read by a later stage
+    run: Callable[[StageInputs], Any]
+    enabled: Callable[[PipelineConfig], bool] = lambda conf: True
+    shared: bool = True              # False: the job's own outputs, never reused by another job
+
+
+# --------------------------------------------------------------------------- runners
+
+
+def run_decode(i: StageInputs) -> Capture:
+    capture = load_capture(i.upload, i.conf.capture, name=i.role)
+    geometry.check(capture.kind, capture.has_depth, i.conf.geometry)
+    segmentation.check(str(i.upload), capture.masks is not None, i.conf.segmentation)
+    i.info.update(n_frames=capture.n_frames, kind=capture.kind)
+    return capture
+
+
+def run_geometry(i: StageInputs) -> Geometry:
+    geo = geometry.run(i.conf.geometry, i.get("decode"))
+    i.info.update(n_points=int(len(geo.down_points)))
+    return geo
+
+
+def listing_enabled(conf: PipelineConfig) -> bool:
+    return conf.listing.backend != "off"
+
+
+def run_listing(i: StageInputs) -> Listing:
+    listed = listing.run(i.conf.listing, i.conf.vlm, i.get("decode"))
+    i.info.update(n_names=len(listed.names), failed_batches=len(listed.failures))
+    return listed
+
+
+def run_segmentation(i: StageInputs) -> Segmentation:
+    names = i.get("listing").names if listing_enabled(i.conf) else None
+    seg = segmentation.run(i.conf.segmentation, i.get("decode"), i.get("geometry"), names=names)
+    i.info.update(n_instances=len(seg.names))
+    return seg
+
+
+def run_fusion(i: StageInputs) -> Fusion:
+    fused = fusion.run(i.conf.fusion, i.get("geometry"), i.get("segmentation"))
+    i.info.update(n_nodes=len(fused.graph.nodes))
+    return fused
+
+
+def run_correspondence(i: StageInputs) -> Correspondences:
+    parsed = [i.parsed(r) for r in ROLES]
+    corr = matching.run(i.conf.matcher, parsed[0].graph, parsed[1].graph, captures=tuple(parsed),
+                        vlm_conf=i.conf.vlm, metric=(parsed[0].geometry.metric, parsed[1].geometry.metric))
+    i.info.update(n_matches=len(corr.matches))
+    return corr
+
+
+def run_registration(i: StageInputs) -> Registration:
+    geos = [i.get("geometry", r) for r in ROLES]
+    reg = registration.register(i.get("fusion", "reference").graph, i.get("fusion", "source").graph,
+                                geos[0].down_points, geos[1].down_points, i.get("correspondence").candidate_pairs,
+                                i.conf.registration, metric=(geos[0].metric, geos[1].metric))
+    i.info.update(valid=bool(reg.valid), method=reg.method)
+    return reg
+
+
+def run_finalize(i: StageInputs) -> Result | ScanResult:
+    """The job's own outputs (:mod:`prose.io.result`): a registration's result document, or a
+    scan's summary of the reference capture."""
+    if i.kind == "scan":
+        return ScanResult.build(i.parsed("reference"))
+    result = Result.build(i.conf, {r: i.parsed(r) for r in ROLES}, i.get("correspondence"),
+                          i.get("registration"), i.timings)
+    i.info.update(valid=result.document["valid"])
+    return result
+
+
+STAGES: tuple[Stage, ...] = (
+    Stage("decode", "cpu", "capture", (), ("capture",), Capture, run_decode),
+    Stage("geometry", "gpu", "capture", ("decode",), ("geometry",), Geometry, run_geometry),
+    Stage("listing", "vlm", "capture", ("decode", "geometry"), ("listing", "vlm"), Listing, run_listing,
+          enabled=listing_enabled),
+    Stage("segmentation", "gpu", "capture", ("decode", "geometry", "listing"), ("segmentation",), Segmentation,
+          run_segmentation),
+    Stage("fusion", "cpu", "capture", ("geometry", "segmentation"), ("fusion",), Fusion, run_fusion),
+    Stage("correspondence", "vlm", "pair", ("decode", "geometry", "fusion"), ("matcher", "vlm"), Correspondences,
+          run_correspondence),
+    Stage("registration", "cpu", "pair", ("geometry", "fusion", "correspondence"), ("registration",),
+          Registration, run_registration),
+    Stage("finalize", "cpu", "pair", ("decode", "geometry", "fusion", "correspondence", "registration"), (),
+          None, run_finalize, shared=False),
+)
+BY_NAME = {s.name: s for s in STAGES}
+CAPTURE_STAGES = tuple(s for s in STAGES if s.scope == "capture")
+PAIR_STAGES = tuple(s for s in STAGES if s.scope == "pair")
+
+
+# --------------------------------------------------------------------------- admission and keys
+
+
+def check(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
+    """Probe every upload and refuse, before any stage runs, one the configured backends cannot
+    use (CaptureError), and a configuration whose stages do not fit together or cannot run here
+    (ConfigError)."""
+    if conf.segmentation.backend == "sam3" and not listing_enabled(conf):
+        raise ConfigError("segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend "
+                          "is 'off'; set listing.backend to 'vlm' (and the vlm section to your server)")
+    descriptors.check(conf.registration)
+    for path in paths.values():
+        info = probe_capture(path, conf.capture)
+        geometry.check(info.kind, info.has_depth, conf.geometry)
+        segmentation.check(str(path), info.has_masks, conf.segmentation)
+
+
+def stage_key(stage: Stage, conf: PipelineConfig, input_keys: list[str]) -> str:
+    """Hash of the stage, its configuration sections and its inputs' keys."""
+    sections = [getattr(conf, s).fingerprint() for s in stage.config]
+    blob = json.dumps([stage.name, KEY_VERSION, sections, input_keys])
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+def capture_keys(conf: PipelineConfig, upload_digest: str) -> dict[str, str | None]:
+    """Key of every capture stage of one capture (None: the stage is disabled)."""
+    keys: dict[str, str | None] = {}
+    for stage in CAPTURE_STAGES:
+        if not stage.enabled(conf):
+            keys[stage.name] = None
+            continue
+        inputs = [upload_digest] if stage.name == "decode" else [keys[n] or f"off:{n}" for n in stage.needs]
+        keys[stage.name] = stage_key(stage, conf, inputs)
+    return keys
+
+
+def pair_keys(conf: PipelineConfig, role_keys: dict[str, dict[str, str | None]]) -> dict[str, str | None]:
+    """Key of every pair stage, from both captures' keys (None: disabled, or not shared)."""
+    keys: dict[str, str | None] = {}
+    for stage in PAIR_STAGES:
+        inputs: list[str] = []
+        for need in stage.needs:
+            if BY_NAME[need].scope == "capture":
+                inputs += [role_keys[r][need] or f"off:{need}" for r in ROLES]
+            else:
+                inputs.append(keys[need] or f"off:{need}")
+        keys[stage.name] = stage_key(stage, conf, inputs) if stage.enabled(conf) and stage.shared else None
+    return keys
+
+
+def upload_digest(path: str | Path) -> str:
+    """sha256 of an upload as the service computes it while streaming (a file's bytes); a folder
+    hashes its files' relative paths and contents, in sorted order."""
+    path = Path(path)
+    digest = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    for file in files:
+        if file is not path:
+            digest.update(file.relative_to(path).as_posix().encode() + b"\0")
+        with open(file, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(chunk)
+    return digest.hexdigest()
+
+
+def steps(conf: PipelineConfig, kind: Kind) -> list[tuple[Stage, str | None]]:
+    """The (stage, role) runs of a ``kind`` job in table order: each enabled capture stage per
+    capture (the reference only for a scan), then the pair stages once (role None); a scan ends
+    with finalize, run for its reference."""
+    roles = ("reference",) if kind == "scan" else ROLES
+    out: list[tuple[Stage, str | None]] = []
+    for stage in STAGES:
+        if not stage.enabled(conf):
+            continue
+        if stage.scope == "capture":
+            out += [(stage, role) for role in roles]
+        elif kind == "registration":
+            out.append((stage, None))
+        elif stage.name == "finalize":
+            out.append((stage, "reference"))
+    return out
+
+
+# --------------------------------------------------------------------------- the in-process runner
+
+
+@dataclass
+class PairResult:
+    """What :func:`register_pair` returns: every stage's output and the result document."""
+
+    reference: ParsedCapture
+    source: ParsedCapture
+    correspondences: Correspondences
+    registration: Registration
+    timings: dict
+    document: dict
+
+
+class LocalRun:
+    """Runs the table in this process. Outputs stay in memory; with ``cache`` each shared stage's
+    output is also saved under its key, and a key already there is loaded instead of computed."""
+
+    def __init__(self, conf: PipelineConfig, keys: dict[str, dict[str, str | None]],
+                 uploads: dict[str, Path], cache: ArtifactCache | None = None):
+        self.conf, self.keys, self.uploads, self.cache = conf, keys, uploads, cache
+        self.outputs: dict[tuple[str, str | None], Any] = {}
+        self.timings: dict = {}
+        self.cached: list[tuple[str, str | None]] = []
+
+    def load(self, stage: str, role: str | None) -> Any:
+        return self.outputs[(stage, role)]
+
+    def run(self, stage: Stage, role: str | None, kind: Kind = "registration") -> Any:
+        key = self.keys["pair" if role is None else role].get(stage.name)
+        start = time.perf_counter()
+        if self.cache is not None and key is not None and stage.output is not None and self.cache.has(stage.name, key):
+            out = stage.output.load(self.cache.path(stage.name, key))
+            self.cached.append((stage.name, role))
+        else:
+            inputs = StageInputs(self.conf, role, self.load, kind, self.uploads.get(role or ""), self.timings)
+            out = stage.run(inputs)
+            if self.cache is not None and key is not None and stage.shared:
+                with self.cache.publish(stage.name, key) as staging:
+                    out.save(staging)
+        self.outputs[(stage.name, role)] = out
+        seconds = round(time.perf_counter() - start, 4)
+        if stage.scope == "capture":
+            self.timings.setdefault(role, {})[stage.name] = seconds
+        elif stage.name != "finalize":
+            self.timings[stage.name] = seconds
+        return out
+
+
+def plan_keys(conf: PipelineConfig, digests: dict[str, str]) -> dict[str, dict[str, str | None]]:
+    """Every stage's key of a registration of the uploads with these digests."""
+    keys = {role: capture_keys(conf, digests[role]) for role in digests}
+    if set(digests) == set(ROLES):
+        keys["pair"] = pair_keys(conf, keys)
+    return keys
+
+
+def register_pair(conf: PipelineConfig, reference: str | Path, source: str | Path,
+                  artifacts: str | Path | None = None) -> PairResult:
+    """Register ``source`` onto ``reference`` in this process. With ``artifacts``, every stage's
+    output is kept in ``<artifacts>/<stage>/<key>/`` (and reused from there by a later run on the
+    same inputs and configuration), and the result's files are written into ``artifacts``."""
+    start = time.perf_counter()
+    uploads = {"reference": Path(reference), "source": Path(source)}
+    check(conf, uploads)
+    keys = plan_keys(conf, {role: upload_digest(p) for role, p in uploads.items()})
+    out = Path(artifacts) if artifacts is not None else None
+    local = LocalRun(conf, keys, uploads, ArtifactCache(out) if out is not None else None)
+    *parsing, (finalize, _) = steps(conf, "registration")
+    for stage, role in parsing:
+        local.run(stage, role)
+    local.timings["total"] = round(time.perf_counter() - start, 4)
+    result: Result = local.run(finalize, None)
+    if out is not None:
+        result.save(out)
+    parsed = [ParsedCapture(local.load("decode", r), local.load("geometry", r), local.load("fusion", r))
+              for r in ROLES]
+    return PairResult(*parsed, result.correspondences, result.registration, local.timings, result.document)
+
+
+def parse_capture(conf: PipelineConfig, capture: Capture, role: str = "reference") -> ParsedCapture:
+    """The capture stages of one already decoded capture, in this process (no cache)."""
+    local = LocalRun(conf, {role: {}}, {})
+    local.outputs[("decode", role)] = capture
+    for stage in CAPTURE_STAGES[1:]:
+        if stage.enabled(conf):
+            local.run(stage, role)
+    return ParsedCapture(capture, local.outputs[("geometry", role)], local.outputs[("fusion", role)])
