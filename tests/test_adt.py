@@ -36,9 +36,9 @@ from prose.io.adt import (
     split_windows,
     write_sequence,
 )
-from prose.io.capture import CaptureConfig, load_capture, sample_by_time
+from prose.io.capture import load_capture, sample_by_time
 from prose.cli import main
-from prose.config import GeometryConfig, SegmentationConfig
+from prose.config import CaptureConfig, GeometryConfig, SegmentationConfig
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 

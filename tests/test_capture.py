@@ -586,7 +586,7 @@ def test_symlink_out_of_folder_bundle(bundle: Path, tmp_path: Path) -> None:
 
 
 def test_oversized_metadata(bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("prose.io.capture._MAX_JSON_BYTES", 100)
+    monkeypatch.setattr("prose.io.capture.archive._MAX_JSON_BYTES", 100)
     with fails("room/transforms.json", "larger than the 100 accepted for metadata"):
         probe_capture(bundle)
 

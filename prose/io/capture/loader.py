@@ -1,0 +1,64 @@
+"""The two entry points: :func:`probe_capture` (what an upload is, nothing decoded) and
+:func:`load_capture` (the validated :class:`Capture`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from prose.config import CaptureConfig
+from prose.io.capture.archive import _open_source
+from prose.io.capture.bundle import _ImagesPlan, _plan
+from prose.io.capture.model import IMAGE_SUFFIXES, SUPPORTED, VIDEO_SUFFIXES, Capture, CaptureError, CaptureInfo
+from prose.io.capture.pixels import _decode_bundle, _read_rgb_stack
+from prose.io.capture.video import _check_video_header, _is_video, _load_video
+
+def probe_capture(path: str | Path, conf: CaptureConfig | None = None) -> CaptureInfo:
+    """Kind, depth presence and frame count of an upload; validates the container, decodes nothing.
+
+    Checks everything that needs no pixels: archive safety and size, ``transforms.json``
+    structure, intrinsics, rigid poses, referenced files present, depth on all frames or none,
+    frame count after sampling. Raises :class:`CaptureError`.
+    """
+    conf = conf or CaptureConfig()
+    path = _upload_path(path)
+    if _is_video(path):
+        _check_video_header(path)
+        return CaptureInfo(str(path), "video", has_depth=False, n_frames=None)
+    with _open_source(path, conf, extract=False) as source:
+        plan = _plan(source, conf)
+    if isinstance(plan, _ImagesPlan):
+        return CaptureInfo(str(path), "images", has_depth=False, n_frames=len(plan.files))
+    return CaptureInfo(str(path), "bundle", plan.has_depth, len(plan.frames), plan.has_masks, plan.metric)
+
+
+def load_capture(path: str | Path, conf: CaptureConfig | None = None, name: str | None = None) -> Capture:
+    """Load and validate an upload into memory; raises :class:`CaptureError`.
+
+    ``name`` defaults to the folder name or the file name without its suffix. A ``.zip`` is
+    extracted into a temporary directory that is removed before this returns (or raises).
+    """
+    conf = conf or CaptureConfig()
+    path = _upload_path(path)
+    name = name or (path.name if path.is_dir() else path.stem)
+    if _is_video(path):
+        _check_video_header(path)
+        return _load_video(path, conf, name)
+    with _open_source(path, conf, extract=True) as source:
+        plan = _plan(source, conf)
+        if isinstance(plan, _ImagesPlan):
+            images = _read_rgb_stack(source, plan.files)
+            return Capture(name, str(path), "images", images, list(plan.files), metric=False)
+        return _decode_bundle(plan, source, conf, name, str(path))
+
+
+
+def _upload_path(path: str | Path) -> Path:
+    """The upload as a Path, refused early when missing or of an unsupported kind."""
+    path = Path(path)
+    if not path.exists():
+        raise CaptureError(f"{path}: no such file or directory")
+    suffix = path.suffix.lower()
+    if path.is_dir() or suffix == ".zip" or suffix in VIDEO_SUFFIXES:
+        return path
+    hint = " (a single image is not a capture: upload a folder or .zip of images)" if suffix in IMAGE_SUFFIXES else ""
+    raise CaptureError(f"{path}: unsupported format '{suffix or path.name}'{hint}; supported: {SUPPORTED}")
