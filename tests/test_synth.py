@@ -16,7 +16,10 @@ from PIL import Image
 from scipy.spatial import cKDTree
 
 from prose.config import ConfigError
-from prose.eval.synth import SynthConfig, _furnish_room, _Layout, _rects_overlap, main_synth, render_pair
+from prose.eval.synth import SynthConfig, main_synth, render_pair
+from prose.eval.synth.layout import _Layout, _rects_overlap
+from prose.eval.synth.room import _furnish_room
+from prose.io.capture import load_capture
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 SMALL = dict(width=160, height=120, n_frames=6)
@@ -349,8 +352,6 @@ def test_config_is_validated(tmp_path):
 
 def test_bundles_load_with_the_capture_loader(default_small):
     """The project's own loader reads the bundles as this file's reader does."""
-    from prose.io.capture import load_capture
-
     out, gt = default_small
     for name in ("reference", "source"):
         ours, cap = load_bundle(out / name), load_capture(out / name)
