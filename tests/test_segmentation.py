@@ -123,7 +123,7 @@ def test_provided_masks_from_a_bundle_on_disk(tmp_path):
     from PIL import Image
 
     from prose.io.capture import load_capture
-    from tests.test_capture import H, W, write_bundle, write_json
+    from tests.capture_bundles import H, W, write_bundle, write_json
 
     write_bundle(tmp_path / "b", masks=True)
     extra = np.zeros((H, W), np.uint16)
