@@ -11,6 +11,8 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from prose.config import deep_merge
+
 #: Wall-clock limit of each stage job, seconds (RQ job_timeout); overridable per stage.
 DEFAULT_STAGE_TIMEOUTS_S = {"decode": 600, "geometry": 1800, "listing": 1800, "segmentation": 1800,
                             "fusion": 900, "correspondence": 1800, "registration": 900, "finalize": 300,
@@ -44,13 +46,7 @@ class Settings(BaseSettings):
 
     def with_default_options(self, options: dict) -> dict:
         """``options`` deep-merged onto ``default_options`` (the submission's values win)."""
-        def merge(base: dict, over: dict) -> dict:
-            out = dict(base)
-            for key, value in over.items():
-                out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-            return out
-
-        return merge(self.default_options, options)
+        return deep_merge(self.default_options, options)
 
     def stage_timeout(self, stage: str) -> int:
         return int({**DEFAULT_STAGE_TIMEOUTS_S, **self.stage_timeouts_s}.get(stage, 600))

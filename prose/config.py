@@ -303,11 +303,12 @@ class ConfigError(ValueError):
     """A configuration file or override that cannot be used."""
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+def deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` merged onto ``base``, nested dicts key by key (``over`` wins); neither is modified."""
     out = dict(base)
     for key, value in over.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+            out[key] = deep_merge(out[key], value)
         else:
             out[key] = value
     return out
@@ -319,8 +320,8 @@ def build_config(overrides: dict[str, Any] | None = None, preset: str | None = N
     if preset is not None:
         if preset not in PRESETS:
             raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
-        data = _merge(data, PRESETS[preset])
-    return validate(PipelineConfig, _merge(data, overrides or {}), "configuration")
+        data = deep_merge(data, PRESETS[preset])
+    return validate(PipelineConfig, deep_merge(data, overrides or {}), "configuration")
 
 
 def validate(model: type[BaseModel], data: dict[str, Any], what: str):
@@ -347,7 +348,7 @@ def json_object(text: str | None, what: str) -> dict[str, Any]:
 
 def with_overrides(conf: PipelineConfig, overrides: dict[str, Any]) -> PipelineConfig:
     """``conf`` with a partial configuration merged on (ConfigError naming a bad field)."""
-    return validate(PipelineConfig, _merge(conf.model_dump(mode="json"), overrides), "configuration")
+    return validate(PipelineConfig, deep_merge(conf.model_dump(mode="json"), overrides), "configuration")
 
 
 def load_config(path: str | Path | None, preset: str | None = None) -> PipelineConfig:
