@@ -18,13 +18,13 @@ import math
 
 import redis
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+from rq import Queue, Worker
 
-log = logging.getLogger("prose.eval.metrics")
+from jobs.keys import STAGE_DURATION, STAGE_RUNS, VLM_DURATION, VLM_ERRORS
+from jobs.queues import QUEUES
+
+log = logging.getLogger("prose.metrics")
 BUCKETS = (0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0, math.inf)
-_STAGE_HIST = "prose:metrics:stage_duration"
-_STAGE_RUNS = "prose:metrics:stage_runs"
-_VLM_HIST = "prose:metrics:vlm_duration"
-_VLM_ERRORS = "prose:metrics:vlm_errors"
 
 
 def _observe(pipe, key: str, label: str, seconds: float) -> None:
@@ -37,22 +37,22 @@ def _observe(pipe, key: str, label: str, seconds: float) -> None:
 
 def record_stage(conn: redis.Redis, stage: str, seconds: float, cached: bool) -> None:
     with conn.pipeline() as pipe:
-        _observe(pipe, _STAGE_HIST, stage, seconds)
-        pipe.hincrby(_STAGE_RUNS, f"{stage}|{'cached' if cached else 'computed'}", 1)
+        _observe(pipe, STAGE_DURATION, stage, seconds)
+        pipe.hincrby(STAGE_RUNS, f"{stage}|{'cached' if cached else 'computed'}", 1)
         pipe.execute()
 
 
 def record_vlm(conn: redis.Redis, seconds: float, error_kind: str | None = None) -> None:
     """One VLM request: its latency and, when it failed, the error kind (timeout, http_5xx, ...)."""
     with conn.pipeline() as pipe:
-        _observe(pipe, _VLM_HIST, "all", seconds)
+        _observe(pipe, VLM_DURATION, "all", seconds)
         if error_kind:
-            pipe.hincrby(_VLM_ERRORS, error_kind, 1)
+            pipe.hincrby(VLM_ERRORS, error_kind, 1)
         pipe.execute()
 
 
 def stage_runs(conn: redis.Redis, stage: str) -> dict[str, int]:
-    raw = conn.hgetall(_STAGE_RUNS)
+    raw = conn.hgetall(STAGE_RUNS)
     out = {"computed": 0, "cached": 0}
     for k, v in raw.items():
         name, outcome = k.decode().split("|")
@@ -86,7 +86,7 @@ def _hist_family(name: str, doc: str, label_names: list[str], hists: dict[str, d
 class RedisCollector:
     """Reads the Redis-side series at scrape time; a Redis outage drops them, not the scrape."""
 
-    def __init__(self, conn_factory, queues: tuple[str, ...] = ("gpu", "vlm", "cpu")):
+    def __init__(self, conn_factory, queues: tuple[str, ...] = QUEUES):
         self.conn_factory = conn_factory
         self.queues = queues
 
@@ -97,8 +97,6 @@ class RedisCollector:
             log.warning("metrics: Redis unavailable (%s); queue and stage series omitted", exc)
 
     def _collect(self, conn: redis.Redis):
-        from rq import Queue, Worker
-
         depth = GaugeMetricFamily("prose_queue_depth", "Jobs waiting on each queue.", labels=["queue"])
         workers = GaugeMetricFamily("prose_workers", "Workers listening on each queue.", labels=["queue"])
         all_workers = Worker.all(connection=conn)
@@ -107,16 +105,16 @@ class RedisCollector:
             workers.add_metric([name], sum(name in w.queue_names() for w in all_workers))
         runs = CounterMetricFamily("prose_stage_runs", "Stage jobs done, computed or reused from the store.",
                                    labels=["stage", "outcome"])
-        for k, v in sorted(conn.hgetall(_STAGE_RUNS).items()):
+        for k, v in sorted(conn.hgetall(STAGE_RUNS).items()):
             runs.add_metric(k.decode().split("|"), int(v))
         errors = CounterMetricFamily("prose_vlm_errors", "Failed VLM requests by kind.", labels=["kind"])
-        for k, v in sorted(conn.hgetall(_VLM_ERRORS).items()):
+        for k, v in sorted(conn.hgetall(VLM_ERRORS).items()):
             errors.add_metric([k.decode()], int(v))
-        vlm = _histograms(conn.hgetall(_VLM_HIST))
+        vlm = _histograms(conn.hgetall(VLM_DURATION))
         yield depth
         yield workers
         yield _hist_family("prose_stage_duration_seconds", "Stage job wall time.", ["stage"],
-                           _histograms(conn.hgetall(_STAGE_HIST)))
+                           _histograms(conn.hgetall(STAGE_DURATION)))
         yield runs
         yield _hist_family("prose_vlm_request_duration_seconds", "VLM request latency.", [],
                            vlm or {"all": {"buckets": {}, "count": 0, "sum": 0.0}})

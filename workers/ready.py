@@ -41,11 +41,11 @@ from rq.job import Job, JobStatus
 from rq.registry import DeferredJobRegistry, ReadyJobRegistry
 from rq.serializers import JSONSerializer
 
+from jobs.queues import QUEUES
 from workers.stranded import StrandedTracker
 
 log = logging.getLogger("prose.worker")
 
-QUEUES = ("gpu", "vlm", "cpu")
 #: Hand-off attempts before a dependent is left to :func:`sweep_stalled` (each WatchError means
 #: another worker changed the registry meanwhile, so contention clears within a few attempts).
 HANDOFF_ATTEMPTS = 50

@@ -29,9 +29,10 @@ from rq.job import JobStatus
 from rq.utils import now as rq_now
 from rq.utils import utcformat
 
+from jobs.queues import QUEUES
+
 log = logging.getLogger("prose.worker")
 
-QUEUES = ("gpu", "vlm", "cpu")
 JOB_PREFIX = "rq:job:"
 
 

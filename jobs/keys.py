@@ -1,0 +1,35 @@
+"""Every Redis key the service writes besides RQ's own (``rq:*``), in one place.
+
+- ``prose:job:<id>``, ``prose:job:<id>:progress``: a job or scan record (:mod:`jobs.records`);
+- ``prose:idem:<owner>:<kind>:<sha256 of the Idempotency-Key>``: JSON ``{digest, job_id}``, the
+  job a key created and the digest of its payload (expires with the job record);
+- ``prose:rate:<owner or ip:address>:<minute>``: submissions counted in one minute (expires
+  after two);
+- ``prose:metrics:*``: the worker-side Prometheus series (:mod:`jobs.metrics`).
+"""
+
+from __future__ import annotations
+
+PREFIX = "prose"
+
+#: Hashes of the worker-side metrics (label|bucket -> count, see :mod:`jobs.metrics`).
+STAGE_DURATION = f"{PREFIX}:metrics:stage_duration"
+STAGE_RUNS = f"{PREFIX}:metrics:stage_runs"
+VLM_DURATION = f"{PREFIX}:metrics:vlm_duration"
+VLM_ERRORS = f"{PREFIX}:metrics:vlm_errors"
+
+
+def job_key(job_id: str) -> str:
+    return f"{PREFIX}:job:{job_id}"
+
+
+def progress_key(job_id: str) -> str:
+    return f"{job_key(job_id)}:progress"
+
+
+def idempotency_key(owner: str, kind: str, key_digest: str) -> str:
+    return f"{PREFIX}:idem:{owner}:{kind}:{key_digest}"
+
+
+def rate_key(who: str, minute: int) -> str:
+    return f"{PREFIX}:rate:{who}:{minute}"

@@ -1,0 +1,31 @@
+"""The RQ queues of the service and the functions their jobs run (by name: jobs carry ids only).
+
+- ``gpu``: stages that run a model on the accelerator (geometry, segmentation);
+- ``vlm``: stages bound by requests to the VLM server (listing, correspondence);
+- ``cpu``: everything else (decode, fusion, registration, finalize, webhook delivery).
+"""
+
+from __future__ import annotations
+
+from redis import Redis
+from rq import Queue
+from rq.serializers import JSONSerializer
+
+QUEUES = ("gpu", "vlm", "cpu")
+#: The RQ function of every stage job: ``run_stage(job_id, stage, role)``.
+STAGE_FUNC = "workers.run.run_stage"
+#: The RQ function of a completion webhook: ``deliver(job_id)``.
+WEBHOOK_FUNC = "jobs.webhooks.deliver"
+
+
+def queue(conn: Redis, name: str) -> Queue:
+    return Queue(name, connection=conn, serializer=JSONSerializer)
+
+
+def parse_queues(text: str) -> list[str]:
+    """``"gpu,cpu"`` -> ``["gpu", "cpu"]``; ValueError naming unknown queues (or none given)."""
+    names = [q.strip() for q in text.split(",") if q.strip()]
+    unknown = sorted(set(names) - set(QUEUES))
+    if unknown or not names:
+        raise ValueError(f"unknown queue(s) {unknown}; use {', '.join(QUEUES)}")
+    return names
