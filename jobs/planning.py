@@ -1,8 +1,10 @@
 """From the stage table to RQ jobs: one job per stage and capture, chained with dependencies.
 
-A plan entry is ``{stage, role, queue, rq_id, key, depends_on, progress}``; entries whose stage is
-disabled, or whose artifacts come from a stored scan, are not enqueued (their progress starts
-``done``). Jobs carry ids only: ``workers.run.run_stage(job_id, stage, role)`` with the JSON
+:func:`build_plan` gives one entry ``{stage, role, queue, rq_id, key, enqueue, depends_on,
+progress}`` per stage job; :func:`typed_plan` makes them the record's
+:class:`~jobs.records.PlanEntry` list and first :class:`~jobs.records.StageProgress` entries.
+Entries whose stage is disabled, or whose artifacts come from a stored scan, are not enqueued
+(their progress starts ``done``). Jobs carry ids only: ``workers.run.run_stage(job_id, stage, role)`` with the JSON
 serializer; the stage reads everything else from the job record and the store.
 """
 
@@ -11,14 +13,12 @@ from __future__ import annotations
 from typing import Any
 
 from redis import Redis
-from rq import Queue, Retry
-from rq.serializers import JSONSerializer
+from rq import Retry
 
 from prose.config import PipelineConfig
+from jobs.queues import QUEUES, STAGE_FUNC, queue
+from jobs.records import PlanEntry, StageProgress
 from workers.stages import BY_NAME, CAPTURE_STAGES, PAIR_STAGES, ROLES, StageSpec, capture_keys, pair_keys
-
-QUEUES = ("gpu", "vlm", "cpu")
-STAGE_FUNC = "workers.run.run_stage"
 
 
 def rq_id(job_id: str, stage: str, role: str | None) -> str:
@@ -87,18 +87,20 @@ def build_plan(job_id: str, kind: str, conf: PipelineConfig, digests: dict[str, 
     return plan, keys
 
 
-def queue(conn: Redis, name: str) -> Queue:
-    return Queue(name, connection=conn, serializer=JSONSerializer)
+def typed_plan(plan: list[dict]) -> tuple[list[PlanEntry], list[StageProgress]]:
+    """The entries of :func:`build_plan` as records: the plan, and each entry's first progress."""
+    return ([PlanEntry.model_validate(e) for e in plan],
+            [StageProgress.model_validate(e["progress"]) for e in plan])
 
 
-def enqueue_plan(conn: Redis, job_id: str, plan: list[dict], timeouts: dict[str, int], retries: int) -> None:
+def enqueue_plan(conn: Redis, job_id: str, plan: list[PlanEntry], timeouts: dict[str, int], retries: int) -> None:
     """Enqueue every pending entry, dependencies first (the plan is in table order)."""
     queues = {name: queue(conn, name) for name in QUEUES}
     for e in plan:
-        if not e["enqueue"]:
+        if not e.enqueue:
             continue
-        queues[e["queue"]].enqueue(
-            STAGE_FUNC, args=(job_id, e["stage"], e["role"]), job_id=e["rq_id"],
-            depends_on=e["depends_on"] or None, job_timeout=timeouts[e["stage"]],
+        queues[e.queue].enqueue(
+            STAGE_FUNC, args=(job_id, e.stage, e.role), job_id=e.rq_id,
+            depends_on=e.depends_on or None, job_timeout=timeouts[e.stage],
             retry=Retry(max=retries) if retries else None, result_ttl=3600, failure_ttl=24 * 3600,
-            description=f"{e['stage']} {e['role'] or 'pair'} of {job_id}")
+            description=f"{e.stage} {e.role or 'pair'} of {job_id}")

@@ -1,16 +1,24 @@
 """Job and scan records in Redis, shared by the API and the workers.
 
-Keys (prefix ``prose:``):
-- ``job:<id>``           hash: id, kind (registration | scan), owner, status, created_at(_ts),
-                         updated_at, options (JSON config), plan (JSON), callback_url, error (JSON),
-                         scans (JSON: role -> scan id), digests (JSON: role -> upload sha256);
-- ``job:<id>:progress``  hash: "<role>/<stage>" (role "pair" for pair stages) -> JSON entry
-                         {stage, role, state: pending|running|done|failed|canceled, queue, skipped,
-                         cached, reused, attempts, started_at, finished_at, duration_s, error, info};
-- ``idem:<owner>:<key>`` JSON {digest, job_id} of an Idempotency-Key.
+A record (:class:`JobRecord`) is two Redis hashes, read together in one round trip (MULTI/EXEC:
+a consistent snapshot; the poll path):
+
+- ``prose:job:<id>``: one field per :class:`JobRecord` field but ``progress``. Text fields as
+  they are (``""`` for none): id, kind (registration | scan), owner, status, created_at,
+  created_at_ts (Unix seconds), updated_at, callback_url, stage (the stage that started last).
+  JSON fields (absent until set): options (the merged configuration), plan (list of
+  :class:`PlanEntry`), error (problem details), scans (role -> scan id), digests (role -> upload
+  sha256), uploads (role -> stored upload path), keys (role or "pair" -> stage -> artifact key),
+  webhook (:class:`WebhookDelivery`).
+- ``prose:job:<id>:progress``: ``"<role>/<stage>"`` (role ``pair`` for pair stages) -> a JSON
+  :class:`StageProgress` holding only the fields set so far. Each stage writes its own field, and
+  an update of one entry is atomic (a Lua script), so no two writers overwrite each other.
 
 Status moves only forward (queued -> running -> succeeded | failed | canceled), atomically (a
 Lua script), so a late worker can never resurrect a canceled job.
+
+The encoding is written once, as pure functions; :class:`JobRecords` (synchronous, the workers)
+and :class:`AsyncJobRecords` (``redis.asyncio``, the API) only send the commands.
 """
 
 from __future__ import annotations
@@ -18,13 +26,18 @@ from __future__ import annotations
 import json
 import time
 from datetime import datetime, timezone
-from typing import Any
+from typing import Any, Literal
 
 import redis
+import redis.asyncio as aredis
+from pydantic import BaseModel, Field
 
-PREFIX = "prose"
+from jobs.keys import job_key, progress_key
+
+Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
+Kind = Literal["registration", "scan"]
 TERMINAL = ("succeeded", "failed", "canceled")
-_JSON_FIELDS = ("options", "plan", "error", "scans", "digests", "uploads", "keys")
+_JSON_FIELDS = frozenset({"options", "plan", "error", "scans", "digests", "uploads", "keys", "webhook"})
 
 _TRANSITION = """
 local cur = redis.call('HGET', KEYS[1], 'status')
@@ -36,97 +49,243 @@ redis.call('HSET', KEYS[1], 'status', ARGV[1])
 for i = 3, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
 return ARGV[1]
 """
+#: Apply a JSON object of changes to one progress entry, atomically: a worker recording how its
+#: stage ended and the API marking the same stage canceled must not overwrite each other.
+_UPDATE_PROGRESS = """
+local raw = redis.call('HGET', KEYS[1], ARGV[1])
+if not raw then return false end
+local entry = cjson.decode(raw)
+for k, v in pairs(cjson.decode(ARGV[2])) do entry[k] = v end
+raw = cjson.encode(entry)
+redis.call('HSET', KEYS[1], ARGV[1], raw)
+return raw
+"""
+
+
+class StageProgress(BaseModel):
+    """One stage of one capture (or of the pair) of a job, with its state and timings."""
+
+    stage: str = Field(description="decode, geometry, listing, segmentation, fusion, correspondence, registration, finalize.")
+    role: str | None = Field(description="reference / source for per-capture stages, null for pair stages.")
+    queue: str
+    state: Literal["pending", "running", "done", "failed", "canceled"]
+    skipped: bool | None = Field(None, description="Disabled by the configuration (done, no artifact).")
+    cached: bool | None = Field(None, description="Its artifact existed for the same inputs and configuration.")
+    reused: bool | None = Field(None, description="Taken from a stored scan; never ran in this job.")
+    attempts: int | None = None
+    started_at: str | None = None
+    finished_at: str | None = None
+    duration_s: float | None = None
+    error: str | None = None
+    info: dict[str, Any] | None = None
+
+
+class PlanEntry(BaseModel):
+    """One stage job of a job's plan (:mod:`jobs.planning`)."""
+
+    stage: str
+    role: str | None          # None: a pair stage
+    queue: str
+    rq_id: str
+    key: str | None           # the artifact key; None: the stage is disabled
+    enqueue: bool             # False: done at creation (disabled, or reused from a scan)
+    depends_on: list[str] = Field(default_factory=list)   # RQ ids
+
+
+class WebhookDelivery(BaseModel):
+    attempts: list[str]       # "2xx", a status code, "error: ...", "refused: ..." per attempt
+    delivered: bool
+
+
+class JobRecord(BaseModel):
+    id: str
+    kind: Kind
+    owner: str
+    status: Status
+    created_at: str
+    created_at_ts: float
+    updated_at: str | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+    plan: list[PlanEntry] = Field(default_factory=list)
+    callback_url: str | None = None
+    error: dict[str, Any] | None = None
+    scans: dict[str, str] = Field(default_factory=dict)
+    digests: dict[str, str] = Field(default_factory=dict)
+    uploads: dict[str, str] = Field(default_factory=dict)
+    keys: dict[str, dict[str, str | None]] = Field(default_factory=dict)
+    stage: str | None = None
+    webhook: WebhookDelivery | None = None
+    progress: list[StageProgress] = Field(default_factory=list)   # the second hash, in plan order
 
 
 def now_iso() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def job_key(job_id: str) -> str:
-    return f"{PREFIX}:job:{job_id}"
+def timestamp() -> float:
+    return time.time()
 
 
 def progress_field(role: str | None, stage: str) -> str:
     return f"{role or 'pair'}/{stage}"
 
 
+def resource_links(kind: str, job_id: str) -> dict[str, str]:
+    """The API paths of a job or scan (status bodies, 202 answers and webhooks)."""
+    if kind == "scan":
+        return {"self": f"/scans/{job_id}"}
+    base = f"/jobs/{job_id}"
+    return {"self": base, "result": f"{base}/result", "artifacts": f"{base}/artifacts"}
+
+
+# --------------------------------------------------------------------------- codec
+
+
+def _model_json(value: Any) -> Any:
+    if isinstance(value, BaseModel):
+        return value.model_dump(mode="json")
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+
+
+def encode_field(name: str, value: Any) -> str:
+    """One field of the job hash (``value`` in Python form: models, dicts, lists, text)."""
+    if name in _JSON_FIELDS:
+        return json.dumps(value, default=_model_json)
+    return "" if value is None else str(value)
+
+
+def encode_record(rec: JobRecord) -> tuple[dict[str, str], dict[str, str]]:
+    """(job hash, progress hash) of a new record."""
+    fields = {name: encode_field(name, getattr(rec, name)) for name in JobRecord.model_fields
+              if name != "progress" and not (name in _JSON_FIELDS and getattr(rec, name) is None)}
+    progress = {progress_field(p.role, p.stage): encode_progress(p) for p in rec.progress}
+    return fields, progress
+
+
+def encode_progress(entry: StageProgress) -> str:
+    return entry.model_dump_json(exclude_unset=True)
+
+
+def decode_record(raw: dict[bytes, bytes], progress: dict[bytes, bytes]) -> JobRecord | None:
+    """A record from its two hashes (None when the job hash is empty: unknown or expired)."""
+    if not raw:
+        return None
+    data: dict[str, Any] = {}
+    for k, v in raw.items():
+        name, text = k.decode(), v.decode()
+        data[name] = json.loads(text) if name in _JSON_FIELDS and text else (text or None)
+    order = {progress_field(p["role"], p["stage"]): i for i, p in enumerate(data.get("plan") or [])}
+    entries = sorted(((k.decode(), v) for k, v in progress.items()), key=lambda kv: order.get(kv[0], len(order)))
+    data["progress"] = [json.loads(v) for _, v in entries]
+    return JobRecord.model_validate(data)
+
+
+def progress_changes(role: str | None, stage: str, changes: dict[str, Any]) -> list[str]:
+    """Arguments of the progress update script: the entry's field and the changes (JSON)."""
+    unknown = sorted(set(changes) - set(StageProgress.model_fields))
+    if unknown:
+        raise ValueError(f"not fields of a progress entry: {unknown}")
+    return [progress_field(role, stage), json.dumps(changes)]
+
+
+def updated_progress(reply: bytes | None, job_id: str, role: str | None, stage: str) -> StageProgress:
+    """The entry the progress update script stored (it answers nothing for an unknown entry)."""
+    if reply is None:
+        raise LookupError(f"job {job_id} has no progress entry {progress_field(role, stage)!r} (expired or deleted)")
+    return StageProgress.model_validate_json(reply)
+
+
+def transition_args(new: str, allowed_from: tuple[str, ...], fields: dict[str, Any]) -> list[str]:
+    args = [new, ",".join(allowed_from), "updated_at", now_iso()]
+    for name, value in fields.items():
+        args += [name, encode_field(name, value)]
+    return args
+
+
+def _decoded(reply: bytes | None) -> str | None:
+    return None if reply is None else reply.decode()
+
+
+def _read(pipe, job_id: str) -> None:
+    """Queue the reads of a record on ``pipe`` (its replies make :func:`decode_record`'s arguments)."""
+    pipe.hgetall(job_key(job_id))
+    pipe.hgetall(progress_key(job_id))
+
+
+def _expire(pipe, job_id: str, ttl_s: int) -> None:
+    pipe.expire(job_key(job_id), ttl_s)
+    pipe.expire(progress_key(job_id), ttl_s)
+
+
+# --------------------------------------------------------------------------- stores
+
+
 class JobRecords:
+    """Records on a synchronous connection (the workers)."""
+
     def __init__(self, conn: redis.Redis, ttl_s: int = 7 * 24 * 3600):
         self.conn = conn
         self.ttl_s = ttl_s
         self._transition = conn.register_script(_TRANSITION)
+        self._update_progress = conn.register_script(_UPDATE_PROGRESS)
 
-    def create(self, record: dict[str, Any], plan: list[dict]) -> None:
-        fields = {k: (json.dumps(v) if k in _JSON_FIELDS else ("" if v is None else str(v))) for k, v in record.items()}
-        fields["plan"] = json.dumps(plan)
-        progress = {progress_field(p["role"], p["stage"]): json.dumps(p["progress"]) for p in plan}
+    def get(self, job_id: str) -> JobRecord | None:
         with self.conn.pipeline() as pipe:
-            pipe.hset(job_key(record["id"]), mapping=fields)
-            pipe.hset(job_key(record["id"]) + ":progress", mapping=progress)
-            pipe.execute()
+            _read(pipe, job_id)
+            return decode_record(*pipe.execute())
 
-    def get(self, job_id: str) -> dict[str, Any] | None:
-        with self.conn.pipeline() as pipe:
-            pipe.hgetall(job_key(job_id))
-            pipe.hgetall(job_key(job_id) + ":progress")
-            raw, progress = pipe.execute()
-        return parse_record(raw, progress)
-
-    @staticmethod
-    async def aget(aconn, job_id: str) -> dict[str, Any] | None:
-        """``get`` on a ``redis.asyncio`` connection: one round trip (MULTI/EXEC: a consistent snapshot), no thread hop (the poll path)."""
-        async with aconn.pipeline() as pipe:
-            pipe.hgetall(job_key(job_id))
-            pipe.hgetall(job_key(job_id) + ":progress")
-            raw, progress = await pipe.execute()
-        return parse_record(raw, progress)
+    def set_fields(self, job_id: str, **fields: Any) -> None:
+        self.conn.hset(job_key(job_id), mapping={k: encode_field(k, v) for k, v in fields.items()})
 
     def transition(self, job_id: str, new: str, allowed_from: tuple[str, ...], **fields: Any) -> str | None:
         """Set ``status = new`` when the current status is in ``allowed_from``; returns the status
-        now stored (``new`` on success), None for an unknown job."""
-        args = [new, ",".join(allowed_from), "updated_at", now_iso()]
-        for k, v in fields.items():
-            args += [k, json.dumps(v) if k in _JSON_FIELDS else str(v)]
-        out = self._transition(keys=[job_key(job_id)], args=args)
-        if new in TERMINAL and out is not None and out.decode() == new:
-            self.expire(job_id)
-        return None if out is None else out.decode()
-
-    def expire(self, job_id: str) -> None:
-        with self.conn.pipeline() as pipe:
-            pipe.expire(job_key(job_id), self.ttl_s)
-            pipe.expire(job_key(job_id) + ":progress", self.ttl_s)
-            pipe.execute()
+        now stored (``new`` on success), None for an unknown job. A terminal status starts the TTL."""
+        out = _decoded(self._transition(keys=[job_key(job_id)], args=transition_args(new, allowed_from, fields)))
+        if new in TERMINAL and out == new:
+            with self.conn.pipeline() as pipe:
+                _expire(pipe, job_id, self.ttl_s)
+                pipe.execute()
+        return out
 
     def status(self, job_id: str) -> str | None:
-        raw = self.conn.hget(job_key(job_id), "status")
-        return None if raw is None else raw.decode()
+        return _decoded(self.conn.hget(job_key(job_id), "status"))
 
-    def update_progress(self, job_id: str, role: str | None, stage: str, **changes: Any) -> dict:
-        key, fld = job_key(job_id) + ":progress", progress_field(role, stage)
-        raw = self.conn.hget(key, fld)
-        entry = json.loads(raw) if raw else {"stage": stage, "role": role}
-        entry.update(changes)
-        self.conn.hset(key, fld, json.dumps(entry))
-        return entry
-
-    def delete(self, job_id: str) -> None:
-        self.conn.delete(job_key(job_id), job_key(job_id) + ":progress")
+    def update_progress(self, job_id: str, role: str | None, stage: str, **changes: Any) -> StageProgress:
+        """Apply ``changes`` to the progress entry of ``(role, stage)`` atomically; returns it."""
+        reply = self._update_progress(keys=[progress_key(job_id)], args=progress_changes(role, stage, changes))
+        return updated_progress(reply, job_id, role, stage)
 
 
-def parse_record(raw: dict[bytes, bytes], progress: dict[bytes, bytes]) -> dict[str, Any] | None:
-    """A job record from its two hashes (None when the job hash is empty: unknown or expired)."""
-    if not raw:
-        return None
-    rec: dict[str, Any] = {}
-    for k, v in raw.items():
-        k, v = k.decode(), v.decode()
-        rec[k] = json.loads(v) if k in _JSON_FIELDS and v else (v or None)
-    order = {progress_field(p["role"], p["stage"]): i for i, p in enumerate(rec.get("plan") or [])}
-    entries = sorted(((k.decode(), json.loads(v)) for k, v in progress.items()), key=lambda kv: order.get(kv[0], 99))
-    rec["progress"] = [e for _, e in entries]
-    return rec
+class AsyncJobRecords:
+    """Records on a ``redis.asyncio`` connection (the API: no thread-pool hop on the poll path)."""
 
+    def __init__(self, conn: aredis.Redis, ttl_s: int = 7 * 24 * 3600):
+        self.conn = conn
+        self.ttl_s = ttl_s
+        self._transition = conn.register_script(_TRANSITION)
+        self._update_progress = conn.register_script(_UPDATE_PROGRESS)
 
-def timestamp() -> float:
-    return time.time()
+    async def get(self, job_id: str) -> JobRecord | None:
+        async with self.conn.pipeline() as pipe:
+            _read(pipe, job_id)
+            return decode_record(*await pipe.execute())
+
+    async def create(self, rec: JobRecord) -> None:
+        fields, progress = encode_record(rec)
+        async with self.conn.pipeline() as pipe:
+            pipe.hset(job_key(rec.id), mapping=fields)
+            pipe.hset(progress_key(rec.id), mapping=progress)
+            await pipe.execute()
+
+    async def transition(self, job_id: str, new: str, allowed_from: tuple[str, ...], **fields: Any) -> str | None:
+        """:meth:`JobRecords.transition` on the async connection."""
+        out = _decoded(await self._transition(keys=[job_key(job_id)], args=transition_args(new, allowed_from, fields)))
+        if new in TERMINAL and out == new:
+            async with self.conn.pipeline() as pipe:
+                _expire(pipe, job_id, self.ttl_s)
+                await pipe.execute()
+        return out
+
+    async def update_progress(self, job_id: str, role: str | None, stage: str, **changes: Any) -> StageProgress:
+        reply = await self._update_progress(keys=[progress_key(job_id)], args=progress_changes(role, stage, changes))
+        return updated_progress(reply, job_id, role, stage)

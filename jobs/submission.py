@@ -1,13 +1,16 @@
-"""Creating registration and scan jobs (used by the API; callable directly in tests and tools).
+"""Creating registration and scan jobs (the API's submissions).
 
 A job is accepted only after everything checkable is checked: the options build a valid
 :class:`~prose.config.PipelineConfig`, every upload passes ``probe_capture`` and the configured
 backends' checks, a referenced scan exists, belongs to the caller, has succeeded and was parsed
-with the same per-capture configuration.
+with the same per-capture configuration. Record reads and writes are async (the API's
+``redis.asyncio`` connection); probing the uploads and enqueueing (RQ is synchronous) run in
+worker threads.
 """
 
 from __future__ import annotations
 
+import asyncio
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,10 +19,10 @@ from redis import Redis
 
 from prose.config import PipelineConfig
 from prose.pipeline import check_inputs
-from jobs.records import JobRecords, now_iso, timestamp
+from jobs.planning import build_plan, enqueue_plan, typed_plan
+from jobs.records import AsyncJobRecords, JobRecord, now_iso, timestamp
 from jobs.settings import Settings
-from jobs.planning import build_plan, enqueue_plan
-from workers.stages import CAPTURE_STAGES
+from workers.stages import CAPTURE_STAGES, capture_keys
 
 
 class Conflict(RuntimeError):
@@ -36,21 +39,33 @@ class Upload:
     digest: str          # sha256 of the bytes, computed while streaming
 
 
+@dataclass
+class Submission:
+    """What a client asked for, parsed and checked for form (not yet against the store)."""
+
+    job_id: str
+    kind: str                                # registration | scan
+    owner: str
+    conf: PipelineConfig
+    options: dict                            # the merged options the configuration was built from
+    uploads: dict[str, Upload]               # role -> streamed upload
+    scans: dict[str, str]                    # role -> stored scan id used instead of an upload
+    callback_url: str | None = None
+
+
 def new_id(kind: str) -> str:
     return ("scn_" if kind == "scan" else "job_") + uuid.uuid4().hex[:20]
 
 
-def scan_for(records: JobRecords, scan_id: str, owner: str, conf: PipelineConfig) -> tuple[str, dict]:
-    """(digest, capture keys) of a stored scan usable as a capture of this configuration."""
-    rec = records.get(scan_id)
-    if rec is None or rec.get("kind") != "scan" or rec.get("owner") != owner:
+def usable_scan(rec: JobRecord | None, scan_id: str, owner: str, conf: PipelineConfig) -> tuple[str, dict]:
+    """(digest, capture keys) of the stored scan ``rec``, when it can stand for a capture of this
+    configuration; NotFound / Conflict otherwise."""
+    if rec is None or rec.kind != "scan" or rec.owner != owner:
         raise NotFound(f"scan {scan_id!r} not found")
-    if rec["status"] != "succeeded":
-        raise Conflict(f"scan {scan_id} is {rec['status']}; it can be used once it has succeeded")
-    from workers.stages import capture_keys
-
-    digest = rec["digests"]["reference"]
-    wanted, stored = capture_keys(conf, digest), rec["keys"]["reference"]
+    if rec.status != "succeeded":
+        raise Conflict(f"scan {scan_id} is {rec.status}; it can be used once it has succeeded")
+    digest = rec.digests["reference"]
+    wanted, stored = capture_keys(conf, digest), rec.keys["reference"]
     differ = [s.name for s in CAPTURE_STAGES if wanted[s.name] != stored.get(s.name)]
     if differ:
         raise Conflict(f"scan {scan_id} was parsed with a different configuration of {', '.join(differ)}; "
@@ -58,23 +73,24 @@ def scan_for(records: JobRecords, scan_id: str, owner: str, conf: PipelineConfig
     return digest, stored
 
 
-def create_job(conn: Redis, settings: Settings, job_id: str, kind: str, owner: str, conf: PipelineConfig,
-               options: dict, uploads: dict[str, Upload], scans: dict[str, str], callback_url: str | None) -> dict:
-    """Check, record and enqueue one job; returns its record. Raises CaptureError (bad upload),
-    NotFound / Conflict (scans) or redis errors (queue unavailable)."""
-    records = JobRecords(conn, settings.job_ttl_s)
-    check_inputs(conf, {role: u.path for role, u in uploads.items()})
-    digests = {role: u.digest for role, u in uploads.items()}
+async def create_job(records: AsyncJobRecords, queue_conn: Redis, settings: Settings, sub: Submission) -> JobRecord:
+    """Check, record and enqueue one job; returns its record. Raises CaptureError / ConfigError
+    (an upload or configuration the stages cannot use), NotFound / Conflict (scans) or Redis
+    errors (queue unavailable)."""
+    await asyncio.to_thread(check_inputs, sub.conf, {role: u.path for role, u in sub.uploads.items()})
+    digests = {role: u.digest for role, u in sub.uploads.items()}
     scan_keys = {}
-    for role, scan_id in scans.items():
-        digests[role], scan_keys[role] = scan_for(records, scan_id, owner, conf)
-    plan, keys = build_plan(job_id, kind, conf, digests, scan_keys)
+    for role, scan_id in sub.scans.items():
+        digests[role], scan_keys[role] = usable_scan(await records.get(scan_id), scan_id, sub.owner, sub.conf)
+    raw_plan, keys = build_plan(sub.job_id, sub.kind, sub.conf, digests, scan_keys)
+    plan, progress = typed_plan(raw_plan)
     created = now_iso()
-    record = {"id": job_id, "kind": kind, "owner": owner, "status": "queued", "created_at": created,
-              "created_at_ts": timestamp(), "updated_at": created, "options": options, "scans": scans,
-              "digests": digests, "uploads": {r: str(u.path) for r, u in uploads.items()}, "keys": keys,
-              "callback_url": callback_url, "stage": None}
-    records.create(record, plan)
-    timeouts = {e["stage"]: settings.stage_timeout(e["stage"]) for e in plan}
-    enqueue_plan(conn, job_id, plan, timeouts, settings.stage_retries)
-    return record
+    rec = JobRecord(id=sub.job_id, kind=sub.kind, owner=sub.owner, status="queued", created_at=created,
+                    created_at_ts=timestamp(), updated_at=created, options=sub.options, plan=plan,
+                    callback_url=sub.callback_url, scans=sub.scans, digests=digests,
+                    uploads={r: str(u.path) for r, u in sub.uploads.items()}, keys=keys,
+                    progress=progress)
+    await records.create(rec)
+    timeouts = {e.stage: settings.stage_timeout(e.stage) for e in plan}
+    await asyncio.to_thread(enqueue_plan, queue_conn, rec.id, plan, timeouts, settings.stage_retries)
+    return rec

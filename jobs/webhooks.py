@@ -6,6 +6,9 @@ where ``key`` is the base64-decoded part of a ``whsec_...`` secret (any other se
 its UTF-8 bytes). Delivery runs as a ``cpu`` queue job; non-2xx answers and network errors are
 retried ``PROSE_WEBHOOK_ATTEMPTS`` times in all, with doubling delays. The callback URL is
 checked again at delivery (its DNS may have changed since submission).
+
+The message: ``{type: "<kind>.<status>", timestamp, data: {id, kind, status, links, error}}``,
+with the links of the job's status body (:func:`jobs.records.resource_links`).
 """
 
 from __future__ import annotations
@@ -21,6 +24,12 @@ import time
 from urllib.parse import urlsplit
 
 import httpx
+from redis import Redis
+from rq import get_current_job
+
+from jobs.queues import WEBHOOK_FUNC, queue
+from jobs.records import JobRecord, JobRecords, WebhookDelivery, resource_links
+from jobs.settings import Settings, get_settings
 
 log = logging.getLogger("prose.webhooks")
 
@@ -63,58 +72,47 @@ def check_callback_url(url: str, allow_private: bool) -> None:
                 "such callbacks are refused unless PROSE_ALLOW_PRIVATE_CALLBACKS=true")
 
 
-def enqueue_delivery(conn, job_id: str) -> None:
-    """Queue the completion webhook of ``job_id`` when it has a callback URL."""
-    url = conn.hget(f"prose:job:{job_id}", "callback_url")
-    if not url:
+def enqueue_delivery(conn: Redis, rec: JobRecord, settings: Settings) -> None:
+    """Queue the completion webhook of ``rec`` when it has a callback URL (the delivery reads the
+    record again, so it reports the status stored by then)."""
+    if not rec.callback_url:
         return
-    from jobs.settings import get_settings
-    from jobs.planning import queue
-
-    queue(conn, "cpu").enqueue("jobs.webhooks.deliver", args=(job_id,), job_id=f"{job_id}-webhook",
-                               job_timeout=get_settings().stage_timeout("webhook"), result_ttl=3600)
+    queue(conn, "cpu").enqueue(WEBHOOK_FUNC, args=(rec.id,), job_id=f"{rec.id}-webhook",
+                               job_timeout=settings.stage_timeout("webhook"), result_ttl=3600)
 
 
-def payload(rec: dict) -> dict:
-    data = {"id": rec["id"], "kind": rec["kind"], "status": rec["status"],
-            "links": {"self": f"/{'scans' if rec['kind'] == 'scan' else 'jobs'}/{rec['id']}"}}
-    if rec.get("error"):
-        data["error"] = rec["error"]
-    if rec["kind"] == "registration" and rec["status"] == "succeeded":
-        data["links"]["result"] = f"/jobs/{rec['id']}/result"
-    return {"type": f"{rec['kind']}.{rec['status']}", "timestamp": rec.get("updated_at"), "data": data}
+def payload(rec: JobRecord) -> dict:
+    data = {"id": rec.id, "kind": rec.kind, "status": rec.status, "links": resource_links(rec.kind, rec.id)}
+    if rec.error:
+        data["error"] = rec.error
+    return {"type": f"{rec.kind}.{rec.status}", "timestamp": rec.updated_at, "data": data}
 
 
 def deliver(job_id: str) -> dict:
     """RQ job: POST the signed completion message, retrying with doubling delays."""
-    from rq import get_current_job
-
-    from jobs.records import JobRecords
-    from jobs.settings import get_settings
-
     settings = get_settings()
-    conn = get_current_job().connection
-    rec = JobRecords(conn).get(job_id)
-    if rec is None or not rec.get("callback_url"):
+    records = JobRecords(get_current_job().connection)
+    rec = records.get(job_id)
+    if rec is None or not rec.callback_url:
         return {"delivered": False, "why": "no job or no callback"}
-    url = rec["callback_url"]
     body = json.dumps(payload(rec), separators=(",", ":")).encode()
-    msg_id = f"msg_{job_id}_{rec['status']}"
+    msg_id = f"msg_{job_id}_{rec.status}"
     delay, attempts = settings.webhook_backoff_s, []
     for attempt in range(1, settings.webhook_attempts + 1):
-        status = _attempt(url, settings, msg_id, body)
+        status = _attempt(rec.callback_url, settings, msg_id, body)
         attempts.append(status)
-        conn.hset(f"prose:job:{job_id}", "webhook", json.dumps({"attempts": attempts, "delivered": status == "2xx"}))
+        records.set_fields(job_id, webhook=WebhookDelivery(attempts=attempts, delivered=status == "2xx"))
         if status == "2xx":
             return {"delivered": True, "attempts": attempt}
         if attempt < settings.webhook_attempts:
             time.sleep(delay)
             delay *= 2
-    log.warning("webhook of job %s to %s not delivered after %d attempts: %s", job_id, url, len(attempts), attempts)
+    log.warning("webhook of job %s to %s not delivered after %d attempts: %s", job_id, rec.callback_url,
+                len(attempts), attempts)
     return {"delivered": False, "attempts": attempts}
 
 
-def _attempt(url: str, settings, msg_id: str, body: bytes) -> str:
+def _attempt(url: str, settings: Settings, msg_id: str, body: bytes) -> str:
     try:
         check_callback_url(url, settings.allow_private_callbacks)
     except CallbackRefused as exc:

@@ -1,4 +1,6 @@
-"""Response schemas of the API (they make the OpenAPI document; handlers return plain dicts)."""
+"""Response schemas of the API (they make the OpenAPI document; handlers return plain dicts).
+
+A job's progress entries are the records' own :class:`jobs.records.StageProgress`."""
 
 from __future__ import annotations
 
@@ -6,7 +8,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
+from jobs.records import StageProgress, Status
 
 
 class Links(BaseModel):
@@ -20,22 +22,6 @@ class Accepted(BaseModel):
     status: Status
     created_at: str = Field(description="ISO 8601 UTC.")
     links: Links
-
-
-class StageProgress(BaseModel):
-    stage: str = Field(description="decode, geometry, listing, segmentation, fusion, correspondence, registration, finalize.")
-    role: str | None = Field(description="reference / source for per-capture stages, null for pair stages.")
-    queue: str
-    state: Literal["pending", "running", "done", "failed", "canceled"]
-    skipped: bool | None = Field(None, description="Disabled by the configuration (done, no artifact).")
-    cached: bool | None = Field(None, description="Its artifact existed for the same inputs and configuration.")
-    reused: bool | None = Field(None, description="Taken from a stored scan; never ran in this job.")
-    attempts: int | None = None
-    started_at: str | None = None
-    finished_at: str | None = None
-    duration_s: float | None = None
-    error: str | None = None
-    info: dict[str, Any] | None = None
 
 
 class JobStatus(BaseModel):

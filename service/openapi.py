@@ -9,13 +9,13 @@ import json
 import sys
 from pathlib import Path
 
+from jobs.settings import Settings
+from service.app import create_app
+
 DEFAULT_PATH = Path(__file__).resolve().parents[1] / "openapi" / "openapi.json"
 
 
 def spec_text() -> str:
-    from service.app import create_app
-    from jobs.settings import Settings
-
     spec = create_app(Settings(redis_url=None)).openapi()
     return json.dumps(spec, indent=2, sort_keys=True, ensure_ascii=False) + "\n"
 

@@ -10,20 +10,20 @@ worker that died mid-stage is, see ``workers.worker``).
 from __future__ import annotations
 
 import logging
-import os
 import time
 import traceback
 from pathlib import Path
 
 from rq import get_current_job
-from rq.job import Job, JobStatus
-from rq.serializers import JSONSerializer
+from rq.job import Job
 
 from prose.config import build_config
-from jobs.records import TERMINAL, JobRecords, job_key, now_iso
+from jobs.cancel import cancel_stage_jobs
 from jobs.metrics import record_stage
-from jobs.settings import get_settings
+from jobs.records import TERMINAL, JobRecord, JobRecords, PlanEntry, now_iso
+from jobs.settings import Settings, get_settings
 from jobs.store import LocalStore
+from jobs.webhooks import enqueue_delivery
 from workers.stages import BY_NAME, StageContext
 
 log = logging.getLogger("prose.worker")
@@ -33,23 +33,8 @@ class JobGone(RuntimeError):
     """The job record is missing (deleted or expired)."""
 
 
-def _fault_hold(stage: str) -> None:
-    """Fault injection for the tests: ``PROSE_FAULT_HOLD="stage:seconds:armfile[,...]"`` makes the
-    next run of ``stage`` sleep ``seconds`` when ``armfile`` exists (the file is consumed), so a
-    test can kill or cancel a worker mid-stage. Unset in production."""
-    for spec in filter(None, os.environ.get("PROSE_FAULT_HOLD", "").split(",")):
-        name, seconds, armfile = spec.split(":", 2)
-        if name != stage:
-            continue
-        try:
-            os.unlink(armfile)
-        except FileNotFoundError:
-            continue
-        time.sleep(float(seconds))
-
-
-def _resolver(store: LocalStore, plan: list[dict]):
-    keys = {(e["stage"], e["role"]): e["key"] for e in plan}
+def _resolver(store: LocalStore, plan: list[PlanEntry]):
+    keys = {(e.stage, e.role): e.key for e in plan}
 
     def inputs(stage: str, role: str | None) -> Path:
         key = keys.get((stage, role))
@@ -66,108 +51,70 @@ def _resolver(store: LocalStore, plan: list[dict]):
 def run_stage(job_id: str, stage: str, role: str | None) -> dict:
     settings = get_settings()
     rq_job = get_current_job()
-    conn = rq_job.connection
-    records = JobRecords(conn, settings.job_ttl_s)
-    store = LocalStore(settings.store_dir)
+    records = JobRecords(rq_job.connection, settings.job_ttl_s)
     rec = records.get(job_id)
     if rec is None:
         raise JobGone(f"job {job_id} no longer exists")
-    if rec["status"] in TERMINAL:
-        return {"skipped": f"job is {rec['status']}"}
-    spec = BY_NAME[stage]
+    if rec.status in TERMINAL:
+        return {"skipped": f"job is {rec.status}"}
     records.transition(job_id, "running", ("queued",))
-    conn.hset(job_key(job_id), "stage", stage)
+    records.set_fields(job_id, stage=stage)
     entry = records.update_progress(job_id, role, stage, state="running", started_at=now_iso())
-    records.update_progress(job_id, role, stage, attempts=int(entry.get("attempts") or 0) + 1)
+    records.update_progress(job_id, role, stage, attempts=(entry.attempts or 0) + 1)
     start = time.perf_counter()
     try:
-        info, cached = _execute(spec, rec, role, store)
+        info, cached = _execute(BY_NAME[stage], rec, role, LocalStore(settings.store_dir))
     except Exception as exc:  # noqa: BLE001 - every stage error fails the job, with its message
         if records.status(job_id) == "canceled":
             rq_job.retries_left = 0
             records.update_progress(job_id, role, stage, state="canceled", finished_at=now_iso())
         else:
-            _fail(records, rq_job, rec, stage, role, exc)
+            _fail(records, settings, rq_job, rec, stage, role, exc)
         raise
     duration = round(time.perf_counter() - start, 4)
     records.update_progress(job_id, role, stage, state="done", finished_at=now_iso(), duration_s=duration,
                             cached=cached, info=info)
-    record_stage(conn, stage, duration, cached)
-    if stage == "finalize":
-        if records.transition(job_id, "succeeded", ("queued", "running")) == "succeeded":
-            _notify(conn, job_id)
+    record_stage(records.conn, stage, duration, cached)
+    if stage == "finalize" and records.transition(job_id, "succeeded", ("queued", "running")) == "succeeded":
+        enqueue_delivery(records.conn, rec, settings)
     return {"stage": stage, "role": role, "cached": cached, "duration_s": duration}
 
 
-def _execute(spec, rec: dict, role: str | None, store: LocalStore) -> tuple[dict, bool]:
-    conf = build_config(rec["options"])
-    inputs, keys = _resolver(store, rec["plan"])
+def _execute(spec, rec: JobRecord, role: str | None, store: LocalStore) -> tuple[dict, bool]:
+    conf = build_config(rec.options)
+    inputs, keys = _resolver(store, rec.plan)
     key = keys[(spec.name, role)]
     if spec.shared and store.has_stage(spec.name, key):
         return {}, True
-    _fault_hold(spec.name)
     upload = Path(_upload_path(rec, role)) if spec.name == "decode" else None
     if spec.shared:
         with store.publish_stage(spec.name, key) as out:
-            ctx = StageContext(conf, role, out, inputs, upload, rec)
+            ctx = StageContext(conf, role, out, inputs, upload, rec.model_dump())
             spec.run(ctx)
     else:
-        rec = JobRecords(get_current_job().connection).get(rec["id"]) or rec  # fresh timings
-        ctx = StageContext(conf, role, store.job_dir(rec["id"], create=True), inputs, upload, rec)
+        rec = JobRecords(get_current_job().connection).get(rec.id) or rec  # fresh timings
+        ctx = StageContext(conf, role, store.job_dir(rec.id, create=True), inputs, upload, rec.model_dump())
         spec.run(ctx)
     return ctx.info, False
 
 
-def _upload_path(rec: dict, role: str) -> str:
-    path = (rec.get("uploads") or {}).get(role)
+def _upload_path(rec: JobRecord, role: str) -> str:
+    path = rec.uploads.get(role)
     if not path:
-        raise RuntimeError(f"job {rec['id']} has no upload for {role}")
+        raise RuntimeError(f"job {rec.id} has no upload for {role}")
     return path
 
 
-def _fail(records: JobRecords, rq_job: Job, rec: dict, stage: str, role: str | None, exc: Exception) -> None:
+def _fail(records: JobRecords, settings: Settings, rq_job: Job, rec: JobRecord, stage: str, role: str | None,
+          exc: Exception) -> None:
     """Record the stage error, fail the job, cancel its other stage jobs; no retry of this error."""
     rq_job.retries_left = 0  # the stage's own error: retrying would fail the same way
     where = f"{stage}" + (f" ({role})" if role else "")
     detail = f"stage {where} failed: {exc}"
-    log.error("job %s: %s\n%s", rec["id"], detail, traceback.format_exc())
-    records.update_progress(rec["id"], role, stage, state="failed", finished_at=now_iso(), error=str(exc))
+    log.error("job %s: %s\n%s", rec.id, detail, traceback.format_exc())
+    records.update_progress(rec.id, role, stage, state="failed", finished_at=now_iso(), error=str(exc))
     problem = {"type": "https://prose.dev/problems/stage-failed", "title": "A stage failed", "status": 500,
                "detail": detail, "stage": stage, "role": role, "error_type": type(exc).__name__}
-    if records.transition(rec["id"], "failed", ("queued", "running"), error=problem) == "failed":
-        cancel_stage_jobs(records.conn, rec, keep=rq_job.id)
-        _notify(records.conn, rec["id"])
-
-
-def cancel_stage_jobs(conn, rec: dict, keep: str | None = None) -> list[str]:
-    """Cancel the job's stage jobs that have not finished; a running one on a forking worker is
-    stopped (its work-horse is killed), on a simple worker it is interrupted by a signal."""
-    from rq.command import send_stop_job_command
-    from rq.exceptions import InvalidJobOperation, NoSuchJobError
-
-    canceled = []
-    for e in rec.get("plan") or []:
-        if not e["enqueue"] or e["rq_id"] == keep:
-            continue
-        try:
-            job = Job.fetch(e["rq_id"], connection=conn, serializer=JSONSerializer)
-        except NoSuchJobError:  # expired, or never enqueued
-            continue
-        status = job.get_status(refresh=False)
-        if status == JobStatus.STARTED:
-            try:
-                send_stop_job_command(conn, job.id, serializer=JSONSerializer)
-            except (InvalidJobOperation, NoSuchJobError) as exc:  # it finished (or expired) meanwhile
-                log.info("stop of %s not sent: %s", job.id, exc)
-        elif status in (JobStatus.QUEUED, JobStatus.DEFERRED, JobStatus.SCHEDULED, JobStatus.READY_TO_ENQUEUE):
-            job.cancel()
-            canceled.append(job.id)
-        if status != JobStatus.FINISHED:
-            JobRecords(conn).update_progress(rec["id"], e["role"], e["stage"], state="canceled")
-    return canceled
-
-
-def _notify(conn, job_id: str) -> None:
-    from jobs.webhooks import enqueue_delivery
-
-    enqueue_delivery(conn, job_id)
+    if records.transition(rec.id, "failed", ("queued", "running"), error=problem) == "failed":
+        cancel_stage_jobs(records, rec, keep=rq_job.id)
+        enqueue_delivery(records.conn, rec, settings)

@@ -35,5 +35,5 @@ def test_the_job_record_carries_the_merged_options(svc, pair):
         assert r.status_code == 202, r.text
         bad = c.post("/register", files=files, data={"options": json.dumps({"vlm": {"max_images_per_request": 0}})})
     rec = JobRecords(svc.conn()).get(r.json()["id"])
-    assert rec["options"]["vlm"] == {"base_url": "http://vlm:8000/v1", "model": "mine", "max_images_per_request": 4}
+    assert rec.options["vlm"] == {"base_url": "http://vlm:8000/v1", "model": "mine", "max_images_per_request": 4}
     assert bad.status_code == 422 and "vlm.max_images_per_request" in bad.json()["detail"]

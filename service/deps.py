@@ -1,0 +1,157 @@
+"""The dependencies of the routes (``Annotated[..., Depends(...)]``) and the resources behind them.
+
+:func:`lifespan` opens the app's Redis clients at startup and closes them at shutdown; every
+request reaches them through :class:`Resources` (the lifespan state):
+
+- one ``redis.asyncio`` client for the records, the rate limit and idempotency keys (the poll
+  path stays on the event loop);
+- one synchronous client for RQ (enqueueing, cancelling, listing workers), which has no async
+  API; it is only used in the thread pool.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from typing import Annotated, AsyncIterator, Callable
+
+import redis
+import redis.asyncio as aredis
+from fastapi import Depends, FastAPI, Request
+from prometheus_client import CollectorRegistry
+
+from jobs.keys import rate_key
+from jobs.metrics import RedisCollector
+from jobs.records import AsyncJobRecords, JobRecord
+from jobs.settings import Settings
+from jobs.store import LocalStore
+from service.problems import ProblemError
+
+ANONYMOUS = "anonymous"
+_CLIENT_OPTIONS = {"socket_connect_timeout": 2, "socket_timeout": 10, "health_check_interval": 10}
+
+
+@dataclass(frozen=True)
+class Resources:
+    settings: Settings
+    store: LocalStore
+    metrics: CollectorRegistry
+    redis: aredis.Redis           # records, rate limit, idempotency keys
+    queue_conn: redis.Redis       # RQ, synchronous: thread pool only
+    records: AsyncJobRecords
+
+
+def lifespan(settings: Settings, metrics: CollectorRegistry) -> Callable[[FastAPI], AsyncIterator[dict]]:
+    """The app's lifespan handler: opens the clients (they connect on first use) and registers the
+    Redis-side metrics; refuses to start without ``PROSE_REDIS_URL``."""
+
+    @asynccontextmanager
+    async def run(app: FastAPI) -> AsyncIterator[dict]:
+        if not settings.redis_url:
+            raise RuntimeError("PROSE_REDIS_URL is not set: run `prose serve` (it starts an embedded Redis) or set it")
+        async_conn = aredis.Redis.from_url(settings.redis_url, **_CLIENT_OPTIONS)
+        queue_conn = redis.Redis.from_url(settings.redis_url, **_CLIENT_OPTIONS)
+        collector = RedisCollector(lambda: queue_conn)
+        metrics.register(collector)
+        try:
+            yield {"resources": Resources(settings, LocalStore(settings.store_dir), metrics, async_conn, queue_conn,
+                                          AsyncJobRecords(async_conn, settings.job_ttl_s))}
+        finally:
+            metrics.unregister(collector)
+            await async_conn.aclose()
+            queue_conn.close()
+
+    return run
+
+
+def resources(request: Request) -> Resources:
+    return request.state.resources
+
+
+ResourcesDep = Annotated[Resources, Depends(resources)]
+
+
+def settings(res: ResourcesDep) -> Settings:
+    return res.settings
+
+
+def store(res: ResourcesDep) -> LocalStore:
+    return res.store
+
+
+def async_redis(res: ResourcesDep) -> aredis.Redis:
+    return res.redis
+
+
+def queue_conn(res: ResourcesDep) -> redis.Redis:
+    return res.queue_conn
+
+
+def records(res: ResourcesDep) -> AsyncJobRecords:
+    return res.records
+
+
+SettingsDep = Annotated[Settings, Depends(settings)]
+StoreDep = Annotated[LocalStore, Depends(store)]
+RedisDep = Annotated[aredis.Redis, Depends(async_redis)]
+QueueDep = Annotated[redis.Redis, Depends(queue_conn)]
+RecordsDep = Annotated[AsyncJobRecords, Depends(records)]
+
+
+async def owner(request: Request, settings: SettingsDep) -> str:
+    """The tenant of the request: the API key's hash prefix, or 'anonymous' when auth is off."""
+    if not settings.api_key_hashes:
+        return ANONYMOUS
+    key = request.headers.get("x-api-key")
+    if not key:
+        raise ProblemError(401, "unauthorized", "missing X-API-Key header", {"WWW-Authenticate": "ApiKey"})
+    digest = hashlib.sha256(key.encode()).hexdigest()
+    if digest not in settings.api_key_hashes:
+        raise ProblemError(401, "unauthorized", "invalid API key", {"WWW-Authenticate": "ApiKey"})
+    return "key_" + digest[:16]
+
+
+Owner = Annotated[str, Depends(owner)]
+
+
+async def submitter(request: Request, owner: Owner, settings: SettingsDep, conn: RedisDep) -> str:
+    """The owner of a submission, counted against ``PROSE_RATE_LIMIT_PER_MINUTE`` (429 beyond)."""
+    limit = settings.rate_limit_per_minute
+    if limit:
+        who = owner if owner != ANONYMOUS else f"ip:{request.client.host if request.client else '-'}"
+        key = rate_key(who, int(time.time() // 60))
+        async with conn.pipeline() as pipe:
+            pipe.incr(key)
+            pipe.expire(key, 120)
+            count, _ = await pipe.execute()
+        if count > limit:
+            wait = int(60 - time.time() % 60) + 1
+            raise ProblemError(429, "rate-limited", f"more than {limit} submissions per minute; retry later",
+                               {"Retry-After": str(wait)})
+    return owner
+
+
+Submitter = Annotated[str, Depends(submitter)]
+
+
+async def _owned(records: AsyncJobRecords, job_id: str, owner: str, kind: str) -> JobRecord:
+    """The record of ``job_id`` when it is the caller's ``kind``: another tenant's job is as
+    unknown as a missing one (404, same detail), so ids cannot be probed."""
+    rec = await records.get(job_id)
+    if rec is None or rec.owner != owner or rec.kind != kind:
+        raise ProblemError(404, "not-found", f"{'scan' if kind == 'scan' else 'job'} {job_id!r} not found")
+    return rec
+
+
+async def owned_job(job_id: str, owner: Owner, records: RecordsDep) -> JobRecord:
+    return await _owned(records, job_id, owner, "registration")
+
+
+async def owned_scan(scan_id: str, owner: Owner, records: RecordsDep) -> JobRecord:
+    return await _owned(records, scan_id, owner, "scan")
+
+
+OwnedJob = Annotated[JobRecord, Depends(owned_job)]
+OwnedScan = Annotated[JobRecord, Depends(owned_scan)]

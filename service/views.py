@@ -1,0 +1,68 @@
+"""The JSON answers about a job or scan: its status body, the 202 of a submission, its artifacts.
+
+Files of the store are read in the thread pool; everything else here is pure.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from jobs.records import TERMINAL, JobRecord, resource_links
+from jobs.store import LocalStore
+
+ARTIFACT_TYPES = {".json": "application/json", ".ply": "application/octet-stream", ".png": "image/png",
+                  ".jpg": "image/jpeg"}
+
+
+def read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def status_body(rec: JobRecord, document: dict | None) -> dict:
+    """``GET /jobs/{id}`` / ``GET /scans/{id}``; ``document``: the result (registration) or scan
+    summary (scan) of a succeeded job."""
+    body = {"id": rec.id, "kind": rec.kind, "status": rec.status, "stage": rec.stage,
+            "progress": [p.model_dump(exclude_unset=True) for p in rec.progress], "error": rec.error,
+            "created_at": rec.created_at, "updated_at": rec.updated_at, "links": resource_links(rec.kind, rec.id)}
+    if rec.status == "succeeded":
+        if rec.kind == "scan":
+            body.update(document or {})
+        else:
+            body["result"] = document
+    return body
+
+
+async def status_response(rec: JobRecord, store: LocalStore, poll_after_s: int) -> JSONResponse:
+    """The status body, with ``Retry-After`` while the job runs. Only a succeeded job's document
+    is read (in the thread pool): the poll of a running job stays on the event loop."""
+    document = None
+    if rec.status == "succeeded":
+        name = "scan.json" if rec.kind == "scan" else "result.json"
+        document = await run_in_threadpool(read_json, store.job_dir(rec.id) / name)
+    headers = {} if rec.status in TERMINAL else {"Retry-After": str(poll_after_s)}
+    return JSONResponse(status_body(rec, document), headers=headers)
+
+
+def accepted_response(rec: JobRecord, replay: bool = False) -> JSONResponse:
+    """202 of ``POST /register`` / ``POST /scans`` (``replay``: an Idempotency-Key seen before)."""
+    body = {"id": rec.id, "status": rec.status, "created_at": rec.created_at,
+            "links": resource_links(rec.kind, rec.id)}
+    headers = {"Location": body["links"]["self"]}
+    if replay:
+        headers["Idempotent-Replayed"] = "true"
+    return JSONResponse(body, status_code=202, headers=headers)
+
+
+def artifact_list(store: LocalStore, job_id: str) -> list[dict]:
+    """The job's downloadable files (hidden and unknown types left out); reads the folder."""
+    folder = store.job_dir(job_id)
+    out = []
+    for path in sorted(folder.iterdir()) if folder.is_dir() else []:
+        if path.is_file() and not path.name.startswith(".") and path.suffix in ARTIFACT_TYPES:
+            out.append({"name": path.name, "media_type": ARTIFACT_TYPES[path.suffix], "size": path.stat().st_size,
+                        "href": f"/jobs/{job_id}/artifacts/{path.name}"})
+    return out
