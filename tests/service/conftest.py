@@ -14,14 +14,18 @@ from pathlib import Path
 import httpx
 import pytest
 import redis
+from rq import Worker
 
+from jobs.queues import QUEUES
 from prose.client import wait_until_up
 from prose.eval.synth import SynthConfig, render_pair
 from service.redis_embedded import EmbeddedRedis, free_port
-from workers.worker import WorkerPool
+from workers.pool import WorkerPool
 
 ROOT = Path(__file__).resolve().parents[2]
 
+#: The worker module of the test services: workers.worker with holds (tests/service/slow_worker.py).
+SLOW_WORKER = "tests.service.slow_worker"
 #: Small enough for a whole job in seconds, large enough to register (RRE ~0.1 deg, RTE ~1 cm).
 SMALL_PAIR = SynthConfig(width=160, height=120, n_frames=8, overlap=0.8)
 
@@ -56,7 +60,7 @@ class Service:
         return redis.Redis.from_url(self.redis_url)
 
     def arm(self, stage: str) -> Path:
-        """Arm the fault hold of ``stage`` (its next run sleeps; see workers.run._fault_hold)."""
+        """Arm the hold of ``stage``: its next run sleeps (see tests/service/slow_worker.py)."""
         path = self.tmp / f"arm-{stage}"
         path.write_text("armed")
         return path
@@ -75,7 +79,9 @@ class Service:
 
 def start_service(tmp: Path, env: dict | None = None, workers: list[list[str]] | None = None,
                   hold_s: dict[str, float] | None = None) -> Service:
-    """Redis + API subprocess (+ a worker pool when ``workers``), all sharing one store."""
+    """Redis + API subprocess (+ a worker pool when ``workers``), all sharing one store. The
+    workers are :mod:`tests.service.slow_worker`: ``hold_s`` (stage -> seconds) is how long an
+    armed stage sleeps (:meth:`Service.arm`)."""
     if shutil.which("redis-server") is None:
         pytest.skip("redis-server is not installed (make test installs it with apt: scripts/sysdeps.sh)")
     tmp.mkdir(parents=True, exist_ok=True)
@@ -85,8 +91,9 @@ def start_service(tmp: Path, env: dict | None = None, workers: list[list[str]] |
     hold_s = {"decode": 6.0, "geometry": 6.0, "registration": 6.0, **(hold_s or {})}
     holds = ",".join(f"{s}:{t}:{tmp / ('arm-' + s)}" for s, t in hold_s.items())
     full_env = {**os.environ, "PYTHONPATH": str(ROOT), "PROSE_REDIS_URL": redis_url, "PROSE_STORE_DIR": str(store),
-                "PROSE_FAULT_HOLD": holds, "PROSE_WEBHOOK_BACKOFF_S": "0.2", **(env or {})}
-    pool = WorkerPool(redis_url, workers, env=full_env, log_dir=tmp / "logs").start() if workers else None
+                "PROSE_TEST_HOLD": holds, "PROSE_WEBHOOK_BACKOFF_S": "0.2", **(env or {})}
+    pool = (WorkerPool(redis_url, workers, env=full_env, log_dir=tmp / "logs", module=SLOW_WORKER).start()
+            if workers else None)
     port = free_port()
     api_log = open(tmp / "api.log", "ab")
     api = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app", "--host",
@@ -116,9 +123,7 @@ def stop_service(svc: Service) -> None:
     stop_service_parts(svc.api, svc.pool, svc.redis)
 
 
-def wait_workers(svc: Service, queues=("gpu", "vlm", "cpu"), timeout: float = 30.0) -> None:
-    from rq import Worker
-
+def wait_workers(svc: Service, queues=QUEUES, timeout: float = 30.0) -> None:
     conn = svc.conn()
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

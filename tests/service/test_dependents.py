@@ -26,6 +26,7 @@ from rq.serializers import JSONSerializer
 
 from service.redis_embedded import EmbeddedRedis
 from tests.service.conftest import ROOT
+from workers.pool import WorkerPool
 from workers.ready import sweep_stalled
 from workers.worker import make_worker
 
@@ -197,8 +198,6 @@ def test_gpu_worker_process_sweeps_stalled_jobs(conn, redis_url, concurrent_hand
 def test_worker_pool_sweeps_stalled_jobs(conn, redis_url, concurrent_handoff, tmp_path):
     """The pool's watch loop sweeps too (here its only worker forks, so has no sweep of its own;
     the stuck job is on the gpu queue, which that worker's RQ maintenance never cleans)."""
-    from workers.worker import WorkerPool
-
     child = _stuck_ready(conn, concurrent_handoff, queue="gpu")
     pool = WorkerPool(redis_url, [["cpu"]], env={"PYTHONPATH": str(ROOT)}, log_dir=tmp_path / "logs").start()
     try:

@@ -26,6 +26,7 @@ from rq.serializers import JSONSerializer
 
 from service.redis_embedded import EmbeddedRedis
 from tests.service.conftest import ROOT
+from workers.pool import WorkerPool
 from workers.stranded import StrandedTracker, find_stranded
 
 NOOP = "time.sleep"
@@ -159,8 +160,6 @@ def test_sweep_leaves_started_finished_and_requeued_jobs_alone(conn):
 
 def test_worker_pool_sweep_runs_a_stranded_job(red, conn, tmp_path):
     """End to end: the pool's watch loop requeues the stranded job and its worker runs it."""
-    from workers.worker import WorkerPool
-
     a, b = _strand_in_intermediate(conn)
     pool = WorkerPool(red.url, [["cpu"]], env={"PYTHONPATH": str(ROOT)}, log_dir=tmp_path / "logs").start()
     try:
