@@ -1,5 +1,6 @@
 """Command line: ``prose register | demo | synth | bench | bench-correspondence | bench-registration |
-import-adt | serve | worker | submit``.
+import-adt | submit``, and ``serve | worker`` from the ``prose.commands`` entry points of the service
+and the workers.
 
 Exit codes: 0 success (a registration that ran but is not valid still exits 0 and says so in
 the result), 2 bad input or configuration (the message says which file and what is wrong),
@@ -10,10 +11,13 @@ a listing with no usable names).
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import sys
 import tempfile
+from importlib.metadata import EntryPoint
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -21,6 +25,9 @@ from prose.io.capture import CaptureError
 from prose.config import PRESETS, ConfigError, json_object, load_config
 from prose.stages.segmentation import SegmentationError
 from prose.models.vlm import VLMError
+
+#: Entry-point group of the subcommands other packages add (``serve``, ``worker``).
+COMMANDS_GROUP = "prose.commands"
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -118,6 +125,18 @@ def cmd_bench_correspondence(args: argparse.Namespace) -> int:
     return run_bench(args)
 
 
+def add_plugin_commands(sub: argparse._SubParsersAction, entry_points: Iterable[EntryPoint] | None = None) -> list[str]:
+    """Add the subcommands of the installed ``prose.commands`` entry points (each names an
+    ``add_parser(subparsers)``); ``prose`` itself never imports the packages that provide them.
+    Returns the names added."""
+    found = importlib.metadata.entry_points(group=COMMANDS_GROUP) if entry_points is None else entry_points
+    names = []
+    for ep in sorted(found, key=lambda e: e.name):
+        ep.load()(sub)
+        names.append(ep.name)
+    return names
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prose", description="PROSE: register two captures of the same indoor space.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -164,16 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an earlier import in OUT")
     p.set_defaults(func=cmd_import_adt)
 
-    # The service (service/, workers/): see README "Service".
-    p = sub.add_parser("serve", help="run the HTTP API (with no PROSE_REDIS_URL: + embedded Redis and a local worker)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.set_defaults(func=lambda a: __import__("service.serve", fromlist=["serve"]).serve(a.host, a.port))
-    p = sub.add_parser("worker", help="run one stage worker (needs PROSE_REDIS_URL)")
-    p.add_argument("--queues", default="gpu,vlm,cpu", help="comma-separated: gpu, vlm, cpu")
-    p.add_argument("--name", help="worker name (default: generated)")
-    p.set_defaults(func=lambda a: __import__("workers.worker", fromlist=["main"]).main(
-        ["--queues", a.queues] + (["--name", a.name] if a.name else [])))
+    # `serve` and `worker` come from the service and the workers (README "Service"), as plugins.
+    add_plugin_commands(sub)
     p = sub.add_parser("submit", help="register SOURCE onto REFERENCE through a running service")
     p.add_argument("reference")
     p.add_argument("source")

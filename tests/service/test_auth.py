@@ -7,14 +7,19 @@ from __future__ import annotations
 import hashlib
 import subprocess
 import sys
+import time
+
+from importlib.metadata import entry_points
 
 import pytest
 from fastapi.testclient import TestClient
 
+from prose import cli
 from service.app import create_app
 from service.redis_embedded import free_port
 from jobs.settings import Settings
 from tests.service.conftest import ROOT, start_service, stop_service
+from tests.test_cli import declared_commands
 
 KEY_A, KEY_B = "key-alpha-0123456789", "key-bravo-9876543210"
 RATE = 6
@@ -77,6 +82,8 @@ def test_callback_urls_restricted(svc, pair):
 
 
 def test_rate_limit(svc):
+    if time.time() % 60 > 50:  # the limit counts per clock minute: stay inside one
+        time.sleep(61 - time.time() % 60)
     with svc.client(headers={"X-API-Key": KEY_B}) as c:
         codes = [c.post("/register", content=b"", headers={"content-type": "text/plain"}).status_code
                  for _ in range(RATE + 2)]
@@ -92,13 +99,29 @@ def test_readyz_without_workers(svc):
     assert r.status_code == 503 and r.json()["detail"] == "no worker listens on queue(s) gpu, vlm, cpu"
 
 
-def test_serve_refuses_public_bind_without_keys(tmp_path):
+REFUSAL = "prose serve: error: refusing to listen on 0.0.0.0: no API keys are configured"
+
+
+def test_serve_refuses_public_bind_without_keys(tmp_path, monkeypatch, capsys):
+    """`prose serve --host 0.0.0.0` (the command as pyproject.toml declares it), in process."""
+    monkeypatch.setenv("PROSE_STORE_DIR", str(tmp_path))
+    monkeypatch.delenv("PROSE_API_KEYS", raising=False)
+    monkeypatch.delenv("PROSE_REDIS_URL", raising=False)
+    monkeypatch.setattr(cli.importlib.metadata, "entry_points", lambda group: declared_commands())
+    assert cli.main(["serve", "--host", "0.0.0.0"]) == 2
+    assert capsys.readouterr().err.startswith(REFUSAL)
+    assert not (tmp_path / "redis").exists()  # refused before starting anything
+
+
+@pytest.mark.skipif(not any(ep.name == "serve" for ep in entry_points(group=cli.COMMANDS_GROUP)),
+                    reason="the prose.commands entry points are not installed: pip install -e .")
+def test_installed_prose_serve_refuses_public_bind_without_keys(tmp_path):
     env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "PROSE_STORE_DIR": str(tmp_path)}
     out = subprocess.run([sys.executable, "-m", "prose.cli", "serve", "--host", "0.0.0.0"], env=env,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
-    assert out.stderr.startswith("prose serve: error: refusing to listen on 0.0.0.0: no API keys are configured")
-    assert not (tmp_path / "redis").exists()  # refused before starting anything
+    assert out.stderr.startswith(REFUSAL)
+    assert not (tmp_path / "redis").exists()
 
 
 def test_queue_unavailable_is_503(tmp_path):
