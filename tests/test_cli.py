@@ -4,8 +4,11 @@ reach ``prose`` without prose importing the service or the workers)."""
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
 import tomllib
-from importlib.metadata import EntryPoint
+from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 
 import pytest
@@ -20,6 +23,21 @@ def declared_commands() -> list[EntryPoint]:
     doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
     return [EntryPoint(name, value, cli.COMMANDS_GROUP)
             for name, value in doc["project"]["entry-points"][cli.COMMANDS_GROUP].items()]
+
+
+def env_with_commands(env: dict, tmp_path: Path) -> dict:
+    """``env`` for a ``python -m prose.cli`` subprocess that finds the ``prose.commands`` entry
+    points: the installed ones, or (an install that predates them) pyproject.toml's, through a
+    stand-in distribution on PYTHONPATH."""
+    installed = {ep.name for ep in entry_points(group=cli.COMMANDS_GROUP)}
+    if {ep.name for ep in declared_commands()} <= installed:
+        return env
+    info = tmp_path / "site" / "prose_commands_stand_in-0.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: prose-commands-stand-in\nVersion: 0\n")
+    (info / "entry_points.txt").write_text(f"[{cli.COMMANDS_GROUP}]\n" + "".join(
+        f"{ep.name} = {ep.value}\n" for ep in declared_commands()))
+    return {**env, "PYTHONPATH": os.pathsep.join(filter(None, [env.get("PYTHONPATH"), str(info.parent)]))}
 
 
 def add_hello(sub: argparse._SubParsersAction) -> None:
@@ -68,3 +86,11 @@ def test_the_cli_finds_the_installed_entry_points(monkeypatch):
     monkeypatch.setattr(cli.importlib.metadata, "entry_points", entry_points)
     assert cli.main(["hello", "--name", "xyz"]) == 3
     assert seen["group"] == "prose.commands"
+
+
+def test_prose_lists_serve_and_worker(tmp_path):
+    env = env_with_commands({**os.environ, "PYTHONPATH": str(ROOT)}, tmp_path)
+    out = subprocess.run([sys.executable, "-m", "prose.cli", "worker", "--help"], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("usage: prose worker [-h] [--queues QUEUES] [--name NAME]")

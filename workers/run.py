@@ -4,7 +4,7 @@ It loads the job record, skips the stage when its artifact already exists for th
 and configuration (a retry, a repeated scan), otherwise runs the stage's runner into a staging
 folder that is published atomically. Progress and timings go to the job record; a stage error
 fails the job with that error, cancels the job's other stage jobs and is not retried (only a
-worker that died mid-stage is, see ``workers.worker``).
+worker that died mid-stage is, see ``workers.pool``).
 """
 
 from __future__ import annotations

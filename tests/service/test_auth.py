@@ -9,8 +9,6 @@ import subprocess
 import sys
 import time
 
-from importlib.metadata import entry_points
-
 import pytest
 from fastapi.testclient import TestClient
 
@@ -19,7 +17,7 @@ from service.app import create_app
 from service.redis_embedded import free_port
 from jobs.settings import Settings
 from tests.service.conftest import ROOT, start_service, stop_service
-from tests.test_cli import declared_commands
+from tests.test_cli import declared_commands, env_with_commands
 
 KEY_A, KEY_B = "key-alpha-0123456789", "key-bravo-9876543210"
 RATE = 6
@@ -113,10 +111,9 @@ def test_serve_refuses_public_bind_without_keys(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "redis").exists()  # refused before starting anything
 
 
-@pytest.mark.skipif(not any(ep.name == "serve" for ep in entry_points(group=cli.COMMANDS_GROUP)),
-                    reason="the prose.commands entry points are not installed: pip install -e .")
-def test_installed_prose_serve_refuses_public_bind_without_keys(tmp_path):
-    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "PROSE_STORE_DIR": str(tmp_path)}
+def test_prose_serve_command_refuses_public_bind_without_keys(tmp_path):
+    env = env_with_commands({"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "PROSE_STORE_DIR": str(tmp_path)},
+                            tmp_path)
     out = subprocess.run([sys.executable, "-m", "prose.cli", "serve", "--host", "0.0.0.0"], env=env,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
