@@ -12,6 +12,9 @@ from rq import Queue
 from rq.serializers import JSONSerializer
 
 QUEUES = ("gpu", "vlm", "cpu")
+#: Queues whose workers run stages in their own process (no fork after CUDA is initialised, models
+#: stay loaded; see ``workers.worker.GpuWorker``); the others fork a work-horse per job.
+IN_PROCESS_QUEUES = ("gpu", "vlm")
 #: The RQ function of every stage job: ``run_stage(job_id, stage, role)``.
 STAGE_FUNC = "workers.run.run_stage"
 #: The RQ function of a completion webhook: ``deliver(job_id)``.

@@ -12,6 +12,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from prose.config import deep_merge
+from jobs.queues import QUEUES
 
 #: Wall-clock limit of each stage job, seconds (RQ job_timeout); overridable per stage.
 DEFAULT_STAGE_TIMEOUTS_S = {"decode": 600, "geometry": 1800, "listing": 1800, "segmentation": 1800,
@@ -38,7 +39,7 @@ class Settings(BaseSettings):
     job_ttl_s: int = Field(7 * 24 * 3600, gt=0, description="How long finished job records stay in Redis.")
     poll_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is not finished.")
     default_options: dict = Field(default_factory=dict, description="JSON configuration merged under every submission's options (the deployment's VLM server: {\"vlm\": {\"base_url\": ...}}); the client's options win.")
-    embedded_workers: str = Field("gpu,vlm,cpu", description="`prose serve` without PROSE_REDIS_URL: queues of the one local worker it starts ('' = none).")
+    embedded_workers: str = Field(",".join(QUEUES), description="`prose serve` without PROSE_REDIS_URL: queues of the one local worker it starts ('' = none).")
 
     @property
     def api_key_hashes(self) -> frozenset[str]:

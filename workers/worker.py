@@ -25,7 +25,7 @@ from redis import Redis
 from rq import SimpleWorker, Worker
 from rq.serializers import JSONSerializer
 
-from jobs.queues import QUEUES, STAGE_FUNC, parse_queues
+from jobs.queues import IN_PROCESS_QUEUES, QUEUES, STAGE_FUNC, parse_queues
 from workers.ready import ProseQueue, sweep_stalled
 
 log = logging.getLogger("prose.worker")
@@ -48,7 +48,7 @@ def _raise_stopped(signum, frame):
 
 
 def make_worker(conn: Redis, queues: list[str], name: str | None = None) -> Worker:
-    cls = GpuWorker if set(queues) & {"gpu", "vlm"} else Worker
+    cls = GpuWorker if set(queues) & set(IN_PROCESS_QUEUES) else Worker
     qs = [ProseQueue(q, connection=conn, serializer=JSONSerializer) for q in queues]
     return cls(qs, connection=conn, serializer=JSONSerializer, queue_class=ProseQueue,
                name=name or f"prose-{'-'.join(queues)}-{uuid.uuid4().hex[:8]}")
