@@ -11,6 +11,9 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from prose.config import deep_merge
+from jobs.queues import QUEUES
+
 #: Wall-clock limit of each stage job, seconds (RQ job_timeout); overridable per stage.
 DEFAULT_STAGE_TIMEOUTS_S = {"decode": 600, "geometry": 1800, "listing": 1800, "segmentation": 1800,
                             "fusion": 900, "correspondence": 1800, "registration": 900, "finalize": 300,
@@ -36,7 +39,7 @@ class Settings(BaseSettings):
     job_ttl_s: int = Field(7 * 24 * 3600, gt=0, description="How long finished job records stay in Redis.")
     poll_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is not finished.")
     default_options: dict = Field(default_factory=dict, description="JSON configuration merged under every submission's options (the deployment's VLM server: {\"vlm\": {\"base_url\": ...}}); the client's options win.")
-    embedded_workers: str = Field("gpu,vlm,cpu", description="`prose serve` without PROSE_REDIS_URL: queues of the one local worker it starts ('' = none).")
+    embedded_workers: str = Field(",".join(QUEUES), description="`prose serve` without PROSE_REDIS_URL: queues of the one local worker it starts ('' = none).")
 
     @property
     def api_key_hashes(self) -> frozenset[str]:
@@ -44,13 +47,7 @@ class Settings(BaseSettings):
 
     def with_default_options(self, options: dict) -> dict:
         """``options`` deep-merged onto ``default_options`` (the submission's values win)."""
-        def merge(base: dict, over: dict) -> dict:
-            out = dict(base)
-            for key, value in over.items():
-                out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-            return out
-
-        return merge(self.default_options, options)
+        return deep_merge(self.default_options, options)
 
     def stage_timeout(self, stage: str) -> int:
         return int({**DEFAULT_STAGE_TIMEOUTS_S, **self.stage_timeouts_s}.get(stage, 600))
