@@ -7,7 +7,8 @@ from scipy.spatial.transform import Rotation
 from prose.stages import geometry
 from prose.io.capture import Capture, CaptureError
 from prose.config import GeometryConfig
-from prose.stages.geometry import backproject, estimate_up, voxel_downsample
+from prose.gravity import camera_down, estimate_up
+from prose.stages.geometry import backproject, voxel_downsample
 from tests.helpers import box_surface
 
 H, W = 24, 32
@@ -145,7 +146,7 @@ def test_gravity_estimate_survives_one_sided_pitch():
     pts = room_points(rng)
     fwd = np.array([np.cos(np.radians(30)), 0, -np.sin(np.radians(30))])
     poses = np.array([look_at(np.array([0.5 + 0.1 * i, 2.0, 1.6]), np.array([0.5 + 0.1 * i, 2.0, 1.6]) + fwd) for i in range(8)])
-    prior = -geometry.camera_down(poses)
+    prior = -camera_down(poses)
     assert np.degrees(np.arccos(prior @ [0, 0, 1])) > 20
     up, _ = estimate_up(pts.astype(np.float32), poses)
     assert np.degrees(np.arccos(np.clip(up @ [0, 0, 1], -1, 1))) < 3.0

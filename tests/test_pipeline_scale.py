@@ -31,7 +31,7 @@ def test_rgbd_prior_puts_the_cameras_at_the_configured_height(pair):
     conf = build_config().geometry
     src = load_capture(out / "source", build_config().capture, name="source")
     geo = geometry.run(conf, src)
-    assert not geo.metric and geo.info["scale_prior"]["up_source"] == "given"  # the bundle's gravity
+    assert not geo.metric and geo.info["scale_prior"]["up_source"] == "bundle"  # the bundle's gravity
     assert geo.capture_scale == geo.info["scale_prior"]["factor"]
     heights = geo.cam_to_world[:, :3, 3] @ geo.up - geo.floor_height
     assert np.median(heights) == pytest.approx(conf.model.camera_height_m, abs=0.05)

@@ -15,8 +15,9 @@ from prose.stages import segmentation
 from prose.io.capture import Capture
 from prose.config import ConfigError, PipelineConfig, Sam3SegmentationConfig, SegmentationConfig, build_config
 from prose.models import sam3 as sam3_model
-from prose.stages.segmentation import (FrameMasks, SegmentationError, label_map, link_instances, plan_windows,
-                                prompt_names, track_in_windows)
+from prose.models.geometry_math import plan_windows
+from prose.stages.segmentation import prompt_names
+from prose.stages.tracking import FrameMasks, SegmentationError, label_map, link_instances, track_in_windows
 
 # --------------------------------------------------------------------------- label maps
 

@@ -165,11 +165,14 @@ def resample_to_original(maps: np.ndarray, grid: InputGrid, edge_ratio: float | 
 
 
 def plan_windows(n_frames: int, window: int, overlap: int) -> list[tuple[int, int]]:
-    """(start, stop) frame spans of at most ``window`` frames; consecutive spans share at least
-    ``overlap`` frames. The last span is moved back to end on the last frame (so it shares
-    more, never fewer), and one span covers a capture that fits in a window."""
-    if window < 2 or not 1 <= overlap < window:
-        raise ValueError(f"need window >= 2 and 1 <= overlap < window, got window={window}, overlap={overlap}")
+    """Half-open (start, stop) frame spans covering 0..n_frames-1, each ``window`` frames long
+    (or the whole capture when shorter), each starting ``window - overlap`` after the previous;
+    the last span is moved back to end on the last frame, so consecutive spans share at least
+    ``overlap`` frames (the last pair possibly more). The windows of the geometry models and of
+    the SAM 3 segmentation (``prose.stages.tracking``)."""
+    if not 1 <= overlap < window:
+        raise ValueError(f"window overlap {overlap} must be in [1, {window - 1}] (overlap < window) "
+                         f"for windows of {window} frames")
     if n_frames <= window:
         return [(0, n_frames)]
     spans, start, step = [], 0, window - overlap

@@ -23,8 +23,9 @@ from typing import Iterable
 
 import numpy as np
 
-from prose.io.capture import Capture
 from prose.config import ConfigError, GeometryModelConfig
+from prose.gravity import floor_height, up_axis
+from prose.io.capture import Capture
 from prose.models.base import ModelSpec, Prediction
 from prose.models.geometry_math import (align_cameras, frames_for_memory, plan_windows, robust_umeyama,
                                         transform_cameras, unproject)
@@ -131,17 +132,17 @@ def stitch(windows: Iterable[Prediction], spans: list[tuple[int, int]], given_c2
     return out, reports
 
 
-def camera_height_scale(pred: Prediction, height_m: float, stride: int = 8,
-                        up: np.ndarray | None = None) -> tuple[float, dict]:
+def camera_height_scale(pred: Prediction, height_m: float, stride: int = 8, gravity: np.ndarray | None = None,
+                        mode: str = "auto", where: str = "capture") -> tuple[float, dict]:
     """Factor that makes the median camera height above the floor ``height_m``.
 
     The prediction is first brought near metres (median depth 2 m) so the metre-based gravity
-    estimator works; up = ``up`` (unit (3,), the prediction's world frame) when given, else
-    :func:`prose.stages.geometry.estimate_up`; floor = 1st percentile of point heights. Returns the
-    factor and a report; factor 2 m / median depth when no floor is found.
+    estimator works; up and the floor come from :func:`prose.gravity.up_axis` (``gravity``: a
+    bundle's (3,) gravity in the prediction's world frame, or None; ``mode``: the
+    ``geometry.gravity`` setting; ``where`` names the capture) and
+    :func:`prose.gravity.floor_height`. Returns the factor and a report; factor 2 m / median
+    depth when no floor is found.
     """
-    from prose.stages.geometry import estimate_up
-
     width = pred.depth.shape[2]
     pts = [unproject(pred.depth[f], pred.intrinsics[f], pred.cam_to_world[f], np.flatnonzero(pred.valid[f].reshape(-1))[::stride], width)
            for f in range(len(pred.depth))]
@@ -152,11 +153,8 @@ def camera_height_scale(pred: Prediction, height_m: float, stride: int = 8,
     s0 = 2.0 / float(np.median(pred.depth[pred.valid]))
     cams = pred.cam_to_world.copy()
     cams[:, :3, 3] *= s0
-    if up is None:
-        up, source = estimate_up((pts * s0).astype(np.float32), cams)
-    else:
-        up, source = np.asarray(up, float), "given"
-    floor = float(np.percentile(pts * s0 @ up, 1.0))
+    up, source = up_axis(gravity, (pts * s0).astype(np.float32), cams, mode, where)
+    floor = floor_height(pts * s0, up)
     cam_height = float(np.median(cams[:, :3, 3] @ up) - floor)
     if cam_height < 0.2:  # cameras at the floor: no usable floor under them
         return s0, {"camera_height_m": height_m, "factor": s0, "measured_height": None, "up_source": source}

@@ -4,7 +4,7 @@ One call of :meth:`Sam3Video.segment` is one video session: the frames of a wind
 the processor, every object name becomes a text prompt, the model propagates through the
 window, and each frame's output is post-processed by the processor (masks at the frame's
 resolution, one score per object, the prompt that found it) and converted to numpy
-(:func:`frame_masks`). Windows, id linking and label maps are in ``prose.stages.segmentation``.
+(:func:`frame_masks`). Windows, id linking and label maps are in ``prose.stages.tracking``.
 
 torch, torchvision and transformers are imported only here, inside functions: the CPU install
 never needs them. :func:`check` runs before any stage and :func:`load` before the first frame;
@@ -22,7 +22,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from prose.config import ConfigError, Sam3SegmentationConfig
-from prose.stages.segmentation import FrameMasks
+from prose.stages.tracking import FrameMasks
 
 SETTING = "segmentation.sam3"
 _TRUE = {"1", "on", "yes", "true"}

@@ -16,8 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.io.capture import Capture, CaptureError
 from prose.config import GeometryConfig
+from prose.gravity import floor_height, up_axis
+from prose.io.artifacts import read_npz, write_json, write_npz
+from prose.io.capture import Capture, CaptureError
+from prose.models import geometry_backends
+from prose.models.base import Prediction
+from prose.models.reconstruction import camera_height_scale, predict_capture
 
 SCHEMA_VERSION = 1
 
@@ -81,8 +86,6 @@ class Geometry:
         return out
 
     def save(self, directory: str | Path) -> None:
-        from prose.io.artifacts import write_json, write_npz
-
         directory = Path(directory)
         d = asdict(self)
         scalars = {k: d.pop(k) for k in self._SCALARS}
@@ -92,8 +95,6 @@ class Geometry:
 
     @classmethod
     def load(cls, directory: str | Path) -> "Geometry":
-        from prose.io.artifacts import read_npz
-
         directory = Path(directory)
         meta = json.loads((directory / "geometry.json").read_text())
         meta.pop("schema_version", None)
@@ -112,9 +113,7 @@ def check(capture_kind: str, has_depth: bool, conf: GeometryConfig) -> None:
                 "(geometry.backend = 'vggt', 'vggt_omega' or 'mapanything') on a GPU worker"
             )
     elif not (has_depth and conf.model.skip_with_depth):
-        from prose.models import check_backend
-
-        check_backend(conf)
+        geometry_backends.check_backend(conf)
 
 
 def run(conf: GeometryConfig, capture: Capture, network=None) -> Geometry:
@@ -151,19 +150,15 @@ def depth_scale_prior(capture: Capture, conf: GeometryConfig) -> tuple[float, di
     """Factor (geometry units per capture unit) that puts the median camera height of a
     non-metric RGB-D capture at ``conf.model.camera_height_m`` above its floor, and the report
     of :func:`prose.models.reconstruction.camera_height_scale`. The bundle's gravity gives up
-    when present (and ``conf.gravity`` is not 'estimate'); otherwise it is estimated."""
-    from prose.models.base import Prediction
-    from prose.models.reconstruction import camera_height_scale
-
+    when present (and ``conf.gravity`` is not 'estimate'); otherwise it is estimated
+    (:func:`prose.gravity.up_axis`)."""
     depths = capture.depths
     valid = (depths > 0) & np.isfinite(depths)
     pred = Prediction(depths, np.broadcast_to(np.float32(1.0), depths.shape), valid,
                       np.asarray(capture.cam_to_world, np.float64), np.asarray(capture.intrinsics, np.float64))
-    up = None
-    if conf.gravity != "estimate" and capture.gravity is not None:
-        up = -np.asarray(capture.gravity, float) / np.linalg.norm(capture.gravity)
     try:
-        return camera_height_scale(pred, conf.model.camera_height_m, up=up)
+        return camera_height_scale(pred, conf.model.camera_height_m, gravity=capture.gravity, mode=conf.gravity,
+                                   where=str(capture.path))
     except RuntimeError as exc:
         raise CaptureError(f"{capture.path}: cannot apply the camera-height scale prior to this non-metric capture "
                            f"({exc}); set geometry.model.camera_height_m = null to keep the bundle's units") from None
@@ -171,14 +166,11 @@ def depth_scale_prior(capture: Capture, conf: GeometryConfig) -> tuple[float, di
 
 def _run_model(conf: GeometryConfig, capture: Capture, network) -> Geometry:
     """A model backend: windows -> one prediction -> :func:`from_depth` on the original pixels."""
-    from prose import models
-    from prose.models.reconstruction import predict_capture
-
     if network is None:
         check(capture.kind, False, conf)
-        network = models.load_network(conf)
-    spec = models.spec_for(conf.backend)
-    adapter = models.make_adapter(conf.backend, network, conf.model)
+        network = geometry_backends.load_network(conf)
+    spec = geometry_backends.spec_for(conf.backend)
+    adapter = geometry_backends.make_adapter(conf.backend, network, conf.model)
     pred, info, in_capture_frame = predict_capture(adapter, spec, capture, conf.model, conf.min_confidence)
     metric = capture.metric if in_capture_frame else spec.metric
     if not in_capture_frame:
@@ -189,7 +181,7 @@ def _run_model(conf: GeometryConfig, capture: Capture, network) -> Geometry:
         capture = replace(capture, gravity=None)
     if not metric and info["scale_prior"] is None:
         conf = conf.model_copy(update={"min_depth_m": 0.0, "max_depth_m": float("inf")})  # metre limits mean nothing here
-    info["weights"] = models.weights_for(conf)
+    info["weights"] = geometry_backends.weights_for(conf)
     info["licence"] = spec.licence
     geo = from_depth(capture, pred.depth, pred.intrinsics, pred.cam_to_world, conf, confidence=pred.confidence,
                      metric=metric, backend=conf.backend)
@@ -219,7 +211,7 @@ def from_depth(capture: Capture, depths: np.ndarray, intrinsics: np.ndarray, cam
     colors = capture.images.reshape(-1, 3)[flat]
     conf_values = np.ones(flat.size, np.float32) if confidence is None else confidence.reshape(-1)[flat].astype(np.float32)
     point_to_down, down_points, down_colors, down_counts = voxel_downsample(points, colors, conf.down_voxel_m)
-    up, up_source = gravity_up(capture, down_points, cam_to_world, conf)
+    up, up_source = up_axis(capture.gravity, down_points, cam_to_world, conf.gravity, str(capture.path))
     return Geometry(
         points=points, colors=colors, confidence=conf_values, point_frame=frame, point_pixel=pixel,
         pixel_to_point=pixel_to_point, point_to_down=point_to_down, down_points=down_points,
@@ -299,55 +291,3 @@ def _cell_means(values: np.ndarray, inverse: np.ndarray, counts: np.ndarray) -> 
     q = counts.size
     sums = np.stack([np.bincount(inverse, weights=values[:, i], minlength=q) for i in range(3)], axis=1)
     return sums / counts[:, None]
-
-
-def camera_down(cam_to_world: np.ndarray) -> np.ndarray:
-    """Mean camera 'down' direction (OpenCV +y axis) in the world, unit (3,)."""
-    d = cam_to_world[:, :3, 1].mean(axis=0)
-    n = np.linalg.norm(d)
-    return d / n if n > 1e-9 else np.array([0.0, 0.0, -1.0])
-
-
-def gravity_up(capture: Capture, down_points: np.ndarray, cam_to_world: np.ndarray,
-               conf: GeometryConfig) -> tuple[np.ndarray, str]:
-    """The up axis (unit, world frame) and where it came from: 'bundle', 'estimated' or 'camera'."""
-    if conf.gravity != "estimate" and capture.gravity is not None:
-        return -np.asarray(capture.gravity, float) / np.linalg.norm(capture.gravity), "bundle"
-    if conf.gravity == "bundle":
-        raise CaptureError(f"{capture.path}: geometry.gravity='bundle' but the capture has no gravity vector")
-    return estimate_up(down_points, cam_to_world)
-
-
-def estimate_up(points: np.ndarray, cam_to_world: np.ndarray, prior_deg: float = 35.0,
-                refine_deg: float = 8.0) -> tuple[np.ndarray, str]:
-    """Estimate up (method.md §1): the normal of the horizontal support surfaces, near the mean
-    camera 'up' of a hand-held / head-mounted device.
-
-    Floors, table tops and seats all share the up normal, so their normals form the dominant
-    cluster near the camera prior; walls are perpendicular to it and fall outside the cone.
-    """
-    import open3d as o3d
-
-    prior = -camera_down(cam_to_world)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    pcd = pcd.voxel_down_sample(0.05)
-    if len(pcd.points) < 50:
-        return prior, "camera"
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.15, max_nn=30))
-    normals = np.asarray(pcd.normals)
-    normals = normals * np.sign(normals @ prior)[:, None]  # unoriented normals -> the prior's side
-    up = prior
-    for cone in (prior_deg, refine_deg, refine_deg / 2):
-        near = normals[normals @ up > np.cos(np.radians(cone))]
-        if len(near) < 30:
-            return prior, "camera"
-        up = near.mean(axis=0)
-        up /= np.linalg.norm(up)
-    return up, "estimated"
-
-
-def floor_height(points: np.ndarray, up: np.ndarray, percentile: float = 1.0) -> float:
-    """Height of the floor along ``up``: a low percentile of point heights (robust to noise)."""
-    if len(points) == 0:
-        return 0.0
-    return float(np.percentile(points @ up, percentile))
