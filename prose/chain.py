@@ -30,9 +30,8 @@ from prose.config import ConfigError, PipelineConfig
 from prose.io.artifacts import ArtifactCache
 from prose.io.capture import Capture, load_capture, probe_capture
 from prose.io.result import ROLES, Result, ScanResult
-from prose.stages import fusion, geometry, listing, segmentation
-from prose.stages.correspondence import matching
-from prose.stages.correspondence.matching import Correspondences
+from prose.stages import correspondence, fusion, geometry, listing, segmentation
+from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
 from prose.stages.listing import Listing
@@ -128,7 +127,7 @@ def run_fusion(i: StageInputs) -> Fusion:
 
 def run_correspondence(i: StageInputs) -> Correspondences:
     parsed = [i.parsed(r) for r in ROLES]
-    corr = matching.run(i.conf.matcher, parsed[0].graph, parsed[1].graph, captures=tuple(parsed),
+    corr = correspondence.run(i.conf.matcher, parsed[0].graph, parsed[1].graph, captures=tuple(parsed),
                         vlm_conf=i.conf.vlm, metric=(parsed[0].geometry.metric, parsed[1].geometry.metric))
     i.info.update(n_matches=len(corr.matches))
     return corr
@@ -185,6 +184,7 @@ def check(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
         raise ConfigError("segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend "
                           "is 'off'; set listing.backend to 'vlm' (and the vlm section to your server)")
     descriptors.check(conf.registration)
+    correspondence.check(conf.matcher)
     for path in paths.values():
         info = probe_capture(path, conf.capture)
         geometry.check(info.kind, info.has_depth, conf.geometry)

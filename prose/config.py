@@ -147,7 +147,7 @@ class SimulatorConfig(_Conf):
 
 
 class MatcherConfig(_Conf):
-    """Stage 5: cross-capture correspondence (``prose.stages.correspondence.matching``; VLM backends: ``prose.stages.correspondence.vlm_matching``)."""
+    """Stage 5: cross-capture correspondence (``prose.stages.correspondence``; the VLM matcher: ``prose.stages.correspondence.vlm_matcher``)."""
 
     backend: Literal["appearance", "vlm", "simulated"] = Field("appearance", description="'appearance' is the CPU stand-in for the VLM; 'vlm' asks the VLM server of the vlm section (method.md §5); 'simulated' asks the same queries to a ground-truth simulator (synthetic captures with GT masks).")
     bins: int = Field(5, ge=1, description="K: equal-count height quantile bins over both graphs' pooled node heights.")
@@ -168,7 +168,7 @@ class MatcherConfig(_Conf):
     min_score: float = Field(0.55, ge=0, le=1, description="Assigned pairs below this score are not reported.")
     consistency_tol_m: float = Field(0.15, gt=0, description="Pairwise centroid distances must agree within this (plus the relative term).")
     consistency_rel: float = Field(0.1, ge=0, description="Relative part of the pairwise-distance tolerance.")
-    scale_range: tuple[float, float] = Field((0.2, 5.0), description="Non-metric pairs: the relative scales (reference units per source unit) the appearance matcher searches (prose.stages.correspondence.matching.search_scale).")
+    scale_range: tuple[float, float] = Field((0.2, 5.0), description="Non-metric pairs: the relative scales (reference units per source unit) the appearance matcher searches (prose.stages.correspondence.appearance.search_scale).")
     scale_step: float = Field(0.04, gt=0, le=1, description="Step of that search, in log scale (0.04: about 4 %).")
 
     @model_validator(mode="after")

@@ -16,7 +16,7 @@ seconds from the start of the queries: the kinds overlap, since a candidate's ve
 starts as soon as it can), the longest chain of dependent requests, rendering (node views,
 crops, grids, context frames, pair images, JPEG, base64 and the JSON request bodies: the stage's
 own clock, also where it overlaps requests in flight), the total wall time of
-``prose.stages.correspondence.vlm_matching.run``, and PASS when total <= 4 L + rendering (exit 1 on FAIL). Then, for
+``prose.stages.correspondence.vlm_matcher.run``, and PASS when total <= 4 L + rendering (exit 1 on FAIL). Then, for
 scale, four barrier-separated rounds of the same request counts with tiny text-only queries and
 no stage: what the HTTP client and server alone cost here. Before the clock starts, one tiny request warms the process: it loads
 the HTTP stack's lazily imported modules (httpx, httpcore, anyio), which a process pays once,
@@ -38,7 +38,7 @@ import numpy as np
 from prose.config import MatcherConfig, VLMConfig
 from prose.models.vlm import Query, make_vlm
 from prose.stages.scene_graph import OBB, Node, SceneGraph
-from prose.stages.correspondence.vlm_matching import run
+from prose.stages.correspondence.vlm_matcher import run
 from tests.fake_openai import FakeOpenAI, Reply, message_text
 
 

@@ -6,9 +6,10 @@ from scipy.spatial.transform import Rotation
 
 from prose.stages import fusion
 
-from prose.stages.correspondence import matching
+from prose.stages import correspondence
+from prose.stages.correspondence import appearance
 from prose.config import FusionConfig, MatcherConfig
-from prose.stages.correspondence.matching import consistent_subset
+from prose.stages.correspondence.correspondences import consistent_subset
 from tests.helpers import box_surface, geometry_from_points, segmentation_from_rows
 
 # (centre, size, colour): distinct objects plus two identical "chairs".
@@ -56,7 +57,7 @@ def random_rigid(seed):
 def test_matches_static_objects_across_frames():
     G = random_rigid(1)  # source world = G * reference world
     ref, src = graph(OBJECTS), graph(OBJECTS, G)
-    out = matching.run(MatcherConfig(), ref, src)
+    out = correspondence.run(MatcherConfig(), ref, src)
     sel = consistent(out)
     assert [p for p in out.candidate_pairs[: len(sel)]] == sorted(sel, key=lambda p: -next(m.score for m in out.matches if (m.reference_node, m.source_node) == p))
     truth = {centroid_index(ref, c): centroid_index(src, c, G) for c, _, _ in OBJECTS}
@@ -72,7 +73,7 @@ def test_moved_object_is_not_consistent():
     c, s, rgb = moved[0]
     moved[0] = ((c[0] + 1.5, c[1] + 0.8, c[2]), s, rgb)  # same look, new place
     ref, src = graph(OBJECTS), graph(moved, G)
-    out = matching.run(MatcherConfig(), ref, src)
+    out = correspondence.run(MatcherConfig(), ref, src)
     ref_moved = centroid_index(ref, OBJECTS[0][0])
     assert ref_moved not in [r for r, _ in consistent(out)]
     assert len(consistent(out)) >= 4
@@ -81,12 +82,12 @@ def test_moved_object_is_not_consistent():
 def test_removed_object_and_empty_graphs():
     G = random_rigid(3)
     ref, src = graph(OBJECTS), graph(OBJECTS[1:], G)
-    out = matching.run(MatcherConfig(), ref, src)
+    out = correspondence.run(MatcherConfig(), ref, src)
     assert centroid_index(ref, OBJECTS[0][0]) not in [r for r, _ in consistent(out)]
     pts = box_surface((1, 1, 1), (1, 1, 1), 0.05)
     nothing = fusion.run(FusionConfig(), geometry_from_points(pts, 1), segmentation_from_rows([np.full(len(pts), -1)])).graph
     assert nothing.nodes == [] and nothing.edges == []
-    empty = matching.run(MatcherConfig(), ref, nothing)
+    empty = correspondence.run(MatcherConfig(), ref, nothing)
     assert empty.matches == [] and empty.candidate_pairs == []
 
 
@@ -108,10 +109,10 @@ def pairs_and_flags(out):
 def test_metric_pair_is_matched_at_scale_one_without_search():
     G = random_rigid(1)
     ref, src = graph(OBJECTS), graph(OBJECTS, G)
-    out = matching.run(MatcherConfig(), ref, src, metric=(True, True))
+    out = correspondence.run(MatcherConfig(), ref, src, metric=(True, True))
     assert "scale" not in out.info  # no search ran
-    score, rows, cols, ok = matching._assign(MatcherConfig(), ref, src, matching.color_similarity(ref, src), 1.0)
-    assert np.array_equal(score, matching.appearance_scores(MatcherConfig(), ref, src))
+    score, rows, cols, ok = appearance._assign(MatcherConfig(), ref, src, appearance.color_similarity(ref, src), 1.0)
+    assert np.array_equal(score, appearance.appearance_scores(MatcherConfig(), ref, src))
     assert pairs_and_flags(out) == sorted((ref.nodes[i].id, src.nodes[j].id, bool(k)) for i, j, k in zip(rows, cols, ok))
 
 
@@ -120,12 +121,12 @@ def test_scaled_copy_of_the_source_gives_the_same_pairs():
 
     G = random_rigid(4)
     ref, src = graph(OBJECTS), graph(OBJECTS, G)
-    original = matching.run(MatcherConfig(), ref, src)
+    original = correspondence.run(MatcherConfig(), ref, src)
     assert len(consistent(original)) >= 5
     for s in (0.5, 0.7, 1.6, 2.0):
         scaled = scale_graph(src, s)
-        as_metric = matching.run(MatcherConfig(), ref, scaled)  # compared as if metric: sizes disagree
-        out = matching.run(MatcherConfig(), ref, scaled, metric=(True, False))
+        as_metric = correspondence.run(MatcherConfig(), ref, scaled)  # compared as if metric: sizes disagree
+        out = correspondence.run(MatcherConfig(), ref, scaled, metric=(True, False))
         assert pairs_and_flags(out) == pairs_and_flags(original), s
         assert out.info["scale"]["relative"] == pytest.approx(1 / s, rel=1e-6)
         assert len(consistent(as_metric)) < len(consistent(original)), s

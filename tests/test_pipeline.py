@@ -10,7 +10,7 @@ from prose import chain, cli
 from prose.config import build_config
 from prose.io.capture import Capture
 from prose.io.result import Result
-from prose.stages.correspondence.matching import Correspondences
+from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
 from prose.eval.metrics import pair_error

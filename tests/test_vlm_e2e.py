@@ -14,7 +14,7 @@ from prose.eval.metrics import pair_error
 from prose.chain import ROLES, parse_capture, register_pair
 from prose.stages.correspondence.set_of_marks import CaptureView
 from prose.eval.synth import SynthConfig, render_pair
-from prose.stages.correspondence.vlm_matching import Candidate, VLMMatcher
+from prose.stages.correspondence.vlm_matcher import Candidate, VLMMatcher
 from prose.eval.vlm_sim import node_objects
 from tests.fake_openai import FakeOpenAI, message_images, message_text
 

@@ -7,10 +7,11 @@ import json
 
 import pytest
 
-from prose.stages.correspondence import matching
+from prose.stages import correspondence
 from prose.config import MatcherConfig, VLMConfig
 from prose.models.vlm import Reply, VLMError
-from prose.stages.correspondence.vlm_matching import (Candidate, markers_for, read_pairs, read_verdict, resolve_one_to_one)
+from prose.stages.correspondence.prompts import markers_for, read_pairs, read_verdict
+from prose.stages.correspondence.vlm_matcher import Candidate, resolve_one_to_one
 from tests.helpers import marked_scene
 
 RED, GREEN, BLUE, GREY, YELLOW = (200, 30, 30), (30, 180, 40), (40, 60, 200), (120, 120, 120), (230, 220, 40)
@@ -66,7 +67,7 @@ def captures():
 
 def run(vlm, **conf):
     ref, src = captures()
-    return matching.run(MatcherConfig(backend="vlm", **conf), ref.fusion.graph, src.fusion.graph,
+    return correspondence.run(MatcherConfig(backend="vlm", **conf), ref.fusion.graph, src.fusion.graph,
                         captures=(ref, src), vlm_conf=VLMConfig(), vlm=vlm)
 
 
@@ -213,7 +214,7 @@ def test_every_bin_query_failing_raises():
 def test_vlm_backends_need_the_captures():
     ref, src = captures()
     with pytest.raises(ValueError, match="pass captures"):
-        matching.run(MatcherConfig(backend="simulated"), ref.fusion.graph, src.fusion.graph)
+        correspondence.run(MatcherConfig(backend="simulated"), ref.fusion.graph, src.fusion.graph)
 
 
 def test_stage_runs_inside_a_running_event_loop():

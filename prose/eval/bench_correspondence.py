@@ -20,6 +20,16 @@ from pathlib import Path
 
 import numpy as np
 
+from prose.chain import parse_capture
+from prose.config import ConfigError, MatcherConfig, json_object, load_config, validate
+from prose.eval.metrics import (CorrespondenceCounts, correspondence_counts, gt_node_pairs, pair_error,
+                                summarize_correspondence)
+from prose.eval.synth import SynthConfig, render_pair
+from prose.io.capture import load_capture
+from prose.io.result import ROLES
+from prose.stages import correspondence
+from prose.stages.registration import core as registration
+
 #: Ablation rows: matcher overrides on top of the configured matcher (backend 'simulated').
 ROWS: dict[str, dict] = {
     "full method": {},
@@ -33,8 +43,6 @@ ROWS: dict[str, dict] = {
 
 def row_config(base, overrides: dict):
     """The matcher configuration of one row: ``base`` (MatcherConfig) with backend 'simulated' and ``overrides``."""
-    from prose.config import MatcherConfig, validate
-
     return validate(MatcherConfig, {**base.model_dump(), "backend": "simulated", **overrides}, "matcher row")
 
 
@@ -42,19 +50,11 @@ def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, s
              rows: list[str] | dict[str, dict], keep: bool, register: bool = True) -> dict:
     """Render + parse pair ``seed`` once, then every ablation row: metrics, registration error
     (``register``), time. ``rows``: names of :data:`ROWS`, or a mapping name -> matcher overrides."""
-    from prose.stages.correspondence import matching
-    from prose.stages.registration import core as registration
-    from prose.io.capture import load_capture
-    from prose.config import load_config
-    from prose.eval.metrics import correspondence_counts, gt_node_pairs, pair_error
-    from prose.chain import parse_capture
-    from prose.eval.synth import SynthConfig, render_pair
-
     pair_dir = Path(out) / f"pair-{seed}"
     gt = render_pair(pair_dir, seed, SynthConfig(**synth_options))
     conf = load_config(config_path, preset)
     parsed = [parse_capture(conf, load_capture(pair_dir / role, conf.capture, name=role), role)
-              for role in ("reference", "source")]
+              for role in ROLES]
     ref_graph, src_graph = (p.fusion.graph for p in parsed)
     T_gt = np.asarray(gt["T_ref_src"])
     truth = gt_node_pairs(ref_graph, src_graph, T_gt)
@@ -64,7 +64,7 @@ def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, s
     for name, row in overrides.items():
         mconf = row_config(conf.matcher, row)
         t0 = time.perf_counter()
-        corr = matching.run(mconf, ref_graph, src_graph, captures=tuple(parsed), vlm_conf=conf.vlm)
+        corr = correspondence.run(mconf, ref_graph, src_graph, captures=tuple(parsed), vlm_conf=conf.vlm)
         match_s = time.perf_counter() - t0
         pairs = corr.candidate_pairs
         key = tuple(pairs)
@@ -88,8 +88,6 @@ def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, s
 
 def table(results: list[dict], rows: list[str]) -> str:
     """Markdown table: NP / NR / F1 / CR (percent) and RR per ablation row."""
-    from prose.eval.metrics import CorrespondenceCounts, summarize_correspondence
-
     lines = ["| variant | NP | NR | F1 | CR | RR | candidates NP | queries / pair |", "|---|---|---|---|---|---|---|---|"]
     for name in rows:
         per = [r["rows"][name] for r in results]
@@ -102,16 +100,11 @@ def table(results: list[dict], rows: list[str]) -> str:
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    from prose.config import json_object, validate
-    from prose.eval.synth import SynthConfig
-
     synth_options = json_object(args.synth_options, "--synth-options")
     validate(SynthConfig, synth_options, "synth configuration")
     rows = list(ROWS) if not args.rows else [r.strip() for r in args.rows.split(",")]
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
-        from prose.config import ConfigError
-
         raise ConfigError(f"unknown ablation rows {unknown}; known: {', '.join(ROWS)}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

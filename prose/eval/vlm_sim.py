@@ -55,7 +55,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from prose.config import SimulatorConfig
+from prose.config import MatcherConfig, SimulatorConfig, VLMConfig
 from prose.models.vlm import Query, Reply
 
 
@@ -194,3 +194,11 @@ class SimulatedVLM:
             return {"same": bool(rng.random() < p_yes)}
         p_no = c.different_no_true if self.same(a, b) else c.different_no_false * look
         return {"different": not bool(rng.random() < p_no)}
+
+
+def matcher_backend(conf: MatcherConfig, vlm_conf: VLMConfig, reference, source) -> SimulatedVLM:
+    """Matcher backend ``simulated``: declared in pyproject.toml as an entry point of group
+    ``prose.vlm_backends`` (``prose.stages.correspondence.vlm_backends``), so that the runtime
+    finds it without importing this module. ``reference`` / ``source``: the two
+    ``prose.stages.parsed.ParsedCapture``, whose captures carry GT masks."""
+    return SimulatedVLM.from_captures(conf.simulator, reference, source)

@@ -42,7 +42,7 @@ from prose import __version__
 from prose.config import PipelineConfig
 from prose.io.artifacts import write_bytes, write_json
 from prose.io.ply import read_ply, write_ply
-from prose.stages.correspondence.matching import Correspondences
+from prose.stages.correspondence.correspondences import ARTIFACT as CORRESPONDENCE_FILE, Correspondences
 from prose.stages.parsed import ParsedCapture
 from prose.stages.registration.core import Registration, scale_graph
 
@@ -143,7 +143,7 @@ class Result:
         for role in ROLES:
             write_ply(directory / f"{role}_cloud.ply", *self.clouds[role])
             write_json(directory / f"{role}_scene_graph.json", self.document["scene_graphs"][role])
-        write_json(directory / "correspondence.json", self.correspondences.to_json())
+        write_json(directory / CORRESPONDENCE_FILE, self.correspondences.to_json())
         self.registration.save(directory)
         for name, data in self.images.items():
             write_bytes(directory / name, data)
@@ -152,7 +152,7 @@ class Result:
     @classmethod
     def load(cls, directory: str | Path) -> "Result":
         directory = Path(directory)
-        corr = Correspondences.from_json(json.loads((directory / "correspondence.json").read_text()))
+        corr = Correspondences.from_json(json.loads((directory / CORRESPONDENCE_FILE).read_text()))
         images = {p.name: p.read_bytes() for p in sorted(directory.glob("set_of_marks_*.jpg"))}
         return cls(json.loads((directory / "result.json").read_text()),
                    {r: read_ply(directory / f"{r}_cloud.ply") for r in ROLES}, corr,

@@ -1,14 +1,12 @@
-"""Stage 5, cross-capture object correspondence (method.md §5).
+"""Matcher backend ``appearance`` of stage 5 (method.md §5): the CPU stand-in for the VLM matcher
+(``prose.stages.correspondence.vlm_matcher``); like it, it returns
+:class:`~prose.stages.correspondence.correspondences.Correspondences`.
 
-Backend ``appearance`` is the CPU stand-in for the VLM matcher of method.md §5; backends
-``vlm`` and ``simulated`` are that matcher (``prose.stages.correspondence.vlm_matching``). Every matcher returns
-:class:`Correspondences`.
-
-``appearance`` scores every (reference, source) node pair by colour statistics (chromaticity
+It scores every (reference, source) node pair by colour statistics (chromaticity
 and brightness histograms), OBB extents and height above the floor, assigns one-to-one with the
 Hungarian algorithm, and keeps the largest subset whose pairwise centroid distances agree in
 both captures (distances are invariant to the unknown rigid motion; a moved object or a
-swapped twin breaks them). Every assigned pair is reported with its score and whether it is in
+swapped twin breaks them, :func:`~prose.stages.correspondence.correspondences.consistent_subset`). Every assigned pair is reported with its score and whether it is in
 that consistent set. All of them go to registration, consistent ones first: the voting there
 is robust to wrong pairs, while with only two or three pairs a wrong set can be consistent by
 chance and a right one can be broken by a partial view's shifted centroid. After registration
@@ -21,120 +19,19 @@ s (reference units per source unit) is searched first (:func:`search_scale`): on
 checked for consistency as above, and the s with the largest consistent set (then the highest
 summed score) wins; it is refined to the median ratio of the consistent pairs' centroid
 distances, and the final matching runs at it. A metric pair runs at s = 1, exactly as before.
-
-Artifact ``correspondence.json``: :meth:`Correspondences.to_json`.
 """
 
 from __future__ import annotations
-
-import json
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from prose.config import MatcherConfig
-from prose.io.artifacts import write_bytes, write_json
+from prose.stages.correspondence.correspondences import Correspondences, Match, consistent_subset
 from prose.stages.scene_graph import SceneGraph
 
-SCHEMA_VERSION = 1
-ARTIFACT = "correspondence.json"
-#: Folder of the VLM matcher's rendered images inside the artifact.
-IMAGE_DIR = "correspondence"
 
-
-@dataclass
-class Match:
-    reference_node: int
-    source_node: int
-    reference_label: str
-    source_label: str
-    score: float
-    consistent: bool
-    selected: bool = False
-
-    def to_json(self) -> dict:
-        return {"reference_node": int(self.reference_node), "source_node": int(self.source_node),
-                "reference_label": self.reference_label, "source_label": self.source_label,
-                "score": round(float(self.score), 5), "consistent": bool(self.consistent),
-                "selected": bool(self.selected)}
-
-
-@dataclass
-class Correspondences:
-    matches: list[Match]
-    backend: str
-    info: dict = field(default_factory=dict)
-    #: Rendered images (JPEG bytes) by path relative to the artifact (``correspondence/<name>.jpg``).
-    images: dict[str, bytes] = field(default_factory=dict, repr=False)
-
-    @property
-    def candidate_pairs(self) -> list[tuple[int, int]]:
-        """Every assigned pair, the consistent ones first (then by score): registration's input."""
-        ordered = sorted(self.matches, key=lambda m: (not m.consistent, -m.score))
-        return [(m.reference_node, m.source_node) for m in ordered]
-
-    @property
-    def selected_pairs(self) -> list[tuple[int, int]]:
-        return [(m.reference_node, m.source_node) for m in self.matches if m.selected]
-
-    def mark_selected(self, supporting: list[tuple[int, int]]) -> None:
-        """``selected`` = the pair supports the transform registration returned."""
-        keep = {tuple(p) for p in supporting}
-        for m in self.matches:
-            m.selected = (m.reference_node, m.source_node) in keep
-
-    def to_json(self) -> dict:
-        return {"schema_version": SCHEMA_VERSION, "backend": self.backend,
-                "matches": [m.to_json() for m in self.matches], "info": self.info}
-
-    @classmethod
-    def from_json(cls, doc: dict) -> "Correspondences":
-        matches = [Match(int(m["reference_node"]), int(m["source_node"]), m["reference_label"], m["source_label"],
-                         float(m["score"]), bool(m["consistent"]), bool(m.get("selected", False)))
-                   for m in doc["matches"]]
-        return cls(matches, doc["backend"], doc.get("info", {}))
-
-    def save(self, directory: str | Path) -> None:
-        """``correspondence.json`` and, when the VLM matcher rendered them, its Set-of-Marks
-        images (``correspondence/*.jpg``) in ``directory``."""
-        directory = Path(directory)
-        for name, data in self.images.items():
-            write_bytes(directory / name, data)
-        write_json(directory / ARTIFACT, self.to_json())
-
-    @classmethod
-    def load(cls, directory: str | Path) -> "Correspondences":
-        directory = Path(directory)
-        corr = cls.from_json(json.loads((directory / ARTIFACT).read_text()))
-        corr.images = {f"{IMAGE_DIR}/{p.name}": p.read_bytes() for p in sorted((directory / IMAGE_DIR).glob("*.jpg"))}
-        return corr
-
-
-def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures=None, vlm_conf=None,
-        vlm=None, metric: tuple[bool, bool] = (True, True)) -> Correspondences:
-    """Correspondences between two scene graphs with the configured matcher.
-
-    ``metric``: the captures' metric flags (``Geometry.metric``, reference then source); the
-    ``appearance`` backend searches the relative scale when either is False.
-
-    The VLM backends (``vlm``, ``simulated``; ``prose.stages.correspondence.vlm_matching``) render from the captures:
-    ``captures`` = (reference, source) ``prose.stages.parsed.ParsedCapture``; ``vlm_conf``: the
-    ``vlm`` section; ``vlm``: an answering VLM to use instead of the backend's own. The rendered
-    images travel in ``Correspondences.images``.
-    """
-    if conf.backend == "appearance":
-        return appearance(conf, reference, source, metric)
-    if captures is None:
-        raise ValueError(f"matcher backend {conf.backend!r} renders the captures' frames: pass captures=(reference, source)")
-    from prose.stages.correspondence import vlm_matching
-    from prose.config import VLMConfig
-
-    return vlm_matching.run(conf, vlm_conf or VLMConfig(), *captures, vlm=vlm)
-
-
-def appearance(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph,
+def match(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph,
                metric: tuple[bool, bool] = (True, True)) -> Correspondences:
     """One-to-one appearance matching followed by the pairwise-distance consistency check; with a
     non-metric capture, at the relative scale found by :func:`search_scale` (module docstring)."""
@@ -255,24 +152,3 @@ def color_histograms(graph: SceneGraph, chroma_bins: int = 6, bright_bins: int =
     chroma /= np.maximum(chroma.sum(1, keepdims=True), 1)
     bright /= np.maximum(bright.sum(1, keepdims=True), 1)
     return np.concatenate([chroma, bright], axis=1)
-
-
-def consistent_subset(ref_centroids: np.ndarray, src_centroids: np.ndarray, scores: np.ndarray,
-                      tol: float, rel: float) -> np.ndarray:
-    """(n,) bool, the pairs kept: drop the pair with most violations (the lowest-scoring one on a
-    tie) until every two kept pairs have |d_ref - d_src| ≤ tol + rel·d_ref, d being the centroid
-    distance within each capture."""
-    n = len(ref_centroids)
-    keep = np.ones(n, bool)
-    if n < 2:
-        return keep
-    d_ref = np.linalg.norm(ref_centroids[:, None] - ref_centroids[None], axis=-1)
-    d_src = np.linalg.norm(src_centroids[:, None] - src_centroids[None], axis=-1)
-    bad = np.abs(d_ref - d_src) > tol + rel * d_ref
-    while keep.sum() > 1:
-        violations = (bad & keep[None, :] & keep[:, None]).sum(axis=1)
-        if violations.max() == 0:
-            break
-        worst = np.flatnonzero(violations == violations.max())
-        keep[worst[np.argmin(scores[worst])]] = False
-    return keep
