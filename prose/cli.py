@@ -11,16 +11,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from prose.io.capture import CaptureError
+from prose.chain import register_pair
+from prose.client import Client, ServiceError
 from prose.config import PRESETS, ConfigError, json_object, load_config
-from prose.stages.segmentation import SegmentationError
+from prose.eval import bench, bench_correspondence
+from prose.eval.bench_registration import add_parser as add_bench_registration
+from prose.eval.metrics import pair_error
+from prose.eval.synth import main_synth, render_pair
+from prose.io.adt import main_import_adt
+from prose.io.capture import CaptureError
 from prose.models.vlm import VLMError
+from prose.stages.tracking import SegmentationError
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -29,8 +37,6 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_register(args: argparse.Namespace) -> int:
-    from prose.chain import register_pair
-
     conf = load_config(args.config, args.preset)
     result = register_pair(conf, args.reference, args.source, artifacts=args.artifacts)
     doc = result.document
@@ -46,8 +52,6 @@ def cmd_register(args: argparse.Namespace) -> int:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from prose.eval.synth import main_synth
-
     gt = main_synth(args.out, args.seed, overwrite=args.overwrite, **json_object(args.options, "--options"))
     print(f"wrote {args.out}/reference, {args.out}/source and gt.json "
           f"({len(gt['objects'])} objects, moved {gt['moved']}, removed {gt['removed']})")
@@ -55,8 +59,6 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _print_pair_report(result, gt: dict) -> None:
-    from prose.eval.metrics import pair_error
-
     doc = result.document
     err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"],
                      doc["transform"]["scale"])
@@ -79,9 +81,6 @@ def _print_pair_report(result, gt: dict) -> None:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from prose.chain import register_pair
-    from prose.eval.synth import render_pair
-
     conf = load_config(args.config, args.preset)
     with tempfile.TemporaryDirectory(prefix="prose-demo-") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
@@ -96,8 +95,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_import_adt(args: argparse.Namespace) -> int:
-    from prose.io.adt import main_import_adt
-
     summary = main_import_adt(args.sequence, args.out, overwrite=args.overwrite, **json_object(args.options, "--options"))
     for b in summary["bundles"]:
         print(f"wrote {b['path']} ({b['n_frames']} frames, {b['instances']} instances)")
@@ -106,22 +103,8 @@ def cmd_import_adt(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
-    from prose.eval.bench import run_bench
-
-    return run_bench(args)
-
-
-def cmd_bench_correspondence(args: argparse.Namespace) -> int:
-    from prose.eval.bench_correspondence import run_bench
-
-    return run_bench(args)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="prose", description="PROSE: register two captures of the same indoor space.")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_pair_commands(sub) -> None:
+    """``register`` and ``demo``: the chain in this process."""
     p = sub.add_parser("register", help="register SOURCE onto REFERENCE and write the result JSON")
     p.add_argument("reference", help="capture bundle folder/.zip (or video / images with a model geometry backend)")
     p.add_argument("source")
@@ -137,15 +120,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(func=cmd_demo)
 
+
+def _add_data_commands(sub) -> None:
+    """``synth`` and ``import-adt``: capture bundles with ground truth."""
     p = sub.add_parser("synth", help="render a synthetic pair of capture bundles with ground truth")
     p.add_argument("out")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--options", help='JSON SynthConfig overrides, e.g. \'{"overlap": 0.3, "n_moved": 4}\'')
     p.add_argument("--overwrite", action="store_true", help="replace a different pair already in OUT")
     p.set_defaults(func=cmd_synth)
+    p = sub.add_parser("import-adt", help="convert an Aria Digital Twin sequence into capture bundles (needs prose[aria])")
+    p.add_argument("sequence", help="ADT sequence folder (video.vrs, depth_images.vrs, segmentations.vrs, ...)")
+    p.add_argument("out", help="bundle folder; with windows > 1, OUT/window_NN bundles and OUT/pair.json")
+    p.add_argument("--options", help='JSON ADTImportConfig overrides, e.g. \'{"windows": 2, "interval_s": 0.5}\'')
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier import in OUT")
+    p.set_defaults(func=cmd_import_adt)
 
+
+def _add_bench_commands(sub) -> None:
+    """``bench``, ``bench-correspondence`` and ``bench-registration`` (``prose.eval``)."""
     p = sub.add_parser("bench", help="benchmark: every method on the same pairs at graded difficulty (tables, JSON, plots)")
-    p.add_argument("--suite", default="default", choices=["default", "graded", "scale", "all", "adt"],
+    p.add_argument("--suite", default="default", choices=list(bench.SUITES),
                    help="difficulty levels (README, Benchmark); 'adt' runs only the --adt pairs")
     p.add_argument("--pairs", type=int, default=10, help="synthetic pairs per difficulty level")
     p.add_argument("--seed", type=int, default=1000, help="seed of the first pair (pairs use seed, seed+1, ...)")
@@ -155,14 +150,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep", action="store_true", help="keep the rendered pairs")
     p.add_argument("--synth-options", help="JSON SynthConfig overrides applied on top of every level")
     _add_config_args(p)
-    p.set_defaults(func=cmd_bench)
+    p.set_defaults(func=bench.run_bench)
+    p = sub.add_parser("bench-correspondence", help="ablation of the VLM correspondence stage with the simulated VLM: "
+                                                    "NP/NR/F1/CR and RR per variant")
+    p.add_argument("--pairs", type=int, default=20)
+    p.add_argument("--seed", type=int, default=1000, help="seed of the first pair (pairs use seed, seed+1, ...)")
+    p.add_argument("--out", default="bench-vlm-out", help="folder for the JSON report and the rendered pairs")
+    p.add_argument("--keep", action="store_true", help="keep the rendered pairs (a later run reuses them)")
+    p.add_argument("--rows", help="comma-separated subset of the ablation rows (default: all)")
+    p.add_argument("--synth-options", help="JSON SynthConfig overrides for every pair")
+    _add_config_args(p)
+    p.set_defaults(func=bench_correspondence.run_bench)
+    _add_config_args(add_bench_registration(sub))
 
-    p = sub.add_parser("import-adt", help="convert an Aria Digital Twin sequence into capture bundles (needs prose[aria])")
-    p.add_argument("sequence", help="ADT sequence folder (video.vrs, depth_images.vrs, segmentations.vrs, ...)")
-    p.add_argument("out", help="bundle folder; with windows > 1, OUT/window_NN bundles and OUT/pair.json")
-    p.add_argument("--options", help='JSON ADTImportConfig overrides, e.g. \'{"windows": 2, "interval_s": 0.5}\'')
-    p.add_argument("--overwrite", action="store_true", help="replace an earlier import in OUT")
-    p.set_defaults(func=cmd_import_adt)
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="prose", description="PROSE: register two captures of the same indoor space.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_pair_commands(sub)
+    _add_data_commands(sub)
+    _add_bench_commands(sub)
 
     # The service (service/, workers/): see README "Service".
     p = sub.add_parser("serve", help="run the HTTP API (with no PROSE_REDIS_URL: + embedded Redis and a local worker)")
@@ -181,28 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--options", help="JSON object: a partial configuration, as --config takes")
     p.add_argument("-o", "--output", default="-", help="result JSON path ('-' = stdout)")
     p.set_defaults(func=cmd_submit)
-
-    p = sub.add_parser("bench-correspondence", help="ablation of the VLM correspondence stage with the simulated VLM: NP/NR/F1/CR and RR per variant")
-    p.add_argument("--pairs", type=int, default=20)
-    p.add_argument("--seed", type=int, default=1000, help="seed of the first pair (pairs use seed, seed+1, ...)")
-    p.add_argument("--out", default="bench-vlm-out", help="folder for the JSON report and the rendered pairs")
-    p.add_argument("--keep", action="store_true", help="keep the rendered pairs (a later run reuses them)")
-    p.add_argument("--rows", help="comma-separated subset of the ablation rows (default: all)")
-    p.add_argument("--synth-options", help="JSON SynthConfig overrides for every pair")
-    _add_config_args(p)
-    p.set_defaults(func=cmd_bench_correspondence)
-
-    from prose.eval.bench_registration import add_parser as add_bench_registration
-
-    add_bench_registration(sub)
     return parser
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    import os
-
-    from prose.client import Client, ServiceError
-
     try:
         with Client(args.url, api_key=os.environ.get("PROSE_API_KEY")) as client:
             job = client.submit(args.reference, args.source, options=json_object(args.options, "--options"))

@@ -118,6 +118,13 @@ def longest_chain(queries: list[dict]) -> list[str]:
     return max((chain(n) for n in by_name), key=len, default=[])
 
 
+def verdict(total: float, latency: float, render: float) -> tuple[float, bool, str]:
+    """The bound 4 L + rendering (seconds), whether ``total`` keeps to it, and the verdict as printed."""
+    bound = 4 * latency + render
+    passed = total <= bound
+    return bound, passed, f"PASS by {bound - total:.3f} s" if passed else f"FAIL by {total - bound:.3f} s"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nodes", type=int, default=40)
@@ -149,7 +156,7 @@ def main(argv=None) -> int:
     info = corr.info
     rounds, render = info["rounds"], info["render_s"]
     retried = sum(1 for q in info["queries"] if q["reply"] and q["reply"]["attempts"] > 1)
-    bound = 4 * args.latency + render
+    bound, passed, outcome = verdict(total, args.latency, render)
     print(f"2 x {args.nodes} nodes, L = {args.latency:.2f} s per request, vlm.max_concurrency = "
           f"{vconf.max_concurrency}, peak {peak} requests in flight at the server")
     for r in rounds:
@@ -162,13 +169,12 @@ def main(argv=None) -> int:
           f"{len(chain)} ({' -> '.join(chain)})")
     print(f"rendering {render:.2f} s ({info['render_cpu_s']:.2f} s CPU), the rest {total - render:.2f} s "
           f"(4 L = {4 * args.latency:.2f} s)")
-    verdict = f"PASS by {bound - total:.3f} s" if total <= bound else f"FAIL by {total - bound:.3f} s"
-    print(f"total {total:.3f} s; bound 4 L + rendering = {bound:.3f} s: {verdict}")
+    print(f"total {total:.3f} s; bound 4 L + rendering = {bound:.3f} s: {outcome}")
     print(f"not counted: one warm-up request before the clock, {warm:.2f} s (L + the HTTP stack's imports)")
     print(f"for scale, four rounds with a barrier between them and the same request counts, tiny text-only "
           f"queries, no stage ({received - 1 - sum(r['queries'] for r in rounds)} requests): "
           + ", ".join(f"{b:.2f}" for b in bare) + f" s, total {sum(bare):.2f} s")
-    return 0 if total <= bound else 1
+    return 0 if passed else 1
 
 
 if __name__ == "__main__":

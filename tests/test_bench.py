@@ -8,12 +8,15 @@ import types
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
-from prose.eval import bench
-from prose.eval.baselines import available, run_baseline
-from prose.cli import main
-from prose.config import ConfigError
+from prose.eval import baselines, bench, bench_report
+from prose.eval.baselines import available, mutual_nn, run_baseline
+from prose import cli
+from prose.config import CaptureConfig, ConfigError
 from prose.eval.metrics import pair_error
+from prose.eval.synth import SynthConfig, render_pair
+from prose.io.capture import load_capture
 from tests.test_registration import make_pair
 
 TINY = '{"n_frames": 4, "width": 128, "height": 96}'
@@ -22,7 +25,7 @@ TINY = '{"n_frames": 4, "width": 128, "height": 96}'
 @pytest.mark.slow
 def test_bench_on_one_tiny_pair_writes_tables_json_and_plots(tmp_path, capsys):
     out = tmp_path / "b"
-    assert main(["bench", "--pairs", "1", "--seed", "5", "--out", str(out), "--synth-options", TINY,
+    assert cli.main(["bench", "--pairs", "1", "--seed", "5", "--out", str(out), "--synth-options", TINY,
                  "--methods", "prose-appearance,fpfh_ransac,teaser_fpfh"]) == 0
     doc = json.loads((out / "bench.json").read_text())
     assert doc["suite"] == "default" and doc["levels"] == ["default"]
@@ -85,16 +88,16 @@ def test_report_counts_failures_and_lists_pairs_to_explain(tmp_path):
     assert all_prose["RR"] == pytest.approx(1 / 3)  # the errored pair is a failure
     assert report["summary_all"]["fpfh_ransac"]["RR"] == pytest.approx(1 / 3)
     assert [e["pair"] for e in report["explain"]] == ["default/2"]
-    md = bench.format_report(bench._finite(report))  # also renders from the JSON (NaN -> None)
+    md = bench_report.format_report(bench._finite(report))  # also renders from the JSON (NaN -> None)
     assert "- default/2 (prose-appearance): invalid (ambiguous); registered by fpfh_ransac" in md
     assert "| overlap-30 | prose-appearance | 1 | 0 % | 0 % | — / — | — / — | — | — |" in md
     assert "| all | prose-appearance | 3 | 33 % |" in md
     assert "| all | teaser_fpfh | — | not available |" in md
     json.dumps(bench._finite(report), allow_nan=False)  # strict JSON
-    plots = bench.write_plots(report, tmp_path)
+    plots = bench_report.write_plots(report, tmp_path)
     assert [p.name for p in plots] == ["rr_vs_overlap.png", "rr_vs_moved.png"]
-    assert bench._axis_values(report, "overlap", "overlap") == [(0.3, "overlap-30"), (0.5, "default")]
-    assert bench._axis_values(report, "moved", "n_moved") == [(2.0, "default")]
+    assert bench_report._axis_values(report, "overlap", "overlap") == [(0.3, "overlap-30"), (0.5, "default")]
+    assert bench_report._axis_values(report, "moved", "n_moved") == [(2.0, "default")]
 
 
 def test_suites_render_the_same_seeds_at_every_level(tmp_path):
@@ -114,8 +117,8 @@ def test_unrunnable_methods_say_why(monkeypatch):
     assert bench.unavailable("fpfh_ransac") is None
     with pytest.raises(ConfigError, match="unknown method.*prose-vlm"):
         main_args = ["bench", "--methods", "prose-vlm"]
-        bench.run_bench(__import__("prose.cli", fromlist=["x"]).build_parser().parse_args(main_args))
-    assert main(["bench", "--suite", "adt"]) == 2  # needs --adt
+        bench.run_bench(cli.build_parser().parse_args(main_args))
+    assert cli.main(["bench", "--suite", "adt"]) == 2  # needs --adt
 
 
 def test_adt_pairs_read_pair_json(tmp_path):
@@ -146,10 +149,6 @@ def test_adt_pairs_read_pair_json(tmp_path):
 
 
 def test_adt_source_is_put_in_a_frame_of_its_own(tmp_path):
-    from prose.io.capture import load_capture
-    from prose.config import CaptureConfig
-    from prose.eval.synth import SynthConfig, render_pair
-
     gt = render_pair(tmp_path / "seq", 3, SynthConfig(n_frames=2, width=32, height=24))
     (tmp_path / "seq" / "pair.json").write_text(json.dumps({"pairs": [
         {"reference": "reference", "source": "source", "T_ref_src": gt["T_ref_src"]}]}))
@@ -168,9 +167,10 @@ def test_adt_source_is_put_in_a_frame_of_its_own(tmp_path):
 
 
 class _FakeTeaser(types.ModuleType):
-    """Stands in for teaserpp_python: records what the adapter passes, returns a fixed answer."""
+    """Stands in for teaserpp_python: records what the adapter passes and answers with a given
+    solution (rotation, translation as TEASER++ gives it, validity)."""
 
-    def __init__(self, R, t):
+    def __init__(self, R, t, valid=True):
         super().__init__("teaserpp_python")
         self.__spec__ = importlib.machinery.ModuleSpec("teaserpp_python", None)
         self.calls = []
@@ -189,23 +189,49 @@ class _FakeTeaser(types.ModuleType):
                 fake.calls.append((src, dst))
 
             def getSolution(self):
-                return types.SimpleNamespace(rotation=R, translation=t, scale=1.0, valid=True)
+                return types.SimpleNamespace(rotation=R, translation=t, scale=1.0, valid=valid)
 
         self.RobustRegistrationSolver = Solver
 
 
-def test_teaser_adapter_with_a_double(monkeypatch):
+def _mutual_nn_matches(pair, voxel=0.08):
+    """What the adapter must give TEASER++: the mutual-nearest FPFH matches of the two downsampled
+    clouds, as (3, K) source points and (3, K) reference points, computed here on their own."""
+    ref, ref_feat = baselines._prepare(pair.reference_cloud, voxel)
+    src, src_feat = baselines._prepare(pair.source_cloud, voxel)
+    i, j = mutual_nn(np.asarray(src_feat.data).T, np.asarray(ref_feat.data).T)
+    return np.asarray(src.points)[i].T, np.asarray(ref.points)[j].T
+
+
+def test_teaser_adapter_solves_on_the_mutual_nn_matches_and_the_bench_measures_its_answer(monkeypatch):
     pair = make_pair(0)
-    fake = _FakeTeaser(pair.T_gt[:3, :3], pair.T_gt[:3, 3])
+    # A known wrong answer: 30 degrees about z and 0.5 m off the truth, the translation as a column.
+    R = Rotation.from_euler("z", 30, degrees=True).as_matrix() @ pair.T_gt[:3, :3]
+    t = (pair.T_gt[:3, 3] + [0.5, 0.0, 0.0]).reshape(3, 1)
+    fake = _FakeTeaser(R, t)
     monkeypatch.setitem(sys.modules, "teaserpp_python", fake)
     assert available("teaser_fpfh") is None
     result = run_baseline("teaser_fpfh", pair.reference_cloud, pair.source_cloud)
     [(src, dst)] = fake.calls
-    assert src.shape[0] == 3 and dst.shape == src.shape and src.shape[1] >= 3  # (3, K) correspondences
+    want_src, want_dst = _mutual_nn_matches(pair)
+    assert src.shape[0] == 3 and src.shape[1] >= 3 and src.flags.c_contiguous and dst.flags.c_contiguous
+    np.testing.assert_array_equal(src, want_src)  # source first, then reference: TEASER++ maps src onto dst
+    np.testing.assert_array_equal(dst, want_dst)
     assert fake.params.noise_bound == pytest.approx(0.08) and fake.params.estimate_scaling is False
     assert fake.params.rotation_estimation_algorithm == "gnc-tls"
-    np.testing.assert_allclose(result.transform, pair.T_gt)
-    assert result.valid and set(result.timings_s) == {"features", "matching", "teaser"}
+    err = pair_error(result.transform, pair.T_gt, result.valid)
+    assert err.rre_deg == pytest.approx(30.0, abs=1e-6) and err.rte_m == pytest.approx(0.5, abs=1e-9)
+    assert result.valid and not err.registered and result.fitness == src.shape[1]
+    assert set(result.timings_s) == {"features", "matching", "teaser"}
+
+
+@pytest.mark.parametrize("R, valid", [(np.eye(3), False), (np.diag([1.0, 1.0, -1.0]), True)])
+def test_teaser_adapter_refuses_an_invalid_or_improper_solution(monkeypatch, R, valid):
+    pair = make_pair(0)
+    monkeypatch.setitem(sys.modules, "teaserpp_python", _FakeTeaser(R, np.array([1.0, 0.0, 0.0]), valid))
+    result = run_baseline("teaser_fpfh", pair.reference_cloud, pair.source_cloud)
+    assert not result.valid  # the solver's own flag, or a reflection (det -1)
+    np.testing.assert_allclose(result.transform[:3, 3], [1.0, 0.0, 0.0])
 
 
 def test_teaser_real_module_registers_a_clean_room():
@@ -217,8 +243,6 @@ def test_teaser_real_module_registers_a_clean_room():
 
 
 def test_mutual_nn_keeps_only_two_way_nearest():
-    from prose.eval.baselines import mutual_nn
-
     a = np.array([[0.0], [1.0], [5.0]])
     b = np.array([[0.1], [0.9], [1.05]])
     i, j = mutual_nn(a, b)

@@ -10,7 +10,8 @@ from PIL import Image as PILImage
 
 from prose.config import VLMConfig
 from prose.models.vlm import (POOL_SHARD_CONNECTIONS, Image, OpenAICompatibleVLM, Query, VLMError, make_vlm,
-                       parse_json_answer, retry_after_s, schema_error, strip_think)
+                              retry_after_s)
+from prose.models.vlm_parse import parse_json_answer, schema_error, strip_think
 from tests.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 
 LIST_SCHEMA = {"type": "array", "items": {"type": "string"}}

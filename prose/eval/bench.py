@@ -16,7 +16,7 @@ and count as failures.
 
 Outputs in OUT: ``bench.json`` (every pair and method: errors, per-stage seconds, peak RSS,
 correspondence counts; summaries per level and over all pairs), ``bench.md`` (the tables, also
-printed), ``rr_vs_overlap.png`` and ``rr_vs_moved.png``.
+printed) and ``rr_vs_overlap.png`` / ``rr_vs_moved.png`` (both from ``prose.eval.bench_report``).
 """
 
 from __future__ import annotations
@@ -33,8 +33,20 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from prose.config import ConfigError
+from prose.chain import register_pair
+from prose.config import ConfigError, json_object, load_config, validate, with_overrides
+from prose.eval.baselines import available, run_baseline
+from prose.eval.bench_report import format_report, has_matplotlib, write_plots
+from prose.eval.metrics import (CorrespondenceCounts, PairError, correspondence_counts, gt_node_pairs, pair_error,
+                                rotation_error_deg, summarize, summarize_correspondence)
+from prose.eval.synth import SynthConfig, render_pair
+from prose.io.artifacts import read_npz, write_json, write_npz
+from prose.io.capture import load_capture
+from prose.io.result import ROLES
+from prose.stages import geometry
+from prose.stages.registration.core import scale_graph
 
 CAPTURE_STAGES = ("decode", "geometry", "segmentation", "fusion")
 
@@ -84,15 +96,11 @@ METHODS: dict[str, Method] = {
 
 def method_config(config_path: str | None, preset: str | None, override: dict):
     """The run's configuration (file, preset) with a method's override merged on (ConfigError)."""
-    from prose.config import load_config, with_overrides
-
     return with_overrides(load_config(config_path, preset), override)
 
 
 def unavailable(name: str, config_path: str | None = None, preset: str | None = None) -> str | None:
     """None when method ``name`` can run here, else why not."""
-    from prose.eval.baselines import available
-
     method = METHODS[name]
     if method.kind == "baseline":
         return available(method.baseline)
@@ -144,8 +152,6 @@ def adt_pairs(root: str | Path, out: Path) -> list[dict]:
 
 def random_frame(seed: int) -> np.ndarray:
     """(4, 4) seeded random rigid motion: rotation of at least 20°, translation 1-5 m."""
-    from scipy.spatial.transform import Rotation
-
     rng = np.random.default_rng(seed)
     G = np.eye(4)
     while True:
@@ -159,8 +165,6 @@ def random_frame(seed: int) -> np.ndarray:
 
 def rotation_angle_deg(T: np.ndarray) -> float:
     """Rotation angle of the (4, 4) or (3, 3) rigid ``T``, degrees."""
-    from prose.eval.metrics import rotation_error_deg
-
     return rotation_error_deg(np.asarray(T)[:3, :3], np.eye(3))
 
 
@@ -201,12 +205,6 @@ def _peak_mb() -> float:
 def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dict:
     """Render a synthetic pair (ADT pairs exist already), load both captures and compute their
     geometry once; the downsampled clouds go to ``DIR/clouds.npz`` for the baselines."""
-    from prose.stages import geometry
-    from prose.io.artifacts import write_npz
-    from prose.io.capture import load_capture
-    from prose.config import load_config
-    from prose.eval.synth import SynthConfig, render_pair
-
     conf = load_config(config_path, preset)
     times, info = {}, {}
     pair_dir = Path(pair["dir"])
@@ -222,7 +220,7 @@ def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dic
         refs = {"reference": pair["reference"], "source": str(source),
                 "T_ref_src": (np.asarray(pair["T_ref_src"], float) @ np.linalg.inv(G)).tolist()}
     clouds = {}
-    for role in ("reference", "source"):
+    for role in ROLES:
         t0 = time.perf_counter()
         cap = load_capture(refs[role], conf.capture, name=role)
         t1 = time.perf_counter()
@@ -236,9 +234,6 @@ def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dic
 def run_prose(pair: dict, override: dict, config_path: str | None, preset: str | None) -> dict:
     """PROSE on one pair: errors, per-stage seconds, peak RSS, correspondence counts (every
     reported correspondence, and those supporting the returned transform)."""
-    from prose.eval.metrics import correspondence_counts, gt_node_pairs, pair_error
-    from prose.chain import register_pair
-
     result = register_pair(method_config(config_path, preset, override), pair["reference"], pair["source"])
     doc = result.document
     T_gt = np.asarray(pair["T_ref_src"], float)
@@ -247,10 +242,10 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
     predicted = [(m["reference_node"], m["source_node"]) for m in doc["correspondences"]]
     selected = [(m["reference_node"], m["source_node"]) for m in doc["correspondences"] if m["selected"]]
     t = doc["timings_s"]
-    stages = {s: round(sum(t[r].get(s, 0.0) for r in ("reference", "source")), 3) for s in CAPTURE_STAGES}
+    stages = {s: round(sum(t[r].get(s, 0.0) for r in ROLES), 3) for s in CAPTURE_STAGES}
     stages.update(correspondence=t["correspondence"], registration=t["registration"])
     return {**_errors(err), "reason": doc["reason"], "registration_method": doc["registration"]["method"],
-            "nodes": [len(doc["scene_graphs"][r]["nodes"]) for r in ("reference", "source")],
+            "nodes": [len(doc["scene_graphs"][r]["nodes"]) for r in ROLES],
             "timings_s": stages, "total_s": t["total"], "peak_rss_mb": _peak_mb(),
             "correspondence": correspondence_counts(predicted, gt).to_json(),
             "correspondence_selected": correspondence_counts(selected, gt).to_json()}
@@ -258,18 +253,12 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
 
 def _capture_frame_graph(parsed):
     """The parsed capture's scene graph in the capture's own frame (the frame of T_ref_src)."""
-    from prose.stages.registration.core import scale_graph
-
     f = parsed.geometry.capture_scale
     return parsed.fusion.graph if f == 1.0 else scale_graph(parsed.fusion.graph, 1.0 / f)
 
 
 def run_scene_baseline(pair: dict, name: str) -> dict:
     """A scene-level baseline on the pair's prepared clouds."""
-    from prose.io.artifacts import read_npz
-    from prose.eval.baselines import run_baseline
-    from prose.eval.metrics import pair_error
-
     clouds = read_npz(Path(pair["dir"]) / "clouds.npz")
     t0 = time.perf_counter()
     b = run_baseline(name, clouds["reference"], clouds["source"])
@@ -322,7 +311,7 @@ def run_pairs(pairs: list[dict], methods: list[str], config_path: str | None, pr
                 print(f"{pair['id']}: could not be prepared: {exc}", flush=True)
                 continue
             pair = {**pair, **{k: prepared[k] for k in ("reference", "source", "T_ref_src")}}
-            record["prepare"] = {k: v for k, v in prepared.items() if k not in ("reference", "source")}
+            record["prepare"] = {k: v for k, v in prepared.items() if k not in ROLES}
             record["methods"] = {}
             for name in methods:
                 m = METHODS[name]
@@ -350,10 +339,6 @@ def _progress(record: dict) -> str:
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    from prose.io.artifacts import write_json
-    from prose.config import json_object, validate
-    from prose.eval.synth import SynthConfig
-
     out = Path(args.out)
     synth_options = json_object(args.synth_options, "--synth-options")
     levels = SUITES[args.suite]
@@ -374,7 +359,7 @@ def run_bench(args: argparse.Namespace) -> int:
     for m, why in status.items():
         if why:
             print(f"{m}: not available ({why})")
-    if not _has_matplotlib():
+    if not has_matplotlib():
         print("plots: skipped, matplotlib is not installed (pip install 'prose[dev]')")
     def write(records: list[dict]) -> dict:
         report = build_report(records, status, args.suite)
@@ -384,17 +369,11 @@ def run_bench(args: argparse.Namespace) -> int:
     report = write(run_pairs(pairs, runnable, args.config, args.preset, args.keep, on_pair=write))
     text = format_report(report)
     (out / "bench.md").write_text(text + "\n")
-    plots = write_plots(report, out) if _has_matplotlib() else []
+    plots = write_plots(report, out) if has_matplotlib() else []
     print()
     print(text)
     print(f"\nwrote {out / 'bench.json'}, {out / 'bench.md'}" + "".join(f", {p}" for p in plots))
     return 0
-
-
-def _has_matplotlib() -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec("matplotlib") is not None
 
 
 # --------------------------------------------------------------------------- report
@@ -415,8 +394,6 @@ def build_report(records: list[dict], status: dict[str, str | None], suite: str)
 def summarize_method(records: list[dict], method: str) -> dict:
     """Registration summary (RR, VR, RRE / RTE mean and median), mean seconds per stage, the
     largest peak RSS, and for PROSE the correspondence summary (NP, NR, F1, CR)."""
-    from prose.eval.metrics import CorrespondenceCounts, PairError, summarize, summarize_correspondence
-
     rows = [r["methods"][method] for r in records if method in r["methods"]]
     out = summarize([PairError(x["rre_deg"], x["rte_m"], x["valid"]) for x in rows])
     stages = list(dict.fromkeys(k for x in rows for k in x["timings_s"]))  # first-seen order: the stage order
@@ -447,90 +424,3 @@ def failures_to_explain(records: list[dict], methods: list[str]) -> list[dict]:
                 out.append({"pair": r["id"], "method": m, "valid": x["valid"], "reason": x["reason"],
                             "rre_deg": x["rre_deg"], "rte_m": x["rte_m"], "baselines_registered": ok_baselines})
     return out
-
-
-def _pct(v: float | None) -> str:
-    return "—" if v is None or not np.isfinite(v) else f"{v * 100:.0f} %"
-
-
-def _num(v: float | None, fmt: str = ".2f") -> str:
-    return "—" if v is None or not np.isfinite(v) else format(v, fmt)
-
-
-def _cm(v: float | None) -> str:
-    return _num(None if v is None else v * 100, ".1f")
-
-
-def format_report(report: dict) -> str:
-    """Markdown: registration per level and method, correspondence for PROSE, stage times, and
-    the pairs PROSE failed while a baseline succeeded."""
-    lines = ["| difficulty | method | pairs | RR | VR | RRE mean / median (°) | RTE mean / median (cm) | time (s) | peak RSS (MB) |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    blocks = [(lv, report["summary"][lv]) for lv in report["levels"]]
-    if len(blocks) > 1:
-        blocks.append(("all", report["summary_all"]))
-    for lv, per_method in blocks:
-        for m, s in per_method.items():
-            lines.append(f"| {lv} | {m} | {s['pairs']} | {_pct(s['RR'])} | {_pct(s['VR'])} | "
-                         f"{_num(s['RRE_mean_deg'])} / {_num(s['RRE_median_deg'])} | "
-                         f"{_cm(s['RTE_mean_m'])} / {_cm(s['RTE_median_m'])} | "
-                         f"{_num(s['total_s'], '.1f')} | {_num(s['peak_rss_mb'], '.0f')} |")
-    for m, st in report["methods"].items():
-        if not st["available"]:
-            lines.append(f"| all | {m} | — | not available | | | | | |")
-    out = ["### Registration", "", *lines]
-    prose = [m for m, st in report["methods"].items() if st["available"] and st["kind"] == "prose"]
-    if prose:
-        out += ["", "### Correspondence (every reported match; in brackets: those supporting the transform)", "",
-                "| difficulty | method | NP | NR | F1 | CR |", "|---|---|---|---|---|---|"]
-        for lv, per_method in blocks:
-            for m in prose:
-                c, s = per_method[m]["correspondence"], per_method[m]["correspondence_selected"]
-                out.append(f"| {lv} | {m} | " + " | ".join(f"{_pct(c[k])} ({_pct(s[k])})" for k in ("NP", "NR", "F1", "CR")) + " |")
-    out += ["", "### Mean seconds per stage (all pairs; PROSE: both captures added together)", ""]
-    for m, s in report["summary_all"].items():
-        out.append(f"- {m}: " + ", ".join(f"{k} {_num(v)}" for k, v in s["stage_s"].items()) + f"; total {_num(s['total_s'])}")
-    out += ["", "### Pairs PROSE did not register while a baseline did", ""]
-    out += [f"- {e['pair']} ({e['method']}): " + (f"invalid ({e['reason']})" if not e["valid"] else
-            f"RRE {e['rre_deg']:.1f}°, RTE {e['rte_m'] * 100:.0f} cm") + f"; registered by {', '.join(e['baselines_registered'])}"
-            for e in report["explain"]] or ["- none"]
-    return "\n".join(out)
-
-
-def _axis_values(report: dict, axis: str, key: str) -> list[tuple[float, str]]:
-    """(value of SynthConfig field ``key``, level) for the synthetic levels on ``axis``."""
-    from prose.eval.synth import SynthConfig
-
-    default = getattr(SynthConfig(), key)
-    out = {}
-    for r in report["pairs"]:
-        if r["kind"] == "synthetic" and r["axis"] in (axis, None):
-            out[r["level"]] = float((r["synth"] or {}).get(key, default))
-    return sorted((v, lv) for lv, v in out.items())
-
-
-def write_plots(report: dict, out: Path) -> list[Path]:
-    """RR vs overlap and RR vs moved objects, one line per method (PNG, matplotlib Agg)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    written = []
-    for axis, key, xlabel, name in (("overlap", "overlap", "target shared view (overlap)", "rr_vs_overlap.png"),
-                                    ("moved", "n_moved", "objects moved between the captures", "rr_vs_moved.png")):
-        points = _axis_values(report, axis, key)
-        if not points:
-            continue
-        fig, ax = plt.subplots(figsize=(4.8, 3.2), dpi=100)
-        for k, m in enumerate(report["summary_all"]):  # shrinking markers keep coinciding points visible
-            ax.plot([v for v, _ in points], [report["summary"][lv][m]["RR"] * 100 for _, lv in points],
-                    marker="osD^v"[k % 5], markersize=9 - 1.5 * k, linewidth=2.2 - 0.4 * k, label=m)
-        ax.set(xlabel=xlabel, ylabel="registration recall (%)", ylim=(-5, 105))
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / name)
-        plt.close(fig)
-        written.append(out / name)
-    return written

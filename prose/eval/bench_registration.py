@@ -22,8 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from prose.config import load_config
+from prose.eval.metrics import pair_error
 from prose.stages.fusion import pca_obb
 from prose.stages.geometry import voxel_centroids
+from prose.stages.registration.core import register
 from prose.stages.scene_graph import Node, SceneGraph
 
 #: Furniture as unions of boxes (lo, hi) in the object frame, z up, resting on z = 0.
@@ -167,8 +170,6 @@ def build_case(seed: int = 0, n_objects: int = 40, n_points: int = 300_000, scal
 
 def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], object]:
     """Register ``case`` ``repeat`` times; per-run phase timings (s) and the last result."""
-    from prose.stages.registration.core import register
-
     metric = (True, bool(np.isclose(np.linalg.det(case.T_gt[:3, :3]), 1.0)))
     runs, result = [], None
     for _ in range(repeat):
@@ -180,9 +181,6 @@ def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], object
 
 
 def run_bench_registration(args: argparse.Namespace) -> int:
-    from prose.config import load_config
-    from prose.eval.metrics import pair_error
-
     conf = load_config(args.config, args.preset).registration
     t0 = time.perf_counter()
     case = build_case(args.seed, args.objects, args.points, args.scale)
@@ -201,15 +199,13 @@ def run_bench_registration(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(sub) -> None:
+def add_parser(sub) -> argparse.ArgumentParser:
+    """The ``bench-registration`` subcommand on ``sub``; returned, so the CLI adds its --config / --preset."""
     p = sub.add_parser("bench-registration", help="time registration alone on a reproducible 40-pair, 2 x 300k-point case")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--objects", type=int, default=40, help="furniture pieces in the room (pairs: those both captures keep, at most 40)")
     p.add_argument("--points", type=int, default=300_000, help="raw points per capture before the 2 cm downsampling")
     p.add_argument("--scale", type=float, default=1.0, help="scale of the source world (!= 1: non-metric source, Sim(3) path)")
     p.add_argument("--repeat", type=int, default=3, help="registrations timed (min and median are printed)")
-    from prose.config import PRESETS
-
-    p.add_argument("--config", help="JSON file with a partial PipelineConfig")
-    p.add_argument("--preset", choices=sorted(PRESETS), help="named configuration preset")
     p.set_defaults(func=run_bench_registration)
+    return p

@@ -31,6 +31,7 @@ from scipy import sparse
 from scipy.spatial import cKDTree
 
 from prose.config import FusionConfig
+from prose.io.artifacts import read_npz, write_json, write_npz
 from prose.stages.geometry import Geometry, voxel_keys
 from prose.stages.scene_graph import OBB, Edge, Node, SceneGraph
 from prose.stages.segmentation import Segmentation
@@ -49,8 +50,6 @@ class Fusion:
     stats: dict
 
     def save(self, directory: str | Path) -> None:
-        from prose.io.artifacts import write_json, write_npz
-
         directory = Path(directory)
         self.graph.save(directory)
         write_npz(directory / "fusion.npz", compress=True, label_maps=self.label_maps)
@@ -59,8 +58,6 @@ class Fusion:
 
     @classmethod
     def load(cls, directory: str | Path) -> "Fusion":
-        from prose.io.artifacts import read_npz
-
         directory = Path(directory)
         doc = json.loads((directory / "fusion.json").read_text())
         return cls(SceneGraph.load(directory), read_npz(directory / "fusion.npz")["label_maps"],

@@ -26,6 +26,7 @@ import numpy as np
 
 from prose.io.capture import Capture
 from prose.config import ListingConfig, VLMConfig
+from prose.io.artifacts import write_json
 from prose.models.vlm import VLM, Image, Query, VLMError, make_vlm
 
 SCHEMA_VERSION = 1
@@ -261,8 +262,6 @@ class Listing:
                 "prompt": self.prompt, "batches": self.batches, "failures": self.failures, "dropped": self.dropped}
 
     def save(self, directory: str | Path) -> None:
-        from prose.io.artifacts import write_json
-
         write_json(Path(directory) / "listing.json", self.to_json())
 
     @classmethod

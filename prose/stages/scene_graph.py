@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from prose.io.artifacts import read_npz, write_json, write_npz
+
 SCHEMA_VERSION = 1
 
 
@@ -149,16 +151,12 @@ class SceneGraph:
         )
 
     def save(self, directory: str | Path) -> None:
-        from prose.io.artifacts import write_json, write_npz
-
         directory = Path(directory)
         write_npz(directory / "scene_graph.npz", points=self.points, colors=self.colors, point_node=self.point_node)
         write_json(directory / "scene_graph.json", self.to_json())
 
     @classmethod
     def load(cls, directory: str | Path) -> "SceneGraph":
-        from prose.io.artifacts import read_npz
-
         directory = Path(directory)
         arrays = read_npz(directory / "scene_graph.npz")
         return cls.from_json(json.loads((directory / "scene_graph.json").read_text()), arrays)
