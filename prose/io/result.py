@@ -48,6 +48,8 @@ from prose.stages.registration.core import Registration, scale_graph
 
 SCHEMA = "prose.result/1"
 ROLES = ("reference", "source")
+#: Name prefix of the VLM matcher's images in a job folder (their names inside the correspondence artifact follow it).
+IMAGE_PREFIX = "set_of_marks_"
 
 
 def transform_json(matrix: np.ndarray, scale: float = 1.0, scale_estimated: bool = False) -> dict:
@@ -135,7 +137,7 @@ class Result:
         """``selected`` marks the correspondences that support the returned transform."""
         corr.mark_selected(reg.supporting_pairs if reg.valid else [])
         document = build_result(conf, parsed["reference"], parsed["source"], corr, reg, timings)
-        images = {f"set_of_marks_{Path(name).name}": data for name, data in corr.images.items()}
+        images = {f"{IMAGE_PREFIX}{Path(name).name}": data for name, data in corr.images.items()}
         return cls(document, {r: cloud_in_capture_frame(parsed[r]) for r in ROLES}, corr, reg, images)
 
     def save(self, directory: str | Path) -> None:
@@ -153,7 +155,7 @@ class Result:
     def load(cls, directory: str | Path) -> "Result":
         directory = Path(directory)
         corr = Correspondences.from_json(json.loads((directory / CORRESPONDENCE_FILE).read_text()))
-        images = {p.name: p.read_bytes() for p in sorted(directory.glob("set_of_marks_*.jpg"))}
+        images = {p.name: p.read_bytes() for p in sorted(directory.glob(f"{IMAGE_PREFIX}*.jpg"))}
         return cls(json.loads((directory / "result.json").read_text()),
                    {r: read_ply(directory / f"{r}_cloud.ply") for r in ROLES}, corr,
                    Registration.load(directory), images)
