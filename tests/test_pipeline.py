@@ -117,7 +117,7 @@ def test_artifacts_folder_is_reused_by_a_rerun(pair, registered, monkeypatch):
     """A second run on the same inputs and configuration loads every stage instead of computing
     it (the geometry, segmentation, fusion, matching and registration functions are not called)."""
     for module, name in ((chain.geometry, "run"), (chain.segmentation, "run"), (chain.fusion, "run"),
-                         (chain.matching, "run"), (chain.registration, "register")):
+                         (chain.correspondence, "run"), (chain.registration, "register")):
         monkeypatch.setattr(module, name, lambda *a, **k: pytest.fail("a finished stage ran again"))
     again = chain.register_pair(build_config(), pair / "reference", pair / "source", artifacts=pair / "artifacts")
     assert again.document["transform"] == registered["transform"]

@@ -2,12 +2,12 @@
 (``prose.stages.correspondence.vlm_matcher``); like it, it returns
 :class:`~prose.stages.correspondence.correspondences.Correspondences`.
 
-It scores every (reference, source) node pair by colour statistics (chromaticity
-and brightness histograms), OBB extents and height above the floor, assigns one-to-one with the
-Hungarian algorithm, and keeps the largest subset whose pairwise centroid distances agree in
-both captures (distances are invariant to the unknown rigid motion; a moved object or a
-swapped twin breaks them, :func:`~prose.stages.correspondence.correspondences.consistent_subset`). Every assigned pair is reported with its score and whether it is in
-that consistent set. All of them go to registration, consistent ones first: the voting there
+It scores every (reference, source) node pair by colour statistics (chromaticity and brightness
+histograms), OBB extents and height above the floor, assigns one-to-one with the Hungarian
+algorithm, and keeps the largest subset whose pairwise centroid distances agree in both captures
+(distances are invariant to the unknown rigid motion; a moved object or a swapped twin breaks
+them: :func:`~prose.stages.correspondence.correspondences.consistent_subset`). Every assigned
+pair is reported with its score and whether it is in that consistent set. All of them go to registration, consistent ones first: the voting there
 is robust to wrong pairs, while with only two or three pairs a wrong set can be consistent by
 chance and a right one can be broken by a partial view's shifted centroid. After registration
 ``selected`` marks the pairs that support the returned transform.
@@ -32,7 +32,7 @@ from prose.stages.scene_graph import SceneGraph
 
 
 def match(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph,
-               metric: tuple[bool, bool] = (True, True)) -> Correspondences:
+          metric: tuple[bool, bool] = (True, True)) -> Correspondences:
     """One-to-one appearance matching followed by the pairwise-distance consistency check; with a
     non-metric capture, at the relative scale found by :func:`search_scale` (module docstring)."""
     if not reference.nodes or not source.nodes:
