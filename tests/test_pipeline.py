@@ -10,7 +10,7 @@ from prose import chain, cli
 from prose.config import build_config
 from prose.io.capture import Capture
 from prose.io.result import Result
-from prose.stages.correspondence.matching import Correspondences
+from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
 from prose.eval.metrics import pair_error
@@ -117,7 +117,7 @@ def test_artifacts_folder_is_reused_by_a_rerun(pair, registered, monkeypatch):
     """A second run on the same inputs and configuration loads every stage instead of computing
     it (the geometry, segmentation, fusion, matching and registration functions are not called)."""
     for module, name in ((chain.geometry, "run"), (chain.segmentation, "run"), (chain.fusion, "run"),
-                         (chain.matching, "run"), (chain.registration, "register")):
+                         (chain.correspondence, "run"), (chain.registration, "register")):
         monkeypatch.setattr(module, name, lambda *a, **k: pytest.fail("a finished stage ran again"))
     again = chain.register_pair(build_config(), pair / "reference", pair / "source", artifacts=pair / "artifacts")
     assert again.document["transform"] == registered["transform"]

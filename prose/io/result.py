@@ -42,12 +42,14 @@ from prose import __version__
 from prose.config import PipelineConfig
 from prose.io.artifacts import write_bytes, write_json
 from prose.io.ply import read_ply, write_ply
-from prose.stages.correspondence.matching import Correspondences
+from prose.stages.correspondence.correspondences import ARTIFACT as CORRESPONDENCE_FILE, Correspondences
 from prose.stages.parsed import ParsedCapture
 from prose.stages.registration.core import Registration, scale_graph
 
 SCHEMA = "prose.result/1"
 ROLES = ("reference", "source")
+#: Name prefix of the VLM matcher's images in a job folder (their names inside the correspondence artifact follow it).
+IMAGE_PREFIX = "set_of_marks_"
 
 
 def transform_json(matrix: np.ndarray, scale: float = 1.0, scale_estimated: bool = False) -> dict:
@@ -135,7 +137,7 @@ class Result:
         """``selected`` marks the correspondences that support the returned transform."""
         corr.mark_selected(reg.supporting_pairs if reg.valid else [])
         document = build_result(conf, parsed["reference"], parsed["source"], corr, reg, timings)
-        images = {f"set_of_marks_{Path(name).name}": data for name, data in corr.images.items()}
+        images = {f"{IMAGE_PREFIX}{Path(name).name}": data for name, data in corr.images.items()}
         return cls(document, {r: cloud_in_capture_frame(parsed[r]) for r in ROLES}, corr, reg, images)
 
     def save(self, directory: str | Path) -> None:
@@ -143,7 +145,7 @@ class Result:
         for role in ROLES:
             write_ply(directory / f"{role}_cloud.ply", *self.clouds[role])
             write_json(directory / f"{role}_scene_graph.json", self.document["scene_graphs"][role])
-        write_json(directory / "correspondence.json", self.correspondences.to_json())
+        write_json(directory / CORRESPONDENCE_FILE, self.correspondences.to_json())
         self.registration.save(directory)
         for name, data in self.images.items():
             write_bytes(directory / name, data)
@@ -152,8 +154,8 @@ class Result:
     @classmethod
     def load(cls, directory: str | Path) -> "Result":
         directory = Path(directory)
-        corr = Correspondences.from_json(json.loads((directory / "correspondence.json").read_text()))
-        images = {p.name: p.read_bytes() for p in sorted(directory.glob("set_of_marks_*.jpg"))}
+        corr = Correspondences.from_json(json.loads((directory / CORRESPONDENCE_FILE).read_text()))
+        images = {p.name: p.read_bytes() for p in sorted(directory.glob(f"{IMAGE_PREFIX}*.jpg"))}
         return cls(json.loads((directory / "result.json").read_text()),
                    {r: read_ply(directory / f"{r}_cloud.ply") for r in ROLES}, corr,
                    Registration.load(directory), images)
