@@ -12,7 +12,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from prose.stages.registration import descriptors, core as registration
+import prose.stages.registration.register as registration
 
 from prose.stages import fusion, geometry, listing, segmentation
 
@@ -23,7 +23,7 @@ from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
 from prose.stages.listing import Listing
 from prose.stages.correspondence.matching import Correspondences
-from prose.stages.registration.core import Registration
+from prose.stages.registration.result import Registration
 from prose.io.result import build_result
 from prose.stages.segmentation import Segmentation
 
@@ -71,12 +71,10 @@ class Timer:
 
 def check_inputs(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
     """Probe every upload and refuse those the configured backends cannot use (raises CaptureError),
-    and a configuration whose stages do not fit together or cannot run here (ConfigError;
-    DescriptorUnavailable for a registration descriptor without its weights or runtime)."""
+    and a configuration whose stages do not fit together or cannot run here (ConfigError)."""
     if conf.segmentation.backend == "sam3" and conf.listing.backend == "off":
         raise ConfigError("segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend "
                           "is 'off'; set listing.backend to 'vlm' (and the vlm section to your server)")
-    descriptors.check(conf.registration)
     for path in paths.values():
         info = probe_capture(path, conf.capture)
         geometry.check(info.kind, info.has_depth, conf.geometry)

@@ -5,7 +5,7 @@ import pytest
 
 from prose.eval.baselines import BASELINES, run_baseline
 from prose.eval.metrics import pair_error
-from tests.test_registration import make_pair
+from tests.registration_scenes import make_pair
 
 
 def test_fpfh_ransac_icp_registers_a_clean_room():

@@ -14,7 +14,8 @@ from prose.eval.baselines import available, run_baseline
 from prose.cli import main
 from prose.config import ConfigError
 from prose.eval.metrics import pair_error
-from tests.test_registration import make_pair
+from prose.transforms import rotation_angle_deg
+from tests.registration_scenes import make_pair
 
 TINY = '{"n_frames": 4, "width": 128, "height": 96}'
 
@@ -156,7 +157,7 @@ def test_adt_source_is_put_in_a_frame_of_its_own(tmp_path):
     [pair] = bench.adt_pairs(tmp_path / "seq", tmp_path / "out")
     prepared = bench.prepare_pair(pair, None, None)
     G = bench.random_frame(pair["seed"])
-    assert bench.rotation_angle_deg(G) >= 20.0 and 1.0 <= np.linalg.norm(G[:3, 3]) <= 5.0
+    assert rotation_angle_deg(G[:3, :3]) >= 20.0 and 1.0 <= np.linalg.norm(G[:3, 3]) <= 5.0
     np.testing.assert_allclose(np.asarray(prepared["T_ref_src"]) @ G, gt["T_ref_src"], atol=1e-9)
     old = load_capture(tmp_path / "seq" / "source", CaptureConfig())
     new = load_capture(prepared["source"], CaptureConfig())
@@ -214,13 +215,3 @@ def test_teaser_real_module_registers_a_clean_room():
     result = run_baseline("teaser_fpfh", pair.reference_cloud, pair.source_cloud)
     err = pair_error(result.transform, pair.T_gt, result.valid)
     assert err.rre_deg < 5.0 and err.rte_m < 0.2, err
-
-
-def test_mutual_nn_keeps_only_two_way_nearest():
-    from prose.eval.baselines import mutual_nn
-
-    a = np.array([[0.0], [1.0], [5.0]])
-    b = np.array([[0.1], [0.9], [1.05]])
-    i, j = mutual_nn(a, b)
-    # a0<->b0 and a1<->b2? a1's nearest is b2 (0.05) but b2's nearest is a1: kept; b1's nearest is a1, not mutual.
-    assert i.tolist() == [0, 1] and j.tolist() == [0, 2]

@@ -116,7 +116,7 @@ def test_metric_pair_is_matched_at_scale_one_without_search():
 
 
 def test_scaled_copy_of_the_source_gives_the_same_pairs():
-    from prose.stages.registration.core import scale_graph
+    from prose.stages.registration.scale import scale_graph
 
     G = random_rigid(4)
     ref, src = graph(OBJECTS), graph(OBJECTS, G)

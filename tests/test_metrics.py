@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.eval.metrics import PairError, pair_error, rotation_error_deg, summarize
+from prose.eval.metrics import PairError, pair_error, summarize
+from prose.transforms import rotation_error_deg
 
 
 def rigid(deg_about_z, t):

@@ -13,7 +13,7 @@ import pytest
 from prose.eval.bench_registration import build_case
 from prose.config import RegistrationConfig
 from prose.eval.metrics import pair_error
-from prose.stages.registration.core import register
+from prose.stages.registration.register import register
 
 FULL = RegistrationConfig(early_exit_score=None)
 

@@ -1,21 +1,82 @@
-"""Sim(3) registration on rendered non-metric pairs (prose.eval.synth ``source_scale``).
+"""Tests of prose.stages.registration.scale: Sim(3) registration of non-metric pairs.
 
-Registration alone is under test: the pairs come from the ground-truth instance masks, not from
-the appearance matcher (tests/test_pipeline_scale.py runs the whole chain).
+First on point-cloud scenes (tests/registration_scenes.py), then on rendered non-metric pairs
+(prose.eval.synth ``source_scale``, marked slow). There registration alone is under test: the
+pairs come from the ground-truth instance masks, not from the appearance matcher
+(tests/test_pipeline_scale.py runs the whole chain).
 """
 
 import numpy as np
 import pytest
 
 from prose.io.capture import load_capture
-from prose.config import build_config
+from prose.config import RegistrationConfig, build_config
 from prose.eval.metrics import pair_error
-from prose.pipeline import Timer, parse_capture
-from prose.stages.registration.core import register
+from prose.pipeline import Timer, parse_capture, register_pair
+import prose.stages.registration.register as registration
+from prose.stages.registration.register import register
+from prose.stages.registration.result import Registration
+from prose.stages.registration.scale import estimate_scale
 from prose.io.result import to_capture_frames
 from prose.eval.synth import SynthConfig, render_pair
+from tests.registration_scenes import correct_pairs, make_graph, make_pair, run_metric, similarity_errors
 
-pytestmark = pytest.mark.slow
+# --------------------------------------------------------------------------- point-cloud scenes
+
+
+@pytest.mark.parametrize("scale", [0.5, 0.75, 1.5, 2.0])
+def test_non_metric_source_recovers_scale_and_transform(scale):
+    pair = make_pair(0, source_scale=scale)
+    pairs = correct_pairs([3, 6, 1]) + [(2, 104)]  # one wrong pair among them
+    result = run_metric(pair, pairs, (True, False))
+    assert result.valid and result.scale_estimated and result.scale_info["from"] == "pairs"
+    rre, rte, scale_err = similarity_errors(result, pair.T_gt)
+    assert rre < 0.5 and rte < 0.02 and scale_err < 0.005, (rre, rte, scale_err)
+    assert result.to_json()["scale"] == result.scale and result.to_json()["scale_estimated"] is True
+    # Every hypothesis is reported for the original (unscaled) source.
+    best = max(result.hypotheses, key=lambda h: h.score)
+    assert similarity_errors(Registration(best.transform, result.scale, True, None, "pairs", None, 0, [], []), pair.T_gt)[2] < 0.05
+
+
+def test_no_pairs_non_metric_scale_from_the_clouds_then_refined():
+    pair = make_pair(1, source_scale=2.0)
+    result = run_metric(pair, [], (False, True))  # either capture non-metric triggers Sim(3)
+    assert result.valid and result.method == "fallback" and result.scale_info["from"] == "clouds"
+    assert abs(result.scale_info["initial"] * 2.0 - 1.0) > 0.02  # the cloud spreads are only a rough start ...
+    rre, rte, scale_err = similarity_errors(result, pair.T_gt)
+    assert result.scale_info["refined"] == "scaled ICP" and scale_err < 0.005 and rre < 0.5 and rte < 0.02  # ... the scaled ICP fixes it
+
+
+def test_metric_pair_keeps_scale_exactly_one():
+    room = make_pair(0)
+    result = run_metric(room, correct_pairs([3, 6]), (True, True))
+    assert result.valid and result.scale == 1.0 and not result.scale_estimated and result.scale_info == {}
+    doc = result.to_json()
+    assert doc["scale"] == 1.0 and doc["scale_estimated"] is False
+    # 'never' keeps the rigid path even for non-metric flags.
+    never = run_metric(room, correct_pairs([3, 6]), (True, False), RegistrationConfig(estimate_scale="never"))
+    assert never.scale == 1.0 and not never.scale_estimated
+    assert never.transform.tobytes() == result.transform.tobytes()
+
+
+def test_estimate_scale_ignores_wrong_pairs():
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(0, 6, (12, 3))
+
+    def graph(cs, s, offset):
+        objs = {offset + i: (rng.uniform(-0.3, 0.3, (60, 3)) * [1.0, 0.6, 1.4] + c) * s for i, c in enumerate(cs)}
+        return make_graph(objs, np.zeros((0, 3)))[0]
+
+    reference, source = graph(centres, 1.0, 0), graph(centres, 1.0 / 1.8, 100)
+    pairs = [(i, 100 + i) for i in range(8)] + [(8, 109), (9, 110), (10, 111), (11, 108)]  # 4 of 12 wrong
+    s, info = estimate_scale(reference, source, pairs, reference.points, source.points)
+    assert s == pytest.approx(1.8, rel=0.03) and info["from"] == "pairs" and info["n_agreeing"] >= 28
+    only_wrong = estimate_scale(reference, source, [(8, 109)], reference.points, source.points)[1]
+    assert only_wrong["n_ratios"] == 3  # one pair: its extents only
+
+
+# --------------------------------------------------------------------------- rendered pairs
+
 
 #: Small renders keep the test fast. The source's geometry is brought near metres by the
 #: camera-height prior (prose.stages.geometry.depth_scale_prior), so the default depth cut-off applies.
@@ -37,6 +98,7 @@ def gt_pairs(ref, src, gt: dict) -> list[tuple[int, int]]:
     return [(r[k], s[k]) for k in sorted(r) if k in s and k > 0 and k not in gt["moved"]]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scale", [0.5, 0.75, 1.5, 2.0])
 def test_rendered_non_metric_pair_recovers_scale_and_transform(tmp_path, scale):
     gt = render_pair(tmp_path, 3, SynthConfig(**SMALL, source_scale=scale))
@@ -61,9 +123,8 @@ def test_rendered_non_metric_pair_recovers_scale_and_transform(tmp_path, scale):
     assert err.rre_deg < 2.0 and err.rte_m < 0.3, err
 
 
+@pytest.mark.slow
 def test_pipeline_passes_the_captures_metric_flags(tmp_path, monkeypatch):
-    from prose.stages.registration import core as registration
-    from prose.pipeline import register_pair
 
     render_pair(tmp_path, 4, SynthConfig(width=160, height=120, n_frames=8, source_scale=2.0))
     seen = []
@@ -77,6 +138,9 @@ def test_pipeline_passes_the_captures_metric_flags(tmp_path, monkeypatch):
     doc = register_pair(CONF, tmp_path / "reference", tmp_path / "source").document
     assert seen == [(True, False)]
     assert doc["inputs"]["source"]["metric"] is False and doc["transform"]["scale_estimated"] is True
-    if doc["valid"]:  # the block carries the similarity: matrix = [[s R, t], [0, 1]]
-        T = np.asarray(doc["transform"]["matrix"])
-        assert np.cbrt(np.linalg.det(T[:3, :3])) == pytest.approx(doc["transform"]["scale"], rel=1e-6)
+    # Valid on this pair (measured; though not accurate at this tiny size: RRE 153°, scale 0.450
+    # against 0.5; accuracy is tested above). The block carries the similarity: matrix = [[s R, t], [0, 1]].
+    assert doc["valid"] is True and doc["registration"]["method"] == "pairs"
+    T = np.asarray(doc["transform"]["matrix"])
+    assert np.cbrt(np.linalg.det(T[:3, :3])) == pytest.approx(doc["transform"]["scale"], rel=1e-6)
+    assert doc["transform"]["scale"] == pytest.approx(0.5, rel=0.15)

@@ -26,7 +26,7 @@ from prose.stages import fusion, geometry, listing, segmentation
 
 from prose.stages.correspondence import matching
 
-from prose.stages.registration import core as registration
+import prose.stages.registration.register as registration
 from prose.io.capture import load_capture
 from prose.config import PipelineConfig
 from prose.stages.fusion import Fusion

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from prose.stages.registration.ransac import mutual_nearest
+
 BASELINES = ("fpfh_ransac", "fpfh_ransac_icp", "teaser_fpfh")
 _MODULES = {"teaser_fpfh": "teaserpp_python"}  # baselines that need an optional module
 
@@ -99,23 +101,13 @@ def run_baseline(name: str, reference_cloud: np.ndarray, source_cloud: np.ndarra
     return BaselineResult(T, _valid(T), float(result.fitness), _rounded(times))
 
 
-def mutual_nn(feat_a: np.ndarray, feat_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (i, j) with b_j the nearest of a_i in feature space and a_i the nearest of b_j.
-    feat_a: (N, D), feat_b: (M, D)."""
-    from scipy.spatial import cKDTree
-
-    ab = cKDTree(feat_b).query(feat_a)[1]
-    ba = cKDTree(feat_a).query(feat_b)[1]
-    i = np.flatnonzero(ba[ab] == np.arange(len(feat_a)))
-    return i, ab[i]
-
-
 def _teaser(src_pts, ref_pts, src_feat, ref_feat, voxel: float, times: dict) -> BaselineResult:
     """TEASER++ on the mutual-NN FPFH correspondences (source (N, 3) -> reference (M, 3))."""
     import teaserpp_python
 
     t0 = time.perf_counter()
-    i, j = mutual_nn(src_feat, ref_feat)
+    corr = mutual_nearest(src_feat, ref_feat)
+    i, j = corr[:, 0], corr[:, 1]
     times["matching"] = time.perf_counter() - t0
     T = np.eye(4)
     if len(i) < 3:

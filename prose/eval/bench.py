@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from prose.config import ConfigError
+from prose.transforms import rotation_angle_deg
 
 CAPTURE_STAGES = ("load", "geometry", "segmentation", "fusion")
 
@@ -150,18 +151,11 @@ def random_frame(seed: int) -> np.ndarray:
     G = np.eye(4)
     while True:
         G[:3, :3] = Rotation.random(random_state=rng).as_matrix()
-        if rotation_angle_deg(G) >= 20.0:
+        if rotation_angle_deg(G[:3, :3]) >= 20.0:
             break
     v = rng.normal(size=3)
     G[:3, 3] = v / np.linalg.norm(v) * rng.uniform(1.0, 5.0)
     return G
-
-
-def rotation_angle_deg(T: np.ndarray) -> float:
-    """Rotation angle of the (4, 4) or (3, 3) rigid ``T``, degrees."""
-    from prose.eval.metrics import rotation_error_deg
-
-    return rotation_error_deg(np.asarray(T)[:3, :3], np.eye(3))
 
 
 def reframe_bundle(bundle: str | Path, out: str | Path, G: np.ndarray) -> Path:
@@ -258,7 +252,7 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
 
 def _capture_frame_graph(parsed):
     """The parsed capture's scene graph in the capture's own frame (the frame of T_ref_src)."""
-    from prose.stages.registration.core import scale_graph
+    from prose.stages.registration.scale import scale_graph
 
     f = parsed.geometry.capture_scale
     return parsed.fusion.graph if f == 1.0 else scale_graph(parsed.fusion.graph, 1.0 / f)

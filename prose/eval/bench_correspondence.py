@@ -43,7 +43,7 @@ def run_pair(seed: int, out: str, config_path: str | None, preset: str | None, s
     """Render + parse pair ``seed`` once, then every ablation row: metrics, registration error
     (``register``), time. ``rows``: names of :data:`ROWS`, or a mapping name -> matcher overrides."""
     from prose.stages.correspondence import matching
-    from prose.stages.registration import core as registration
+    import prose.stages.registration.register as registration
     from prose.io.capture import load_capture
     from prose.config import load_config
     from prose.eval.metrics import correspondence_counts, gt_node_pairs, pair_error

@@ -167,7 +167,7 @@ def build_case(seed: int = 0, n_objects: int = 40, n_points: int = 300_000, scal
 
 def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], object]:
     """Register ``case`` ``repeat`` times; per-run phase timings (s) and the last result."""
-    from prose.stages.registration.core import register
+    from prose.stages.registration.register import register
 
     metric = (True, bool(np.isclose(np.linalg.det(case.T_gt[:3, :3]), 1.0)))
     runs, result = [], None

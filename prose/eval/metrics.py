@@ -32,6 +32,8 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
+from prose.transforms import rotation_error_deg, similarity_scale, transform_points
+
 RRE_MAX_DEG = 5.0
 RTE_MAX_M = 0.2
 MATCH_RADIUS_M = 0.2   # r of the symmetric IoU
@@ -39,12 +41,6 @@ MATCH_IOU = 0.3        # a ground-truth node pair needs IoU above this
 NAME_SIMILARITY = 0.5  # a listed name is credited above this text similarity
 
 # --------------------------------------------------------------------------- registration
-
-
-def rotation_error_deg(r_est: np.ndarray, r_gt: np.ndarray) -> float:
-    """Angle of R_gt^T R_est in degrees (both (3, 3) rotations)."""
-    cos = (np.trace(np.asarray(r_gt).T @ np.asarray(r_est)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
 def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> float:
@@ -65,7 +61,7 @@ class PairError:
 def pair_error(T_est: np.ndarray, T_gt: np.ndarray, valid: bool, scale: float = 1.0) -> PairError:
     """Errors of an estimated transform (rotation taken as T[:3,:3] / scale) against the truth."""
     T_est, T_gt = np.asarray(T_est, float), np.asarray(T_gt, float)
-    gt_scale = np.cbrt(np.linalg.det(T_gt[:3, :3]))
+    gt_scale = similarity_scale(T_gt)
     return PairError(rotation_error_deg(T_est[:3, :3] / scale, T_gt[:3, :3] / gt_scale),
                      translation_error(T_est[:3, 3], T_gt[:3, 3]), bool(valid))
 
@@ -132,7 +128,7 @@ def gt_node_pairs(reference, source, T_ref_src: np.ndarray, radius: float = MATC
     after mapping the source points into the reference frame with ``T_ref_src`` (4, 4)."""
     T = np.asarray(T_ref_src, float)
     ref_pts = [reference.node_points(n.id) for n in reference.nodes]
-    src_pts = [source.node_points(n.id).astype(float) @ T[:3, :3].T + T[:3, 3] for n in source.nodes]
+    src_pts = [transform_points(T, source.node_points(n.id)) for n in source.nodes]
     iou = node_iou_matrix(ref_pts, src_pts, radius)
     return {(reference.nodes[i].id, source.nodes[j].id) for i, j in zip(*np.nonzero(iou > threshold))}
 

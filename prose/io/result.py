@@ -31,11 +31,12 @@ from scipy.spatial.transform import Rotation
 
 from prose import __version__
 from prose.config import PipelineConfig
+from prose.stages.registration.scale import scale_graph
 
 if TYPE_CHECKING:
     from prose.stages.correspondence.matching import Correspondences
     from prose.pipeline import ParsedCapture
-    from prose.stages.registration.core import Registration
+    from prose.stages.registration.result import Registration
 
 SCHEMA = "prose.result/1"
 
@@ -74,8 +75,6 @@ def graph_in_capture_frame(parsed: "ParsedCapture") -> dict:
     """The capture's scene graph JSON in its own frame (lengths divided by ``capture_scale``)."""
     graph, f = parsed.fusion.graph, parsed.geometry.capture_scale
     if f != 1.0:
-        from prose.stages.registration.core import scale_graph
-
         graph = scale_graph(graph, 1.0 / f)
     return graph.to_json()
 

@@ -1,115 +1,38 @@
-"""Local point descriptors for registration (method.md §6): one small protocol, several back-ends.
+"""Local point descriptors of registration (method.md §6): FPFH, which needs no weights.
 
-A back-end turns an instance's points into keypoints with descriptors; registration matches
-them by mutual nearest neighbour and fits RANSAC. Back-ends:
-
-- ``fpfh`` (default): Fast Point Feature Histograms (Open3D), no weights.
-- ``fcgf`` and ``geotransformer``: the learned options of method.md. Their slots check at start
-  (before any stage runs: :func:`check`) that a weights file is configured and exists and that
-  their runtime (torch, plus MinkowskiEngine for FCGF or the ``geotransformer`` package) imports;
-  the network itself is not wired in this version, so they then refuse with a message that
-  says so. Nothing here imports torch unless such a back-end is configured.
-
-All radii are metric: a non-metric capture must be brought to the reference's scale first
-(``prose.stages.registration.core`` does it when it estimates Sim(3)).
+Registration matches the descriptors of two instances (or, in the full-cloud fallback, of two
+whole clouds) by mutual nearest neighbour and fits RANSAC. All radii are metric: a non-metric
+capture must be brought to the reference's scale first (:mod:`prose.stages.registration.scale`
+does it when it estimates Sim(3)). Open3D is imported only when descriptors are computed.
 """
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-from typing import Protocol
+from collections.abc import Sequence
 
 import numpy as np
 
-from prose.config import ConfigError, RegistrationConfig
+from prose.stages.geometry import voxel_keys
+
+#: The descriptor registration uses (reported as the result's ``backends.descriptor``).
+DESCRIPTOR = "fpfh"
 
 #: Neighbour caps of the normal and FPFH searches (Open3D's usual 30 / 100).
 NORMAL_MAX_NN = 30
 FPFH_MAX_NN = 100
 
 
-class DescriptorUnavailable(ConfigError):
-    """The configured descriptor back-end cannot run here (missing weights or runtime)."""
-
-
-class Descriptor(Protocol):
-    """What registration needs from a descriptor back-end."""
-
-    name: str
-
-    def describe(self, points: np.ndarray, voxel: float, max_points: int | None, seed: int) -> tuple[np.ndarray, np.ndarray]:
-        """Keypoints and descriptors of one cloud.
-
-        points: (N, 3) float64, any frame, metres. voxel: sampling resolution of the keypoints;
-        max_points: most keypoints (a seeded subset), None for all. Returns
-        ``(keypoints (M, 3) float64, features (M, D) float64)``, both empty when N is too small.
-        """
-        ...
-
-
-class FPFH:
-    """FPFH back-end (:func:`fpfh_features`)."""
-
-    name = "fpfh"
-
-    def describe(self, points, voxel, max_points, seed):
-        return fpfh_features(points, voxel, max_points, seed)
-
-
-class _LearnedSlot:
-    """A learned back-end's slot: the configuration and runtime checks, no network yet."""
-
-    name = ""
-    modules: tuple[str, ...] = ()
-
-    def __init__(self, weights: str | None):
-        if not weights:
-            raise DescriptorUnavailable(
-                f"registration.descriptor {self.name!r} needs registration.descriptor_weights (a checkpoint path); "
-                "set it, or use descriptor 'fpfh' (no weights)")
-        if not Path(weights).is_file():
-            raise DescriptorUnavailable(f"registration.descriptor_weights: {weights} is not a file ({self.name} checkpoint)")
-        missing = [m for m in self.modules if importlib.util.find_spec(m) is None]
-        if missing:
-            raise DescriptorUnavailable(
-                f"descriptor {self.name!r} needs the Python module(s) {', '.join(missing)}, which are not installed; "
-                "install them (GPU worker image) or use descriptor 'fpfh'")
-        raise DescriptorUnavailable(
-            f"descriptor {self.name!r}: weights and runtime found, but this version does not wire the {self.name} network "
-            "in yet; use descriptor 'fpfh'")
-
-    def describe(self, points, voxel, max_points, seed):  # pragma: no cover - __init__ always refuses for now
-        raise DescriptorUnavailable(f"descriptor {self.name!r} is not available")
-
-
-class FCGF(_LearnedSlot):
-    """Fully Convolutional Geometric Features (sparse 3-D convolutions, MinkowskiEngine)."""
-
-    name = "fcgf"
-    modules = ("torch", "MinkowskiEngine")
-
-
-class GeoTransformer(_LearnedSlot):
-    """GeoTransformer's point features (superpoint matching backbone)."""
-
-    name = "geotransformer"
-    modules = ("torch", "geotransformer")
-
-
-BACKENDS = {"fpfh": FPFH, "fcgf": FCGF, "geotransformer": GeoTransformer}
-
-
-def build(conf: RegistrationConfig) -> Descriptor:
-    """The configured back-end; :class:`DescriptorUnavailable` when it cannot run here."""
-    cls = BACKENDS[conf.descriptor]
-    return cls() if cls is FPFH else cls(conf.descriptor_weights)
-
-
-def check(conf: RegistrationConfig) -> None:
-    """Refuse, before any stage runs, a descriptor back-end that cannot run (raises
-    :class:`DescriptorUnavailable`, a :class:`~prose.config.ConfigError`)."""
-    build(conf)
+def descriptor_voxel(point_sets: Sequence[np.ndarray], voxel: float, max_points: int) -> float:
+    """The descriptor voxel of one pair: ``voxel``, enlarged by steps of 1.25x until every set
+    (N_i, 3) occupies at most ``max_points`` cells (at most 12 steps, ~14x). Both instances of
+    a pair must be described alike, so the voxel is shared. Open3D's FPFH costs grow with all
+    points of the cloud (each needs its own histogram), not only with the keypoints, so this,
+    not a keypoint subset, bounds the time of a large instance."""
+    for _ in range(12):
+        if all(len(np.unique(voxel_keys(np.asarray(p, np.float64), voxel))) <= max_points for p in point_sets):
+            break
+        voxel *= 1.25
+    return voxel
 
 
 def fpfh_features(points: np.ndarray, voxel: float, max_points: int | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

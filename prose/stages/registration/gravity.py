@@ -1,4 +1,4 @@
-"""Geometric alignment for registration: gravity-constrained pair hypotheses and whole-cloud ICP.
+"""Gravity-constrained pair hypotheses for registration (a project addition to method.md §6).
 
 Both captures know their up axis (method.md §1), so once the two up vectors are aligned a
 rigid motion between them has 4 degrees of freedom: a yaw about up and a translation. A pair
@@ -12,28 +12,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from prose.stages.geometry import voxel_centroids
-from prose.eval.metrics import rotation_error_deg
-
-
-def axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle`` radians about the unit ``axis`` (right hand)."""
-    x, y, z = axis
-    K = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
-
-
-def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest (3, 3) rotation taking unit vector ``a`` onto unit vector ``b``."""
-    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
-    axis = np.cross(a, b)
-    s, c = np.linalg.norm(axis), float(a @ b)
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-        return axis_rotation(perp / np.linalg.norm(perp), np.pi)
-    return axis_rotation(axis / s, np.arctan2(s, c))
+from prose.stages.registration.icp import subsample
+from prose.transforms import axis_rotation, rotation_between, rotation_error_deg
 
 
 def _horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,10 +46,6 @@ def fit_yaw_translation_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndar
         out[b, :3, :3] = axis_rotation(up, theta[b])
         out[b, :3, 3] = cd[b] - out[b, :3, :3] @ cs[b]
     return out
-
-
-def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ T[:3, :3].T + T[:3, 3]
 
 
 def _icp_yaw_batch(T: np.ndarray, src: np.ndarray, tree: cKDTree, ref: np.ndarray, up: np.ndarray,
@@ -106,7 +82,7 @@ def gravity_pair_hypotheses(ref_points: np.ndarray, src_points: np.ndarray, up_r
     """
     R0 = np.eye(4)
     R0[:3, :3] = rotation_between(up_src, up_ref)
-    src = _subsample(np.asarray(src_points, np.float64), max_points) @ R0[:3, :3].T
+    src = subsample(np.asarray(src_points, np.float64), max_points) @ R0[:3, :3].T
     ref = np.asarray(ref_points, np.float64)
     tree = cKDTree(ref)
     starts = np.tile(np.eye(4), (n_yaw, 1, 1))
@@ -114,7 +90,7 @@ def gravity_pair_hypotheses(ref_points: np.ndarray, src_points: np.ndarray, up_r
         starts[k, :3, :3] = axis_rotation(up_ref, 2 * np.pi * k / n_yaw)
         starts[k, :3, 3] = ref.mean(axis=0) - starts[k, :3, :3] @ src.mean(axis=0)
     # The sweep only ranks yaws, so it runs on a quarter of the points; the refinement uses all.
-    sweep = _subsample(src, max(max_points // 4, 50))
+    sweep = subsample(src, max(max_points // 4, 50))
     starts = _icp_yaw_batch(starts, sweep, tree, ref, up_ref, 4 * threshold, 3)
     fits = _fit_fractions(starts, sweep, tree, threshold)
     chosen: list[np.ndarray] = []
@@ -135,84 +111,3 @@ def _fit_fractions(T: np.ndarray, src: np.ndarray, tree: cKDTree, threshold: flo
     moved = np.einsum("bij,nj->bni", T[:, :3, :3], src) + T[:, None, :3, 3]
     d, _ = tree.query(moved.reshape(-1, 3), distance_upper_bound=threshold)
     return [float(v) for v in np.isfinite(d).reshape(len(T), len(src)).mean(axis=1)]
-
-
-#: Neighbours of a reference point whose covariance gives its normal (Open3D's usual 30).
-NORMAL_NEIGHBOURS = 30
-
-
-def _subsample(points: np.ndarray, n: int) -> np.ndarray:
-    """At most ``n`` points, evenly strided (deterministic)."""
-    if len(points) <= n:
-        return points
-    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
-
-
-class PointToPlaneICP:
-    """Point-to-plane ICP of a source cloud onto a reference cloud, in numpy (bit-reproducible:
-    no multi-threaded reductions, unlike Open3D's ICP).
-
-    Both clouds are voxel-downsampled to ``voxel`` once and the source is capped at
-    ``max_points`` (evenly strided), so many starting transforms can be refined cheaply. A
-    reference normal (PCA of its at most 30 neighbours within 3 * voxel) is estimated the first
-    time a correspondence uses it and kept: the ICP passes touch a small part of a large room.
-    """
-
-    def __init__(self, reference_cloud: np.ndarray, source_cloud: np.ndarray, voxel: float, max_points: int = 8000):
-        self.reference = voxel_centroids(reference_cloud, voxel)
-        self.normals = np.full_like(self.reference, np.nan)
-        self.radius = 3.0 * voxel
-        self.tree = cKDTree(self.reference)
-        self.source = _subsample(voxel_centroids(source_cloud, voxel), max_points)
-
-    def _normals_at(self, idx: np.ndarray) -> np.ndarray:
-        """(K, 3) unit normals of reference points ``idx`` (K,), estimated where not yet known:
-        the eigenvector of the smallest eigenvalue of the neighbours' covariance ((0, 0, 1)
-        with fewer than 3 neighbours). Sign arbitrary: the point-to-plane step does not see it."""
-        need = np.unique(idx[np.isnan(self.normals[idx, 0])])
-        if len(need):
-            d, nb = self.tree.query(self.reference[need], k=NORMAL_NEIGHBOURS, distance_upper_bound=self.radius)
-            ok = np.isfinite(d)
-            pts = self.reference[np.where(ok, nb, 0)]
-            w = ok[..., None].astype(np.float64)
-            count = np.maximum(ok.sum(axis=1), 1)[:, None]
-            mean = (pts * w).sum(axis=1) / count
-            centred = (pts - mean[:, None]) * w
-            cov = np.einsum("kni,knj->kij", centred, centred)
-            normals = np.linalg.eigh(cov)[1][:, :, 0]
-            normals[ok.sum(axis=1) < 3] = (0.0, 0.0, 1.0)
-            self.normals[need] = normals
-        return self.normals[idx]
-
-    def __call__(self, T: np.ndarray, distances: tuple[float, ...], iterations: int,
-                 max_points: int | None = None) -> np.ndarray:
-        """Refine ``T`` (4, 4) coarse to fine over the correspondence ``distances``, on at most
-        ``max_points`` of the source points (evenly strided; None: all kept at construction)."""
-        T = np.asarray(T, np.float64).copy()
-        source = self.source if max_points is None else _subsample(self.source, max_points)
-        for distance in distances:
-            for _ in range(iterations):
-                step = self._step(T, distance, source)
-                if step is None:
-                    break
-                T = step @ T
-                if np.abs(step - np.eye(4)).max() < 1e-7:
-                    break
-        return T
-
-    def _step(self, T: np.ndarray, distance: float, source: np.ndarray) -> np.ndarray | None:
-        """One Gauss-Newton step of the linearised point-to-plane error, or None (too few pairs)."""
-        p = _apply(T, source)
-        d, idx = self.tree.query(p, distance_upper_bound=distance)
-        ok = np.isfinite(d)
-        if ok.sum() < 6:
-            return None
-        p, q, n = p[ok], self.reference[idx[ok]], self._normals_at(idx[ok])
-        J = np.concatenate([np.cross(p, n), n], axis=1)  # d(residual)/d(rotation vector, translation)
-        r = np.einsum("ij,ij->i", p - q, n)
-        x = np.linalg.lstsq(J.T @ J, -J.T @ r, rcond=None)[0]
-        step = np.eye(4)
-        angle = np.linalg.norm(x[:3])
-        step[:3, :3] = axis_rotation(x[:3] / angle, angle) if angle > 1e-12 else np.eye(3)
-        step[:3, 3] = x[3:]
-        return step

@@ -1,10 +1,13 @@
-"""Gravity-constrained alignment: rotation helpers, 4-DOF fit, pair hypotheses, ICP."""
+"""Gravity-constrained alignment (prose.stages.registration.gravity): rotation helpers (prose.transforms),
+4-DOF fit, pair hypotheses; and the point-to-plane ICP (prose.stages.registration.icp)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.stages.registration.alignment import axis_rotation, fit_yaw_translation, gravity_pair_hypotheses, PointToPlaneICP, rotation_between
+from prose.stages.registration.gravity import fit_yaw_translation, gravity_pair_hypotheses
+from prose.stages.registration.icp import PointToPlaneICP
+from prose.transforms import axis_rotation, rotation_between
 from tests.helpers import box_surface
 
 

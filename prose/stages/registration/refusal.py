@@ -1,0 +1,85 @@
+"""When registration refuses or falls back: which hypotheses are usable, which one wins, and why not.
+
+method.md §6: the highest inlier ratio wins; when no hypothesis is usable (no matches, all
+scores tiny) the full-cloud fallback runs and the result says so; a result is *valid* when a
+non-degenerate transform is returned. This module holds those rules and the reasons the result
+reports: :func:`usable` (>= 3 inliers, score >= ``min_score``, proper rotation),
+:func:`select_winner`, the ambiguity refusal (:func:`ambiguity`, ``min_margin``: a project
+addition), :func:`why_fallback` and :func:`invalid`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from prose.config import RegistrationConfig
+from prose.stages.registration.result import Hypothesis, Registration
+from prose.transforms import is_proper_rigid, rotation_error_deg, transform_points
+
+
+def usable(h: Hypothesis, conf: RegistrationConfig) -> bool:
+    """At least 3 RANSAC inliers, a score of at least ``min_score``, a proper rigid transform."""
+    return h.n_inliers >= 3 and h.score >= conf.min_score and is_proper_rigid(h.transform)
+
+
+def select_winner(hypotheses: Sequence[Hypothesis], conf: RegistrationConfig) -> int | None:
+    """Index of the winning hypothesis, None when none is usable (>= 3 inliers, score >=
+    ``conf.min_score``, proper rigid transform). Highest inlier ratio wins; equal ratios (equal
+    inlier counts) go to the one that aligns more matched pairs, then to the earlier one."""
+    candidates = [i for i, h in enumerate(hypotheses) if usable(h, conf)]
+    if not candidates:
+        return None
+    return max(candidates, key=lambda i: (hypotheses[i].score, hypotheses[i].n_support))
+
+
+def ambiguity(winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.ndarray,
+              conf: RegistrationConfig) -> str | None:
+    """Why the winner cannot be trusted, or None (always None when ``min_margin`` is None).
+
+    A shapeless or symmetric scene lets several different transforms score about the same; the
+    top score alone would then pick one at random. The winner must beat every hypothesis that
+    is a different answer (rotations 10° or more apart, or the source centre placed 1 m or more
+    apart) by the factor ``min_margin``. Smaller offsets are the same answer seen through a
+    partial view (an instance slid along itself), not a rival. centre: (3,) source point (the
+    source cloud's mean) whose placement measures how far apart two answers are.
+    """
+    if conf.min_margin is None:
+        return None
+    rival = None
+    for h in hypotheses:
+        if h is winner:
+            continue
+        angle = rotation_error_deg(h.transform[:3, :3], winner.transform[:3, :3])
+        moved = np.linalg.norm(transform_points(h.transform, centre[None]) - transform_points(winner.transform, centre[None]))
+        if (angle >= 10.0 or moved >= 1.0) and (rival is None or h.score > rival.score):
+            rival = h
+    if rival is None or winner.score >= conf.min_margin * rival.score:
+        return None
+    return (f"ambiguous: the best hypothesis (score {winner.score:.3f}, pair {winner.reference_node}-{winner.source_node}) "
+            f"is within {conf.min_margin:g}x of a disagreeing one (score {rival.score:.3f}, pair "
+            f"{rival.reference_node}-{rival.source_node}); the scene does not tell them apart")
+
+
+def why_fallback(pairs: list, hypotheses: list[Hypothesis], skipped: list, conf: RegistrationConfig) -> str:
+    """Why the full-cloud fallback runs: no pairs, no pair hypothesis, or none scoring enough."""
+    if not pairs:
+        return "no matched pairs"
+    if not hypotheses:
+        more = ", ..." if len(skipped) > 1 else ""
+        return f"none of the {len(pairs)} matched pairs made a hypothesis ({skipped[0][1]}{more})"
+    best = max(hypotheses, key=lambda h: h.score)
+    floor = f"min_score {conf.min_score:g}" if best.score < conf.min_score else f"fallback_below_score {conf.fallback_below_score:g}"
+    return (
+        f"no pair hypothesis reached {floor} (best {best.score:.3f} from pair "
+        f"({best.reference_node}, {best.source_node}) of {len(hypotheses)} hypotheses)"
+    )
+
+
+def invalid(reason: str, score: float, hypotheses: list[Hypothesis], skipped: list) -> Registration:
+    """The refused result: identity, ``valid`` False, ``reason`` says why."""
+    return Registration(
+        transform=np.eye(4), scale=1.0, valid=False, reason=reason, method="none", winner=None,
+        score=score, hypotheses=hypotheses, supporting_pairs=[], skipped=skipped,
+    )

@@ -1,0 +1,103 @@
+"""Tests of prose.stages.registration.refusal and .fallback: which hypothesis wins, when the result
+is refused (ambiguous, nothing usable) or falls back to the whole clouds, and with what reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from prose.config import RegistrationConfig
+from prose.stages.registration.refusal import ambiguity, select_winner
+from prose.stages.registration.register import register
+from prose.stages.registration.result import Hypothesis
+from prose.stages.scene_graph import SceneGraph
+from prose.transforms import axis_rotation
+from tests.registration_scenes import CONF, Pair, assert_accurate, make_graph, make_pair, run
+
+
+@pytest.fixture(scope="module")
+def room() -> Pair:
+    return make_pair(0)
+
+
+def test_select_winner_prefers_score_then_support():
+    def hyp(score, support, inliers=10):
+        return Hypothesis(1, 2, 20, inliers, score, np.eye(4), n_support=support)
+
+    assert select_winner([hyp(0.5, 1), hyp(0.6, 1)], CONF) == 1
+    assert select_winner([hyp(0.5, 1), hyp(0.5, 3), hyp(0.5, 3)], CONF) == 1  # tie -> support, then order
+    assert select_winner([hyp(0.9, 5, inliers=2), hyp(0.05, 5)], CONF) is None  # too few inliers / too low
+
+
+def test_ambiguity_refuses_a_close_rival_that_is_a_different_answer():
+    def hyp(score, degrees=0.0, shift=0.0):
+        T = np.eye(4)
+        T[:3, :3] = axis_rotation(np.array([0.0, 0.0, 1.0]), np.radians(degrees))
+        T[0, 3] = shift
+        return Hypothesis(1, 2, 20, 10, score, T)
+
+    winner, centre = hyp(0.5), np.zeros(3)
+    turned = ambiguity(winner, [winner, hyp(0.48, degrees=90.0)], centre, CONF)  # 0.5 < 1.1 x 0.48
+    assert turned.startswith("ambiguous: the best hypothesis (score 0.500, pair 1-2) is within 1.1x")
+    assert ambiguity(winner, [winner, hyp(0.48, shift=1.5)], centre, CONF) is not None  # 1.5 m away: a rival too
+    assert ambiguity(winner, [winner, hyp(0.48, degrees=5.0, shift=0.5)], centre, CONF) is None  # the same answer
+    assert ambiguity(winner, [winner, hyp(0.45, degrees=90.0)], centre, CONF) is None  # beaten by 1.11x
+    off = CONF.model_copy(update={"min_margin": None})
+    assert ambiguity(winner, [winner, hyp(0.5, degrees=90.0)], centre, off) is None  # no margin refusal
+
+
+def test_wrong_pairs_and_featureless_clouds_are_invalid_with_a_reason():
+    rng = np.random.default_rng(7)
+
+    def blobs(offset):  # shapeless random blobs in sparse random clutter
+        return {offset + i: rng.uniform(-0.15, 0.15, (300, 3)) + rng.uniform(0, 5, 3) for i in range(1, 4)}
+
+    reference, reference_cloud = make_graph(blobs(0), rng.uniform(0, 5, (3000, 3)))
+    source, source_cloud = make_graph(blobs(100), rng.uniform(0, 5, (3000, 3)))
+    pairs = [(1, 102), (2, 103), (3, 101)]
+    # Default: blobs align with blobs at many poses, all scoring alike -> refused as ambiguous.
+    result = register(reference, source, reference_cloud, source_cloud, pairs, CONF)
+    assert not result.valid and result.method == "none" and result.winner is None
+    np.testing.assert_array_equal(result.transform, np.eye(4))
+    assert result.reason.startswith("ambiguous: the best hypothesis") and "does not tell them apart" in result.reason
+    assert result.supporting_pairs == []
+    # method.md setting: FPFH finds nothing usable, and neither does the full-cloud fallback.
+    method = RegistrationConfig(gravity_hypotheses=False, icp=False, vote_on="cloud", min_score=0.08)
+    result = register(reference, source, reference_cloud, source_cloud, pairs, method)
+    assert not result.valid and result.method == "none"
+    assert "full-cloud fallback found no consistent alignment" in result.reason
+    assert "best score" in result.reason and result.score < method.min_score
+
+
+def test_no_pairs_runs_the_full_cloud_fallback(room):
+    result = run(room, [])
+    assert result.method == "fallback" and result.valid
+    assert "no matched pairs" in result.reason and "fallback" in result.reason
+    assert result.winner is None and result.hypotheses[-1].reference_node is None
+    assert_accurate(result.transform, room.T_gt)
+
+
+def test_all_pairs_wrong_the_fallback_competes_and_wins(room):
+    result = run(room, [(2, 104), (4, 102)])  # every matched pair is wrong
+    assert result.valid and result.method == "fallback"
+    assert "used the full-cloud fallback" in result.reason
+    assert_accurate(result.transform, room.T_gt)
+
+
+def test_degenerate_input_never_raises(room):
+    empty = run(Pair(room.reference, room.source, room.reference_cloud, np.zeros((0, 3), np.float32), room.T_gt), [(6, 106)])
+    assert not empty.valid and "source_cloud is empty" in empty.reason
+    no_points = SceneGraph(room.source.nodes, [], room.source.up, 0.0)  # nodes listed, no fused points
+    result = register(room.reference, no_points, room.reference_cloud, room.source_cloud, [(6, 106)], CONF)
+    assert result.method in ("fallback", "none") and "0 points" in result.skipped[0][1]
+
+
+def test_malformed_input_raises_value_error(room):
+    bad = room.source_cloud.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="source_cloud: contains NaN"):
+        run(Pair(room.reference, room.source, room.reference_cloud, bad, room.T_gt), [])
+    with pytest.raises(ValueError, match=r"reference_cloud: expected an \(N, 3\)"):
+        run(Pair(room.reference, room.source, room.reference_cloud[:, :2], room.source_cloud, room.T_gt), [])
+    with pytest.raises(ValueError, match="not in the source scene graph"):
+        run(room, [(6, 6)])
