@@ -1,10 +1,10 @@
-"""Configuration: method.md defaults, strict validation, presets and files."""
+"""Configuration: method.md numbers in the defaults, strict validation, presets and files."""
 
 import json
 
 import pytest
 
-from prose.config import ConfigError, PipelineConfig, build_config, load_config
+from prose.config import PRESETS, ConfigError, PipelineConfig, RegistrationConfig, build_config, load_config
 
 
 def test_defaults_are_the_methods_numbers():
@@ -70,3 +70,40 @@ def test_foundation_preset_is_refused_at_start_on_a_machine_without_gpu_or_weigh
         kind="video", has_depth=False, has_masks=False))
     with pytest.raises(ConfigError, match=r"geometry\.model\.(weights|device)"):
         pipeline.check_inputs(conf, paths)
+
+
+def test_method_registration_preset_is_method_md_section_6():
+    """Every registration setting in which the defaults depart from method.md §6 is set back."""
+    reg = build_config(preset="method-registration").registration
+    assert reg.ransac_iterations == 10_000 and reg.ransac_confidence == 1.0  # fixed count, no adaptive stop
+    assert reg.inlier_threshold_m == 0.03 and reg.seed == 42
+    assert reg.early_exit_score is None  # every pair makes its hypotheses
+    assert reg.vote_on == "cloud"  # inlier ratio of the whole source cloud
+    assert reg.gravity_hypotheses is False and reg.icp is False and reg.refine is False
+    assert reg.min_margin is None  # no ambiguity refusal
+    assert reg.fallback_below_score == 0.0  # the fallback only when no hypothesis is usable
+    assert reg.min_score == 0.08
+    default = RegistrationConfig()
+    changed = {k for k, v in reg.model_dump().items() if v != getattr(default, k)}
+    assert changed == {"ransac_confidence", "early_exit_score", "vote_on", "gravity_hypotheses", "icp", "refine",
+                       "min_margin", "fallback_below_score", "min_score"}
+    # Nothing outside registration changes.
+    assert build_config(preset="method-registration").model_dump(exclude={"registration"}) == \
+        PipelineConfig().model_dump(exclude={"registration"})
+
+
+def test_paper_preset_is_the_foundation_chain_with_method_registration():
+    paper, foundation = build_config(preset="paper"), build_config(preset="foundation")
+    assert paper.registration == build_config(preset="method-registration").registration
+    assert paper.model_dump(exclude={"registration"}) == foundation.model_dump(exclude={"registration"})
+    assert (paper.geometry.backend, paper.listing.backend, paper.segmentation.backend, paper.matcher.backend) == \
+        ("vggt", "vlm", "sam3", "vlm")
+    assert PRESETS["paper"] == {**PRESETS["foundation"], **PRESETS["method-registration"]}  # disjoint sections
+
+
+def test_min_margin_accepts_none_but_not_below_one():
+    assert RegistrationConfig(min_margin=None).min_margin is None
+    with pytest.raises(ConfigError, match=r"registration\.min_margin: Input should be greater than or equal to 1"):
+        build_config({"registration": {"min_margin": 0.9}})
+    with pytest.raises(ConfigError, match=r"registration\.descriptor: Extra inputs are not permitted"):
+        build_config({"registration": {"descriptor": "fpfh"}})  # FPFH is the only descriptor: no option

@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from prose import __version__
 from prose.config import PipelineConfig
+from prose.stages.registration.descriptors import DESCRIPTOR
 from prose.stages.registration.scale import scale_graph
 
 if TYPE_CHECKING:
@@ -97,5 +98,5 @@ def build_result(conf: PipelineConfig, reference: "ParsedCapture", source: "Pars
         "inputs": {"reference": _input_json(reference), "source": _input_json(source)},
         "timings_s": timings,
         "backends": {"geometry": conf.geometry.backend, "segmentation": conf.segmentation.backend,
-                     "matcher": conf.matcher.backend, "descriptor": conf.registration.descriptor},
+                     "matcher": conf.matcher.backend, "descriptor": DESCRIPTOR},
     }
