@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from prose.stages.registration.icp import subsample
+from prose.stages.registration.scoring import subsample
 from prose.transforms import axis_rotation, rotation_between, rotation_error_deg
 
 

@@ -15,18 +15,11 @@ from scipy.spatial import cKDTree
 from prose.config import RegistrationConfig
 from prose.stages.geometry import voxel_centroids
 from prose.stages.registration.result import Hypothesis
-from prose.stages.registration.scoring import VoteScorer
+from prose.stages.registration.scoring import VoteScorer, subsample
 from prose.transforms import axis_rotation, is_proper_rigid, transform_points
 
 #: Neighbours of a reference point whose covariance gives its normal (Open3D's usual 30).
 NORMAL_NEIGHBOURS = 30
-
-
-def subsample(points: np.ndarray, n: int) -> np.ndarray:
-    """At most ``n`` points, evenly strided (deterministic)."""
-    if len(points) <= n:
-        return points
-    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
 
 
 class PointToPlaneICP:

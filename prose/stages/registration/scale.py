@@ -22,7 +22,7 @@ from prose.config import RegistrationConfig
 from prose.stages.geometry import voxel_centroids
 from prose.stages.registration.ransac import kabsch
 from prose.stages.registration.result import Registration
-from prose.stages.registration.scoring import VoteScorer, inlier_ratio, node_centroids
+from prose.stages.registration.scoring import VoteScorer, inlier_ratio, node_centroids, subsample
 from prose.stages.scene_graph import SceneGraph
 from prose.transforms import similarity_scale, transform_points
 
@@ -152,7 +152,7 @@ def symmetric_inlier_ratio(T: np.ndarray, source: np.ndarray, reference: np.ndar
 
 
 def finish_similarity(result: Registration, s0: float, info: dict, scorer: VoteScorer,
-                       ref_cloud: np.ndarray, scaled_src_cloud: np.ndarray, conf: RegistrationConfig) -> None:
+                      ref_cloud: np.ndarray, scaled_src_cloud: np.ndarray, conf: RegistrationConfig) -> None:
     """Turn the rigid result on the source rescaled by ``s0`` into a similarity, in place.
 
     The result is refined by :func:`scaled_icp` on the whole clouds (``icp_voxel_m``), which
@@ -173,12 +173,8 @@ def finish_similarity(result: Registration, s0: float, info: dict, scorer: VoteS
         h.transform = h.transform @ S0
     if not result.valid:
         return
-    ref = voxel_centroids(ref_cloud, conf.icp_voxel_m)
-    src = voxel_centroids(scaled_src_cloud, conf.icp_voxel_m)
-    if len(src) > conf.icp_max_points:
-        src = src[np.linspace(0, len(src) - 1, conf.icp_max_points).astype(np.int64)]
-    if len(ref) > conf.icp_max_points:
-        ref = ref[np.linspace(0, len(ref) - 1, conf.icp_max_points).astype(np.int64)]
+    ref = subsample(voxel_centroids(ref_cloud, conf.icp_voxel_m), conf.icp_max_points)
+    src = subsample(voxel_centroids(scaled_src_cloud, conf.icp_voxel_m), conf.icp_max_points)
     ref_tree = cKDTree(ref_cloud)
     sym = symmetric_inlier_ratio(result.transform, src, ref, ref_tree, conf.score_distance_m)
     distances = tuple(conf.icp_coarse_distances_m) + tuple(conf.icp_distances_m)

@@ -34,6 +34,13 @@ def inlier_ratio(T: np.ndarray, source_cloud: np.ndarray, reference_tree: cKDTre
     return float(np.count_nonzero(dist <= distance)) / len(src)
 
 
+def subsample(points: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` of ``points`` (N, ...), evenly strided (deterministic); ``points`` itself when N <= n."""
+    if len(points) <= n:
+        return points
+    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
+
+
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """(M, 3) float64 centroids of the occupied cells of a ``voxel`` grid (numpy, deterministic)."""
     return voxel_centroids(as_points(points, "voxel_downsample points"), voxel)
@@ -52,10 +59,7 @@ class CloudScorer:
 
     def __init__(self, reference_cloud: np.ndarray, source_cloud: np.ndarray, conf: RegistrationConfig):
         self.tree = cKDTree(reference_cloud)
-        source = voxel_downsample(source_cloud, conf.score_voxel_m)
-        if len(source) > conf.score_max_points:
-            source = source[np.linspace(0, len(source) - 1, conf.score_max_points).astype(np.int64)]
-        self.source = source
+        self.source = subsample(voxel_downsample(source_cloud, conf.score_voxel_m), conf.score_max_points)
         self.distance = conf.score_distance_m
 
     def __call__(self, T: np.ndarray) -> float:
