@@ -192,7 +192,7 @@ class RegistrationConfig(_Conf):
 
     The local descriptor is FPFH (``prose.stages.registration.descriptors``). Fields whose
     default departs from §6 say "project choice" and why; the ``method-registration`` preset
-    sets each of them back to §6."""
+    sets each of them back to §6, except the point caps (speed; §6 fixes no number)."""
 
     estimate_scale: Literal["auto", "always", "never"] = Field("auto", description="Sim(3): 'auto' estimates the relative scale when either capture is non-metric (method.md §1), 'always' on every pair, 'never' keeps scale 1.")
     ransac_confidence: float = Field(0.999, gt=0, le=1, description="RANSAC stops once this confidence of having drawn an all-inlier sample is reached (adaptive bound from the best inlier ratio); 1 = always run ransac_iterations (method.md §6: 10 000 fixed). Project choice 0.999, for speed: on bench pair 1005 the result was the same with and without it (README, \"RANSAC, determinism\").")
