@@ -36,9 +36,8 @@ from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
 from prose.stages.listing import Listing
 from prose.stages.parsed import ParsedCapture
-from prose.stages.registration import core as registration
-from prose.stages.registration import descriptors
-from prose.stages.registration.core import Registration
+from prose.stages.registration import register as registration
+from prose.stages.registration.result import Registration
 from prose.stages.segmentation import Segmentation
 
 Queue = Literal["gpu", "vlm", "cpu"]
@@ -183,7 +182,6 @@ def check(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
     if conf.segmentation.backend == "sam3" and not listing_enabled(conf):
         raise ConfigError("segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend "
                           "is 'off'; set listing.backend to 'vlm' (and the vlm section to your server)")
-    descriptors.check(conf.registration)
     correspondence.check(conf.matcher)
     for path in paths.values():
         info = probe_capture(path, conf.capture)

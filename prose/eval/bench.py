@@ -40,13 +40,14 @@ from prose.config import ConfigError, json_object, load_config, validate, with_o
 from prose.eval.baselines import available, run_baseline
 from prose.eval.bench_report import format_report, has_matplotlib, write_plots
 from prose.eval.metrics import (CorrespondenceCounts, PairError, correspondence_counts, gt_node_pairs, pair_error,
-                                rotation_error_deg, summarize, summarize_correspondence)
+                                summarize, summarize_correspondence)
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.artifacts import read_npz, write_json, write_npz
 from prose.io.capture import load_capture
 from prose.io.result import ROLES
 from prose.stages import geometry
-from prose.stages.registration.core import scale_graph
+from prose.stages.registration.scale import scale_graph
+from prose.transforms import rotation_angle_deg
 
 CAPTURE_STAGES = ("decode", "geometry", "segmentation", "fusion")
 
@@ -156,16 +157,11 @@ def random_frame(seed: int) -> np.ndarray:
     G = np.eye(4)
     while True:
         G[:3, :3] = Rotation.random(random_state=rng).as_matrix()
-        if rotation_angle_deg(G) >= 20.0:
+        if rotation_angle_deg(G[:3, :3]) >= 20.0:
             break
     v = rng.normal(size=3)
     G[:3, 3] = v / np.linalg.norm(v) * rng.uniform(1.0, 5.0)
     return G
-
-
-def rotation_angle_deg(T: np.ndarray) -> float:
-    """Rotation angle of the (4, 4) or (3, 3) rigid ``T``, degrees."""
-    return rotation_error_deg(np.asarray(T)[:3, :3], np.eye(3))
 
 
 def reframe_bundle(bundle: str | Path, out: str | Path, G: np.ndarray) -> Path:

@@ -28,7 +28,7 @@ from prose.eval.synth import SynthConfig, render_pair
 from prose.io.capture import load_capture
 from prose.io.result import ROLES
 from prose.stages import correspondence
-from prose.stages.registration import core as registration
+from prose.stages.registration import register as registration
 
 #: Ablation rows: matcher overrides on top of the configured matcher (backend 'simulated').
 ROWS: dict[str, dict] = {

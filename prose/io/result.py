@@ -44,7 +44,9 @@ from prose.io.artifacts import write_bytes, write_json
 from prose.io.ply import read_ply, write_ply
 from prose.stages.correspondence.correspondences import ARTIFACT as CORRESPONDENCE_FILE, Correspondences
 from prose.stages.parsed import ParsedCapture
-from prose.stages.registration.core import Registration, scale_graph
+from prose.stages.registration.descriptors import DESCRIPTOR
+from prose.stages.registration.result import Registration
+from prose.stages.registration.scale import scale_graph
 
 SCHEMA = "prose.result/1"
 ROLES = ("reference", "source")
@@ -116,7 +118,7 @@ def build_result(conf: PipelineConfig, reference: ParsedCapture, source: ParsedC
         "inputs": {"reference": input_json(reference), "source": input_json(source)},
         "timings_s": timings,
         "backends": {"geometry": conf.geometry.backend, "segmentation": conf.segmentation.backend,
-                     "matcher": conf.matcher.backend, "descriptor": conf.registration.descriptor},
+                     "matcher": conf.matcher.backend, "descriptor": DESCRIPTOR},
     }
 
 
