@@ -333,7 +333,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "method-registration": _METHOD_REGISTRATION,
     # The paper's configuration where it differs from the defaults: the foundation chain with
     # registration as method.md §6 writes it. The descriptor stays FPFH (the only one here).
-    "paper": _merge(_FOUNDATION, _METHOD_REGISTRATION),
+    "paper": deep_merge(_FOUNDATION, _METHOD_REGISTRATION),
 }
 
 
