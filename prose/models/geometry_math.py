@@ -238,13 +238,6 @@ def robust_umeyama(src: np.ndarray, dst: np.ndarray, rounds: int = 2, keep: floa
     return s, R, t, inl
 
 
-def sim3_matrix(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(4, 4) [[s R, t], [0, 1]]."""
-    M = np.eye(4)
-    M[:3, :3], M[:3, 3] = s * np.asarray(R), t
-    return M
-
-
 def transform_cameras(cam_to_world: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Camera-to-world poses (F, 4, 4) after the world moves by x -> s R x + t: rotations stay
     rigid (R R_c), centres move (s R c + t); depths along the rays scale by ``s``."""

@@ -53,10 +53,6 @@ class Correspondences:
         ordered = sorted(self.matches, key=lambda m: (not m.consistent, -m.score))
         return [(m.reference_node, m.source_node) for m in ordered]
 
-    @property
-    def selected_pairs(self) -> list[tuple[int, int]]:
-        return [(m.reference_node, m.source_node) for m in self.matches if m.selected]
-
     def mark_selected(self, supporting: list[tuple[int, int]]) -> None:
         """``selected`` = the pair supports the transform registration returned."""
         keep = {tuple(p) for p in supporting}
