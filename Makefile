@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test bench bench-vlm sysdeps clean serve openapi service-demo
+.PHONY: demo test lint bench bench-vlm sysdeps clean serve openapi service-demo
 
 sysdeps:
 	@bash scripts/sysdeps.sh
@@ -29,7 +29,12 @@ $(STAMP): pyproject.toml scripts/sysdeps.sh
 demo: $(STAMP)
 	$(BIN)/python scripts/service_demo.py
 
-test: $(STAMP)
+# Lint and format check (ruff, configured in pyproject.toml), then the suite.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+test: lint
 	$(BIN)/python -m pytest
 
 serve: $(STAMP)

@@ -6,10 +6,9 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
-
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -24,9 +23,28 @@ def api_process(tmp: Path, *uvicorn_args: str, timeout_s: float = 30.0) -> Itera
     RuntimeError when it exits or does not answer /healthz within ``timeout_s``."""
     with EmbeddedRedis(tmp / "redis") as redis_url:
         port = free_port()
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "PROSE_REDIS_URL": redis_url, "PROSE_STORE_DIR": str(tmp / "store")}
-        api = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app", "--port",
-                                str(port), "--log-level", "warning", *uvicorn_args], env=env, cwd=ROOT)
+        env = {
+            **os.environ,
+            "PYTHONPATH": str(ROOT),
+            "PROSE_REDIS_URL": redis_url,
+            "PROSE_STORE_DIR": str(tmp / "store"),
+        }
+        api = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "--factory",
+                "service.app:create_app",
+                "--port",
+                str(port),
+                "--log-level",
+                "warning",
+                *uvicorn_args,
+            ],
+            env=env,
+            cwd=ROOT,
+        )
         url = f"http://127.0.0.1:{port}"
         try:
             wait_until_up(url, "/healthz", api, timeout_s)

@@ -83,9 +83,15 @@ def main() -> int:
     with EmbeddedRedis(tmp / "redis") as url:
         conn = Redis.from_url(url)
         env = {**os.environ, "PYTHONPATH": str(ROOT), "PROSE_REDIS_URL": url}
-        procs = [subprocess.Popen([sys.executable, "-m", "workers.worker", "--queues", q, "--name", f"bench-{q}"],
-                                  env=env, stdout=open(tmp / f"{q}.log", "wb"), stderr=subprocess.STDOUT)
-                 for q in ("cpu", "gpu")]
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-m", "workers.worker", "--queues", q, "--name", f"bench-{q}"],
+                env=env,
+                stdout=open(tmp / f"{q}.log", "wb"),
+                stderr=subprocess.STDOUT,
+            )
+            for q in ("cpu", "gpu")
+        ]
         try:
             time.sleep(3.0)  # both workers listening
             ids = enqueue_rounds(conn, args.rounds)
@@ -93,9 +99,11 @@ def main() -> int:
         finally:
             stop(procs)
     logs = "".join((tmp / f"{q}.log").read_text() for q in ("cpu", "gpu"))
-    print(f"dependents: {len(ids)}; never ran: {len(left)} {left[:10]}; contended hand-offs: "
-          f"{logs.count('skipping for now')}; retried: {logs.count('retries of a contended hand-off')}; "
-          f"rescued by the stall sweep: {logs.count('stall sweep: stage jobs')} (logs in {tmp})")
+    print(
+        f"dependents: {len(ids)}; never ran: {len(left)} {left[:10]}; contended hand-offs: "
+        f"{logs.count('skipping for now')}; retried: {logs.count('retries of a contended hand-off')}; "
+        f"rescued by the stall sweep: {logs.count('stall sweep: stage jobs')} (logs in {tmp})"
+    )
     return 1 if left else 0
 
 

@@ -33,8 +33,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from prose.eval.synth import SynthConfig, render_pair  # noqa: E402
 from bench.api_process import api_process  # noqa: E402
+from prose.eval.synth import SynthConfig, render_pair  # noqa: E402
 
 
 def cpu_seconds(pid: int) -> float:
@@ -76,25 +76,37 @@ def main() -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--pollers", type=int, default=100)
     p.add_argument("--seconds", type=float, default=10.0)
-    p.add_argument("--model", choices=("retry-after", "closed"), default="retry-after",
-                   help="pollers wait Retry-After between polls (default), or poll back to back")
+    p.add_argument(
+        "--model",
+        choices=("retry-after", "closed"),
+        default="retry-after",
+        help="pollers wait Retry-After between polls (default), or poll back to back",
+    )
     p.add_argument("--http", default="auto", help="uvicorn --http (auto: httptools when installed, else h11)")
     p.add_argument("--loop", default="auto", help="uvicorn --loop (auto: uvloop when installed, else asyncio)")
     args = p.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="prose-poll-"))
     with api_process(tmp, "--http", args.http, "--loop", args.loop) as (url, api):
         render_pair(tmp / "pair", 0, SynthConfig(width=96, height=72, n_frames=4))
-        files = {r: (f"{r}.zip", Path(shutil.make_archive(str(tmp / r), "zip", tmp / "pair" / r)).read_bytes())
-                 for r in ("reference", "source")}
+        files = {
+            r: (f"{r}.zip", Path(shutil.make_archive(str(tmp / r), "zip", tmp / "pair" / r)).read_bytes())
+            for r in ("reference", "source")
+        }
         job = httpx.post(url + "/register", files=files, timeout=60).json()
         cpu0 = cpu_seconds(api.pid)
-        lat = np.asarray(asyncio.run(load(url, f"/jobs/{job['id']}", args.pollers, args.seconds,
-                                          args.model == "retry-after"))) * 1000
+        lat = (
+            np.asarray(
+                asyncio.run(load(url, f"/jobs/{job['id']}", args.pollers, args.seconds, args.model == "retry-after"))
+            )
+            * 1000
+        )
         cpu_ms = (cpu_seconds(api.pid) - cpu0) * 1000 / (len(lat) + args.pollers)
-        print(f"{args.model} model: {len(lat)} requests from {args.pollers} pollers in {args.seconds:.0f} s "
-              f"({len(lat) / args.seconds:.0f} req/s): p50 {np.percentile(lat, 50):.1f} ms, "
-              f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms; API CPU {cpu_ms:.2f} ms/request; "
-              f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+        print(
+            f"{args.model} model: {len(lat)} requests from {args.pollers} pollers in {args.seconds:.0f} s "
+            f"({len(lat) / args.seconds:.0f} req/s): p50 {np.percentile(lat, 50):.1f} ms, "
+            f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms; API CPU {cpu_ms:.2f} ms/request; "
+            f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+        )
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
 

@@ -20,8 +20,8 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import httpx
 
@@ -43,8 +43,10 @@ def rss_bytes(pid: int) -> int:
 
 
 def _part_head(name: str, filename: str) -> bytes:
-    return (f"--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{filename}\"\r\n"
-            "Content-Type: application/zip\r\n\r\n").encode()
+    return (
+        f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="{name}"; filename="{filename}"\r\n'
+        "Content-Type: application/zip\r\n\r\n"
+    ).encode()
 
 
 def multipart_body(size: int, chunk: int = MIB) -> tuple[Iterator[bytes], int]:
@@ -60,7 +62,7 @@ def multipart_body(size: int, chunk: int = MIB) -> tuple[Iterator[bytes], int]:
             yield head
             left = n
             while left > 0:
-                yield block[:min(chunk, left)]
+                yield block[: min(chunk, left)]
                 left -= chunk
             yield b"\r\n"
         yield tail
@@ -87,8 +89,11 @@ def measure_upload(url: str, pid: int, size: int, headers: dict | None = None) -
 
     sampler = threading.Thread(target=sample, daemon=True)
     body, total = multipart_body(size)
-    hdrs = {"content-type": f"multipart/form-data; boundary={BOUNDARY}", "content-length": str(total),
-            **(headers or {})}
+    hdrs = {
+        "content-type": f"multipart/form-data; boundary={BOUNDARY}",
+        "content-length": str(total),
+        **(headers or {}),
+    }
     start = time.perf_counter()
     sampler.start()
     try:
@@ -96,15 +101,25 @@ def measure_upload(url: str, pid: int, size: int, headers: dict | None = None) -
     finally:
         done.set()
         sampler.join()
-    return {"baseline": baseline, "peak": peak[0], "growth": peak[0] - baseline,
-            "seconds": time.perf_counter() - start, "status": r.status_code, "detail": r.text}
+    return {
+        "baseline": baseline,
+        "peak": peak[0],
+        "growth": peak[0] - baseline,
+        "seconds": time.perf_counter() - start,
+        "status": r.status_code,
+        "detail": r.text,
+    }
 
 
 def warm(url: str) -> None:
     """One small upload first, so imports and first-request allocations are in the baseline."""
     body, total = multipart_body(64 * 1024)
-    httpx.post(url + "/register", content=b"".join(body), timeout=60,
-               headers={"content-type": f"multipart/form-data; boundary={BOUNDARY}", "content-length": str(total)})
+    httpx.post(
+        url + "/register",
+        content=b"".join(body),
+        timeout=60,
+        headers={"content-type": f"multipart/form-data; boundary={BOUNDARY}", "content-length": str(total)},
+    )
 
 
 def main() -> int:
@@ -118,9 +133,11 @@ def main() -> int:
             m = measure_upload(url, api.pid, args.mb * MIB)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    print(f"uploaded {args.mb} MiB in {m['seconds']:.1f} s ({args.mb / m['seconds']:.0f} MiB/s), answer {m['status']}; "
-          f"API RSS {m['baseline'] / MIB:.0f} MiB -> peak {m['peak'] / MIB:.0f} MiB: growth {m['growth'] / MIB:.1f} MiB "
-          f"(target < 100 MiB); {m['detail'][:160]}")
+    print(
+        f"uploaded {args.mb} MiB in {m['seconds']:.1f} s ({args.mb / m['seconds']:.0f} MiB/s), answer {m['status']}; "
+        f"API RSS {m['baseline'] / MIB:.0f} MiB -> peak {m['peak'] / MIB:.0f} MiB: growth {m['growth'] / MIB:.1f} MiB "
+        f"(target < 100 MiB); {m['detail'][:160]}"
+    )
     return 0
 
 

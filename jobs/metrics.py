@@ -103,8 +103,9 @@ class RedisCollector:
         for name in self.queues:
             depth.add_metric([name], Queue(name, connection=conn).count)
             workers.add_metric([name], sum(name in w.queue_names() for w in all_workers))
-        runs = CounterMetricFamily("prose_stage_runs", "Stage jobs done, computed or reused from the store.",
-                                   labels=["stage", "outcome"])
+        runs = CounterMetricFamily(
+            "prose_stage_runs", "Stage jobs done, computed or reused from the store.", labels=["stage", "outcome"]
+        )
         for k, v in sorted(conn.hgetall(STAGE_RUNS).items()):
             runs.add_metric(k.decode().split("|"), int(v))
         errors = CounterMetricFamily("prose_vlm_errors", "Failed VLM requests by kind.", labels=["kind"])
@@ -113,9 +114,14 @@ class RedisCollector:
         vlm = _histograms(conn.hgetall(VLM_DURATION))
         yield depth
         yield workers
-        yield _hist_family("prose_stage_duration_seconds", "Stage job wall time.", ["stage"],
-                           _histograms(conn.hgetall(STAGE_DURATION)))
+        yield _hist_family(
+            "prose_stage_duration_seconds", "Stage job wall time.", ["stage"], _histograms(conn.hgetall(STAGE_DURATION))
+        )
         yield runs
-        yield _hist_family("prose_vlm_request_duration_seconds", "VLM request latency.", [],
-                           vlm or {"all": {"buckets": {}, "count": 0, "sum": 0.0}})
+        yield _hist_family(
+            "prose_vlm_request_duration_seconds",
+            "VLM request latency.",
+            [],
+            vlm or {"all": {"buckets": {}, "count": 0, "sum": 0.0}},
+        )
         yield errors

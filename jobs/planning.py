@@ -27,12 +27,26 @@ def rq_id(job_id: str, stage: str, role: str | None) -> str:
     return f"{job_id}-{role or 'pair'}-{stage}"
 
 
-def _entry(job_id: str, stage: Stage, role: str | None, key: str | None, state: str,
-           **progress: Any) -> tuple[PlanEntry, StageProgress]:
-    entry = PlanEntry(stage=stage.name, role=role, queue=stage.queue, rq_id=rq_id(job_id, stage.name, role),
-                      key=key, enqueue=state == "pending")
-    first = StageProgress(stage=stage.name, role=role, queue=stage.queue, state=state, attempts=0,
-                          skipped=key is None and stage.shared, **progress)
+def _entry(
+    job_id: str, stage: Stage, role: str | None, key: str | None, state: str, **progress: Any
+) -> tuple[PlanEntry, StageProgress]:
+    entry = PlanEntry(
+        stage=stage.name,
+        role=role,
+        queue=stage.queue,
+        rq_id=rq_id(job_id, stage.name, role),
+        key=key,
+        enqueue=state == "pending",
+    )
+    first = StageProgress(
+        stage=stage.name,
+        role=role,
+        queue=stage.queue,
+        state=state,
+        attempts=0,
+        skipped=key is None and stage.shared,
+        **progress,
+    )
     return entry, first
 
 
@@ -43,7 +57,7 @@ def _dependencies(stage: Stage, role: str | None, by_id: dict[tuple[str, str | N
     roles = [role] if stage.scope == "capture" else list(ROLES)
     for need in stage.needs:
         need_stage = BY_NAME[need]
-        for r in (roles if need_stage.scope == "capture" else [None]):
+        for r in roles if need_stage.scope == "capture" else [None]:
             entry = by_id.get((need, r))
             if entry is None:
                 continue
@@ -51,8 +65,9 @@ def _dependencies(stage: Stage, role: str | None, by_id: dict[tuple[str, str | N
     return sorted(set(out))
 
 
-def _capture_entries(job_id: str, role: str, keys: dict[str, str | None],
-                     reused: bool) -> list[tuple[PlanEntry, StageProgress]]:
+def _capture_entries(
+    job_id: str, role: str, keys: dict[str, str | None], reused: bool
+) -> list[tuple[PlanEntry, StageProgress]]:
     out = []
     for stage in CAPTURE_STAGES:
         key = keys[stage.name]
@@ -65,8 +80,9 @@ def _capture_entries(job_id: str, role: str, keys: dict[str, str | None],
     return out
 
 
-def build_plan(job_id: str, kind: Kind, conf: PipelineConfig, digests: dict[str, str],
-               scan_keys: Keys | None = None) -> tuple[list[PlanEntry], list[StageProgress], Keys]:
+def build_plan(
+    job_id: str, kind: Kind, conf: PipelineConfig, digests: dict[str, str], scan_keys: Keys | None = None
+) -> tuple[list[PlanEntry], list[StageProgress], Keys]:
     """The plan of a registration (both roles + pair stages) or a scan (``reference`` only + finalize).
 
     ``digests``: role -> upload sha256 (or the scan's digest); ``scan_keys``: role -> the stored
@@ -101,7 +117,13 @@ def enqueue_plan(conn: Redis, job_id: str, plan: list[PlanEntry], timeouts: dict
         if not e.enqueue:
             continue
         queues[e.queue].enqueue(
-            STAGE_FUNC, args=(job_id, e.stage, e.role), job_id=e.rq_id,
-            depends_on=e.depends_on or None, job_timeout=timeouts[e.stage],
-            retry=Retry(max=retries) if retries else None, result_ttl=3600, failure_ttl=24 * 3600,
-            description=f"{e.stage} {e.role or 'pair'} of {job_id}")
+            STAGE_FUNC,
+            args=(job_id, e.stage, e.role),
+            job_id=e.rq_id,
+            depends_on=e.depends_on or None,
+            job_timeout=timeouts[e.stage],
+            retry=Retry(max=retries) if retries else None,
+            result_ttl=3600,
+            failure_ttl=24 * 3600,
+            description=f"{e.stage} {e.role or 'pair'} of {job_id}",
+        )

@@ -12,6 +12,7 @@ from rq import Queue
 from rq.serializers import JSONSerializer
 
 from prose.chain import QUEUES
+
 #: Queues whose workers run stages in their own process (no fork after CUDA is initialised, models
 #: stay loaded; see ``workers.worker.GpuWorker``); the others fork a work-horse per job.
 IN_PROCESS_QUEUES = ("gpu", "vlm")

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any, Literal
 
 import redis
@@ -65,7 +65,9 @@ return raw
 class StageProgress(BaseModel):
     """One stage of one capture (or of the pair) of a job, with its state and timings."""
 
-    stage: str = Field(description="decode, geometry, listing, segmentation, fusion, correspondence, registration, finalize.")
+    stage: str = Field(
+        description="decode, geometry, listing, segmentation, fusion, correspondence, registration, finalize."
+    )
     role: str | None = Field(description="reference / source for per-capture stages, null for pair stages.")
     queue: str
     state: Literal["pending", "running", "done", "failed", "canceled"]
@@ -84,16 +86,16 @@ class PlanEntry(BaseModel):
     """One stage job of a job's plan (:mod:`jobs.planning`)."""
 
     stage: str
-    role: str | None          # None: a pair stage
+    role: str | None  # None: a pair stage
     queue: str
     rq_id: str
-    key: str | None           # the artifact key; None: the stage is disabled
-    enqueue: bool             # False: done at creation (disabled, or reused from a scan)
-    depends_on: list[str] = Field(default_factory=list)   # RQ ids
+    key: str | None  # the artifact key; None: the stage is disabled
+    enqueue: bool  # False: done at creation (disabled, or reused from a scan)
+    depends_on: list[str] = Field(default_factory=list)  # RQ ids
 
 
 class WebhookDelivery(BaseModel):
-    attempts: list[str]       # "2xx", a status code, "error: ...", "refused: ..." per attempt
+    attempts: list[str]  # "2xx", a status code, "error: ...", "refused: ..." per attempt
     delivered: bool
 
 
@@ -115,11 +117,11 @@ class JobRecord(BaseModel):
     keys: dict[str, dict[str, str | None]] = Field(default_factory=dict)
     stage: str | None = None
     webhook: WebhookDelivery | None = None
-    progress: list[StageProgress] = Field(default_factory=list)   # the second hash, in plan order
+    progress: list[StageProgress] = Field(default_factory=list)  # the second hash, in plan order
 
 
 def now_iso() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+    return datetime.now(UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def timestamp() -> float:
@@ -156,8 +158,11 @@ def encode_field(name: str, value: Any) -> str:
 
 def encode_record(rec: JobRecord) -> tuple[dict[str, str], dict[str, str]]:
     """(job hash, progress hash) of a new record."""
-    fields = {name: encode_field(name, getattr(rec, name)) for name in JobRecord.model_fields
-              if name != "progress" and not (name in _JSON_FIELDS and getattr(rec, name) is None)}
+    fields = {
+        name: encode_field(name, getattr(rec, name))
+        for name in JobRecord.model_fields
+        if name != "progress" and not (name in _JSON_FIELDS and getattr(rec, name) is None)
+    }
     progress = {progress_field(p.role, p.stage): encode_progress(p) for p in rec.progress}
     return fields, progress
 

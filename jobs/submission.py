@@ -17,11 +17,11 @@ from pathlib import Path
 
 from redis import Redis
 
-from prose.config import PipelineConfig
-from prose.chain import CAPTURE_STAGES, capture_keys, check
 from jobs.planning import build_plan, enqueue_plan
 from jobs.records import AsyncJobRecords, JobRecord, now_iso, timestamp
 from jobs.settings import Settings
+from prose.chain import CAPTURE_STAGES, capture_keys, check
+from prose.config import PipelineConfig
 
 
 class Conflict(RuntimeError):
@@ -35,7 +35,7 @@ class NotFound(LookupError):
 @dataclass
 class Upload:
     path: Path
-    digest: str          # sha256 of the bytes, computed while streaming
+    digest: str  # sha256 of the bytes, computed while streaming
 
 
 @dataclass
@@ -43,12 +43,12 @@ class Submission:
     """What a client asked for, parsed and checked for form (not yet against the store)."""
 
     job_id: str
-    kind: str                                # registration | scan
+    kind: str  # registration | scan
     owner: str
     conf: PipelineConfig
-    options: dict                            # the merged options the configuration was built from
-    uploads: dict[str, Upload]               # role -> streamed upload
-    scans: dict[str, str]                    # role -> stored scan id used instead of an upload
+    options: dict  # the merged options the configuration was built from
+    uploads: dict[str, Upload]  # role -> streamed upload
+    scans: dict[str, str]  # role -> stored scan id used instead of an upload
     callback_url: str | None = None
 
 
@@ -67,8 +67,10 @@ def usable_scan(rec: JobRecord | None, scan_id: str, owner: str, conf: PipelineC
     wanted, stored = capture_keys(conf, digest), rec.keys["reference"]
     differ = [s.name for s in CAPTURE_STAGES if wanted[s.name] != stored.get(s.name)]
     if differ:
-        raise Conflict(f"scan {scan_id} was parsed with a different configuration of {', '.join(differ)}; "
-                       "submit with the scan's options for those sections, or create a new scan")
+        raise Conflict(
+            f"scan {scan_id} was parsed with a different configuration of {', '.join(differ)}; "
+            "submit with the scan's options for those sections, or create a new scan"
+        )
     return digest, stored
 
 
@@ -83,11 +85,23 @@ async def create_job(records: AsyncJobRecords, queue_conn: Redis, settings: Sett
         digests[role], scan_keys[role] = usable_scan(await records.get(scan_id), scan_id, sub.owner, sub.conf)
     plan, progress, keys = build_plan(sub.job_id, sub.kind, sub.conf, digests, scan_keys)
     created = now_iso()
-    rec = JobRecord(id=sub.job_id, kind=sub.kind, owner=sub.owner, status="queued", created_at=created,
-                    created_at_ts=timestamp(), updated_at=created, options=sub.options, plan=plan,
-                    callback_url=sub.callback_url, scans=sub.scans, digests=digests,
-                    uploads={r: str(u.path) for r, u in sub.uploads.items()}, keys=keys,
-                    progress=progress)
+    rec = JobRecord(
+        id=sub.job_id,
+        kind=sub.kind,
+        owner=sub.owner,
+        status="queued",
+        created_at=created,
+        created_at_ts=timestamp(),
+        updated_at=created,
+        options=sub.options,
+        plan=plan,
+        callback_url=sub.callback_url,
+        scans=sub.scans,
+        digests=digests,
+        uploads={r: str(u.path) for r, u in sub.uploads.items()},
+        keys=keys,
+        progress=progress,
+    )
     await records.create(rec)
     timeouts = {e.stage: settings.stage_timeout(e.stage) for e in plan}
     await asyncio.to_thread(enqueue_plan, queue_conn, rec.id, plan, timeouts, settings.stage_retries)

@@ -40,7 +40,7 @@ class CallbackRefused(ValueError):
 
 def secret_key(secret: str) -> bytes:
     if secret.startswith("whsec_"):
-        return base64.b64decode(secret[len("whsec_"):])
+        return base64.b64decode(secret[len("whsec_") :])
     return secret.encode()
 
 
@@ -58,8 +58,9 @@ def check_callback_url(url: str, allow_private: bool) -> None:
     if parts.username or parts.password:
         raise CallbackRefused("callback_url must not carry credentials")
     try:
-        infos = socket.getaddrinfo(parts.hostname, parts.port or (443 if parts.scheme == "https" else 80),
-                                   type=socket.SOCK_STREAM)
+        infos = socket.getaddrinfo(
+            parts.hostname, parts.port or (443 if parts.scheme == "https" else 80), type=socket.SOCK_STREAM
+        )
     except socket.gaierror as exc:
         raise CallbackRefused(f"callback_url host {parts.hostname!r} does not resolve ({exc.strerror})") from None
     if allow_private:
@@ -69,7 +70,8 @@ def check_callback_url(url: str, allow_private: bool) -> None:
         if not addr.is_global:
             raise CallbackRefused(
                 f"callback_url host {parts.hostname!r} resolves to {addr}, a loopback/private/reserved address; "
-                "such callbacks are refused unless PROSE_ALLOW_PRIVATE_CALLBACKS=true")
+                "such callbacks are refused unless PROSE_ALLOW_PRIVATE_CALLBACKS=true"
+            )
 
 
 def enqueue_delivery(conn: Redis, rec: JobRecord, settings: Settings) -> None:
@@ -77,8 +79,13 @@ def enqueue_delivery(conn: Redis, rec: JobRecord, settings: Settings) -> None:
     record again, so it reports the status stored by then)."""
     if not rec.callback_url:
         return
-    queue(conn, "cpu").enqueue(WEBHOOK_FUNC, args=(rec.id,), job_id=f"{rec.id}-webhook",
-                               job_timeout=settings.stage_timeout("webhook"), result_ttl=3600)
+    queue(conn, "cpu").enqueue(
+        WEBHOOK_FUNC,
+        args=(rec.id,),
+        job_id=f"{rec.id}-webhook",
+        job_timeout=settings.stage_timeout("webhook"),
+        result_ttl=3600,
+    )
 
 
 def payload(rec: JobRecord) -> dict:
@@ -107,8 +114,9 @@ def deliver(job_id: str) -> dict:
         if attempt < settings.webhook_attempts:
             time.sleep(delay)
             delay *= 2
-    log.warning("webhook of job %s to %s not delivered after %d attempts: %s", job_id, rec.callback_url,
-                len(attempts), attempts)
+    log.warning(
+        "webhook of job %s to %s not delivered after %d attempts: %s", job_id, rec.callback_url, len(attempts), attempts
+    )
     return {"delivered": False, "attempts": attempts}
 
 
@@ -118,11 +126,16 @@ def _attempt(url: str, settings: Settings, msg_id: str, body: bytes) -> str:
     except CallbackRefused as exc:
         return f"refused: {exc}"
     ts = int(time.time())
-    headers = {"content-type": "application/json", "webhook-id": msg_id, "webhook-timestamp": str(ts),
-               "webhook-signature": sign(settings.webhook_secret, msg_id, ts, body)}
+    headers = {
+        "content-type": "application/json",
+        "webhook-id": msg_id,
+        "webhook-timestamp": str(ts),
+        "webhook-signature": sign(settings.webhook_secret, msg_id, ts, body),
+    }
     try:
-        resp = httpx.post(url, content=body, headers=headers, timeout=settings.webhook_timeout_s,
-                          follow_redirects=False)
+        resp = httpx.post(
+            url, content=body, headers=headers, timeout=settings.webhook_timeout_s, follow_redirects=False
+        )
     except httpx.HTTPError as exc:
         return f"error: {type(exc).__name__}"
     return "2xx" if 200 <= resp.status_code < 300 else str(resp.status_code)

@@ -77,11 +77,11 @@ class Stage:
     queue: Queue
     scope: Literal["capture", "pair"]
     needs: tuple[str, ...]
-    config: tuple[str, ...]          # PipelineConfig sections whose fingerprint enters the key
-    output: type | None              # has save(dir) / load(dir); None: never read by a later stage
+    config: tuple[str, ...]  # PipelineConfig sections whose fingerprint enters the key
+    output: type | None  # has save(dir) / load(dir); None: never read by a later stage
     run: Callable[[StageInputs], Any]
     enabled: Callable[[PipelineConfig], bool] = lambda conf: True
-    shared: bool = True              # False: the job's own outputs, never reused by another job
+    shared: bool = True  # False: the job's own outputs, never reused by another job
 
 
 # --------------------------------------------------------------------------- runners
@@ -126,17 +126,29 @@ def run_fusion(i: StageInputs) -> Fusion:
 
 def run_correspondence(i: StageInputs) -> Correspondences:
     parsed = [i.parsed(r) for r in ROLES]
-    corr = correspondence.run(i.conf.matcher, parsed[0].graph, parsed[1].graph, captures=tuple(parsed),
-                        vlm_conf=i.conf.vlm, metric=(parsed[0].geometry.metric, parsed[1].geometry.metric))
+    corr = correspondence.run(
+        i.conf.matcher,
+        parsed[0].graph,
+        parsed[1].graph,
+        captures=tuple(parsed),
+        vlm_conf=i.conf.vlm,
+        metric=(parsed[0].geometry.metric, parsed[1].geometry.metric),
+    )
     i.info.update(n_matches=len(corr.matches))
     return corr
 
 
 def run_registration(i: StageInputs) -> Registration:
     geos = [i.get("geometry", r) for r in ROLES]
-    reg = registration.register(i.get("fusion", "reference").graph, i.get("fusion", "source").graph,
-                                geos[0].down_points, geos[1].down_points, i.get("correspondence").candidate_pairs,
-                                i.conf.registration, metric=(geos[0].metric, geos[1].metric))
+    reg = registration.register(
+        i.get("fusion", "reference").graph,
+        i.get("fusion", "source").graph,
+        geos[0].down_points,
+        geos[1].down_points,
+        i.get("correspondence").candidate_pairs,
+        i.conf.registration,
+        metric=(geos[0].metric, geos[1].metric),
+    )
     i.info.update(valid=bool(reg.valid), method=reg.method)
     return reg
 
@@ -146,8 +158,9 @@ def run_finalize(i: StageInputs) -> Result | ScanResult:
     scan's summary of the reference capture."""
     if i.kind == "scan":
         return ScanResult.build(i.parsed("reference"))
-    result = Result.build(i.conf, {r: i.parsed(r) for r in ROLES}, i.get("correspondence"),
-                          i.get("registration"), i.timings)
+    result = Result.build(
+        i.conf, {r: i.parsed(r) for r in ROLES}, i.get("correspondence"), i.get("registration"), i.timings
+    )
     i.info.update(valid=result.document["valid"])
     return result
 
@@ -155,17 +168,54 @@ def run_finalize(i: StageInputs) -> Result | ScanResult:
 STAGES: tuple[Stage, ...] = (
     Stage("decode", "cpu", "capture", (), ("capture",), Capture, run_decode),
     Stage("geometry", "gpu", "capture", ("decode",), ("geometry",), Geometry, run_geometry),
-    Stage("listing", "vlm", "capture", ("decode", "geometry"), ("listing", "vlm"), Listing, run_listing,
-          enabled=listing_enabled),
-    Stage("segmentation", "gpu", "capture", ("decode", "geometry", "listing"), ("segmentation",), Segmentation,
-          run_segmentation),
+    Stage(
+        "listing",
+        "vlm",
+        "capture",
+        ("decode", "geometry"),
+        ("listing", "vlm"),
+        Listing,
+        run_listing,
+        enabled=listing_enabled,
+    ),
+    Stage(
+        "segmentation",
+        "gpu",
+        "capture",
+        ("decode", "geometry", "listing"),
+        ("segmentation",),
+        Segmentation,
+        run_segmentation,
+    ),
     Stage("fusion", "cpu", "capture", ("geometry", "segmentation"), ("fusion",), Fusion, run_fusion),
-    Stage("correspondence", "vlm", "pair", ("decode", "geometry", "fusion"), ("matcher", "vlm"), Correspondences,
-          run_correspondence),
-    Stage("registration", "cpu", "pair", ("geometry", "fusion", "correspondence"), ("registration",),
-          Registration, run_registration),
-    Stage("finalize", "cpu", "pair", ("decode", "geometry", "fusion", "correspondence", "registration"), (),
-          None, run_finalize, shared=False),
+    Stage(
+        "correspondence",
+        "vlm",
+        "pair",
+        ("decode", "geometry", "fusion"),
+        ("matcher", "vlm"),
+        Correspondences,
+        run_correspondence,
+    ),
+    Stage(
+        "registration",
+        "cpu",
+        "pair",
+        ("geometry", "fusion", "correspondence"),
+        ("registration",),
+        Registration,
+        run_registration,
+    ),
+    Stage(
+        "finalize",
+        "cpu",
+        "pair",
+        ("decode", "geometry", "fusion", "correspondence", "registration"),
+        (),
+        None,
+        run_finalize,
+        shared=False,
+    ),
 )
 BY_NAME = {s.name: s for s in STAGES}
 CAPTURE_STAGES = tuple(s for s in STAGES if s.scope == "capture")
@@ -180,8 +230,10 @@ def check(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
     use (CaptureError), and a configuration whose stages do not fit together or cannot run here
     (ConfigError)."""
     if conf.segmentation.backend == "sam3" and not listing_enabled(conf):
-        raise ConfigError("segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend "
-                          "is 'off'; set listing.backend to 'vlm' (and the vlm section to your server)")
+        raise ConfigError(
+            "segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend "
+            "is 'off'; set listing.backend to 'vlm' (and the vlm section to your server)"
+        )
     correspondence.check(conf.matcher)
     for path in paths.values():
         info = probe_capture(path, conf.capture)
@@ -274,8 +326,13 @@ class LocalRun:
     """Runs the table in this process. Outputs stay in memory; with ``cache`` each shared stage's
     output is also saved under its key, and a key already there is loaded instead of computed."""
 
-    def __init__(self, conf: PipelineConfig, keys: dict[str, dict[str, str | None]],
-                 uploads: dict[str, Path], cache: ArtifactCache | None = None):
+    def __init__(
+        self,
+        conf: PipelineConfig,
+        keys: dict[str, dict[str, str | None]],
+        uploads: dict[str, Path],
+        cache: ArtifactCache | None = None,
+    ):
         self.conf, self.keys, self.uploads, self.cache = conf, keys, uploads, cache
         self.outputs: dict[tuple[str, str | None], Any] = {}
         self.timings: dict = {}
@@ -313,8 +370,9 @@ def plan_keys(conf: PipelineConfig, digests: dict[str, str]) -> dict[str, dict[s
     return keys
 
 
-def register_pair(conf: PipelineConfig, reference: str | Path, source: str | Path,
-                  artifacts: str | Path | None = None) -> PairResult:
+def register_pair(
+    conf: PipelineConfig, reference: str | Path, source: str | Path, artifacts: str | Path | None = None
+) -> PairResult:
     """Register ``source`` onto ``reference`` in this process. With ``artifacts``, every stage's
     output is kept in ``<artifacts>/<stage>/<key>/`` (and reused from there by a later run on the
     same inputs and configuration), and the result's files are written into ``artifacts``."""
@@ -331,8 +389,7 @@ def register_pair(conf: PipelineConfig, reference: str | Path, source: str | Pat
     result: Result = local.run(finalize, None)
     if out is not None:
         result.save(out)
-    parsed = [ParsedCapture(local.load("decode", r), local.load("geometry", r), local.load("fusion", r))
-              for r in ROLES]
+    parsed = [ParsedCapture(local.load("decode", r), local.load("geometry", r), local.load("fusion", r)) for r in ROLES]
     return PairResult(*parsed, result.correspondences, result.registration, local.timings, result.document)
 
 

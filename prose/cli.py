@@ -16,9 +16,9 @@ import json
 import os
 import sys
 import tempfile
+from collections.abc import Iterable
 from importlib.metadata import EntryPoint
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
@@ -31,7 +31,7 @@ from prose.eval.metrics import pair_error
 from prose.eval.synth import main_synth, render_pair
 from prose.io.adt import main_import_adt
 from prose.io.capture import CaptureError
-from prose.models.vlm import VLMError
+from prose.models.vlm_types import VLMError
 from prose.stages.tracking import SegmentationError
 
 #: Entry-point group of the subcommands other packages add (``serve``, ``worker``).
@@ -53,32 +53,41 @@ def cmd_register(args: argparse.Namespace) -> int:
     else:
         Path(args.output).write_text(text + "\n")
         status = "valid" if doc["valid"] else f"INVALID ({doc['reason']})"
-        print(f"{status}; {sum(m['selected'] for m in doc['correspondences'])} correspondences support it; "
-              f"{doc['timings_s']['total']:.2f} s; wrote {args.output}")
+        print(
+            f"{status}; {sum(m['selected'] for m in doc['correspondences'])} correspondences support it; "
+            f"{doc['timings_s']['total']:.2f} s; wrote {args.output}"
+        )
     return 0
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
     gt = main_synth(args.out, args.seed, overwrite=args.overwrite, **json_object(args.options, "--options"))
-    print(f"wrote {args.out}/reference, {args.out}/source and gt.json "
-          f"({len(gt['objects'])} objects, moved {gt['moved']}, removed {gt['removed']})")
+    print(
+        f"wrote {args.out}/reference, {args.out}/source and gt.json "
+        f"({len(gt['objects'])} objects, moved {gt['moved']}, removed {gt['removed']})"
+    )
     return 0
 
 
 def _print_pair_report(result, gt: dict) -> None:
     doc = result.document
-    err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"],
-                     doc["transform"]["scale"])
+    err = pair_error(
+        np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"], doc["transform"]["scale"]
+    )
     print("estimated T (source -> reference):")
     print(np.array2string(np.asarray(doc["transform"]["matrix"]), precision=4, suppress_small=True))
-    print(f"valid={doc['valid']} method={doc['registration']['method']} score={doc['registration']['score']:.3f}"
-          + (f" reason={doc['reason']}" if doc["reason"] else ""))
+    print(
+        f"valid={doc['valid']} method={doc['registration']['method']} score={doc['registration']['score']:.3f}"
+        + (f" reason={doc['reason']}" if doc["reason"] else "")
+    )
     print(f"RRE {err.rre_deg:.3f} deg   RTE {err.rte_m * 100:.2f} cm   registered={err.registered}")
     sg = doc["scene_graphs"]
     used = sum(m["selected"] for m in doc["correspondences"])
-    print(f"scene graphs: reference {len(sg['reference']['nodes'])} nodes / {len(sg['reference']['edges'])} edges, "
-          f"source {len(sg['source']['nodes'])} nodes / {len(sg['source']['edges'])} edges; "
-          f"{len(doc['correspondences'])} correspondences, {used} supporting the transform")
+    print(
+        f"scene graphs: reference {len(sg['reference']['nodes'])} nodes / {len(sg['reference']['edges'])} edges, "
+        f"source {len(sg['source']['nodes'])} nodes / {len(sg['source']['edges'])} edges; "
+        f"{len(doc['correspondences'])} correspondences, {used} supporting the transform"
+    )
     print("timings (s):")
     for key, value in doc["timings_s"].items():
         if isinstance(value, dict):
@@ -94,7 +103,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"rendering synthetic pair (seed {args.seed}) into {out} ...")
         gt = render_pair(out, args.seed)
         # Stage artifacts only when the caller keeps the folder.
-        result = register_pair(conf, out / "reference", out / "source", artifacts=out / "artifacts" if args.out else None)
+        result = register_pair(
+            conf, out / "reference", out / "source", artifacts=out / "artifacts" if args.out else None
+        )
         if args.output:
             Path(args.output).write_text(json.dumps(result.document, indent=1) + "\n")
         _print_pair_report(result, gt)
@@ -102,7 +113,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_import_adt(args: argparse.Namespace) -> int:
-    summary = main_import_adt(args.sequence, args.out, overwrite=args.overwrite, **json_object(args.options, "--options"))
+    summary = main_import_adt(
+        args.sequence, args.out, overwrite=args.overwrite, **json_object(args.options, "--options")
+    )
     for b in summary["bundles"]:
         print(f"wrote {b['path']} ({b['n_frames']} frames, {b['instances']} instances)")
     if summary["pair"]:
@@ -148,7 +161,9 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--options", help='JSON SynthConfig overrides, e.g. \'{"overlap": 0.3, "n_moved": 4}\'')
     p.add_argument("--overwrite", action="store_true", help="replace a different pair already in OUT")
     p.set_defaults(func=cmd_synth)
-    p = sub.add_parser("import-adt", help="convert an Aria Digital Twin sequence into capture bundles (needs prose[aria])")
+    p = sub.add_parser(
+        "import-adt", help="convert an Aria Digital Twin sequence into capture bundles (needs prose[aria])"
+    )
     p.add_argument("sequence", help="ADT sequence folder (video.vrs, depth_images.vrs, segmentations.vrs, ...)")
     p.add_argument("out", help="bundle folder; with windows > 1, OUT/window_NN bundles and OUT/pair.json")
     p.add_argument("--options", help='JSON ADTImportConfig overrides, e.g. \'{"windows": 2, "interval_s": 0.5}\'')
@@ -158,20 +173,32 @@ def _add_data_commands(sub) -> None:
 
 def _add_bench_commands(sub) -> None:
     """``bench``, ``bench-correspondence`` and ``bench-registration`` (``prose.eval``)."""
-    p = sub.add_parser("bench", help="benchmark: every method on the same pairs at graded difficulty (tables, JSON, plots)")
-    p.add_argument("--suite", default="default", choices=list(bench.SUITES),
-                   help="difficulty levels (README, Benchmark); 'adt' runs only the --adt pairs")
+    p = sub.add_parser(
+        "bench", help="benchmark: every method on the same pairs at graded difficulty (tables, JSON, plots)"
+    )
+    p.add_argument(
+        "--suite",
+        default="default",
+        choices=list(bench.SUITES),
+        help="difficulty levels (README, Benchmark); 'adt' runs only the --adt pairs",
+    )
     p.add_argument("--pairs", type=int, default=10, help="synthetic pairs per difficulty level")
     p.add_argument("--seed", type=int, default=1000, help="seed of the first pair (pairs use seed, seed+1, ...)")
-    p.add_argument("--methods", help="comma-separated subset of the methods (default: all; see prose.eval.bench.METHODS)")
+    p.add_argument(
+        "--methods", help="comma-separated subset of the methods (default: all; see prose.eval.bench.METHODS)"
+    )
     p.add_argument("--adt", help="folder of real pairs: every pair.json under it (README, Benchmark)")
-    p.add_argument("--out", default="bench-out", help="folder for bench.json, bench.md, the plots and the rendered pairs")
+    p.add_argument(
+        "--out", default="bench-out", help="folder for bench.json, bench.md, the plots and the rendered pairs"
+    )
     p.add_argument("--keep", action="store_true", help="keep the rendered pairs")
     p.add_argument("--synth-options", help="JSON SynthConfig overrides applied on top of every level")
     _add_config_args(p)
     p.set_defaults(func=bench.run_bench)
-    p = sub.add_parser("bench-correspondence", help="ablation of the VLM correspondence stage with the simulated VLM: "
-                                                    "NP/NR/F1/CR and RR per variant")
+    p = sub.add_parser(
+        "bench-correspondence",
+        help="ablation of the VLM correspondence stage with the simulated VLM: NP/NR/F1/CR and RR per variant",
+    )
     p.add_argument("--pairs", type=int, default=20)
     p.add_argument("--seed", type=int, default=1000, help="seed of the first pair (pairs use seed, seed+1, ...)")
     p.add_argument("--out", default="bench-vlm-out", help="folder for the JSON report and the rendered pairs")

@@ -32,8 +32,9 @@ class ServiceUnavailable(RuntimeError):
     """A service process exited, or did not answer, before it was up."""
 
 
-def wait_until_up(url: str, path: str = "/healthz", process=None, timeout_s: float = 30.0,
-                  interval_s: float = 0.2) -> None:
+def wait_until_up(
+    url: str, path: str = "/healthz", process=None, timeout_s: float = 30.0, interval_s: float = 0.2
+) -> None:
     """Poll ``GET url + path`` until it answers 200 (``/healthz``: the API runs; ``/readyz``: it
     can also take jobs). ``process``: the ``subprocess.Popen`` serving it; its exit ends the wait
     at once. Raises :class:`ServiceUnavailable` with what happened."""
@@ -41,8 +42,9 @@ def wait_until_up(url: str, path: str = "/healthz", process=None, timeout_s: flo
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process is not None and process.poll() is not None:
-            raise ServiceUnavailable(f"the service process exited with code {process.returncode} "
-                                     f"before GET {target} answered 200")
+            raise ServiceUnavailable(
+                f"the service process exited with code {process.returncode} before GET {target} answered 200"
+            )
         try:
             if httpx.get(target, timeout=max(1.0, interval_s)).status_code == 200:
                 return
@@ -57,7 +59,7 @@ class Client:
         headers = {"X-API-Key": api_key} if api_key else {}
         self.http = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
 
-    def __enter__(self) -> "Client":
+    def __enter__(self) -> Client:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -69,13 +71,24 @@ class Client:
                 problem = resp.json()
             except ValueError:
                 problem = {"detail": resp.text}
-            raise ServiceError(f"{resp.request.method} {resp.request.url.path}: {resp.status_code} "
-                               f"{problem.get('detail', '')}", resp.status_code, problem)
+            raise ServiceError(
+                f"{resp.request.method} {resp.request.url.path}: {resp.status_code} {problem.get('detail', '')}",
+                resp.status_code,
+                problem,
+            )
         return resp.json()
 
-    def submit(self, reference: str | Path | None = None, source: str | Path | None = None, *,
-               reference_scan: str | None = None, source_scan: str | None = None, options: dict | None = None,
-               callback_url: str | None = None, idempotency_key: str | None = None) -> dict:
+    def submit(
+        self,
+        reference: str | Path | None = None,
+        source: str | Path | None = None,
+        *,
+        reference_scan: str | None = None,
+        source_scan: str | None = None,
+        options: dict | None = None,
+        callback_url: str | None = None,
+        idempotency_key: str | None = None,
+    ) -> dict:
         """POST /register; a capture is a file path or, with ``*_scan``, a stored scan id."""
         data: dict[str, str] = {}
         if options:
@@ -99,8 +112,11 @@ class Client:
     def scan(self, capture: str | Path, options: dict | None = None) -> dict:
         with open(capture, "rb") as fh:
             data = {"options": json.dumps(options)} if options else {}
-            return self._check(self.http.post("/scans", data=data,
-                                              files={"capture": (Path(capture).name, fh, "application/octet-stream")}))
+            return self._check(
+                self.http.post(
+                    "/scans", data=data, files={"capture": (Path(capture).name, fh, "application/octet-stream")}
+                )
+            )
 
     def status(self, job_id: str, kind: str = "jobs") -> dict:
         return self._check(self.http.get(f"/{kind}/{job_id}"))

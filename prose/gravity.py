@@ -14,8 +14,9 @@ import numpy as np
 from prose.io.capture import CaptureError
 
 
-def up_axis(gravity: np.ndarray | None, points: np.ndarray, cam_to_world: np.ndarray, mode: str = "auto",
-            where: str = "capture") -> tuple[np.ndarray, str]:
+def up_axis(
+    gravity: np.ndarray | None, points: np.ndarray, cam_to_world: np.ndarray, mode: str = "auto", where: str = "capture"
+) -> tuple[np.ndarray, str]:
     """The up axis (unit (3,), world frame) and where it came from: 'bundle', 'estimated' or 'camera'.
 
     gravity: the bundle's (3,) gravity (pointing down) or None; points: (N, 3) world points,
@@ -37,8 +38,9 @@ def camera_down(cam_to_world: np.ndarray) -> np.ndarray:
     return d / n if n > 1e-9 else np.array([0.0, 0.0, -1.0])
 
 
-def estimate_up(points: np.ndarray, cam_to_world: np.ndarray, prior_deg: float = 35.0,
-                refine_deg: float = 8.0) -> tuple[np.ndarray, str]:
+def estimate_up(
+    points: np.ndarray, cam_to_world: np.ndarray, prior_deg: float = 35.0, refine_deg: float = 8.0
+) -> tuple[np.ndarray, str]:
     """Estimate up (method.md §1): the normal of the horizontal support surfaces, near the mean
     camera 'up' of a hand-held / head-mounted device.
 

@@ -18,9 +18,9 @@ crops, grids, context frames, pair images, JPEG, base64 and the JSON request bod
 own clock, also where it overlaps requests in flight), the total wall time of
 ``prose.stages.correspondence.vlm_matcher.run``, and PASS when total <= 4 L + rendering (exit 1 on FAIL). Then, for
 scale, four barrier-separated rounds of the same request counts with tiny text-only queries and
-no stage: what the HTTP client and server alone cost here. Before the clock starts, one tiny request warms the process: it loads
-the HTTP stack's lazily imported modules (httpx, httpcore, anyio), which a process pays once,
-not per stage; its time is printed too.
+no stage: what the HTTP client and server alone cost here. Before the clock starts, one tiny
+request warms the process: it loads the HTTP stack's lazily imported modules (httpx, httpcore,
+anyio), which a process pays once, not per stage; its time is printed too.
 """
 
 from __future__ import annotations
@@ -36,9 +36,10 @@ from types import SimpleNamespace
 import numpy as np
 
 from prose.config import MatcherConfig, VLMConfig
-from prose.models.vlm import Query, make_vlm
-from prose.stages.scene_graph import OBB, Node, SceneGraph
+from prose.models.vlm import make_vlm
+from prose.models.vlm_types import Query
 from prose.stages.correspondence.vlm_matcher import run
+from prose.stages.scene_graph import OBB, Node, SceneGraph
 from tests.fake_openai import FakeOpenAI, Reply, message_text
 
 
@@ -53,17 +54,30 @@ def synthetic_capture(n_nodes: int, n_frames: int, seed: int, size=(480, 640)):
         f = i % n_frames
         bw, bh = rng.integers(30, 160, 2)
         x0, y0 = rng.integers(0, w - bw), rng.integers(0, h - bh)
-        free = labels[f, y0:y0 + bh, x0:x0 + bw] < 0  # later objects do not overwrite earlier ones
+        free = labels[f, y0 : y0 + bh, x0 : x0 + bw] < 0  # later objects do not overwrite earlier ones
         colour = rng.integers(20, 235, 3).astype(np.uint8)
-        images[f, y0:y0 + bh, x0:x0 + bw][free] = colour
-        labels[f, y0:y0 + bh, x0:x0 + bw][free] = i
+        images[f, y0 : y0 + bh, x0 : x0 + bw][free] = colour
+        labels[f, y0 : y0 + bh, x0 : x0 + bw][free] = i
         height = float(rng.uniform(0.05, 2.2))
         c = np.array([x0 / 100, y0 / 100, height])
-        nodes.append(Node(i, f"object {i}", c, OBB(c, np.eye(3), np.array([bw, bh, bw]) / 200), int(bw * bh),
-                          [f], f, height, colour / 255.0))
+        nodes.append(
+            Node(
+                i,
+                f"object {i}",
+                c,
+                OBB(c, np.eye(3), np.array([bw, bh, bw]) / 200),
+                int(bw * bh),
+                [f],
+                f,
+                height,
+                colour / 255.0,
+            )
+        )
     graph = SceneGraph(nodes, [], np.array([0.0, 0.0, 1.0]), 0.0)
-    return SimpleNamespace(capture=SimpleNamespace(images=images, masks=None, path="synthetic"),
-                           fusion=SimpleNamespace(label_maps=labels, graph=graph))
+    return SimpleNamespace(
+        capture=SimpleNamespace(images=images, masks=None, path="synthetic"),
+        fusion=SimpleNamespace(label_maps=labels, graph=graph),
+    )
 
 
 def script(latency: float):
@@ -77,6 +91,7 @@ def script(latency: float):
         if "the same physical object" in text:
             return Reply(text='{"same": true}', delay_s=latency)
         return Reply(text='{"different": false}', delay_s=latency)
+
     return answer
 
 
@@ -96,7 +111,9 @@ async def bare_rounds(vconf: VLMConfig, counts: list[int]) -> list[float]:
     try:
         for k, n in enumerate(counts):
             t0 = time.perf_counter()
-            await asyncio.gather(*(vlm.ask(Query(f"the same physical object? {k} {i}", "verify_same")) for i in range(n)))
+            await asyncio.gather(
+                *(vlm.ask(Query(f"the same physical object? {k} {i}", "verify_same")) for i in range(n))
+            )
             out.append(time.perf_counter() - t0)
     finally:
         await vlm.close()
@@ -123,6 +140,42 @@ def verdict(total: float, latency: float, render: float) -> tuple[float, bool, s
     bound = 4 * latency + render
     passed = total <= bound
     return bound, passed, f"PASS by {bound - total:.3f} s" if passed else f"FAIL by {total - bound:.3f} s"
+
+
+def report(info: dict, total: float, args, vconf, peak: int, warm: float, bare: list, received: int) -> bool:
+    """Print the rounds, the longest chain, rendering and the verdict; True on PASS."""
+    rounds, render = info["rounds"], info["render_s"]
+    retried = sum(1 for q in info["queries"] if q["reply"] and q["reply"]["attempts"] > 1)
+    bound, passed, outcome = verdict(total, args.latency, render)
+    print(
+        f"2 x {args.nodes} nodes, L = {args.latency:.2f} s per request, vlm.max_concurrency = "
+        f"{vconf.max_concurrency}, peak {peak} requests in flight at the server"
+    )
+    for r in rounds:
+        print(
+            f"  {r['name']:<17} {r['queries']:>3} queries  {r['failed']} failed  first sent {r['first_sent_s']:.2f} s"
+            f"  last answered {r['last_answered_s']:.2f} s"
+        )
+    for e in sorted({q["error"] for q in info["queries"] if q["error"]})[:3]:
+        print(f"  error: {e[:300]}")
+    chain = longest_chain(info["queries"])
+    print(
+        f"requests {sum(r['queries'] for r in rounds)} ({retried} retried); longest chain of dependent requests: "
+        f"{len(chain)} ({' -> '.join(chain)})"
+    )
+    print(
+        f"rendering {render:.2f} s ({info['render_cpu_s']:.2f} s CPU), the rest {total - render:.2f} s "
+        f"(4 L = {4 * args.latency:.2f} s)"
+    )
+    print(f"total {total:.3f} s; bound 4 L + rendering = {bound:.3f} s: {outcome}")
+    print(f"not counted: one warm-up request before the clock, {warm:.2f} s (L + the HTTP stack's imports)")
+    print(
+        f"for scale, four rounds with a barrier between them and the same request counts, tiny text-only "
+        f"queries, no stage ({received - 1 - sum(r['queries'] for r in rounds)} requests): "
+        + ", ".join(f"{b:.2f}" for b in bare)
+        + f" s, total {sum(bare):.2f} s"
+    )
+    return passed
 
 
 def main(argv=None) -> int:
@@ -153,27 +206,7 @@ def main(argv=None) -> int:
         stop.set()
     received, peak = stats.get(timeout=30)
     proc.join(timeout=10)
-    info = corr.info
-    rounds, render = info["rounds"], info["render_s"]
-    retried = sum(1 for q in info["queries"] if q["reply"] and q["reply"]["attempts"] > 1)
-    bound, passed, outcome = verdict(total, args.latency, render)
-    print(f"2 x {args.nodes} nodes, L = {args.latency:.2f} s per request, vlm.max_concurrency = "
-          f"{vconf.max_concurrency}, peak {peak} requests in flight at the server")
-    for r in rounds:
-        print(f"  {r['name']:<17} {r['queries']:>3} queries  {r['failed']} failed  first sent {r['first_sent_s']:.2f} s"
-              f"  last answered {r['last_answered_s']:.2f} s")
-    for e in sorted({q["error"] for q in info["queries"] if q["error"]})[:3]:
-        print(f"  error: {e[:300]}")
-    chain = longest_chain(info["queries"])
-    print(f"requests {sum(r['queries'] for r in rounds)} ({retried} retried); longest chain of dependent requests: "
-          f"{len(chain)} ({' -> '.join(chain)})")
-    print(f"rendering {render:.2f} s ({info['render_cpu_s']:.2f} s CPU), the rest {total - render:.2f} s "
-          f"(4 L = {4 * args.latency:.2f} s)")
-    print(f"total {total:.3f} s; bound 4 L + rendering = {bound:.3f} s: {outcome}")
-    print(f"not counted: one warm-up request before the clock, {warm:.2f} s (L + the HTTP stack's imports)")
-    print(f"for scale, four rounds with a barrier between them and the same request counts, tiny text-only "
-          f"queries, no stage ({received - 1 - sum(r['queries'] for r in rounds)} requests): "
-          + ", ".join(f"{b:.2f}" for b in bare) + f" s, total {sum(bare):.2f} s")
+    passed = report(corr.info, total, args, vconf, peak, warm, bare, received)
     return 0 if passed else 1
 
 

@@ -21,8 +21,8 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-from prose.eval.bench_correspondence import run_pair
 from prose.config import SimulatorConfig
+from prose.eval.bench_correspondence import run_pair
 from prose.eval.metrics import CorrespondenceCounts, summarize_correspondence
 
 PAPER = {"NP": 70.4, "NR": 49.6, "F1": 56.9}
@@ -42,8 +42,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     first, end = (int(x) for x in args.seeds.split(":"))
     base = SimulatorConfig().model_dump()
-    rows = {f"rate {r:g}, growth {g:g}": {"simulator": {**base, "hallucination_rate": r, "height_growth": g}}
-            for r in args.rates for g in args.growths}
+    rows = {
+        f"rate {r:g}, growth {g:g}": {"simulator": {**base, "hallucination_rate": r, "height_growth": g}}
+        for r in args.rates
+        for g in args.growths
+    }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
@@ -57,18 +60,32 @@ def main(argv=None) -> int:
         s = summarize_correspondence([CorrespondenceCounts(**p["correspondence"]) for p in per])
         cand = summarize_correspondence([CorrespondenceCounts(**p["candidates"]) for p in per])
         pts = {k: 100 * s[k] for k in ("NP", "NR", "F1", "CR")}
-        table.append({"setting": name, **{k: round(v, 1) for k, v in pts.items()},
-                      "candidates_NP": round(100 * cand["NP"], 1),
-                      "distance": round(sum(abs(pts[k] - PAPER[k]) for k in PAPER), 1)})
+        table.append(
+            {
+                "setting": name,
+                **{k: round(v, 1) for k, v in pts.items()},
+                "candidates_NP": round(100 * cand["NP"], 1),
+                "distance": round(sum(abs(pts[k] - PAPER[k]) for k in PAPER), 1),
+            }
+        )
         t = table[-1]
-        print(f"{name:<22} NP {t['NP']:5.1f}  NR {t['NR']:5.1f}  F1 {t['F1']:5.1f}  CR {t['CR']:5.1f}  "
-              f"candidates NP {t['candidates_NP']:5.1f}  distance {t['distance']:5.1f}")
+        print(
+            f"{name:<22} NP {t['NP']:5.1f}  NR {t['NR']:5.1f}  F1 {t['F1']:5.1f}  CR {t['CR']:5.1f}  "
+            f"candidates NP {t['candidates_NP']:5.1f}  distance {t['distance']:5.1f}"
+        )
     least = min(t["distance"] for t in table)
     best = [t for t in table if t["distance"] == least]
-    print(f"closest to the paper (NP {PAPER['NP']} / NR {PAPER['NR']} / F1 {PAPER['F1']}): "
-          + "; ".join(t["setting"] for t in best) + (" (tied)" if len(best) > 1 else ""))
-    (out / "calibration.json").write_text(json.dumps({"seeds": [first, end], "preset": args.preset, "paper": PAPER,
-                                                      "table": table, "best": best}, indent=1) + "\n")
+    print(
+        f"closest to the paper (NP {PAPER['NP']} / NR {PAPER['NR']} / F1 {PAPER['F1']}): "
+        + "; ".join(t["setting"] for t in best)
+        + (" (tied)" if len(best) > 1 else "")
+    )
+    (out / "calibration.json").write_text(
+        json.dumps(
+            {"seeds": [first, end], "preset": args.preset, "paper": PAPER, "table": table, "best": best}, indent=1
+        )
+        + "\n"
+    )
     return 0
 
 

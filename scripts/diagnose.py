@@ -9,9 +9,9 @@ import sys
 
 import numpy as np
 
+from prose.chain import register_pair
 from prose.config import load_config
 from prose.eval.metrics import pair_error
-from prose.chain import register_pair
 
 
 def node_gt(parsed) -> dict[int, tuple[int, float]]:
@@ -39,22 +39,34 @@ def main() -> None:
         print(f"--- {role} nodes")
         for n in getattr(res, role).fusion.graph.nodes:
             g, purity = ng[role][n.id]
-            print(f"  {n.id:3d} {n.label:14s} n={n.n_points:6d} h={n.height:5.2f} ext={np.round(np.sort(n.obb.extent), 2)} "
-                  f"gt={g}:{names.get(g, 'structure')} purity={purity:.2f}")
+            print(
+                f"  {n.id:3d} {n.label:14s} n={n.n_points:6d} h={n.height:5.2f} "
+                f"ext={np.round(np.sort(n.obb.extent), 2)} "
+                f"gt={g}:{names.get(g, 'structure')} purity={purity:.2f}"
+            )
     print("--- correspondences")
     for m in res.correspondences.matches:
         gr, gs = ng["reference"][m.reference_node][0], ng["source"][m.source_node][0]
         ok = "OK " if gr == gs and gr >= 0 and gr not in moved else ("MOV" if gr == gs and gr in moved else "BAD")
-        print(f"  {ok} ref {m.reference_node:3d}({gr}) src {m.source_node:3d}({gs}) score {m.score:.3f} selected {m.selected}")
+        print(
+            f"  {ok} ref {m.reference_node:3d}({gr}) src {m.source_node:3d}({gs}) score {m.score:.3f} selected "
+            f"{m.selected}"
+        )
     print("--- hypotheses")
     for h in res.registration.hypotheses:
         he = pair_error(h.transform, np.asarray(gt["T_ref_src"]), True)
-        print(f"   {h.kind:8s} pair ({h.reference_node}, {h.source_node}) corr {h.n_correspondences} inliers {h.n_inliers} "
-              f"score {h.score:.3f} support {h.n_support}  RRE {he.rre_deg:.1f} RTE {he.rte_m:.2f}")
+        print(
+            f"   {h.kind:8s} pair ({h.reference_node}, {h.source_node}) corr {h.n_correspondences} inliers "
+            f"{h.n_inliers} "
+            f"score {h.score:.3f} support {h.n_support}  RRE {he.rre_deg:.1f} RTE {he.rte_m:.2f}"
+        )
     for pair, why in res.registration.skipped:
         print(f"   skipped {pair}: {why}")
     e = pair_error(res.registration.transform, np.asarray(gt["T_ref_src"]), res.registration.valid)
-    print(f"method {res.registration.method} valid {e.valid} RRE {e.rre_deg:.2f} RTE {e.rte_m:.3f} reason {res.registration.reason}")
+    print(
+        f"method {res.registration.method} valid {e.valid} RRE {e.rre_deg:.2f} RTE {e.rte_m:.3f} reason "
+        f"{res.registration.reason}"
+    )
     print(json.dumps(res.timings))
 
 

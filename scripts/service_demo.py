@@ -41,21 +41,32 @@ def stop(proc: subprocess.Popen, grace_s: float = 30.0) -> None:
 
 def main() -> int:
     if shutil.which("redis-server") is None:
-        print("service demo: error: redis-server is not installed; install it with `sudo apt-get install "
-              "redis-server` (scripts/sysdeps.sh does it when run as root), or run the in-process demo "
-              "without the service: `prose demo`", file=sys.stderr)
+        print(
+            "service demo: error: redis-server is not installed; install it with `sudo apt-get install "
+            "redis-server` (scripts/sysdeps.sh does it when run as root), or run the in-process demo "
+            "without the service: `prose demo`",
+            file=sys.stderr,
+        )
         return 2
     tmp = Path(tempfile.mkdtemp(prefix="prose-service-demo-"))
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "PROSE_STORE_DIR": str(tmp / "store"),
-           "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    env = {
+        **os.environ,
+        "PROSE_STORE_DIR": str(tmp / "store"),
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
+    }
     env.pop("PROSE_REDIS_URL", None)
     log_path = tmp / "serve.log"
     log = open(log_path, "wb")
     print(f"starting prose serve on {url} (embedded redis-server + local worker; log {log_path})")
-    serve = subprocess.Popen([sys.executable, "-m", "prose.cli", "serve", "--port", str(port)], env=env,
-                             cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    serve = subprocess.Popen(
+        [sys.executable, "-m", "prose.cli", "serve", "--port", str(port)],
+        env=env,
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         gt = render_pair(tmp / "pair", 0, SynthConfig(width=320, height=240, n_frames=12))
         zips = {r: shutil.make_archive(str(tmp / r), "zip", tmp / "pair" / r) for r in ("reference", "source")}
@@ -66,25 +77,36 @@ def main() -> int:
             tail = log_path.read_text(errors="replace").splitlines()[-20:]
             print(f"service demo: error: {exc}; the last lines of its log:\n" + "\n".join(tail), file=sys.stderr)
             return 1
-        with Client(url) as client:
-            job = client.submit(zips["reference"], zips["source"])
-            print(f"submitted {job['id']} (POST /register); polling GET /jobs/{job['id']}")
-            try:
-                status = client.wait(job["id"], timeout_s=600)
-            except ServiceError as exc:
-                print(f"job failed: {exc}")
-                return 1
-            doc = client.result(job["id"])
-        err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"], 1.0)
-        print(np.array2string(np.asarray(doc["transform"]["matrix"]), precision=4, suppress_small=True))
-        print(f"valid={doc['valid']} RRE {err.rre_deg:.3f} deg  RTE {err.rte_m * 100:.2f} cm")
-        print("stages: " + ", ".join(f"{p['role'] or 'pair'}/{p['stage']} {p.get('duration_s') or 0:.2f}s"
-                                     for p in status["progress"] if not p.get("skipped")))
-        return 0
+        return submit_and_report(url, zips, gt)
     finally:
         stop(serve)
         log.close()
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def submit_and_report(url: str, zips: dict[str, str], gt: dict) -> int:
+    """Submit the pair over HTTP, wait, and print the transform, its error and the stage times."""
+    with Client(url) as client:
+        job = client.submit(zips["reference"], zips["source"])
+        print(f"submitted {job['id']} (POST /register); polling GET /jobs/{job['id']}")
+        try:
+            status = client.wait(job["id"], timeout_s=600)
+        except ServiceError as exc:
+            print(f"job failed: {exc}")
+            return 1
+        doc = client.result(job["id"])
+    err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"], 1.0)
+    print(np.array2string(np.asarray(doc["transform"]["matrix"]), precision=4, suppress_small=True))
+    print(f"valid={doc['valid']} RRE {err.rre_deg:.3f} deg  RTE {err.rte_m * 100:.2f} cm")
+    print(
+        "stages: "
+        + ", ".join(
+            f"{p['role'] or 'pair'}/{p['stage']} {p.get('duration_s') or 0:.2f}s"
+            for p in status["progress"]
+            if not p.get("skipped")
+        )
+    )
+    return 0
 
 
 if __name__ == "__main__":

@@ -25,11 +25,20 @@ _LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     metrics = CollectorRegistry()
-    latency = Histogram("prose_http_request_duration_seconds", "HTTP request latency.", ["method", "route", "status"],
-                        registry=metrics, buckets=_LATENCY_BUCKETS)
-    app = FastAPI(title="PROSE", version=prose.__version__, lifespan=deps.lifespan(settings, metrics),
-                  description="Registers two captures of the same indoor space: the rigid transform, the object "
-                              "correspondences and a scene graph per capture. Errors are application/problem+json.")
+    latency = Histogram(
+        "prose_http_request_duration_seconds",
+        "HTTP request latency.",
+        ["method", "route", "status"],
+        registry=metrics,
+        buckets=_LATENCY_BUCKETS,
+    )
+    app = FastAPI(
+        title="PROSE",
+        version=prose.__version__,
+        lifespan=deps.lifespan(settings, metrics),
+        description="Registers two captures of the same indoor space: the rigid transform, the object "
+        "correspondences and a scene graph per capture. Errors are application/problem+json.",
+    )
     handlers.install(app, LocalStore(settings.store_dir).root / "uploads")
     app.add_middleware(Instrument, latency=latency, max_body_bytes=settings.max_upload_bytes)
     for router in (submissions.router, jobs.router, scans.router, health.router):

@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import hashlib
 import time
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
-from typing import Annotated, AsyncIterator, Callable
+from typing import Annotated
 
 import redis
 import redis.asyncio as aredis
@@ -38,8 +39,8 @@ class Resources:
     settings: Settings
     store: LocalStore
     metrics: CollectorRegistry
-    redis: aredis.Redis           # records, rate limit, idempotency keys
-    queue_conn: redis.Redis       # RQ, synchronous: thread pool only
+    redis: aredis.Redis  # records, rate limit, idempotency keys
+    queue_conn: redis.Redis  # RQ, synchronous: thread pool only
     records: AsyncJobRecords
 
 
@@ -56,8 +57,16 @@ def lifespan(settings: Settings, metrics: CollectorRegistry) -> Callable[[FastAP
         collector = RedisCollector(lambda: queue_conn)
         metrics.register(collector)
         try:
-            yield {"resources": Resources(settings, LocalStore(settings.store_dir), metrics, async_conn, queue_conn,
-                                          AsyncJobRecords(async_conn, settings.job_ttl_s))}
+            yield {
+                "resources": Resources(
+                    settings,
+                    LocalStore(settings.store_dir),
+                    metrics,
+                    async_conn,
+                    queue_conn,
+                    AsyncJobRecords(async_conn, settings.job_ttl_s),
+                )
+            }
         finally:
             metrics.unregister(collector)
             await async_conn.aclose()
@@ -128,8 +137,12 @@ async def submitter(request: Request, owner: Owner, settings: SettingsDep, conn:
             count, _ = await pipe.execute()
         if count > limit:
             wait = int(60 - time.time() % 60) + 1
-            raise ProblemError(429, "rate-limited", f"more than {limit} submissions per minute; retry later",
-                               {"Retry-After": str(wait)})
+            raise ProblemError(
+                429,
+                "rate-limited",
+                f"more than {limit} submissions per minute; retry later",
+                {"Retry-After": str(wait)},
+            )
     return owner
 
 

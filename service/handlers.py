@@ -13,8 +13,8 @@ from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from prose.io.capture import CaptureError
 from jobs.submission import Conflict, NotFound
+from prose.io.capture import CaptureError
 from service.problems import ProblemError, problem_response
 from service.uploads import BadRequest, TooLarge, UnsupportedMedia
 
@@ -53,8 +53,13 @@ async def _conflict(request: Request, exc: Conflict):
 
 async def _redis_down(request: Request, exc: redis.RedisError):
     log.error("Redis error on %s: %s", request.url.path, exc)
-    return problem_response(503, "queue-unavailable", f"the job queue (Redis) is unavailable: {exc}; retry later",
-                            request.url.path, {"Retry-After": "5"})
+    return problem_response(
+        503,
+        "queue-unavailable",
+        f"the job queue (Redis) is unavailable: {exc}; retry later",
+        request.url.path,
+        {"Retry-After": "5"},
+    )
 
 
 async def _invalid_request(request: Request, exc: RequestValidationError):
@@ -81,8 +86,16 @@ async def _http_error(request: Request, exc: StarletteHTTPException):
 
 def install(app: FastAPI, uploads: Path) -> None:
     """Register the handlers; ``uploads``: the store's upload folder, kept out of error messages."""
-    for exc, handler in ((ProblemError, _problem), (BadRequest, _bad_request), (TooLarge, _too_large),
-                         (UnsupportedMedia, _unsupported), (CaptureError, partial(_invalid_capture, uploads)),
-                         (NotFound, _not_found), (Conflict, _conflict), (redis.RedisError, _redis_down),
-                         (RequestValidationError, _invalid_request), (StarletteHTTPException, _http_error)):
+    for exc, handler in (
+        (ProblemError, _problem),
+        (BadRequest, _bad_request),
+        (TooLarge, _too_large),
+        (UnsupportedMedia, _unsupported),
+        (CaptureError, partial(_invalid_capture, uploads)),
+        (NotFound, _not_found),
+        (Conflict, _conflict),
+        (redis.RedisError, _redis_down),
+        (RequestValidationError, _invalid_request),
+        (StarletteHTTPException, _http_error),
+    ):
         app.add_exception_handler(exc, handler)

@@ -29,8 +29,14 @@ class Instrument:
         limit = self.max_body_bytes
         try:
             if length is not None and length.isdigit() and int(length) > limit:
-                resp = problem_response(413, "too-large", f"the request body ({int(length)} bytes) is larger than the "
-                                        f"{limit}-byte limit (PROSE_MAX_UPLOAD_BYTES)", scope["path"], {"Connection": "close"})
+                resp = problem_response(
+                    413,
+                    "too-large",
+                    f"the request body ({int(length)} bytes) is larger than the "
+                    f"{limit}-byte limit (PROSE_MAX_UPLOAD_BYTES)",
+                    scope["path"],
+                    {"Connection": "close"},
+                )
                 await resp(scope, receive, send_wrapper)
             else:
                 await self.app(scope, receive, send_wrapper)

@@ -26,17 +26,29 @@ class ProblemError(Exception):
         self.status, self.slug, self.detail, self.headers, self.extra = status, slug, detail, headers or {}, extra
 
 
-def problem_response(status: int, slug: str, detail: str, instance: str | None = None,
-                     headers: dict[str, str] | None = None, **extra) -> JSONResponse:
-    body = {"type": f"urn:prose:problem:{slug}", "title": HTTPStatus(status).phrase, "status": status,
-            "detail": detail, "instance": instance, **extra}
+def problem_response(
+    status: int, slug: str, detail: str, instance: str | None = None, headers: dict[str, str] | None = None, **extra
+) -> JSONResponse:
+    body = {
+        "type": f"urn:prose:problem:{slug}",
+        "title": HTTPStatus(status).phrase,
+        "status": status,
+        "detail": detail,
+        "instance": instance,
+        **extra,
+    }
     return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE, headers=headers)
 
 
 def responses(*codes: int) -> dict:
     """OpenAPI ``responses`` entries for the given error codes."""
-    return {c: {"description": HTTPStatus(c).phrase,
-                "content": {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}} for c in codes}
+    return {
+        c: {
+            "description": HTTPStatus(c).phrase,
+            "content": {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+        }
+        for c in codes
+    }
 
 
 def patch_openapi(spec: dict) -> dict:

@@ -41,20 +41,40 @@ class EmbeddedRedis:
     def start(self, timeout_s: float = 10.0) -> str:
         exe = shutil.which(self.binary)
         if exe is None:
-            raise RedisUnavailable("redis-server not found: install it (apt-get install redis-server) or set "
-                                   "PROSE_REDIS_URL to a running Redis")
+            raise RedisUnavailable(
+                "redis-server not found: install it (apt-get install redis-server) or set "
+                "PROSE_REDIS_URL to a running Redis"
+            )
         self.data_dir.mkdir(parents=True, exist_ok=True)
-        args = [exe, "--bind", "127.0.0.1", "--port", str(self.port), "--dir", str(self.data_dir.resolve()),
-                "--appendonly", "yes", "--maxmemory-policy", "noeviction", "--save", "", "--protected-mode", "yes",
-                "--logfile", str((self.data_dir / "redis.log").resolve())]
+        args = [
+            exe,
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+            "--dir",
+            str(self.data_dir.resolve()),
+            "--appendonly",
+            "yes",
+            "--maxmemory-policy",
+            "noeviction",
+            "--save",
+            "",
+            "--protected-mode",
+            "yes",
+            "--logfile",
+            str((self.data_dir / "redis.log").resolve()),
+        ]
         self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         deadline = time.monotonic() + timeout_s
         client = redis.Redis.from_url(self.url)
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 err = self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
-                raise RedisUnavailable(f"redis-server exited with code {self.proc.returncode}: {err.strip()} "
-                                       f"(log: {self.data_dir / 'redis.log'})")
+                raise RedisUnavailable(
+                    f"redis-server exited with code {self.proc.returncode}: {err.strip()} "
+                    f"(log: {self.data_dir / 'redis.log'})"
+                )
             try:
                 if client.ping():
                     return self.url

@@ -64,17 +64,35 @@ def bind_refusal(host: str, settings: Settings) -> str | None:
     """Why ``host`` may not be bound with these settings (None: it may)."""
     if settings.api_key_hashes or is_loopback(host):
         return None
-    return (f"refusing to listen on {host}: no API keys are configured (PROSE_API_KEYS), so the API has no "
-            "authentication and may only bind a loopback address (127.0.0.1, ::1, localhost). Set PROSE_API_KEYS "
-            "to the SHA-256 hex digests of your keys to serve other hosts.")
+    return (
+        f"refusing to listen on {host}: no API keys are configured (PROSE_API_KEYS), so the API has no "
+        "authentication and may only bind a loopback address (127.0.0.1, ::1, localhost). Set PROSE_API_KEYS "
+        "to the SHA-256 hex digests of your keys to serve other hosts."
+    )
 
 
 def start_pool(redis_url: str, queues: list[str], store: Path) -> subprocess.Popen:
     """One local worker on ``queues``, supervised by a ``workers.pool`` child process."""
-    env = {**os.environ, "PROSE_REDIS_URL": redis_url, "PROSE_STORE_DIR": str(store),
-           "PYTHONPATH": os.environ.get("PYTHONPATH", os.getcwd())}
-    return subprocess.Popen([sys.executable, "-m", POOL_MODULE, "--queues", ",".join(queues),
-                             "--log-dir", str(store / "logs"), "--parent-pid", str(os.getpid())], env=env)
+    env = {
+        **os.environ,
+        "PROSE_REDIS_URL": redis_url,
+        "PROSE_STORE_DIR": str(store),
+        "PYTHONPATH": os.environ.get("PYTHONPATH", os.getcwd()),
+    }
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            POOL_MODULE,
+            "--queues",
+            ",".join(queues),
+            "--log-dir",
+            str(store / "logs"),
+            "--parent-pid",
+            str(os.getpid()),
+        ],
+        env=env,
+    )
 
 
 def stop_pool(proc: subprocess.Popen) -> None:
@@ -101,8 +119,10 @@ def serve(host: str = "127.0.0.1", port: int = 8000, settings: Settings | None =
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if not settings.api_key_hashes:
-        print(f"prose serve: no API keys configured: authentication is off; listening on loopback {host} only",
-              file=sys.stderr)
+        print(
+            f"prose serve: no API keys configured: authentication is off; listening on loopback {host} only",
+            file=sys.stderr,
+        )
     store = settings.store_dir.resolve()
     embedded = pool = None
     try:
@@ -117,8 +137,10 @@ def serve(host: str = "127.0.0.1", port: int = 8000, settings: Settings | None =
             print(f"prose serve: embedded redis-server at {url} (data in {store / 'redis'})", file=sys.stderr)
             if queues:
                 pool = start_pool(url, queues, store)
-                print(f"prose serve: local worker on queues {', '.join(queues)} (log in {store / 'logs'})",
-                      file=sys.stderr)
+                print(
+                    f"prose serve: local worker on queues {', '.join(queues)} (log in {store / 'logs'})",
+                    file=sys.stderr,
+                )
         run_api(settings, host, port)
     finally:
         if pool is not None:

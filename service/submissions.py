@@ -15,26 +15,34 @@ from fastapi import Request
 from redis.asyncio import Redis
 from starlette.concurrency import run_in_threadpool
 
-from prose.config import ConfigError, build_config, json_object
 from jobs.keys import idempotency_key
 from jobs.settings import Settings
 from jobs.store import LocalStore
 from jobs.submission import Submission, Upload
 from jobs.webhooks import CallbackRefused, check_callback_url
+from prose.config import ConfigError, build_config, json_object
 from service.problems import ProblemError
 from service.uploads import BadRequest, Form, read_form
 
 #: The file parts and text fields of each kind of submission.
 FILE_PARTS = {"registration": ("reference", "source"), "scan": ("capture",)}
-TEXT_FIELDS = {"registration": ("options", "callback_url", "reference_scan", "source_scan"),
-               "scan": ("options", "callback_url")}
+TEXT_FIELDS = {
+    "registration": ("options", "callback_url", "reference_scan", "source_scan"),
+    "scan": ("options", "callback_url"),
+}
 #: The capture of a scan is stored, and parsed, as the job's reference.
 _ROLE_OF = {"capture": "reference"}
 
 
 async def read_submission_form(request: Request, kind: str, job_id: str, store: LocalStore, limit: int) -> Form:
-    return await read_form(request.stream(), request.headers.get("content-type"), limit, FILE_PARTS[kind],
-                           TEXT_FIELDS[kind], lambda name, suffix: store.upload_path(job_id, _ROLE_OF.get(name, name), suffix))
+    return await read_form(
+        request.stream(),
+        request.headers.get("content-type"),
+        limit,
+        FILE_PARTS[kind],
+        TEXT_FIELDS[kind],
+        lambda name, suffix: store.upload_path(job_id, _ROLE_OF.get(name, name), suffix),
+    )
 
 
 def inputs(kind: str, form: Form) -> tuple[dict[str, Upload], dict[str, str]]:
@@ -74,8 +82,11 @@ async def submission(form: Form, kind: str, job_id: str, owner: str, settings: S
     callback = (form.fields.get("callback_url") or "").strip() or None
     if callback:
         if not settings.webhook_secret:
-            raise ProblemError(422, "callback-refused", "callback_url given but the server has no webhook secret "
-                               "configured (PROSE_WEBHOOK_SECRET)")
+            raise ProblemError(
+                422,
+                "callback-refused",
+                "callback_url given but the server has no webhook secret configured (PROSE_WEBHOOK_SECRET)",
+            )
         try:
             await run_in_threadpool(check_callback_url, callback, settings.allow_private_callbacks)
         except CallbackRefused as exc:
@@ -85,9 +96,12 @@ async def submission(form: Form, kind: str, job_id: str, owner: str, settings: S
 
 def payload_digest(form: Form, scans: dict[str, str]) -> str:
     """What an Idempotency-Key stands for: the options, callback, uploaded bytes and scan ids."""
-    doc = {"options": json.loads(form.fields["options"]) if form.fields.get("options") else {},
-           "callback_url": form.fields.get("callback_url"), "files": {n: f.sha256 for n, f in form.files.items()},
-           "scans": scans}
+    doc = {
+        "options": json.loads(form.fields["options"]) if form.fields.get("options") else {},
+        "callback_url": form.fields.get("callback_url"),
+        "files": {n: f.sha256 for n, f in form.files.items()},
+        "scans": scans,
+    }
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
@@ -109,8 +123,11 @@ class IdempotencyClaim:
             return None
         stored = json.loads(await self.conn.get(self.key) or "{}")
         if stored.get("digest") != digest:
-            raise ProblemError(422, "idempotency-mismatch", "this Idempotency-Key was used with a different "
-                               "payload; use a new key for a new request")
+            raise ProblemError(
+                422,
+                "idempotency-mismatch",
+                "this Idempotency-Key was used with a different payload; use a new key for a new request",
+            )
         return stored["job_id"]
 
     async def release(self) -> None:

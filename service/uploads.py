@@ -8,9 +8,9 @@ and an oversized body is refused as soon as the limit is crossed (not after read
 from __future__ import annotations
 
 import hashlib
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import AsyncIterator, Callable
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 
@@ -61,8 +61,7 @@ def boundary_of(content_type: str | None) -> bytes:
 
 
 class _Reader:
-    def __init__(self, file_fields: tuple[str, ...], text_fields: tuple[str, ...],
-                 target: Callable[[str, str], Path]):
+    def __init__(self, file_fields: tuple[str, ...], text_fields: tuple[str, ...], target: Callable[[str, str], Path]):
         self.file_fields, self.text_fields, self.target = file_fields, text_fields, target
         self.form = Form()
         self.headers: dict[bytes, bytes] = {}
@@ -96,8 +95,9 @@ class _Reader:
             fname = filename.decode(errors="replace")
             suffix = Path(fname).suffix.lower()
             if suffix not in UPLOAD_SUFFIXES:
-                raise UnsupportedMedia(f"{name}: {fname!r} is not a supported capture upload; send a "
-                                       f"{', '.join(UPLOAD_SUFFIXES)} file")
+                raise UnsupportedMedia(
+                    f"{name}: {fname!r} is not a supported capture upload; send a {', '.join(UPLOAD_SUFFIXES)} file"
+                )
             part = FilePart(name, fname, self.target(name, suffix))
             self._current = ("file", (part, open(part.path, "wb"), hashlib.sha256()))
             self.form.files[name] = part
@@ -140,14 +140,29 @@ class _Reader:
             self._current[1][1].close()
 
 
-async def read_form(stream: AsyncIterator[bytes], content_type: str | None, limit: int,
-                    file_fields: tuple[str, ...], text_fields: tuple[str, ...],
-                    target: Callable[[str, str], Path]) -> Form:
+async def read_form(
+    stream: AsyncIterator[bytes],
+    content_type: str | None,
+    limit: int,
+    file_fields: tuple[str, ...],
+    text_fields: tuple[str, ...],
+    target: Callable[[str, str], Path],
+) -> Form:
     """Parse the body; raises BadRequest / TooLarge / UnsupportedMedia (and removes partial files)."""
     boundary = boundary_of(content_type)
     reader = _Reader(file_fields, text_fields, target)
-    callbacks = {k: getattr(reader, k) for k in ("on_part_begin", "on_part_data", "on_part_end", "on_header_field",
-                                                  "on_header_value", "on_header_end", "on_headers_finished")}
+    callbacks = {
+        k: getattr(reader, k)
+        for k in (
+            "on_part_begin",
+            "on_part_data",
+            "on_part_end",
+            "on_header_field",
+            "on_header_value",
+            "on_header_end",
+            "on_headers_finished",
+        )
+    }
     parser = MultipartParser(boundary, callbacks)
     received = 0
     try:

@@ -14,8 +14,12 @@ from starlette.concurrency import run_in_threadpool
 from jobs.records import TERMINAL, JobRecord, resource_links
 from jobs.store import LocalStore
 
-ARTIFACT_TYPES = {".json": "application/json", ".ply": "application/octet-stream", ".png": "image/png",
-                  ".jpg": "image/jpeg"}
+ARTIFACT_TYPES = {
+    ".json": "application/json",
+    ".ply": "application/octet-stream",
+    ".png": "image/png",
+    ".jpg": "image/jpeg",
+}
 
 
 def read_json(path: Path) -> dict | None:
@@ -25,9 +29,17 @@ def read_json(path: Path) -> dict | None:
 def status_body(rec: JobRecord, document: dict | None) -> dict:
     """``GET /jobs/{id}`` / ``GET /scans/{id}``; ``document``: the result (registration) or scan
     summary (scan) of a succeeded job."""
-    body = {"id": rec.id, "kind": rec.kind, "status": rec.status, "stage": rec.stage,
-            "progress": [p.model_dump(exclude_unset=True) for p in rec.progress], "error": rec.error,
-            "created_at": rec.created_at, "updated_at": rec.updated_at, "links": resource_links(rec.kind, rec.id)}
+    body = {
+        "id": rec.id,
+        "kind": rec.kind,
+        "status": rec.status,
+        "stage": rec.stage,
+        "progress": [p.model_dump(exclude_unset=True) for p in rec.progress],
+        "error": rec.error,
+        "created_at": rec.created_at,
+        "updated_at": rec.updated_at,
+        "links": resource_links(rec.kind, rec.id),
+    }
     if rec.status == "succeeded":
         if rec.kind == "scan":
             body.update(document or {})
@@ -49,8 +61,7 @@ async def status_response(rec: JobRecord, store: LocalStore, poll_after_s: int) 
 
 def accepted_response(rec: JobRecord, replay: bool = False) -> JSONResponse:
     """202 of ``POST /register`` / ``POST /scans`` (``replay``: an Idempotency-Key seen before)."""
-    body = {"id": rec.id, "status": rec.status, "created_at": rec.created_at,
-            "links": resource_links(rec.kind, rec.id)}
+    body = {"id": rec.id, "status": rec.status, "created_at": rec.created_at, "links": resource_links(rec.kind, rec.id)}
     headers = {"Location": body["links"]["self"]}
     if replay:
         headers["Idempotent-Replayed"] = "true"
@@ -63,6 +74,12 @@ def artifact_list(store: LocalStore, job_id: str) -> list[dict]:
     out = []
     for path in sorted(folder.iterdir()) if folder.is_dir() else []:
         if path.is_file() and not path.name.startswith(".") and path.suffix in ARTIFACT_TYPES:
-            out.append({"name": path.name, "media_type": ARTIFACT_TYPES[path.suffix], "size": path.stat().st_size,
-                        "href": f"/jobs/{job_id}/artifacts/{path.name}"})
+            out.append(
+                {
+                    "name": path.name,
+                    "media_type": ARTIFACT_TYPES[path.suffix],
+                    "size": path.stat().st_size,
+                    "href": f"/jobs/{job_id}/artifacts/{path.name}",
+                }
+            )
     return out

@@ -18,10 +18,12 @@ def read_bundle(path: Path) -> dict:
     K = np.array([[doc["fl_x"], 0, doc["cx"]], [0, doc["fl_y"], doc["cy"]], [0, 0, 1.0]])
     frames = doc["frames"]
     return {
-        "doc": doc, "K": K,
+        "doc": doc,
+        "K": K,
         "c2w": np.array([np.array(f["transform_matrix"]) @ GL_TO_CV for f in frames]),
         "rgb": np.array([np.array(Image.open(path / f["file_path"])) for f in frames]),
-        "depth": np.array([np.array(Image.open(path / f["depth_file_path"])) for f in frames]) * doc["depth_unit_scale_factor"],
+        "depth": np.array([np.array(Image.open(path / f["depth_file_path"])) for f in frames])
+        * doc["depth_unit_scale_factor"],
         "masks": np.array([np.array(Image.open(path / f["mask_path"])) for f in frames]).astype(np.int64),
         "instances": {int(k): v for k, v in json.loads((path / "instances.json").read_text()).items()},
         "adt": json.loads((path / "adt.json").read_text()),

@@ -1,15 +1,14 @@
 """Builders shared by the ``prose.io.capture`` tests (tests/test_capture_*.py).
 
 Bundles are built in ``tmp_path``, with known poses, intrinsics, depth and masks, so each test
-can assert the loaded arrays against the values it wrote. ``system_tmp`` is autouse in every
-module that imports it: tempfile must be left empty after each test.
+can assert the loaded arrays against the values it wrote. The fixtures ``bundle`` and
+``system_tmp`` are in ``tests/conftest.py``.
 """
 
 from __future__ import annotations
 
 import json
 import re
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,6 @@ import pytest
 from PIL import Image
 
 from prose.io.capture import CaptureError
-
 
 W, H = 32, 24
 FX, FY, CX, CY = 30.0, 31.0, 16.0, 12.0
@@ -55,8 +53,14 @@ def write_json(path: Path, doc: Any) -> None:
     path.write_text(json.dumps(doc))
 
 
-def write_bundle(root: Path, n: int = 3, depth: str | None = "png", masks: bool = False,
-                 timestamps: list[float] | None = None, top: dict[str, Any] | None = None) -> dict[str, Any]:
+def write_bundle(
+    root: Path,
+    n: int = 3,
+    depth: str | None = "png",
+    masks: bool = False,
+    timestamps: list[float] | None = None,
+    top: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """A capture bundle of ``n`` frames W x H under ``root``; returns its transforms.json."""
     for sub in ("images", "depth", "masks"):
         (root / sub).mkdir(parents=True, exist_ok=True)
@@ -100,23 +104,6 @@ def zip_dir(src: Path, dest: Path, top: str = "") -> Path:
 def fails(where: str, problem: str) -> Any:
     """pytest.raises(CaptureError) whose message names ``where`` (literal), then ``problem`` (regex)."""
     return pytest.raises(CaptureError, match=re.escape(where) + ".*" + problem)
-
-
-@pytest.fixture(autouse=True)
-def system_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
-    """Route tempfile to a watched folder; it must be empty after every test (cleanup, no leaks)."""
-    folder = tmp_path / "system-tmp"
-    folder.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(folder))
-    yield folder
-    assert list(folder.iterdir()) == []
-
-
-@pytest.fixture
-def bundle(tmp_path: Path) -> Path:
-    root = tmp_path / "room"
-    write_bundle(root)
-    return root
 
 
 def edit(root: Path, change) -> Path:

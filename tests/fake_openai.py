@@ -49,9 +49,10 @@ import json
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import Any, Callable, Union
+from typing import Any
 
 
 @dataclass
@@ -97,18 +98,21 @@ class Received:
     port: int = 0
 
 
-Script = Union[Callable[[Received], Union[str, dict, Reply]], list]
+Script = Callable[[Received], str | dict | Reply] | list
 
 
-def completion(text: str, model: str = "fake-model", usage: dict | None = None,
-               finish_reason: str = "stop") -> dict:
+def completion(text: str, model: str = "fake-model", usage: dict | None = None, finish_reason: str = "stop") -> dict:
     """A chat-completion response body whose single choice has ``text`` as message content."""
     usage = usage if usage is not None else {"prompt_tokens": 11, "completion_tokens": max(1, len(text) // 4)}
     usage = {**usage, "total_tokens": usage.get("prompt_tokens", 0) + usage.get("completion_tokens", 0)}
-    return {"id": "chatcmpl-fake", "object": "chat.completion", "created": int(time.time()), "model": model,
-            "choices": [{"index": 0, "message": {"role": "assistant", "content": text},
-                         "finish_reason": finish_reason}],
-            "usage": usage}
+    return {
+        "id": "chatcmpl-fake",
+        "object": "chat.completion",
+        "created": int(time.time()),
+        "model": model,
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": finish_reason}],
+        "usage": usage,
+    }
 
 
 def message_text(request_json: dict, role: str = "user") -> str:
@@ -185,11 +189,15 @@ class FakeOpenAI:
         """``http://127.0.0.1:PORT/v1`` (what a client's base URL is set to)."""
         return f"http://127.0.0.1:{self.port}/v1"
 
-    def start(self) -> "FakeOpenAI":
+    def start(self) -> FakeOpenAI:
         handler = type("Handler", (_Handler,), {"fake": self})
         self._httpd = _Server(("127.0.0.1", 0), handler)
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05},
-                                        name=f"fake-openai-{self.port}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._httpd.serve_forever,
+            kwargs={"poll_interval": 0.05},
+            name=f"fake-openai-{self.port}",
+            daemon=True,
+        )
         self._thread.start()
         return self
 
@@ -200,7 +208,7 @@ class FakeOpenAI:
             self._httpd.server_close()
             self._thread.join(timeout=5)
 
-    def __enter__(self) -> "FakeOpenAI":
+    def __enter__(self) -> FakeOpenAI:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -218,9 +226,16 @@ class FakeOpenAI:
         except ValueError:
             parsed = None
         with self._lock:
-            req = Received(len(self.received), handler.command, handler.path,
-                           {k.lower(): v for k, v in handler.headers.items()}, body, parsed, time.monotonic(),
-                           handler.client_address[1])
+            req = Received(
+                len(self.received),
+                handler.command,
+                handler.path,
+                {k.lower(): v for k, v in handler.headers.items()},
+                body,
+                parsed,
+                time.monotonic(),
+                handler.client_address[1],
+            )
             self.received.append(req)
             self.in_flight += 1
             self.peak_in_flight = max(self.peak_in_flight, self.in_flight)
@@ -269,7 +284,9 @@ class _Handler(BaseHTTPRequestHandler):
 
     def do_GET(self) -> None:
         if self.path.rstrip("/").endswith("/v1/models"):
-            self._send(200, json.dumps({"object": "list", "data": [{"id": self.fake.model, "object": "model"}]}).encode(), {})
+            self._send(
+                200, json.dumps({"object": "list", "data": [{"id": self.fake.model, "object": "model"}]}).encode(), {}
+            )
         else:
             self._send(404, b'{"error": {"message": "not found"}}', {})
 

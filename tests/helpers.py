@@ -27,8 +27,9 @@ def box_surface(center, size, spacing=0.02, rng=None) -> np.ndarray:
     return pts.astype(np.float32)
 
 
-def geometry_from_points(points: np.ndarray, n_frames: int, colors: np.ndarray | None = None,
-                         up=(0.0, 0.0, 1.0), voxel: float = 0.02) -> Geometry:
+def geometry_from_points(
+    points: np.ndarray, n_frames: int, colors: np.ndarray | None = None, up=(0.0, 0.0, 1.0), voxel: float = 0.02
+) -> Geometry:
     """A Geometry whose every frame is one row of pixels, pixel i seeing downsampled point i.
 
     Lets a test paint per-frame label maps directly onto known 3D points.
@@ -38,13 +39,26 @@ def geometry_from_points(points: np.ndarray, n_frames: int, colors: np.ndarray |
         colors = np.full((q, 3), 128, np.uint8)
     pix = np.tile(np.arange(q, dtype=np.int32), n_frames)
     return Geometry(
-        points=points.astype(np.float32), colors=colors, confidence=np.ones(q, np.float32),
-        point_frame=np.zeros(q, np.int32), point_pixel=np.arange(q, dtype=np.int32),
-        pixel_to_point=pix, point_to_down=np.arange(q, dtype=np.int32),
-        down_points=points.astype(np.float32), down_colors=colors, down_counts=np.ones(q, np.int32),
-        intrinsics=np.tile(np.eye(3), (n_frames, 1, 1)), cam_to_world=np.tile(np.eye(4), (n_frames, 1, 1)),
-        up=np.asarray(up, float), floor_height=0.0, image_size=(1, q), n_frames=n_frames,
-        down_voxel=voxel, up_source="bundle", metric=True, backend="test",
+        points=points.astype(np.float32),
+        colors=colors,
+        confidence=np.ones(q, np.float32),
+        point_frame=np.zeros(q, np.int32),
+        point_pixel=np.arange(q, dtype=np.int32),
+        pixel_to_point=pix,
+        point_to_down=np.arange(q, dtype=np.int32),
+        down_points=points.astype(np.float32),
+        down_colors=colors,
+        down_counts=np.ones(q, np.int32),
+        intrinsics=np.tile(np.eye(3), (n_frames, 1, 1)),
+        cam_to_world=np.tile(np.eye(4), (n_frames, 1, 1)),
+        up=np.asarray(up, float),
+        floor_height=0.0,
+        image_size=(1, q),
+        n_frames=n_frames,
+        down_voxel=voxel,
+        up_source="bundle",
+        metric=True,
+        backend="test",
     )
 
 
@@ -75,13 +89,26 @@ def marked_scene(objects, n_frames: int = 2, size=(96, 128)):
         f = i % n_frames
         x0, y0 = cursor[f], h // 2 - bh // 2
         cursor[f] += bw + 4
-        images[f, y0:y0 + bh, x0:x0 + bw] = rgb
-        labels[f, y0:y0 + bh, x0:x0 + bw] = i
+        images[f, y0 : y0 + bh, x0 : x0 + bw] = rgb
+        labels[f, y0 : y0 + bh, x0 : x0 + bw] = i
         extent = np.array([bw, bh, bw]) / 100.0
         centroid = np.array([x0 / 50.0, 0.0, height])
-        nodes.append(Node(i, f"thing{i}", centroid, OBB(centroid, np.eye(3), extent), bw * bh, [f], f, float(height),
-                          np.asarray(rgb, float) / 255.0))
+        nodes.append(
+            Node(
+                i,
+                f"thing{i}",
+                centroid,
+                OBB(centroid, np.eye(3), extent),
+                bw * bh,
+                [f],
+                f,
+                float(height),
+                np.asarray(rgb, float) / 255.0,
+            )
+        )
     graph = SceneGraph(nodes, [], np.array([0.0, 0.0, 1.0]), 0.0)
-    parsed = SimpleNamespace(capture=SimpleNamespace(images=images, masks=None, path="toy"),
-                             fusion=SimpleNamespace(label_maps=labels, graph=graph))
+    parsed = SimpleNamespace(
+        capture=SimpleNamespace(images=images, masks=None, path="toy"),
+        fusion=SimpleNamespace(label_maps=labels, graph=graph),
+    )
     return images, labels, graph, parsed

@@ -21,7 +21,6 @@ from prose.stages.registration.scoring import voxel_downsample
 from prose.stages.scene_graph import OBB, Node, SceneGraph
 from prose.transforms import similarity_scale, transform_points
 
-
 CONF = RegistrationConfig()
 
 
@@ -117,7 +116,9 @@ def make_graph(objects: dict[int, np.ndarray], structure: np.ndarray) -> tuple[S
     ids = list(objects)
     points = np.concatenate([objects[i] for i in ids]).astype(np.float32) if ids else np.zeros((0, 3), np.float32)
     point_node = np.concatenate([np.full(len(objects[i]), i, np.int32) for i in ids]) if ids else np.zeros(0, np.int32)
-    graph = SceneGraph(nodes, [], np.array([0.0, 0.0, 1.0]), 0.0, points, np.zeros((len(points), 3), np.uint8), point_node)
+    graph = SceneGraph(
+        nodes, [], np.array([0.0, 0.0, 1.0]), 0.0, points, np.zeros((len(points), 3), np.uint8), point_node
+    )
     cloud = np.concatenate([structure, points.astype(float)]).astype(np.float32)
     return graph, cloud
 
@@ -238,5 +239,10 @@ def with_extra_pair(pair: Pair, ref_points: np.ndarray, src_points_ref_frame: np
     src_points = transform_points(np.linalg.inv(pair.T_gt), src_points_ref_frame)
     reference = add_node(pair.reference, node, ref_points)
     source = add_node(pair.source, node + SRC_ID_OFFSET, src_points)
-    return Pair(reference, source, np.concatenate([pair.reference_cloud, ref_points]).astype(np.float32),
-                np.concatenate([pair.source_cloud, src_points]).astype(np.float32), pair.T_gt)
+    return Pair(
+        reference,
+        source,
+        np.concatenate([pair.reference_cloud, ref_points]).astype(np.float32),
+        np.concatenate([pair.source_cloud, src_points]).astype(np.float32),
+        pair.T_gt,
+    )

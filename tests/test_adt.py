@@ -13,22 +13,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.io.adt import (
-    ADTError,
-    ADTImportConfig,
-    Instance,
-    RectifiedFrame,
-    import_adt,
-    nearest_gap,
-    object_ids,
-    remap_ids,
-    split_windows,
-    write_sequence,
-)
-from prose.io.capture import load_capture
 from prose.cli import main
+from prose.io.adt import import_adt, object_ids, remap_ids, split_windows, write_sequence
+from prose.io.adt_sequence import ADTError, ADTImportConfig, Instance, RectifiedFrame, nearest_gap
+from prose.io.capture import load_capture
 from tests.adt_bundles import read_bundle, world_points
-
 
 # ----------------------------------------------------------------------------- pure helpers
 
@@ -47,24 +36,40 @@ def test_split_windows_cuts_equal_time_spans():
 
 
 def test_object_ids_leave_out_structure_and_people_and_remap_exactly():
-    inst = {9_000_000_000_000_001: Instance(9_000_000_000_000_001, "Mug_1", "Mug", "cup", "object", "dynamic"),
-            5_000_000_000_000_000: Instance(5_000_000_000_000_000, "ApartmentEnv", "Env", "shelter", "object", "static"),
-            7_000_000_000_000_003: Instance(7_000_000_000_000_003, "Skeleton_T", "Skeleton", "person", "human", "dynamic"),
-            4_000_000_000_000_002: Instance(4_000_000_000_000_002, "Sofa", "Sofa", "couch", "object", "static")}
+    inst = {
+        9_000_000_000_000_001: Instance(9_000_000_000_000_001, "Mug_1", "Mug", "cup", "object", "dynamic"),
+        5_000_000_000_000_000: Instance(5_000_000_000_000_000, "ApartmentEnv", "Env", "shelter", "object", "static"),
+        7_000_000_000_000_003: Instance(7_000_000_000_000_003, "Skeleton_T", "Skeleton", "person", "human", "dynamic"),
+        4_000_000_000_000_002: Instance(4_000_000_000_000_002, "Sofa", "Sofa", "couch", "object", "static"),
+    }
     id_map = object_ids(inst, ("shelter",))
     assert id_map == {4_000_000_000_000_002: 1, 9_000_000_000_000_001: 2}
-    ids = np.array([[0, 9_000_000_000_000_001, 5_000_000_000_000_000],
-                    [7_000_000_000_000_003, 4_000_000_000_000_002, 9_000_000_000_000_002]], np.uint64)
+    ids = np.array(
+        [
+            [0, 9_000_000_000_000_001, 5_000_000_000_000_000],
+            [7_000_000_000_000_003, 4_000_000_000_000_002, 9_000_000_000_000_002],
+        ],
+        np.uint64,
+    )
     out = remap_ids(ids, id_map)
     assert out.dtype == np.uint16
     assert out.tolist() == [[0, 2, 0], [0, 1, 0]]  # 9_000_000_000_000_002 is no known instance
 
 
 def test_missing_projectaria_names_the_aria_extra(tmp_path, monkeypatch):
-    for name in ("video.vrs", "depth_images.vrs", "segmentations.vrs", "aria_trajectory.csv", "instances.json", "metadata.json"):
+    for name in (
+        "video.vrs",
+        "depth_images.vrs",
+        "segmentations.vrs",
+        "aria_trajectory.csv",
+        "instances.json",
+        "metadata.json",
+    ):
         (tmp_path / name).write_text("")
     monkeypatch.setitem(sys.modules, "projectaria_tools", None)  # makes every import of it fail
-    with pytest.raises(ADTError, match=r"needs projectaria-tools, which is not installed .*pip install 'prose\[aria\]'"):
+    with pytest.raises(
+        ADTError, match=r"needs projectaria-tools, which is not installed .*pip install 'prose\[aria\]'"
+    ):
         import_adt(tmp_path, tmp_path / "out")
 
 
@@ -73,8 +78,10 @@ def test_incomplete_sequence_folder_names_the_missing_files(tmp_path):
     (tmp_path / "instances.json").write_text("{}")
     with pytest.raises(ADTError) as err:
         import_adt(tmp_path, tmp_path / "out")
-    assert str(err.value) == (f"{tmp_path}: not a complete ADT sequence, missing depth_images.vrs, segmentations.vrs, "
-                              "aria_trajectory.csv, metadata.json")
+    assert str(err.value) == (
+        f"{tmp_path}: not a complete ADT sequence, missing depth_images.vrs, segmentations.vrs, "
+        "aria_trajectory.csv, metadata.json"
+    )
     assert main(["import-adt", str(tmp_path / "nowhere"), str(tmp_path / "out")]) == 2
 
 
@@ -94,7 +101,12 @@ class FakeSequence:
     def __init__(self, path: Path) -> None:
         self.path, self.scene = path, "Fake"
         self.gravity = np.array([0.0, -1.0, 0.0])
-        kinds = {1001: ("cup", "object"), 2002: ("table", "object"), 3003: ("shelter", "object"), 4004: ("person", "human")}
+        kinds = {
+            1001: ("cup", "object"),
+            2002: ("table", "object"),
+            3003: ("shelter", "object"),
+            4004: ("person", "human"),
+        }
         self.instances = {i: Instance(i, f"thing{i}", f"proto{i}", c, k, "static") for i, (c, k) in kinds.items()}
 
     def frame_times_ns(self) -> np.ndarray:
@@ -102,7 +114,7 @@ class FakeSequence:
 
     def frame(self, t_ns: int) -> RectifiedFrame:
         k = (t_ns - 10_000_000_000) // 250_000_000
-        v, u = np.mgrid[0:self.S, 0:self.S]
+        v, u = np.mgrid[0 : self.S, 0 : self.S]
         ids = np.where(u < self.S // 2, 1001 if k < 4 else 0, 2002).astype(np.uint64)
         ids[:3] = 3003
         ids[10:13, 2:5] = 4004
@@ -115,8 +127,10 @@ class FakeSequence:
     def linear_points(self, t_ns: int) -> np.ndarray:
         """(S, S, 3) world points of the linear (not upright) frame, fx = fy = F, c = S / 2."""
         fr = self.frame(t_ns)
-        v, u = np.mgrid[0:self.S, 0:self.S] + 0.5
-        cam = np.stack([(u - self.S / 2) / self.F, (v - self.S / 2) / self.F, np.ones_like(u)], -1) * (fr.depth_mm[..., None] / 1000.0)
+        v, u = np.mgrid[0 : self.S, 0 : self.S] + 0.5
+        cam = np.stack([(u - self.S / 2) / self.F, (v - self.S / 2) / self.F, np.ones_like(u)], -1) * (
+            fr.depth_mm[..., None] / 1000.0
+        )
         return cam @ fr.T_scene_camera[:3, :3].T + fr.T_scene_camera[:3, 3]
 
 
@@ -178,7 +192,15 @@ def test_earlier_output_is_kept_unless_overwrite(tmp_path):
     with pytest.raises(FileExistsError, match="already holds an import"):
         write_sequence(seq, out, WINDOW_CONF)
     write_sequence(seq, out, WINDOW_CONF.model_copy(update={"windows": 1}), overwrite=True)
-    assert sorted(p.name for p in out.iterdir()) == ["adt.json", "depth", "images", "instances.json", "masks", "notes.txt", "transforms.json"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "adt.json",
+        "depth",
+        "images",
+        "instances.json",
+        "masks",
+        "notes.txt",
+        "transforms.json",
+    ]
     assert len(read_bundle(out)["doc"]["frames"]) == 4
 
 
@@ -186,7 +208,9 @@ def test_too_few_frames_per_window_is_refused_with_the_counts(tmp_path):
     seq = FakeSequence(tmp_path / "seq")
     with pytest.raises(ADTError) as err:
         write_sequence(seq, tmp_path / "out", WINDOW_CONF.model_copy(update={"windows": 3}))
-    assert str(err.value) == (f"{seq.path}: 3 windows of [1, 1, 2] frames after sampling one every 0.5 s (8 RGB frames have "
-                              "depth, segmentation and pose, over 1.750 s); a capture needs at least 2 frames: lower "
-                              "interval_s or use fewer windows")
+    assert str(err.value) == (
+        f"{seq.path}: 3 windows of [1, 1, 2] frames after sampling one every 0.5 s (8 RGB frames have "
+        "depth, segmentation and pose, over 1.750 s); a capture needs at least 2 frames: lower "
+        "interval_s or use fewer windows"
+    )
     assert not (tmp_path / "out").exists()

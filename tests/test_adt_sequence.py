@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.stages import geometry, segmentation
-from prose.io.adt import ADTError, import_adt
-from prose.io.capture import load_capture, sample_by_time
 from prose.cli import main
 from prose.config import CaptureConfig, GeometryConfig, SegmentationConfig
+from prose.io.adt import import_adt
+from prose.io.adt_sequence import ADTError
+from prose.io.capture import load_capture, sample_by_time
+from prose.stages import geometry, segmentation
 from tests.adt_bundles import project, read_bundle, world_points
 
 
@@ -142,7 +143,14 @@ def test_images_are_rectified_pinhole_512(adt):
     _, out, b = adt
     doc = b["doc"]
     assert b["rgb"].shape[1:] == (512, 512, 3)
-    assert (doc["w"], doc["h"], doc["fl_x"], doc["fl_y"], doc["cx"], doc["cy"]) == (512, 512, 256.0, 256.0, 256.0, 256.0)
+    assert (doc["w"], doc["h"], doc["fl_x"], doc["fl_y"], doc["cx"], doc["cy"]) == (
+        512,
+        512,
+        256.0,
+        256.0,
+        256.0,
+        256.0,
+    )
     assert doc["camera_model"] == "PINHOLE" and doc["metric"] is True
     # A 90 degree pinhole stays inside the fisheye's image circle: no black border anywhere.
     assert (b["rgb"].max(-1) > 0).mean() > 0.999
@@ -159,7 +167,9 @@ def test_poses_are_rigid_and_match_the_trajectory(adt):
     assert np.array_equal(b["c2w"][:, 3], np.tile([0, 0, 0, 1.0], (len(R), 1)))
     # Oracle: trajectory row x the library's own upright linear camera (rotate_camera_calib_cw90deg).
     fisheye = create_vrs_data_provider(str(seq / "video.vrs")).get_device_calibration().get_camera_calib("camera-rgb")
-    linear = calibration.get_linear_camera_calibration(512, 512, 256.0, "camera-rgb", fisheye.get_transform_device_camera())
+    linear = calibration.get_linear_camera_calibration(
+        512, 512, 256.0, "camera-rgb", fisheye.get_transform_device_camera()
+    )
     T_device_upright = calibration.rotate_camera_calib_cw90deg(linear).get_transform_device_camera().to_matrix()
     times, poses, _ = trajectory(seq)
     for f, frame in enumerate(b["doc"]["frames"]):
@@ -186,13 +196,16 @@ def test_depth_is_metric_and_plausible(adt):
 
 
 def raw_gt_image(seq: Path, name: str, t_ns: int) -> np.ndarray:
-    """The fisheye ground-truth image rendered for the RGB camera nearest t_ns in depth_images.vrs / segmentations.vrs."""
+    """The fisheye ground-truth image rendered for the RGB camera nearest t_ns in depth_images.vrs /
+    segmentations.vrs."""
     from projectaria_tools.core.data_provider import create_vrs_data_provider
     from projectaria_tools.core.sensor_data import TimeDomain, TimeQueryOptions
 
     vrs = create_vrs_data_provider(str(seq / name))
     (stream,) = [s for s in vrs.get_all_streams() if vrs.get_image_configuration(s).description == "214-1"]
-    return vrs.get_image_data_by_time_ns(stream, t_ns, TimeDomain.DEVICE_TIME, TimeQueryOptions.CLOSEST)[0].to_numpy_array()
+    return vrs.get_image_data_by_time_ns(stream, t_ns, TimeDomain.DEVICE_TIME, TimeQueryOptions.CLOSEST)[
+        0
+    ].to_numpy_array()
 
 
 def test_depth_and_masks_are_nearest_samples_of_the_fisheye_frames(adt):
@@ -202,7 +215,9 @@ def test_depth_and_masks_are_nearest_samples_of_the_fisheye_frames(adt):
 
     seq, _, b = adt
     fisheye = create_vrs_data_provider(str(seq / "video.vrs")).get_device_calibration().get_camera_calib("camera-rgb")
-    linear = calibration.get_linear_camera_calibration(512, 512, 256.0, "camera-rgb", fisheye.get_transform_device_camera())
+    linear = calibration.get_linear_camera_calibration(
+        512, 512, 256.0, "camera-rgb", fisheye.get_transform_device_camera()
+    )
     to_bundle = {info["adt_id"]: int(bid) for bid, info in b["adt"]["instances"].items()}
     rng = np.random.default_rng(0)
     for f, frame in enumerate(b["doc"]["frames"]):

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.eval import baselines, bench, bench_report
-from prose.eval.baselines import available, run_baseline
 from prose import cli
 from prose.config import CaptureConfig, ConfigError
+from prose.eval import baselines, bench, bench_report
+from prose.eval.baselines import available, run_baseline
 from prose.eval.metrics import pair_error
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.capture import load_capture
@@ -27,18 +27,32 @@ TINY = '{"n_frames": 4, "width": 128, "height": 96}'
 @pytest.mark.slow
 def test_bench_on_one_tiny_pair_writes_tables_json_and_plots(tmp_path, capsys):
     out = tmp_path / "b"
-    assert cli.main(["bench", "--pairs", "1", "--seed", "5", "--out", str(out), "--synth-options", TINY,
-                 "--methods", "prose-appearance,fpfh_ransac,teaser_fpfh"]) == 0
+    argv = "bench --pairs 1 --seed 5 --methods prose-appearance,fpfh_ransac,teaser_fpfh".split()
+    assert cli.main([*argv, "--out", str(out), "--synth-options", TINY]) == 0
     doc = json.loads((out / "bench.json").read_text())
     assert doc["suite"] == "default" and doc["levels"] == ["default"]
     assert doc["methods"]["prose-appearance"]["available"] and doc["methods"]["fpfh_ransac"]["available"]
     [pair] = doc["pairs"]
     assert pair["id"] == "default/5" and pair["synth"] == json.loads(TINY)
-    assert set(pair["prepare"]["timings_s"]) == {"render", "reference_load", "reference_geometry",
-                                                "source_load", "source_geometry"}
+    assert set(pair["prepare"]["timings_s"]) == {
+        "render",
+        "reference_load",
+        "reference_geometry",
+        "source_load",
+        "source_geometry",
+    }
     prose = pair["methods"]["prose-appearance"]
-    assert list(prose["timings_s"]) == ["decode", "geometry", "segmentation", "fusion", "correspondence", "registration"]
-    assert all(v >= 0 for v in prose["timings_s"].values()) and prose["total_s"] >= sum(prose["timings_s"].values()) - 0.05
+    assert list(prose["timings_s"]) == [
+        "decode",
+        "geometry",
+        "segmentation",
+        "fusion",
+        "correspondence",
+        "registration",
+    ]
+    assert (
+        all(v >= 0 for v in prose["timings_s"].values()) and prose["total_s"] >= sum(prose["timings_s"].values()) - 0.05
+    )
     assert prose["peak_rss_mb"] > 50
     c = prose["correspondence"]
     assert c["n_correct"] <= min(c["n_predicted"], c["n_gt"])
@@ -61,27 +75,49 @@ def test_bench_on_one_tiny_pair_writes_tables_json_and_plots(tmp_path, capsys):
 
 
 def _row(registered: bool, valid: bool = True, **extra) -> dict:
-    row = {"valid": valid, "registered": registered, "rre_deg": 1.0 if registered else 40.0,
-           "rte_m": 0.05 if registered else 2.0, "reason": None if valid else "ambiguous",
-           "timings_s": {"registration": 2.0}, "total_s": 3.0, "peak_rss_mb": 100.0}
+    row = {
+        "valid": valid,
+        "registered": registered,
+        "rre_deg": 1.0 if registered else 40.0,
+        "rte_m": 0.05 if registered else 2.0,
+        "reason": None if valid else "ambiguous",
+        "timings_s": {"registration": 2.0},
+        "total_s": 3.0,
+        "peak_rss_mb": 100.0,
+    }
     row.update(extra)
     return row
 
 
 def _record(level: str, seed: int, prose: dict, base: dict, axis=None, synth=None) -> dict:
-    return {"id": f"{level}/{seed}", "level": level, "axis": axis, "seed": seed, "kind": "synthetic",
-            "synth": synth or {}, "methods": {"prose-appearance": prose, "fpfh_ransac": base}}
+    return {
+        "id": f"{level}/{seed}",
+        "level": level,
+        "axis": axis,
+        "seed": seed,
+        "kind": "synthetic",
+        "synth": synth or {},
+        "methods": {"prose-appearance": prose, "fpfh_ransac": base},
+    }
 
 
 def test_report_counts_failures_and_lists_pairs_to_explain(tmp_path):
-    corr = {"correspondence": {"n_predicted": 4, "n_gt": 2, "n_correct": 1},
-            "correspondence_selected": {"n_predicted": 1, "n_gt": 2, "n_correct": 1}}
+    corr = {
+        "correspondence": {"n_predicted": 4, "n_gt": 2, "n_correct": 1},
+        "correspondence_selected": {"n_predicted": 1, "n_gt": 2, "n_correct": 1},
+    }
     records = [
         _record("default", 1, _row(True, **corr), _row(False)),
         _record("default", 2, _row(False, valid=False, **corr), _row(True)),
-        _record("overlap-30", 1, {**bench._failed(RuntimeError("boom")), **corr}, _row(False), "overlap", {"overlap": 0.3}),
+        _record(
+            "overlap-30", 1, {**bench._failed(RuntimeError("boom")), **corr}, _row(False), "overlap", {"overlap": 0.3}
+        ),
     ]
-    status = {"prose-appearance": None, "fpfh_ransac": None, "teaser_fpfh": "Python module teaserpp_python not installed"}
+    status = {
+        "prose-appearance": None,
+        "fpfh_ransac": None,
+        "teaser_fpfh": "Python module teaserpp_python not installed",
+    }
     report = bench.build_report(records, status, "graded")
     s = report["summary"]["default"]["prose-appearance"]
     assert (s["pairs"], s["RR"], s["VR"]) == (2, 0.5, 0.5)
@@ -105,11 +141,14 @@ def test_report_counts_failures_and_lists_pairs_to_explain(tmp_path):
 def test_suites_render_the_same_seeds_at_every_level(tmp_path):
     pairs = bench.synthetic_pairs(bench.SUITES["graded"], 7, 2, tmp_path, {"n_frames": 10})
     assert len(pairs) == 2 * len(bench.SUITES["graded"])
-    assert [p["seed"] for p in pairs[:len(bench.SUITES["graded"])]] == [7] * len(bench.SUITES["graded"])
+    assert [p["seed"] for p in pairs[: len(bench.SUITES["graded"])]] == [7] * len(bench.SUITES["graded"])
     first = {p["level"]: p for p in pairs if p["seed"] == 7}
     assert first["overlap-30"]["synth"] == {"overlap": 0.3, "n_frames": 10}
     assert first["default"]["synth"] == {"n_frames": 10}
-    assert {p["level"] for p in bench.synthetic_pairs(bench.SUITES["scale"], 0, 1, tmp_path, {})} == {"scale-0.5", "scale-2"}
+    assert {p["level"] for p in bench.synthetic_pairs(bench.SUITES["scale"], 0, 1, tmp_path, {})} == {
+        "scale-0.5",
+        "scale-2",
+    }
 
 
 def test_unrunnable_methods_say_why(monkeypatch):
@@ -129,19 +168,32 @@ def test_adt_pairs_read_pair_json(tmp_path):
     data, out = tmp_path / "adt", tmp_path / "out"
     (data / "seq1").mkdir(parents=True)
     # The layout `prose import-adt` writes: windows plus a pairs list.
-    (data / "seq1" / "pair.json").write_text(json.dumps({"version": 1, "windows": [], "pairs": [
-        {"reference": "window_00", "source": "window_01", "T_ref_src": T.tolist(), "shared_instances": [1]},
-        {"reference": "window_00", "source": "window_02", "T_ref_src": np.eye(4).tolist()}]}))
+    (data / "seq1" / "pair.json").write_text(
+        json.dumps(
+            {
+                "version": 1,
+                "windows": [],
+                "pairs": [
+                    {"reference": "window_00", "source": "window_01", "T_ref_src": T.tolist(), "shared_instances": [1]},
+                    {"reference": "window_00", "source": "window_02", "T_ref_src": np.eye(4).tolist()},
+                ],
+            }
+        )
+    )
     p, q = bench.adt_pairs(data, out)
     assert p["id"] == "adt/seq1/window_00-window_01" and p["kind"] == "adt" and p["level"] == "adt"
     assert p["reference"] == str(data / "seq1" / "window_00") and p["T_ref_src"] == T.tolist()
     assert p["dir"] == str(out / "pairs" / "adt-000") and q["dir"] == str(out / "pairs" / "adt-001")
     (data / "seq2").mkdir()
-    (data / "seq2" / "pair.json").write_text(json.dumps({"reference": "a", "source": "b", "T_ref_src": [[1, 0], [0, 1]]}))
+    (data / "seq2" / "pair.json").write_text(
+        json.dumps({"reference": "a", "source": "b", "T_ref_src": [[1, 0], [0, 1]]})
+    )
     with pytest.raises(ConfigError, match=r"seq2/pair.json: T_ref_src must be 4x4, got shape \(2, 2\)"):
         bench.adt_pairs(data, out)
     (data / "seq2" / "pair.json").write_text(json.dumps({"pairs": [{"reference": "a"}]}))
-    with pytest.raises(ConfigError, match="seq2/pair.json: not a pair description .*expected pairs of reference, source and T_ref_src"):
+    with pytest.raises(
+        ConfigError, match="seq2/pair.json: not a pair description .*expected pairs of reference, source and T_ref_src"
+    ):
         bench.adt_pairs(data, out)
     (data / "empty").mkdir()
     with pytest.raises(ConfigError, match="no pair.json found"):
@@ -152,8 +204,9 @@ def test_adt_pairs_read_pair_json(tmp_path):
 
 def test_adt_source_is_put_in_a_frame_of_its_own(tmp_path):
     gt = render_pair(tmp_path / "seq", 3, SynthConfig(n_frames=2, width=32, height=24))
-    (tmp_path / "seq" / "pair.json").write_text(json.dumps({"pairs": [
-        {"reference": "reference", "source": "source", "T_ref_src": gt["T_ref_src"]}]}))
+    (tmp_path / "seq" / "pair.json").write_text(
+        json.dumps({"pairs": [{"reference": "reference", "source": "source", "T_ref_src": gt["T_ref_src"]}]})
+    )
     [pair] = bench.adt_pairs(tmp_path / "seq", tmp_path / "out")
     prepared = bench.prepare_pair(pair, None, None)
     G = bench.random_frame(pair["seed"])

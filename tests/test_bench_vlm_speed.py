@@ -20,10 +20,16 @@ def q(name, kind, *after):
 
 
 def test_longest_chain_follows_what_each_query_waited_for():
-    queries = [q("bin-0", "bin"), q("bin-1", "bin"), q("cross-bin", "cross_bin", "bin-0", "bin-1"),
-               q("s-a", "verify_same", "bin-0"), q("d-a", "verify_different", "s-a"),
-               q("s-b", "verify_same", "cross-bin"), q("d-b", "verify_different", "s-b"),
-               q("s-c", "verify_same", "bin-1")]
+    queries = [
+        q("bin-0", "bin"),
+        q("bin-1", "bin"),
+        q("cross-bin", "cross_bin", "bin-0", "bin-1"),
+        q("s-a", "verify_same", "bin-0"),
+        q("d-a", "verify_different", "s-a"),
+        q("s-b", "verify_same", "cross-bin"),
+        q("d-b", "verify_different", "s-b"),
+        q("s-c", "verify_same", "bin-1"),
+    ]
     assert bench.longest_chain(queries) == ["bin", "cross_bin", "verify_same", "verify_different"]
     assert bench.longest_chain(queries[:1] + queries[3:5]) == ["bin", "verify_same", "verify_different"]
     assert bench.longest_chain(queries[:2]) == ["bin"]
@@ -46,10 +52,14 @@ def test_short_run_prints_every_kind_and_the_verdict_of_its_numbers(capsys):
     # 9 candidates each asked both questions.
     for kind, n in (("bins", 5), ("cross_bin", 1), ("verify_same", 9), ("verify_different", 9)):
         assert re.search(rf"^  {kind} +{n} queries  0 failed  first sent ", out, re.M), kind
-    assert "requests 24 (0 retried); longest chain of dependent requests: 4 (bin -> cross_bin -> verify_same -> verify_different)" in out
+    assert (
+        "requests 24 (0 retried); longest chain of dependent requests: 4 (bin -> cross_bin -> verify_same -> "
+        "verify_different)" in out
+    )
     render = float(re.search(r"^rendering ([\d.]+) s", out, re.M).group(1))
-    total, bound, outcome, margin = re.search(r"^total ([\d.]+) s; bound 4 L \+ rendering = ([\d.]+) s: (PASS|FAIL) by ([\d.]+) s$",
-                                              out, re.M).groups()
+    total, bound, outcome, margin = re.search(
+        r"^total ([\d.]+) s; bound 4 L \+ rendering = ([\d.]+) s: (PASS|FAIL) by ([\d.]+) s$", out, re.M
+    ).groups()
     total, bound, margin = float(total), float(bound), float(margin)
     assert bound == pytest.approx(0.8 + render, abs=0.006)  # rendering is printed to 10 ms
     assert margin == pytest.approx(abs(bound - total), abs=0.0016)  # three printed roundings

@@ -11,10 +11,11 @@ from typing import Any
 
 import pytest
 
-from prose.io.capture import copy_capped, load_capture, probe_capture
 from prose.config import CaptureConfig
+from prose.io.capture import copy_capped, load_capture, probe_capture
 from tests.capture_bundles import fails, write_bundle, zip_dir
-from tests.capture_bundles import bundle, system_tmp  # noqa: F401 (pytest fixtures; system_tmp is autouse)
+
+pytestmark = pytest.mark.usefixtures("system_tmp")  # tempfile is left empty after every test
 
 
 # --------------------------------------------------------------------------- refusals: archives
@@ -39,10 +40,12 @@ def symlink_entry(name: str) -> zipfile.ZipInfo:
 
 @pytest.mark.parametrize(
     ("entry", "problem"),
-    [("../evil.txt", r"entry '\.\./evil\.txt' escapes the archive"),
-     ("/tmp/evil.txt", r"entry '/tmp/evil\.txt' escapes the archive"),
-     ("images/..\\..\\evil.txt", "escapes the archive"),
-     (symlink_entry("images/evil.txt"), "is a symbolic link")],
+    [
+        ("../evil.txt", r"entry '\.\./evil\.txt' escapes the archive"),
+        ("/tmp/evil.txt", r"entry '/tmp/evil\.txt' escapes the archive"),
+        ("images/..\\..\\evil.txt", "escapes the archive"),
+        (symlink_entry("images/evil.txt"), "is a symbolic link"),
+    ],
     ids=["dotdot", "absolute", "backslash-dotdot", "symlink"],
 )
 def test_hostile_zip_refused_before_extracting(tmp_path: Path, system_tmp: Path, entry: Any, problem: str) -> None:

@@ -10,17 +10,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from prose.io.capture import load_capture, probe_capture
 from prose.config import CaptureConfig
-from tests.capture_bundles import (
-    edit,
-    fails,
-    pose_gl,
-    rgb,
-    write_bundle,
-    write_json,
-)
-from tests.capture_bundles import bundle, system_tmp  # noqa: F401 (pytest fixtures; system_tmp is autouse)
+from prose.io.capture import load_capture, probe_capture
+from tests.capture_bundles import edit, fails, pose_gl, rgb, write_bundle, write_json
+
+pytestmark = pytest.mark.usefixtures("system_tmp")  # tempfile is left empty after every test
 
 
 # --------------------------------------------------------------------------- refusals: transforms.json
@@ -35,6 +29,7 @@ def test_missing_intrinsics(bundle: Path) -> None:
 def test_non_finite_pose(bundle: Path) -> None:
     def nan_pose(doc: dict[str, Any]) -> None:
         doc["frames"][2]["transform_matrix"][0][3] = float("nan")  # json.dumps writes NaN
+
     edit(bundle, nan_pose)
     with fails("room/transforms.json", r"frames\[2\] .*transform_matrix has non-finite values"):
         load_capture(bundle)
@@ -42,9 +37,11 @@ def test_non_finite_pose(bundle: Path) -> None:
 
 @pytest.mark.parametrize(
     ("matrix", "problem"),
-    [(np.diag([1.1, 1.0, 1.0, 1.0]), r"R\^T R - I"),
-     (np.diag([-1.0, 1.0, 1.0, 1.0]), r"det\(R\) = -1"),
-     (np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0.5, 1.0]]), "last row")],
+    [
+        (np.diag([1.1, 1.0, 1.0, 1.0]), r"R\^T R - I"),
+        (np.diag([-1.0, 1.0, 1.0, 1.0]), r"det\(R\) = -1"),
+        (np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0.5, 1.0]]), "last row"),
+    ],
     ids=["scaled", "reflection", "last-row"],
 )
 def test_non_rigid_pose(bundle: Path, matrix: np.ndarray, problem: str) -> None:
@@ -63,16 +60,26 @@ def test_nearly_rigid_pose_snapped(bundle: Path) -> None:
 
 @pytest.mark.parametrize(
     ("text", "problem"),
-    [("{not json", r"not valid JSON \(.* line 1"),
-     ("[1, 2]", "top level must be a JSON object, not array"),
-     ('{"fl_x": 1}', "no 'frames' list"),
-     ('{"frames": {}}', "'frames' must be an array, not object"),
-     ('{"frames": []}', "'frames' is empty"),
-     ('{"frames": [1, 2]}', r"frames\[0\] must be an object, not number"),
-     ('{"frames": [{"transform_matrix": []}]}', r"frames\[0\] has no file_path"),
-     ('{"frames": [{"file_path": 3}]}', r"frames\[0\]\.file_path must be a non-empty string, not number")],
-    ids=["not-json", "array", "no-frames", "frames-object", "frames-empty", "frame-number", "no-file-path",
-         "file-path-number"],
+    [
+        ("{not json", r"not valid JSON \(.* line 1"),
+        ("[1, 2]", "top level must be a JSON object, not array"),
+        ('{"fl_x": 1}', "no 'frames' list"),
+        ('{"frames": {}}', "'frames' must be an array, not object"),
+        ('{"frames": []}', "'frames' is empty"),
+        ('{"frames": [1, 2]}', r"frames\[0\] must be an object, not number"),
+        ('{"frames": [{"transform_matrix": []}]}', r"frames\[0\] has no file_path"),
+        ('{"frames": [{"file_path": 3}]}', r"frames\[0\]\.file_path must be a non-empty string, not number"),
+    ],
+    ids=[
+        "not-json",
+        "array",
+        "no-frames",
+        "frames-object",
+        "frames-empty",
+        "frame-number",
+        "no-file-path",
+        "file-path-number",
+    ],
 )
 def test_malformed_transforms(bundle: Path, text: str, problem: str) -> None:
     (bundle / "transforms.json").write_text(text)
@@ -82,21 +89,36 @@ def test_malformed_transforms(bundle: Path, text: str, problem: str) -> None:
 
 @pytest.mark.parametrize(
     ("change", "problem"),
-    [(lambda d: d["frames"][0].update(transform_matrix="eye"), "transform_matrix must be a 4x4 array"),
-     (lambda d: d["frames"][0].update(transform_matrix=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]), "must be a 4x4 array"),
-     (lambda d: d["frames"][0].pop("transform_matrix"), "transform_matrix must be a 4x4 array"),
-     (lambda d: d.update(fl_x="500"), "fl_x must be a number, not string"),
-     (lambda d: d.update(fl_y=-3), "fl_y must be positive"),
-     (lambda d: d.update(w=31.5), "w must be a positive whole number"),
-     (lambda d: d["frames"][0].update(timestamp="noon"), "timestamp must be a number"),
-     (lambda d: d.update(depth_unit_scale_factor=0), "depth_unit_scale_factor must be positive"),
-     (lambda d: d.update(metric="yes"), "metric must be true or false"),
-     (lambda d: d.update(camera_model="OPENCV_FISHEYE"), "camera_model 'OPENCV_FISHEYE' is not supported"),
-     (lambda d: d.update(camera_model="OPENCV", k1=0.1, p1=0.0), r"non-zero distortion \(k1\)"),
-     (lambda d: d["frames"][0].update(file_path="../outside.png"), "points outside the bundle"),
-     (lambda d: d["frames"][0].update(file_path="/etc/passwd"), "points outside the bundle")],
-    ids=["pose-string", "pose-3x3", "pose-missing", "fl-string", "fl-negative", "w-fraction", "timestamp-string",
-         "scale-zero", "metric-string", "fisheye", "distortion", "dotdot-path", "absolute-path"],
+    [
+        (lambda d: d["frames"][0].update(transform_matrix="eye"), "transform_matrix must be a 4x4 array"),
+        (lambda d: d["frames"][0].update(transform_matrix=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]), "must be a 4x4 array"),
+        (lambda d: d["frames"][0].pop("transform_matrix"), "transform_matrix must be a 4x4 array"),
+        (lambda d: d.update(fl_x="500"), "fl_x must be a number, not string"),
+        (lambda d: d.update(fl_y=-3), "fl_y must be positive"),
+        (lambda d: d.update(w=31.5), "w must be a positive whole number"),
+        (lambda d: d["frames"][0].update(timestamp="noon"), "timestamp must be a number"),
+        (lambda d: d.update(depth_unit_scale_factor=0), "depth_unit_scale_factor must be positive"),
+        (lambda d: d.update(metric="yes"), "metric must be true or false"),
+        (lambda d: d.update(camera_model="OPENCV_FISHEYE"), "camera_model 'OPENCV_FISHEYE' is not supported"),
+        (lambda d: d.update(camera_model="OPENCV", k1=0.1, p1=0.0), r"non-zero distortion \(k1\)"),
+        (lambda d: d["frames"][0].update(file_path="../outside.png"), "points outside the bundle"),
+        (lambda d: d["frames"][0].update(file_path="/etc/passwd"), "points outside the bundle"),
+    ],
+    ids=[
+        "pose-string",
+        "pose-3x3",
+        "pose-missing",
+        "fl-string",
+        "fl-negative",
+        "w-fraction",
+        "timestamp-string",
+        "scale-zero",
+        "metric-string",
+        "fisheye",
+        "distortion",
+        "dotdot-path",
+        "absolute-path",
+    ],
 )
 def test_wrong_types_and_values(bundle: Path, change, problem: str) -> None:
     edit(bundle, change)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from prose.config import CaptureConfig
 from prose.io.capture import (
     GL_TO_CV,
     Capture,
@@ -19,23 +20,9 @@ from prose.io.capture import (
     probe_capture,
     sample_by_time,
 )
-from prose.config import CaptureConfig
-from tests.capture_bundles import (
-    CX,
-    CY,
-    FX,
-    FY,
-    H,
-    W,
-    depth_mm,
-    edit,
-    fails,
-    pose_gl,
-    rgb,
-    write_bundle,
-    zip_dir,
-)
-from tests.capture_bundles import bundle, system_tmp  # noqa: F401 (pytest fixtures; system_tmp is autouse)
+from tests.capture_bundles import CX, CY, FX, FY, H, W, depth_mm, edit, fails, pose_gl, rgb, write_bundle, zip_dir
+
+pytestmark = pytest.mark.usefixtures("system_tmp")  # tempfile is left empty after every test
 
 
 # --------------------------------------------------------------------------- successful loads
@@ -93,8 +80,7 @@ def test_gl_to_cv_camera_looks_forward_along_plus_z(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("depth", "top", "scale"),
-    [("png", {}, 0.001), ("png", {"depth_unit_scale_factor": 0.0001}, 0.0001),
-     ("tiff", {}, 0.001), ("npy", {}, 0.001)],
+    [("png", {}, 0.001), ("png", {"depth_unit_scale_factor": 0.0001}, 0.0001), ("tiff", {}, 0.001), ("npy", {}, 0.001)],
     ids=["png-default-mm", "png-custom-factor", "float-tiff-metres", "npy-metres"],
 )
 def test_depth_units(tmp_path: Path, depth: str, top: dict[str, Any], scale: float) -> None:
@@ -126,6 +112,7 @@ def test_intrinsics_only_per_frame(bundle: Path) -> None:
         values = {k: doc.pop(k) for k in ("fl_x", "fl_y", "cx", "cy", "w", "h")}
         for frame in doc["frames"]:
             frame.update(values)
+
     edit(bundle, move)
     check_room(load_capture(bundle))
 

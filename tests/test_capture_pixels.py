@@ -10,15 +10,9 @@ import pytest
 from PIL import Image
 
 from prose.io.capture import load_capture, probe_capture
-from tests.capture_bundles import (
-    H,
-    W,
-    edit,
-    fails,
-    rgb,
-    write_bundle,
-)
-from tests.capture_bundles import bundle, system_tmp  # noqa: F401 (pytest fixtures; system_tmp is autouse)
+from tests.capture_bundles import H, W, edit, fails, rgb, write_bundle
+
+pytestmark = pytest.mark.usefixtures("system_tmp")  # tempfile is left empty after every test
 
 
 # --------------------------------------------------------------------------- refusals: files and pixels

@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prose.io.capture import load_capture, probe_capture
 from prose.config import CaptureConfig
+from prose.io.capture import load_capture, probe_capture
 from tests.capture_bundles import H, W, fails
-from tests.capture_bundles import system_tmp  # noqa: F401 (autouse pytest fixture)
+
+pytestmark = pytest.mark.usefixtures("system_tmp")  # tempfile is left empty after every test
 
 
 # --------------------------------------------------------------------------- video

@@ -21,8 +21,10 @@ ROOT = Path(__file__).resolve().parents[1]
 def declared_commands() -> list[EntryPoint]:
     """The ``prose.commands`` entry points pyproject.toml declares (what an install registers)."""
     doc = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    return [EntryPoint(name, value, cli.COMMANDS_GROUP)
-            for name, value in doc["project"]["entry-points"][cli.COMMANDS_GROUP].items()]
+    return [
+        EntryPoint(name, value, cli.COMMANDS_GROUP)
+        for name, value in doc["project"]["entry-points"][cli.COMMANDS_GROUP].items()
+    ]
 
 
 def env_with_commands(env: dict, tmp_path: Path) -> dict:
@@ -35,8 +37,9 @@ def env_with_commands(env: dict, tmp_path: Path) -> dict:
     info = tmp_path / "site" / "prose_commands_stand_in-0.dist-info"
     info.mkdir(parents=True)
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: prose-commands-stand-in\nVersion: 0\n")
-    (info / "entry_points.txt").write_text(f"[{cli.COMMANDS_GROUP}]\n" + "".join(
-        f"{ep.name} = {ep.value}\n" for ep in declared_commands()))
+    (info / "entry_points.txt").write_text(
+        f"[{cli.COMMANDS_GROUP}]\n" + "".join(f"{ep.name} = {ep.value}\n" for ep in declared_commands())
+    )
     return {**env, "PYTHONPATH": os.pathsep.join(filter(None, [env.get("PYTHONPATH"), str(info.parent)]))}
 
 
@@ -90,7 +93,8 @@ def test_the_cli_finds_the_installed_entry_points(monkeypatch):
 
 def test_prose_lists_serve_and_worker(tmp_path):
     env = env_with_commands({**os.environ, "PYTHONPATH": str(ROOT)}, tmp_path)
-    out = subprocess.run([sys.executable, "-m", "prose.cli", "worker", "--help"], env=env, capture_output=True,
-                         text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "prose.cli", "worker", "--help"], env=env, capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("usage: prose worker [-h] [--queues QUEUES] [--name NAME]")

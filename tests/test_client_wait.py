@@ -17,7 +17,9 @@ def test_returns_once_the_url_answers_200():
 def test_a_process_that_exits_ends_the_wait_with_its_code():
     proc = subprocess.Popen([sys.executable, "-c", "raise SystemExit(3)"])
     proc.wait(10)
-    with pytest.raises(ServiceUnavailable, match="exited with code 3 before GET http://127.0.0.1:.*/healthz answered 200"):
+    with pytest.raises(
+        ServiceUnavailable, match="exited with code 3 before GET http://127.0.0.1:.*/healthz answered 200"
+    ):
         wait_until_up(f"http://127.0.0.1:{free_port()}", "/healthz", proc, timeout_s=5.0)
 
 

@@ -59,15 +59,21 @@ def test_foundation_preset_is_refused_at_start_on_a_machine_without_gpu_or_weigh
     from prose import chain
 
     conf = build_config(preset="foundation")
-    assert (conf.geometry.backend, conf.listing.backend, conf.segmentation.backend, conf.matcher.backend) == \
-        ("vggt", "vlm", "sam3", "vlm")
+    assert (conf.geometry.backend, conf.listing.backend, conf.segmentation.backend, conf.matcher.backend) == (
+        "vggt",
+        "vlm",
+        "sam3",
+        "vlm",
+    )
     paths = {"reference": tmp_path / "ref", "source": tmp_path / "src"}
-    monkeypatch.setattr(chain, "probe_capture", lambda path, c: types.SimpleNamespace(
-        kind="bundle", has_depth=True, has_masks=False))
+    monkeypatch.setattr(
+        chain, "probe_capture", lambda path, c: types.SimpleNamespace(kind="bundle", has_depth=True, has_masks=False)
+    )
     with pytest.raises(ConfigError, match=r"segmentation\.sam3\.(model|device)"):
         chain.check(conf, paths)
-    monkeypatch.setattr(chain, "probe_capture", lambda path, c: types.SimpleNamespace(
-        kind="video", has_depth=False, has_masks=False))
+    monkeypatch.setattr(
+        chain, "probe_capture", lambda path, c: types.SimpleNamespace(kind="video", has_depth=False, has_masks=False)
+    )
     with pytest.raises(ConfigError, match=r"geometry\.model\.(weights|device)"):
         chain.check(conf, paths)
 
@@ -85,19 +91,33 @@ def test_method_registration_preset_is_method_md_section_6():
     assert reg.min_score == 0.08
     default = RegistrationConfig()
     changed = {k for k, v in reg.model_dump().items() if v != getattr(default, k)}
-    assert changed == {"ransac_confidence", "early_exit_score", "vote_on", "gravity_hypotheses", "icp", "refine",
-                       "min_margin", "fallback_below_score", "min_score"}
+    assert changed == {
+        "ransac_confidence",
+        "early_exit_score",
+        "vote_on",
+        "gravity_hypotheses",
+        "icp",
+        "refine",
+        "min_margin",
+        "fallback_below_score",
+        "min_score",
+    }
     # Nothing outside registration changes.
-    assert build_config(preset="method-registration").model_dump(exclude={"registration"}) == \
-        PipelineConfig().model_dump(exclude={"registration"})
+    assert build_config(preset="method-registration").model_dump(
+        exclude={"registration"}
+    ) == PipelineConfig().model_dump(exclude={"registration"})
 
 
 def test_paper_preset_is_the_foundation_chain_with_method_registration():
     paper, foundation = build_config(preset="paper"), build_config(preset="foundation")
     assert paper.registration == build_config(preset="method-registration").registration
     assert paper.model_dump(exclude={"registration"}) == foundation.model_dump(exclude={"registration"})
-    assert (paper.geometry.backend, paper.listing.backend, paper.segmentation.backend, paper.matcher.backend) == \
-        ("vggt", "vlm", "sam3", "vlm")
+    assert (paper.geometry.backend, paper.listing.backend, paper.segmentation.backend, paper.matcher.backend) == (
+        "vggt",
+        "vlm",
+        "sam3",
+        "vlm",
+    )
     assert PRESETS["paper"] == {**PRESETS["foundation"], **PRESETS["method-registration"]}  # disjoint sections
 
 

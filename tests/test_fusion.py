@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.stages import fusion
 from prose.config import FusionConfig
+from prose.stages import fusion
 from prose.stages.fusion import knn_edges, near_duplicates, pca_obb, voxel_majority
 from tests.helpers import box_surface, geometry_from_points, segmentation_from_rows
 
@@ -57,8 +57,10 @@ def test_absorption_threshold_is_half(id0_from, absorbed):
     -> smaller id). Instance 1 loses (0.5 - id0_from) / 0.5 of its points: 60 %, 50 %, 40 %."""
     pts = patch()
     x = pts[:, 0]
-    rows = [rows_for(len(pts), [(np.flatnonzero(x >= id0_from), 0)]),
-            rows_for(len(pts), [(np.flatnonzero(x < 0.5), 1)])]
+    rows = [
+        rows_for(len(pts), [(np.flatnonzero(x >= id0_from), 0)]),
+        rows_for(len(pts), [(np.flatnonzero(x < 0.5), 1)]),
+    ]
     out = run(pts, rows)
     assert (len(out.graph.nodes) == 1) == absorbed
     assert out.stats["absorbed"] == (1 if absorbed else 0)
@@ -92,8 +94,8 @@ def _dup_inputs(offset_z):
 
 
 def test_near_duplicates_chamfer_gate():
-    assert near_duplicates(*_dup_inputs(0.02), CONF) == [(0, 1)]   # 2 cm apart: same object
-    assert near_duplicates(*_dup_inputs(0.045), CONF) == []        # 4.5 cm apart: Chamfer > 3 cm
+    assert near_duplicates(*_dup_inputs(0.02), CONF) == [(0, 1)]  # 2 cm apart: same object
+    assert near_duplicates(*_dup_inputs(0.045), CONF) == []  # 4.5 cm apart: Chamfer > 3 cm
 
 
 def test_near_duplicates_containment_gate():
@@ -122,8 +124,11 @@ def test_voxel_majority_weighted_with_ties_to_smaller_id():
 def test_nodes_frames_best_frame_and_labels():
     pts, a, b = two_objects()
     half_b = b[: len(b) // 2]
-    rows = [rows_for(len(pts), [(a, 0), (half_b, 1)]), rows_for(len(pts), [(a, 0), (b, 1)]),
-            rows_for(len(pts), [(a, 0)])]
+    rows = [
+        rows_for(len(pts), [(a, 0), (half_b, 1)]),
+        rows_for(len(pts), [(a, 0), (b, 1)]),
+        rows_for(len(pts), [(a, 0)]),
+    ]
     seg = segmentation_from_rows(rows, {0: "table", 1: "box"})
     out = fusion.run(CONF, geometry_from_points(pts, 3), seg)
     by_label = {n.label: n for n in out.graph.nodes}

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.stages import geometry
-from prose.io.capture import Capture, CaptureError
 from prose.config import GeometryConfig
 from prose.gravity import camera_down, estimate_up
+from prose.io.capture import Capture, CaptureError
+from prose.stages import geometry
 from prose.stages.geometry import backproject, voxel_downsample
 from tests.helpers import box_surface
 
@@ -39,9 +39,17 @@ def plane_depth(c2w: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarra
 
 def capture_of(depths, poses, gravity=None) -> Capture:
     f = len(depths)
-    return Capture(name="t", path="mem://t", kind="bundle", images=np.full((f, H, W, 3), 100, np.uint8),
-                   frame_names=[str(i) for i in range(f)], depths=np.asarray(depths, np.float32),
-                   intrinsics=np.tile(K, (f, 1, 1)), cam_to_world=np.asarray(poses), gravity=gravity)
+    return Capture(
+        name="t",
+        path="mem://t",
+        kind="bundle",
+        images=np.full((f, H, W, 3), 100, np.uint8),
+        frame_names=[str(i) for i in range(f)],
+        depths=np.asarray(depths, np.float32),
+        intrinsics=np.tile(K, (f, 1, 1)),
+        cam_to_world=np.asarray(poses),
+        gravity=gravity,
+    )
 
 
 def test_backprojection_uses_pixel_centres_and_poses():
@@ -57,10 +65,13 @@ def test_backprojection_uses_pixel_centres_and_poses():
 
 
 def test_index_round_trip_and_invalid_pixels():
-    poses = [look_at(np.array([0, -2.0, 1.0]), np.array([0, 0, 0.0])), look_at(np.array([1.0, -2, 1]), np.array([0, 0, 0.0]))]
+    poses = [
+        look_at(np.array([0, -2.0, 1.0]), np.array([0, 0, 0.0])),
+        look_at(np.array([1.0, -2, 1]), np.array([0, 0, 0.0])),
+    ]
     depths = np.stack([plane_depth(p, np.array([0, 0, 1.0]), 0.0) for p in poses]).astype(np.float32)
-    depths[0, :3, :] = 0.0           # dropouts
-    depths[1, 5, 7] = np.nan         # non-finite
+    depths[0, :3, :] = 0.0  # dropouts
+    depths[1, 5, 7] = np.nan  # non-finite
     geo = geometry.run(GeometryConfig(), capture_of(depths, poses, gravity=np.array([0, 0, -1.0])))
     assert geo.pixel_to_point.shape == (2 * H * W,)
     valid = geo.pixel_to_point >= 0
@@ -145,7 +156,9 @@ def test_gravity_estimate_survives_one_sided_pitch():
     rng = np.random.default_rng(5)
     pts = room_points(rng)
     fwd = np.array([np.cos(np.radians(30)), 0, -np.sin(np.radians(30))])
-    poses = np.array([look_at(np.array([0.5 + 0.1 * i, 2.0, 1.6]), np.array([0.5 + 0.1 * i, 2.0, 1.6]) + fwd) for i in range(8)])
+    poses = np.array(
+        [look_at(np.array([0.5 + 0.1 * i, 2.0, 1.6]), np.array([0.5 + 0.1 * i, 2.0, 1.6]) + fwd) for i in range(8)]
+    )
     prior = -camera_down(poses)
     assert np.degrees(np.arccos(prior @ [0, 0, 1])) > 20
     up, _ = estimate_up(pts.astype(np.float32), poses)

@@ -23,7 +23,9 @@ def test_bundle_gravity_gives_up_unless_estimation_is_asked_for():
 def test_no_gravity_is_estimated_or_refused_by_mode():
     up, source = up_axis(None, FEW_POINTS, LEVEL, "auto")
     assert source == "camera" and np.allclose(up, [0, 0, 1])
-    with pytest.raises(CaptureError, match=r"^room-7: geometry.gravity='bundle' but the capture has no gravity vector$"):
+    with pytest.raises(
+        CaptureError, match=r"^room-7: geometry.gravity='bundle' but the capture has no gravity vector$"
+    ):
         up_axis(None, FEW_POINTS, LEVEL, "bundle", "room-7")
 
 

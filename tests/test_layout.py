@@ -106,22 +106,32 @@ def test_no_import_cycle():
 
 
 def test_layers_point_one_way():
-    wrong = [f"{name} imports {target} (line {line})" for name, edges in GRAPH.items() for target, line, _ in edges
-             if target.split(".")[0] != name.split(".")[0]
-             and target.split(".")[0] not in ALLOWED[name.split(".")[0]]]
+    wrong = [
+        f"{name} imports {target} (line {line})"
+        for name, edges in GRAPH.items()
+        for target, line, _ in edges
+        if target.split(".")[0] != name.split(".")[0] and target.split(".")[0] not in ALLOWED[name.split(".")[0]]
+    ]
     assert wrong == []
 
 
 def test_runtime_code_imports_no_evaluation_module():
-    wrong = [f"{name} imports {target} (line {line})" for name, edges in GRAPH.items() for target, line, _ in edges
-             if name.startswith("prose.") and not name.startswith(EVALUATION) and name not in TOOLING
-             and target.startswith(EVALUATION)]
+    wrong = [
+        f"{name} imports {target} (line {line})"
+        for name, edges in GRAPH.items()
+        for target, line, _ in edges
+        if name.startswith("prose.")
+        and not name.startswith(EVALUATION)
+        and name not in TOOLING
+        and target.startswith(EVALUATION)
+    ]
     assert wrong == []
 
 
 def test_no_function_local_import_of_the_project():
-    local = [f"{name}:{line} imports {target}" for name, edges in GRAPH.items() for target, line, inside in edges
-             if inside]
+    local = [
+        f"{name}:{line} imports {target}" for name, edges in GRAPH.items() for target, line, inside in edges if inside
+    ]
     assert local == []
 
 

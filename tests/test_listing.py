@@ -1,21 +1,29 @@
 """Object listing (method.md §2): frame choice, batching, names, prompt, and full runs against a
 fake OpenAI-compatible server."""
 
-import types
 import io
 import json
+import types
 
 import numpy as np
 import pytest
 from PIL import Image as PILImage
 
-from prose.stages import listing
-
 from prose import chain
-from prose.io.capture import Capture
 from prose.config import ConfigError, ListingConfig, VLMConfig, build_config
-from prose.stages.listing import (PROMPT_ADDITIONS, Listing, ListingError, build_prompt, merge_names, normalize_name,
-                           select_frames, sharpness, split_batches)
+from prose.io.capture import Capture
+from prose.stages import listing
+from prose.stages.listing import (
+    PROMPT_ADDITIONS,
+    Listing,
+    ListingError,
+    build_prompt,
+    merge_names,
+    normalize_name,
+    select_frames,
+    sharpness,
+    split_batches,
+)
 from tests.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 
 
@@ -58,23 +66,52 @@ def test_split_batches_interleaved_and_balanced():
         split_batches([1], 0)
 
 
-@pytest.mark.parametrize("raw, name", [
-    ("Chair", "chair"), ("  Coffee   Tables ", "coffee table"), ("couches", "couch"), ("boxes", "box"),
-    ("shelves", "shelf"), ("bookshelves", "bookshelf"), ("glasses", "glasses"), ("wine glass", "wine glass"),
-    ("mattresses", "mattress"), ("mattress", "mattress"), ("batteries", "battery"), ("dishes", "dish"),
-    ("knives", "knife"), ("gloves", "glove"), ("shoes", "shoe"), ("potatoes", "potato"), ("cactus", "cactus"),
-    ("people", "person"), ("chests of drawers", "chest of drawers"), ("2 chairs", "chair"), ("the lamps", "lamp"),
-    ("a pair of scissors", "scissors"), ("Cushion (red)", "cushion"), ('"bed"', "bed"), ("'rug'.", "rug"), ("TVs", "tv"),
-    ("floor_lamp", "floor lamp"), ("bus", "bus"), ("vases", "vase"), ("", ""), ("the", ""),
-])
+@pytest.mark.parametrize(
+    "raw, name",
+    [
+        ("Chair", "chair"),
+        ("  Coffee   Tables ", "coffee table"),
+        ("couches", "couch"),
+        ("boxes", "box"),
+        ("shelves", "shelf"),
+        ("bookshelves", "bookshelf"),
+        ("glasses", "glasses"),
+        ("wine glass", "wine glass"),
+        ("mattresses", "mattress"),
+        ("mattress", "mattress"),
+        ("batteries", "battery"),
+        ("dishes", "dish"),
+        ("knives", "knife"),
+        ("gloves", "glove"),
+        ("shoes", "shoe"),
+        ("potatoes", "potato"),
+        ("cactus", "cactus"),
+        ("people", "person"),
+        ("chests of drawers", "chest of drawers"),
+        ("2 chairs", "chair"),
+        ("the lamps", "lamp"),
+        ("a pair of scissors", "scissors"),
+        ("Cushion (red)", "cushion"),
+        ('"bed"', "bed"),
+        ("'rug'.", "rug"),
+        ("TVs", "tv"),
+        ("floor_lamp", "floor lamp"),
+        ("bus", "bus"),
+        ("vases", "vase"),
+        ("", ""),
+        ("the", ""),
+    ],
+)
 def test_normalize_name(raw, name):
     assert normalize_name(raw) == name
 
 
 def test_merge_orders_by_agreement_then_first_mention_and_removes_structure():
-    batches = [["Sofa", "lamp", "Walls", "sofas", "brick wall", "person"],
-               ["table", "lamp", "Hands", "ceiling light"],
-               ["plant", "table", "lamp", "floor"]]
+    batches = [
+        ["Sofa", "lamp", "Walls", "sofas", "brick wall", "person"],
+        ["table", "lamp", "Hands", "ceiling light"],
+        ["plant", "table", "lamp", "floor"],
+    ]
     names, dropped = merge_names(batches, 20, ListingConfig().excluded_classes)
     assert names == ["lamp", "table", "sofa", "ceiling light", "plant"]
     assert dropped == [{"name": n, "why": "structural"} for n in ("wall", "brick wall", "person", "hand", "floor")]
@@ -95,11 +132,14 @@ def test_prompt_switches_each_remove_their_paragraph():
         without = build_prompt(ListingConfig(**{key: False}), 8)
         assert without.split("\n\n") == [p for p in paragraphs if p != text]
     bare = build_prompt(ListingConfig(**{k: False for k in PROMPT_ADDITIONS}, max_objects=12), 3)
-    assert bare.split("\n\n") == [paragraphs[0].replace("8 images", "3 images"), "List at most 12 objects. " +
-                                  paragraphs[-1].split(". ", 1)[1]]
+    assert bare.split("\n\n") == [
+        paragraphs[0].replace("8 images", "3 images"),
+        "List at most 12 objects. " + paragraphs[-1].split(". ", 1)[1],
+    ]
 
 
 # -- runs against the fake server ---------------------------------------------------------------
+
 
 def coded_capture(n: int = 6) -> Capture:
     """``n`` textured frames; frame i carries its index as the red level of a 16x16 corner block."""
@@ -107,8 +147,9 @@ def coded_capture(n: int = 6) -> Capture:
     images = np.stack([textured(rng, 30) for _ in range(n)])
     for i in range(n):
         images[i, :16, :16] = (15 + 25 * i, 0, 0)
-    return Capture(name="reference", path="memory", kind="images", images=images,
-                   frame_names=[f"{i:03d}.jpg" for i in range(n)])
+    return Capture(
+        name="reference", path="memory", kind="images", images=images, frame_names=[f"{i:03d}.jpg" for i in range(n)]
+    )
 
 
 def first_frame(req) -> int:
@@ -152,7 +193,10 @@ def test_full_run_batches_retries_and_reports_failures(tmp_path):
     assert b1["calls"][1]["value"] == ["chair", "lamp"] and b1["calls"][1]["model"] == "lister"
     assert [f["batch"] for f in result.failures] == [2, 3]
     assert result.failures[0]["frames"] == [2, 6]
-    assert "failed after 2 attempt(s): HTTP 500" in result.failures[0]["error"] and "model crashed" in result.failures[0]["error"]
+    assert (
+        "failed after 2 attempt(s): HTTP 500" in result.failures[0]["error"]
+        and "model crashed" in result.failures[0]["error"]
+    )
     assert result.failures[1]["error"].startswith("unusable answer: no JSON value found")
     assert {"name": "wall", "why": "structural"} in result.dropped
     assert result.server == server.base_url + "/chat/completions" and result.model == "lister"
@@ -164,7 +208,9 @@ def test_full_run_batches_retries_and_reports_failures(tmp_path):
 
 def test_batch_size_is_bounded_by_the_config_and_one_batch_keeps_mention_order():
     with FakeOpenAI(lambda req: '["Sofa", "lamps", "bookcase"]') as server:
-        result = listing.run(ListingConfig(backend="vlm", frames=3, batch_size=4), vlm_conf(server.base_url), coded_capture(6))
+        result = listing.run(
+            ListingConfig(backend="vlm", frames=3, batch_size=4), vlm_conf(server.base_url), coded_capture(6)
+        )
     assert len(server.received) == 1 and len(message_images(server.received[0].json)) == 3
     assert result.names == ["sofa", "lamp", "bookcase"] and result.failures == []
 
@@ -172,13 +218,19 @@ def test_batch_size_is_bounded_by_the_config_and_one_batch_keeps_mention_order()
 def test_no_usable_list_fails_naming_server_model_and_last_error():
     with FakeOpenAI(lambda req: Reply(status=503, error="overloaded")) as server:
         with pytest.raises(ListingError) as info:
-            listing.run(ListingConfig(backend="vlm", frames=4, batch_size=2), vlm_conf(server.base_url), coded_capture(4))
+            listing.run(
+                ListingConfig(backend="vlm", frames=4, batch_size=2), vlm_conf(server.base_url), coded_capture(4)
+            )
     msg = str(info.value)
-    assert msg.startswith(f"listing of capture 'reference': the VLM at {server.base_url}/chat/completions (model lister) "
-                          "gave no usable object list in 2 batch(es); last error: VLM request to")
+    assert msg.startswith(
+        f"listing of capture 'reference': the VLM at {server.base_url}/chat/completions (model lister) "
+        "gave no usable object list in 2 batch(es); last error: VLM request to"
+    )
     assert "HTTP 503" in msg and "overloaded" in msg
     url = f"http://127.0.0.1:{free_port()}/v1"
-    with pytest.raises(ListingError, match=r"the VLM at http://127\.0\.0\.1:\d+/v1/chat/completions \(model lister\).*ConnectError"):
+    with pytest.raises(
+        ListingError, match=r"the VLM at http://127\.0\.0\.1:\d+/v1/chat/completions \(model lister\).*ConnectError"
+    ):
         listing.run(ListingConfig(backend="vlm", frames=2), vlm_conf(url), coded_capture(2))
     with FakeOpenAI(lambda req: '["walls", "Floor", "a person"]') as server:
         with pytest.raises(ListingError, match=r"listed no objects besides structure \(dropped: wall, floor, person\)"):
@@ -191,7 +243,9 @@ def test_pipeline_runs_listing_only_when_enabled(tmp_path, monkeypatch):
 
     monkeypatch.setattr(chain.geometry, "run", lambda conf, capture: Done())
     prompted = []  # the names each segmentation call was prompted with
-    monkeypatch.setattr(chain.segmentation, "run", lambda conf, capture, geo, names=None: prompted.append(names) or Done())
+    monkeypatch.setattr(
+        chain.segmentation, "run", lambda conf, capture, geo, names=None: prompted.append(names) or Done()
+    )
     monkeypatch.setattr(chain.fusion, "run", lambda conf, geo, seg: Done())
     capture = coded_capture(4)
     with FakeOpenAI(lambda req: '["desk", "monitor"]') as server:
@@ -205,5 +259,8 @@ def test_pipeline_runs_listing_only_when_enabled(tmp_path, monkeypatch):
 
 def test_sam3_without_listing_is_refused_before_any_stage(tmp_path):
     conf = build_config({"segmentation": {"backend": "sam3"}})
-    with pytest.raises(ConfigError, match=r"segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend is 'off'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend is 'off'",
+    ):
         chain.check(conf, {"reference": tmp_path / "never-read", "source": tmp_path / "never-read"})

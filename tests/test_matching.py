@@ -4,11 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from prose.stages import fusion
-
-from prose.stages import correspondence
-from prose.stages.correspondence import appearance
 from prose.config import FusionConfig, MatcherConfig
+from prose.stages import correspondence, fusion
+from prose.stages.correspondence import appearance
 from prose.stages.correspondence.correspondences import consistent_subset
 from tests.helpers import box_surface, geometry_from_points, segmentation_from_rows
 
@@ -18,8 +16,8 @@ OBJECTS = [
     ((3.0, 1.0, 0.75), (1.4, 0.8, 0.05), (120, 90, 50)),
     ((4.5, 3.0, 0.90), (0.4, 0.4, 1.8), (40, 60, 160)),
     ((0.8, 3.2, 0.25), (0.5, 0.5, 0.5), (40, 150, 60)),
-    ((2.0, 2.5, 0.45), (0.45, 0.45, 0.9), (200, 200, 200)),   # chair A
-    ((2.0, 3.6, 0.45), (0.45, 0.45, 0.9), (200, 200, 200)),   # chair B (identical)
+    ((2.0, 2.5, 0.45), (0.45, 0.45, 0.9), (200, 200, 200)),  # chair A
+    ((2.0, 3.6, 0.45), (0.45, 0.45, 0.9), (200, 200, 200)),  # chair B (identical)
 ]
 
 
@@ -27,7 +25,10 @@ def consistent(out):
     return [(m.reference_node, m.source_node) for m in out.matches if m.consistent]
 
 
-def graph(objects, T=np.eye(4)):
+IDENTITY = np.eye(4)
+
+
+def graph(objects, T=IDENTITY):
     pts, cols, labels = [], [], []
     for i, (c, s, rgb) in enumerate(objects):
         p = box_surface(c, s, 0.03)
@@ -42,7 +43,7 @@ def graph(objects, T=np.eye(4)):
     return fusion.run(FusionConfig(), geo, seg).graph
 
 
-def centroid_index(g, centre, T=np.eye(4)):
+def centroid_index(g, centre, T=IDENTITY):
     target = T[:3, :3] @ np.asarray(centre) + T[:3, 3]
     return min(g.nodes, key=lambda n: np.linalg.norm(n.centroid - target)).id
 
@@ -59,7 +60,9 @@ def test_matches_static_objects_across_frames():
     ref, src = graph(OBJECTS), graph(OBJECTS, G)
     out = correspondence.run(MatcherConfig(), ref, src)
     sel = consistent(out)
-    assert [p for p in out.candidate_pairs[: len(sel)]] == sorted(sel, key=lambda p: -next(m.score for m in out.matches if (m.reference_node, m.source_node) == p))
+    assert [p for p in out.candidate_pairs[: len(sel)]] == sorted(
+        sel, key=lambda p: -next(m.score for m in out.matches if (m.reference_node, m.source_node) == p)
+    )
     truth = {centroid_index(ref, c): centroid_index(src, c, G) for c, _, _ in OBJECTS}
     assert len(sel) >= 5
     assert all(truth[r] == s for r, s in sel)
@@ -85,7 +88,9 @@ def test_removed_object_and_empty_graphs():
     out = correspondence.run(MatcherConfig(), ref, src)
     assert centroid_index(ref, OBJECTS[0][0]) not in [r for r, _ in consistent(out)]
     pts = box_surface((1, 1, 1), (1, 1, 1), 0.05)
-    nothing = fusion.run(FusionConfig(), geometry_from_points(pts, 1), segmentation_from_rows([np.full(len(pts), -1)])).graph
+    nothing = fusion.run(
+        FusionConfig(), geometry_from_points(pts, 1), segmentation_from_rows([np.full(len(pts), -1)])
+    ).graph
     assert nothing.nodes == [] and nothing.edges == []
     empty = correspondence.run(MatcherConfig(), ref, nothing)
     assert empty.matches == [] and empty.candidate_pairs == []
@@ -113,7 +118,9 @@ def test_metric_pair_is_matched_at_scale_one_without_search():
     assert "scale" not in out.info  # no search ran
     score, rows, cols, ok = appearance._assign(MatcherConfig(), ref, src, appearance.color_similarity(ref, src), 1.0)
     assert np.array_equal(score, appearance.appearance_scores(MatcherConfig(), ref, src))
-    assert pairs_and_flags(out) == sorted((ref.nodes[i].id, src.nodes[j].id, bool(k)) for i, j, k in zip(rows, cols, ok))
+    assert pairs_and_flags(out) == sorted(
+        (ref.nodes[i].id, src.nodes[j].id, bool(k)) for i, j, k in zip(rows, cols, ok)
+    )
 
 
 def test_scaled_copy_of_the_source_gives_the_same_pairs():

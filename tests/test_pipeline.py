@@ -8,13 +8,12 @@ import pytest
 
 from prose import chain, cli
 from prose.config import build_config
+from prose.eval.metrics import pair_error
 from prose.io.capture import Capture
 from prose.io.result import Result
 from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
-from prose.eval.metrics import pair_error
-from prose.stages.scene_graph import SceneGraph
 from prose.stages.segmentation import Segmentation
 
 pytestmark = pytest.mark.slow
@@ -30,8 +29,20 @@ def pair(tmp_path_factory):
 @pytest.fixture(scope="module")
 def registered(pair):
     result = pair / "result.json"
-    assert cli.main(["register", str(pair / "reference"), str(pair / "source"), "-o", str(result),
-                     "--artifacts", str(pair / "artifacts")]) == 0
+    assert (
+        cli.main(
+            [
+                "register",
+                str(pair / "reference"),
+                str(pair / "source"),
+                "-o",
+                str(result),
+                "--artifacts",
+                str(pair / "artifacts"),
+            ]
+        )
+        == 0
+    )
     return json.loads(result.read_text())
 
 
@@ -86,7 +97,13 @@ def stage_dirs(pair) -> dict:
 def test_artifacts_round_trip(pair, registered):
     art, dirs = pair / "artifacts", stage_dirs(pair)
     assert sorted(p.name for p in art.iterdir() if p.is_dir()) == [
-        "correspondence", "decode", "fusion", "geometry", "registration", "segmentation"]
+        "correspondence",
+        "decode",
+        "fusion",
+        "geometry",
+        "registration",
+        "segmentation",
+    ]
     assert all(d.is_dir() for d in dirs.values())
     capture = Capture.load(dirs[("decode", "reference")])
     geo = Geometry.load(dirs[("geometry", "reference")])
@@ -104,11 +121,13 @@ def test_artifacts_round_trip(pair, registered):
     assert len(graph.node_points(node.id)) == node.n_points
     corr = Correspondences.load(dirs[("correspondence", "pair")])
     assert {(m.reference_node, m.source_node) for m in corr.matches} == {
-        (c["reference_node"], c["source_node"]) for c in registered["correspondences"]}
+        (c["reference_node"], c["source_node"]) for c in registered["correspondences"]
+    }
     result = Result.load(art)  # the job folder's files, as the service's finalize writes them
     assert result.document == registered
     assert set(result.registration.supporting_pairs) == {
-        (c["reference_node"], c["source_node"]) for c in registered["correspondences"] if c["selected"]}
+        (c["reference_node"], c["source_node"]) for c in registered["correspondences"] if c["selected"]
+    }
     points, colors = result.clouds["reference"]
     assert points.shape == (len(geo.down_points), 3) and colors.dtype == np.uint8
 
@@ -116,8 +135,13 @@ def test_artifacts_round_trip(pair, registered):
 def test_artifacts_folder_is_reused_by_a_rerun(pair, registered, monkeypatch):
     """A second run on the same inputs and configuration loads every stage instead of computing
     it (the geometry, segmentation, fusion, matching and registration functions are not called)."""
-    for module, name in ((chain.geometry, "run"), (chain.segmentation, "run"), (chain.fusion, "run"),
-                         (chain.correspondence, "run"), (chain.registration, "register")):
+    for module, name in (
+        (chain.geometry, "run"),
+        (chain.segmentation, "run"),
+        (chain.fusion, "run"),
+        (chain.correspondence, "run"),
+        (chain.registration, "register"),
+    ):
         monkeypatch.setattr(module, name, lambda *a, **k: pytest.fail("a finished stage ran again"))
     again = chain.register_pair(build_config(), pair / "reference", pair / "source", artifacts=pair / "artifacts")
     assert again.document["transform"] == registered["transform"]
@@ -147,8 +171,12 @@ def test_bad_config_and_missing_input_exit_2(pair, tmp_path, capsys):
 
 def test_provided_masks_register_and_are_required(pair, tmp_path, capsys):
     out = tmp_path / "provided.json"
-    assert cli.main(["register", str(pair / "reference"), str(pair / "source"), "-o", str(out),
-                     "--preset", "provided-masks"]) == 0
+    assert (
+        cli.main(
+            ["register", str(pair / "reference"), str(pair / "source"), "-o", str(out), "--preset", "provided-masks"]
+        )
+        == 0
+    )
     doc = json.loads(out.read_text())
     gt = json.loads((pair / "gt.json").read_text())
     err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"])

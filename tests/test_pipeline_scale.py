@@ -5,12 +5,12 @@ search and Sim(3) registration, and the result document comes back in the captur
 import numpy as np
 import pytest
 
-from prose.stages import geometry
-from prose.io.capture import load_capture
+from prose.chain import register_pair
 from prose.config import build_config
 from prose.eval.metrics import pair_error
-from prose.chain import register_pair
 from prose.eval.synth import SynthConfig, render_pair
+from prose.io.capture import load_capture
+from prose.stages import geometry
 
 pytestmark = pytest.mark.slow
 
@@ -38,8 +38,16 @@ def test_rgbd_prior_puts_the_cameras_at_the_configured_height(pair):
     # The rendered cameras stand 1.4-1.7 m high: the factor undoes most of the 2x.
     assert 0.8 < geo.capture_scale * SCALE < 1.2
     # Depth and camera positions are scaled together: the same pixels, multiplied points.
-    plain = geometry.run(conf.model_copy(update={"model": conf.model.model_copy(update={"camera_height_m": None}),
-                                                 "max_depth_m": 100.0, "min_depth_m": 0.0}), src)
+    plain = geometry.run(
+        conf.model_copy(
+            update={
+                "model": conf.model.model_copy(update={"camera_height_m": None}),
+                "max_depth_m": 100.0,
+                "min_depth_m": 0.0,
+            }
+        ),
+        src,
+    )
     assert plain.info == {} and plain.capture_scale == 1.0
     wide = geometry.run(conf.model_copy(update={"max_depth_m": 100.0, "min_depth_m": 0.0}), src)
     assert np.array_equal(wide.point_pixel, plain.point_pixel)
@@ -58,8 +66,9 @@ def test_non_metric_pair_registers_end_to_end_with_its_scale(pair):
     doc = result.document
     assert result.correspondences.info["scale"]["estimated"]  # the matcher searched the scale
     assert doc["valid"] and doc["transform"]["scale_estimated"]
-    err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"],
-                     doc["transform"]["scale"])
+    err = pair_error(
+        np.asarray(doc["transform"]["matrix"]), np.asarray(gt["T_ref_src"]), doc["valid"], doc["transform"]["scale"]
+    )
     # Measured: scale 0.16 % off, RRE 0.08 deg, RTE 1.3 cm.
     assert doc["transform"]["scale"] * SCALE == pytest.approx(1.0, abs=0.02)
     assert err.registered and err.rre_deg < 1.0 and err.rte_m < 0.05, err
@@ -67,12 +76,21 @@ def test_non_metric_pair_registers_end_to_end_with_its_scale(pair):
     assert f == result.source.geometry.capture_scale != 1.0
     # The document's source scene graph is in the capture's own frame (the artifact's / f).
     node = result.source.fusion.graph.nodes[0]
-    np.testing.assert_allclose(np.asarray(doc["scene_graphs"]["source"]["nodes"][0]["centroid"]) * f, node.centroid, atol=1e-3)
+    np.testing.assert_allclose(
+        np.asarray(doc["scene_graphs"]["source"]["nodes"][0]["centroid"]) * f, node.centroid, atol=1e-3
+    )
     # Most selected correspondences are true pairs (their centroids agree under the truth).
     T_gt = np.asarray(gt["T_ref_src"])
     ref_nodes = {n["id"]: n for n in doc["scene_graphs"]["reference"]["nodes"]}
     src_nodes = {n["id"]: n for n in doc["scene_graphs"]["source"]["nodes"]}
     selected = [m for m in doc["correspondences"] if m["selected"]]
-    close = [np.linalg.norm(T_gt[:3, :3] @ src_nodes[m["source_node"]]["centroid"] + T_gt[:3, 3]
-                            - ref_nodes[m["reference_node"]]["centroid"]) < 0.3 for m in selected]
+    close = [
+        np.linalg.norm(
+            T_gt[:3, :3] @ src_nodes[m["source_node"]]["centroid"]
+            + T_gt[:3, 3]
+            - ref_nodes[m["reference_node"]]["centroid"]
+        )
+        < 0.3
+        for m in selected
+    ]
     assert len(selected) >= 3 and np.mean(close) >= 0.8, close

@@ -37,7 +37,9 @@ def test_fpfh_keypoint_subset_follows_the_seed():
 
 
 def test_descriptor_voxel_grows_by_steps_until_every_set_fits():
-    grid = np.stack(np.meshgrid(*[np.arange(10) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.05  # 1000 cells at 0.1
+    grid = (
+        np.stack(np.meshgrid(*[np.arange(10) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.05
+    )  # 1000 cells at 0.1
     assert descriptor_voxel([grid, grid[:10]], 0.1, 1000) == 0.1  # both fit already
     # The larger set decides, for both: 512 cells at 0.125, 343 at 0.156, 125 at 0.195.
     assert descriptor_voxel([grid[:10], grid], 0.1, 200) == pytest.approx(0.1 * 1.25**3, rel=1e-12)

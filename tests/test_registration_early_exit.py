@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from prose.eval.bench_registration import build_case
 from prose.config import RegistrationConfig
+from prose.eval.bench_registration import build_case
 from prose.eval.metrics import pair_error
 from prose.stages.registration.register import register
 

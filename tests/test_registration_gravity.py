@@ -25,7 +25,9 @@ def rre(A, B):
     return np.degrees(np.arccos(np.clip((np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2, -1, 1)))
 
 
-@pytest.mark.parametrize("a, b", [((0, 0, 1), (1, 0, 0)), ((0, 0, 1), (0, 0, 1)), ((0, 0, 1), (0, 0, -1)), ((1, 2, 3), (-3, 1, 0.5))])
+@pytest.mark.parametrize(
+    "a, b", [((0, 0, 1), (1, 0, 0)), ((0, 0, 1), (0, 0, 1)), ((0, 0, 1), (0, 0, -1)), ((1, 2, 3), (-3, 1, 0.5))]
+)
 def test_rotation_between(a, b):
     a, b = np.array(a, float) / np.linalg.norm(a), np.array(b, float) / np.linalg.norm(b)
     R = rotation_between(a, b)
@@ -44,10 +46,14 @@ def test_fit_yaw_translation_is_exact_on_exact_data():
 
 def chair(rng):
     """An asymmetric chair-like instance: seat, back, two legs."""
-    return np.concatenate([box_surface((0, 0, 0.45), (0.45, 0.45, 0.05), 0.02, rng),
-                           box_surface((0, 0.2, 0.75), (0.45, 0.05, 0.6), 0.02, rng),
-                           box_surface((-0.2, -0.2, 0.22), (0.04, 0.04, 0.44), 0.02, rng),
-                           box_surface((0.2, -0.2, 0.22), (0.04, 0.04, 0.44), 0.02, rng)])
+    return np.concatenate(
+        [
+            box_surface((0, 0, 0.45), (0.45, 0.45, 0.05), 0.02, rng),
+            box_surface((0, 0.2, 0.75), (0.45, 0.05, 0.6), 0.02, rng),
+            box_surface((-0.2, -0.2, 0.22), (0.04, 0.04, 0.44), 0.02, rng),
+            box_surface((0.2, -0.2, 0.22), (0.04, 0.04, 0.44), 0.02, rng),
+        ]
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -75,7 +81,9 @@ def test_gravity_pair_hypothesis_recovers_a_pair_seen_differently(seed):
 
 def test_icp_refine_closes_a_small_offset():
     rng = np.random.default_rng(3)
-    room = np.concatenate([box_surface((2, 2, 1.3), (4, 4, 2.6), 0.03, rng), chair(rng) + [1, 1, 0], chair(rng) + [3, 2.5, 0]])
+    room = np.concatenate(
+        [box_surface((2, 2, 1.3), (4, 4, 2.6), 0.03, rng), chair(rng) + [1, 1, 0], chair(rng) + [3, 2.5, 0]]
+    )
     truth = rigid(Rotation.from_euler("xyz", [10, -20, 95], degrees=True).as_matrix(), [1.0, -0.5, 0.3])
     src = apply(np.linalg.inv(truth), room)
     start = rigid(axis_rotation(np.array([0, 0, 1.0]), np.radians(2.5)), [0.05, -0.04, 0.02]) @ truth

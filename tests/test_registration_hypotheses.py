@@ -55,7 +55,9 @@ def test_search_order_is_pair_by_pair_fpfh_first_and_every_hypothesis_is_scored(
     clock = PhaseClock()
     conf = CONF.model_copy(update={"early_exit_score": None})
     scorer = voting_scorer(room.reference, room.source, room.reference_cloud, room.source_cloud, conf, clock)
-    search = make_hypotheses(room.reference, room.source, pairs, scorer, Support(pairs, room.reference, room.source, conf), conf)
+    search = make_hypotheses(
+        room.reference, room.source, pairs, scorer, Support(pairs, room.reference, room.source, conf), conf
+    )
     made = [(h.reference_node, h.kind) for h in search.hypotheses]
     assert made[0] == (3, "fpfh") and made.index((6, "fpfh")) > made.index((3, "gravity"))
     assert [p for p, _ in made] == sorted(p for p, _ in made) and not search.skipped
@@ -94,5 +96,7 @@ def test_no_or_one_correspondence_skips_the_pair_and_fails_with_a_reason(monkeyp
     result = run(room, [(6, 106)], conf)
     assert result.skipped == [((6, 106), f"{n} mutual FPFH correspondences (< 3)")]
     assert not result.valid and result.method == "none" and np.array_equal(result.transform, np.eye(4))
-    assert result.reason == ("none of the 1 matched pairs made a hypothesis (" + result.skipped[0][1] + "); "
-                             "full-cloud fallback found no consistent alignment (fewer than 3 consistent correspondences)")
+    assert result.reason == (
+        "none of the 1 matched pairs made a hypothesis (" + result.skipped[0][1] + "); "
+        "full-cloud fallback found no consistent alignment (fewer than 3 consistent correspondences)"
+    )

@@ -11,7 +11,13 @@ import numpy as np
 import pytest
 
 import prose.stages.registration.ransac as ransac
-from prose.stages.registration.ransac import kabsch, kabsch_batch, mutual_nearest, ransac_iterations_needed, ransac_rigid
+from prose.stages.registration.ransac import (
+    kabsch,
+    kabsch_batch,
+    mutual_nearest,
+    ransac_iterations_needed,
+    ransac_rigid,
+)
 from prose.transforms import similarity_scale, transform_points
 from tests.registration_scenes import assert_accurate, random_rigid, ransac_problem
 
@@ -140,8 +146,13 @@ def test_registration_is_bit_identical_for_1_and_2_threads():
     for threads in ("1", "2"):
         env = dict(os.environ, OMP_NUM_THREADS=threads, OPENBLAS_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
         env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(tests_dir), env.get("PYTHONPATH", "")])
-        out = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, os.path.dirname(tests_dir)], env=env, capture_output=True,
-                             text=True, timeout=300)
+        out = subprocess.run(
+            [sys.executable, "-c", _THREADS_SCRIPT, os.path.dirname(tests_dir)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert out.returncode == 0, out.stderr
         outputs.append(out.stdout.splitlines())
     assert len(outputs[0]) == 3 and outputs[0] == outputs[1]

@@ -85,7 +85,9 @@ def test_all_pairs_wrong_the_fallback_competes_and_wins(room):
 
 
 def test_degenerate_input_never_raises(room):
-    empty = run(Pair(room.reference, room.source, room.reference_cloud, np.zeros((0, 3), np.float32), room.T_gt), [(6, 106)])
+    empty = run(
+        Pair(room.reference, room.source, room.reference_cloud, np.zeros((0, 3), np.float32), room.T_gt), [(6, 106)]
+    )
     assert not empty.valid and "source_cloud is empty" in empty.reason
     no_points = SceneGraph(room.source.nodes, [], room.source.up, 0.0)  # nodes listed, no fused points
     result = register(room.reference, no_points, room.reference_cloud, room.source_cloud, [(6, 106)], CONF)

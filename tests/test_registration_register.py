@@ -13,8 +13,19 @@ from prose.config import RegistrationConfig
 from prose.stages.registration.register import register
 from prose.stages.registration.result import ARTIFACT, Registration
 from prose.stages.registration.scoring import inlier_ratio, voxel_downsample
-from tests.registration_scenes import (CLOUD_VOXEL, CONF, Pair, Placed, assert_accurate, correct_pairs, make_pair,
-                                       round_table, run, sample_box, with_extra_pair)
+from tests.registration_scenes import (
+    CLOUD_VOXEL,
+    CONF,
+    Pair,
+    Placed,
+    assert_accurate,
+    correct_pairs,
+    make_pair,
+    round_table,
+    run,
+    sample_box,
+    with_extra_pair,
+)
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +117,9 @@ def test_registration_saves_and_loads_itself(room, tmp_path):
 def test_method_exact_configuration_round_trip(room):
     """method.md §6 as published: FPFH hypotheses only, whole-cloud vote, no ICP."""
     method = RegistrationConfig(gravity_hypotheses=False, icp=False, vote_on="cloud", min_score=0.08)
-    result = register(room.reference, room.source, room.reference_cloud, room.source_cloud, [(3, 103), (6, 106)], method)
+    result = register(
+        room.reference, room.source, room.reference_cloud, room.source_cloud, [(3, 103), (6, 106)], method
+    )
     assert result.valid and result.method == "pairs" and not result.icp
     assert {h.kind for h in result.hypotheses} == {"fpfh"}
     assert_accurate(result.transform, room.T_gt)
@@ -147,7 +160,9 @@ def test_small_instances_under_50_points_do_not_break_registration(room):
     rng = np.random.default_rng(13)
     lamp = voxel_downsample(sample_box(rng, (2.4, 0.6, 0.0), (2.52, 0.72, 0.3), 250), CLOUD_VOXEL)
     assert CONF.min_instance_points <= len(lamp) < 50
-    pair = with_extra_pair(room, lamp, voxel_downsample(sample_box(rng, (2.4, 0.6, 0.0), (2.52, 0.72, 0.3), 250), CLOUD_VOXEL))
+    pair = with_extra_pair(
+        room, lamp, voxel_downsample(sample_box(rng, (2.4, 0.6, 0.0), (2.52, 0.72, 0.3), 250), CLOUD_VOXEL)
+    )
     result = run(pair, [(70, 170), (6, 106)])
     assert result.valid and result.winner == (6, 106)
     assert_accurate(result.transform, pair.T_gt)

@@ -9,16 +9,16 @@ pairs come from the ground-truth instance masks, not from the appearance matcher
 import numpy as np
 import pytest
 
-from prose.io.capture import load_capture
+import prose.stages.registration.register as registration
+from prose.chain import parse_capture, register_pair
 from prose.config import RegistrationConfig, build_config
 from prose.eval.metrics import pair_error
-from prose.chain import parse_capture, register_pair
-import prose.stages.registration.register as registration
+from prose.eval.synth import SynthConfig, render_pair
+from prose.io.capture import load_capture
+from prose.io.result import to_capture_frames
 from prose.stages.registration.register import register
 from prose.stages.registration.result import Registration
 from prose.stages.registration.scale import estimate_scale
-from prose.io.result import to_capture_frames
-from prose.eval.synth import SynthConfig, render_pair
 from tests.registration_scenes import correct_pairs, make_graph, make_pair, run_metric, similarity_errors
 
 # --------------------------------------------------------------------------- point-cloud scenes
@@ -35,7 +35,12 @@ def test_non_metric_source_recovers_scale_and_transform(scale):
     assert result.to_json()["scale"] == result.scale and result.to_json()["scale_estimated"] is True
     # Every hypothesis is reported for the original (unscaled) source.
     best = max(result.hypotheses, key=lambda h: h.score)
-    assert similarity_errors(Registration(best.transform, result.scale, True, None, "pairs", None, 0, [], []), pair.T_gt)[2] < 0.05
+    assert (
+        similarity_errors(Registration(best.transform, result.scale, True, None, "pairs", None, 0, [], []), pair.T_gt)[
+            2
+        ]
+        < 0.05
+    )
 
 
 def test_no_pairs_non_metric_scale_from_the_clouds_then_refined():
@@ -44,7 +49,9 @@ def test_no_pairs_non_metric_scale_from_the_clouds_then_refined():
     assert result.valid and result.method == "fallback" and result.scale_info["from"] == "clouds"
     assert abs(result.scale_info["initial"] * 2.0 - 1.0) > 0.02  # the cloud spreads are only a rough start ...
     rre, rte, scale_err = similarity_errors(result, pair.T_gt)
-    assert result.scale_info["refined"] == "scaled ICP" and scale_err < 0.005 and rre < 0.5 and rte < 0.02  # ... the scaled ICP fixes it
+    assert (
+        result.scale_info["refined"] == "scaled ICP" and scale_err < 0.005 and rre < 0.5 and rte < 0.02
+    )  # ... the scaled ICP fixes it
 
 
 def test_metric_pair_keeps_scale_exactly_one():
@@ -86,6 +93,7 @@ CONF = build_config({"segmentation": {"backend": "provided"}})
 
 def gt_pairs(ref, src, gt: dict) -> list[tuple[int, int]]:
     """(reference node, source node) of each static object, by majority of GT mask ids."""
+
     def owner(parsed):
         out = {}
         masks, fused = parsed.capture.masks.reshape(-1), parsed.fusion.label_maps.reshape(-1)
@@ -102,14 +110,23 @@ def gt_pairs(ref, src, gt: dict) -> list[tuple[int, int]]:
 @pytest.mark.parametrize("scale", [0.5, 0.75, 1.5, 2.0])
 def test_rendered_non_metric_pair_recovers_scale_and_transform(tmp_path, scale):
     gt = render_pair(tmp_path, 3, SynthConfig(**SMALL, source_scale=scale))
-    parsed = {role: parse_capture(CONF, load_capture(tmp_path / role, CONF.capture, name=role), role)
-              for role in ("reference", "source")}
+    parsed = {
+        role: parse_capture(CONF, load_capture(tmp_path / role, CONF.capture, name=role), role)
+        for role in ("reference", "source")
+    }
     ref, src = parsed["reference"], parsed["source"]
     assert ref.geometry.metric and not src.geometry.metric  # the bundle's flag reaches Geometry
     pairs = gt_pairs(ref, src, gt)
     assert len(pairs) >= 3
-    result = register(ref.fusion.graph, src.fusion.graph, ref.geometry.down_points, src.geometry.down_points, pairs,
-                      CONF.registration, metric=(ref.geometry.metric, src.geometry.metric))
+    result = register(
+        ref.fusion.graph,
+        src.fusion.graph,
+        ref.geometry.down_points,
+        src.geometry.down_points,
+        pairs,
+        CONF.registration,
+        metric=(ref.geometry.metric, src.geometry.metric),
+    )
     assert result.valid and result.scale_estimated
     # The registration is between the geometries; the source's is its capture x capture_scale.
     assert ref.geometry.capture_scale == 1.0 and 0.6 / scale < src.geometry.capture_scale < 1.4 / scale

@@ -51,10 +51,17 @@ def test_supporting_pairs_by_overlap_either_way(room):
 def test_vote_is_the_geometric_mean_of_the_ratios_it_names(room):
     clock = PhaseClock()
     both = voting_scorer(room.reference, room.source, room.reference_cloud, room.source_cloud, CONF, clock)
-    cloud = voting_scorer(room.reference, room.source, room.reference_cloud, room.source_cloud,
-                          RegistrationConfig(vote_on="cloud"), clock)
-    objects = voting_scorer(room.reference, room.source, room.reference_cloud, room.source_cloud,
-                            RegistrationConfig(vote_on="objects"), clock)
+    cloud = voting_scorer(
+        room.reference, room.source, room.reference_cloud, room.source_cloud, RegistrationConfig(vote_on="cloud"), clock
+    )
+    objects = voting_scorer(
+        room.reference,
+        room.source,
+        room.reference_cloud,
+        room.source_cloud,
+        RegistrationConfig(vote_on="objects"),
+        clock,
+    )
     parts = both.components(room.T_gt)
     assert set(parts) == {"objects", "cloud"} and set(cloud.components(room.T_gt)) == {"cloud"}
     assert parts["cloud"] == cloud(room.T_gt) and parts["objects"] == objects(room.T_gt)

@@ -8,11 +8,10 @@ import types
 import numpy as np
 import pytest
 
-from prose.stages import segmentation
+from prose.config import ConfigError, Sam3SegmentationConfig, SegmentationConfig
 from prose.io.capture import Capture
-from prose.config import ConfigError, PipelineConfig, Sam3SegmentationConfig, SegmentationConfig, build_config
 from prose.models import sam3 as sam3_model
-
+from prose.stages import segmentation
 
 # --------------------------------------------------------------------------- the transformers adapter
 
@@ -50,8 +49,12 @@ def stand_in_processor(mp):
         def __call__(self, text, return_tensors="pt", padding="max_length", max_length=32):
             ids = [1] + [2 + ord(c) % 90 for c in text][: max_length - 2] + [99]
             mask = [1] * len(ids) + [0] * (max_length - len(ids))
-            return BatchEncoding({"input_ids": torch.tensor([ids + [0] * (max_length - len(ids))]),
-                                  "attention_mask": torch.tensor([mask])})
+            return BatchEncoding(
+                {
+                    "input_ids": torch.tensor([ids + [0] * (max_length - len(ids))]),
+                    "attention_mask": torch.tensor([mask]),
+                }
+            )
 
     class VideoResize:
         def __init__(self, size):
@@ -75,7 +78,9 @@ def stand_in_processor(mp):
 
     if not hasattr(processing, "masks_to_boxes"):
         mp.setattr(processing, "masks_to_boxes", masks_to_boxes, raising=False)
-    mp.setattr(modeling, "cv_utils_kernel", False)  # the optional hub kernel (NMS, hole filling): never fetched in tests
+    mp.setattr(
+        modeling, "cv_utils_kernel", False
+    )  # the optional hub kernel (NMS, hole filling): never fetched in tests
     return types.SimpleNamespace(torch=torch, Processor=Processor, modeling=modeling)
 
 
@@ -83,8 +88,12 @@ def test_frame_masks_converts_processor_output():
     torch = pytest.importorskip("torch")
     masks = torch.zeros(2, 3, 4, dtype=torch.bool)
     masks[0, 0, 0] = masks[1, 2, 3] = True
-    processed = {"object_ids": torch.tensor([4, 9]), "scores": torch.tensor([0.25, 0.75], dtype=torch.bfloat16),
-                 "masks": masks, "prompt_to_obj_ids": {"table": [9], "chair": [4]}}
+    processed = {
+        "object_ids": torch.tensor([4, 9]),
+        "scores": torch.tensor([0.25, 0.75], dtype=torch.bfloat16),
+        "masks": masks,
+        "prompt_to_obj_ids": {"table": [9], "chair": [4]},
+    }
     fm = sam3_model.frame_masks(processed, 3, 4)
     assert fm.ids.tolist() == [4, 9] and fm.names == ["chair", "table"] and fm.scores.tolist() == [0.25, 0.75]
     assert fm.masks.dtype == bool and fm.masks.sum() == 2 and fm.masks[1, 2, 3]
@@ -92,8 +101,12 @@ def test_frame_masks_converts_processor_output():
         sam3_model.frame_masks(processed, 6, 4)
     with pytest.raises(ValueError, match=r"objects \[9\] without a prompt"):
         sam3_model.frame_masks({**processed, "prompt_to_obj_ids": {"chair": [4]}}, 3, 4)
-    empty = {"object_ids": torch.zeros(0, dtype=torch.int64), "scores": torch.zeros(0),
-             "masks": torch.zeros(0, 3, 4, dtype=torch.bool), "prompt_to_obj_ids": {}}
+    empty = {
+        "object_ids": torch.zeros(0, dtype=torch.int64),
+        "scores": torch.zeros(0),
+        "masks": torch.zeros(0, 3, 4, dtype=torch.bool),
+        "prompt_to_obj_ids": {},
+    }
     assert sam3_model.frame_masks(empty, 3, 4).masks.shape == (0, 3, 4)
     assert sam3_model.mask_logit_offset(0.5) == 0 and sam3_model.mask_logit_offset(0.8) == pytest.approx(np.log(4))
 
@@ -107,29 +120,121 @@ def scripted_model(lib, logits, scores, prompt_of, suppressed=()):
         inference_session.obj_id_to_prompt_id.update(prompt_of)
         for f in range(inference_session.num_frames):
             yield lib.modeling.Sam3VideoSegmentationOutput(
-                object_ids=sorted(logits), frame_idx=f,
+                object_ids=sorted(logits),
+                frame_idx=f,
                 obj_id_to_mask={i: torch.as_tensor(m, dtype=torch.float32)[None] for i, m in logits.items()},
-                obj_id_to_score=dict(scores), obj_id_to_tracker_score=dict(scores),
-                removed_obj_ids=set(), suppressed_obj_ids=set(suppressed))
+                obj_id_to_score=dict(scores),
+                obj_id_to_tracker_score=dict(scores),
+                removed_obj_ids=set(),
+                suppressed_obj_ids=set(suppressed),
+            )
+
     return types.SimpleNamespace(propagate_in_video_iterator=propagate_in_video_iterator)
 
 
 def test_adapter_mask_threshold_names_scores_on_library_outputs(sam3_lib):
-    left = np.where(np.arange(4) < 2, 2.0, -2.0)[None, :].repeat(4, 0)   # low-res 4x4: +2 | -2
-    logits = {0: left, 1: left.T.copy(), 2: left}                          # 1: top half; 2: suppressed
+    left = np.where(np.arange(4) < 2, 2.0, -2.0)[None, :].repeat(4, 0)  # low-res 4x4: +2 | -2
+    logits = {0: left, 1: left.T.copy(), 2: left}  # 1: top half; 2: suppressed
     model = scripted_model(sam3_lib, logits, {0: 0.9, 1: 0.6, 2: 0.95}, {0: 0, 1: 1, 2: 0}, suppressed={2})
     frames = np.zeros((2, 8, 8, 3), np.uint8)
     torch = sam3_lib.torch
-    loose = list(sam3_model.Sam3Video(model, sam3_lib.Processor(8), "cpu", torch.float32, 0.5).segment(frames, ["chair", "table"]))
-    strict = list(sam3_model.Sam3Video(model, sam3_lib.Processor(8), "cpu", torch.float32, 0.8).segment(frames, ["chair", "table"]))
+    loose = list(
+        sam3_model.Sam3Video(model, sam3_lib.Processor(8), "cpu", torch.float32, 0.5).segment(
+            frames, ["chair", "table"]
+        )
+    )
+    strict = list(
+        sam3_model.Sam3Video(model, sam3_lib.Processor(8), "cpu", torch.float32, 0.8).segment(
+            frames, ["chair", "table"]
+        )
+    )
     assert len(loose) == 2
     fm = loose[1]
-    assert fm.ids.tolist() == [0, 1] and fm.names == ["chair", "table"]     # 2 hidden by the library
+    assert fm.ids.tolist() == [0, 1] and fm.names == ["chair", "table"]  # 2 hidden by the library
     assert fm.scores.tolist() == pytest.approx([0.9, 0.6])
     # Bilinear x2: column 3 interpolates to +1 (p = 0.73), column 4 to -1.
     np.testing.assert_array_equal(fm.masks[0], np.arange(8)[None, :].repeat(8, 0) < 4)
     np.testing.assert_array_equal(fm.masks[1], np.arange(8)[:, None].repeat(8, 1) < 4)
-    np.testing.assert_array_equal(strict[1].masks[0], np.arange(8)[None, :].repeat(8, 0) < 3)   # p > 0.8 only
+    np.testing.assert_array_equal(strict[1].masks[0], np.arange(8)[None, :].repeat(8, 0) < 3)  # p > 0.8 only
+
+
+TINY_SIZE, TINY_HIDDEN = 56, 128
+TINY_SMALL = {"num_attention_heads": 2, "intermediate_size": 64}
+
+
+def _tiny_vision():
+    from transformers.models.sam3.configuration_sam3 import Sam3VisionConfig, Sam3ViTConfig
+
+    return Sam3VisionConfig(
+        fpn_hidden_size=TINY_HIDDEN,
+        backbone_config=Sam3ViTConfig(
+            hidden_size=32,
+            num_hidden_layers=2,
+            image_size=TINY_SIZE,
+            patch_size=14,
+            window_size=2,
+            global_attn_indexes=[1],
+            pretrain_image_size=TINY_SIZE,
+            **TINY_SMALL,
+        ),
+    )
+
+
+def _tiny_detector():
+    from transformers.models.sam3.configuration_sam3 import (
+        Sam3Config,
+        Sam3DETRDecoderConfig,
+        Sam3DETREncoderConfig,
+        Sam3GeometryEncoderConfig,
+        Sam3MaskDecoderConfig,
+    )
+
+    hidden, small = TINY_HIDDEN, TINY_SMALL
+    text = {
+        "vocab_size": 100,
+        "hidden_size": 32,
+        "projection_dim": 32,
+        "num_hidden_layers": 1,
+        "max_position_embeddings": 32,
+        "bos_token_id": 1,
+        "eos_token_id": 99,
+        "pad_token_id": 0,
+        **small,
+    }
+    return Sam3Config(
+        vision_config=_tiny_vision(),
+        text_config=text,
+        geometry_encoder_config=Sam3GeometryEncoderConfig(hidden_size=hidden, num_layers=1, **small),
+        detr_encoder_config=Sam3DETREncoderConfig(hidden_size=hidden, num_layers=1, **small),
+        detr_decoder_config=Sam3DETRDecoderConfig(hidden_size=hidden, num_layers=1, num_queries=2, **small),
+        mask_decoder_config=Sam3MaskDecoderConfig(hidden_size=hidden, num_upsampling_stages=2, num_attention_heads=2),
+    )
+
+
+def _tiny_tracker():
+    from transformers.models.sam3_tracker_video.configuration_sam3_tracker_video import (
+        Sam3TrackerVideoConfig,
+        Sam3TrackerVideoMaskDecoderConfig,
+        Sam3TrackerVideoPromptEncoderConfig,
+    )
+
+    hidden = TINY_HIDDEN
+    return Sam3TrackerVideoConfig(
+        vision_config=_tiny_vision(),
+        prompt_encoder_config=Sam3TrackerVideoPromptEncoderConfig(hidden_size=hidden),
+        mask_decoder_config=Sam3TrackerVideoMaskDecoderConfig(
+            hidden_size=hidden, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32
+        ),
+        memory_attention_hidden_size=hidden,
+        memory_attention_num_layers=1,
+        memory_attention_feed_forward_hidden_size=64,
+        memory_encoder_hidden_size=hidden,
+        memory_encoder_output_channels=64,
+        mask_downsampler_embed_dim=hidden,
+        memory_fuser_embed_dim=hidden,
+        memory_fuser_intermediate_dim=64,
+        memory_fuser_num_layers=1,
+    )
 
 
 def tiny_sam3_model(torch):
@@ -138,41 +243,20 @@ def tiny_sam3_model(torch):
     Sizes the library needs: tracker hidden size a multiple of (and larger than) the memory
     channels, which are 64 (the memory attention's key width is fixed at 64)."""
     from transformers import Sam3VideoConfig, Sam3VideoModel
-    from transformers.models.sam3.configuration_sam3 import (Sam3Config, Sam3DETRDecoderConfig, Sam3DETREncoderConfig,
-                                                             Sam3GeometryEncoderConfig, Sam3MaskDecoderConfig,
-                                                             Sam3VisionConfig, Sam3ViTConfig)
-    from transformers.models.sam3_tracker_video.configuration_sam3_tracker_video import (
-        Sam3TrackerVideoConfig, Sam3TrackerVideoMaskDecoderConfig, Sam3TrackerVideoPromptEncoderConfig)
 
-    size, hidden = 56, 128
-    small = {"num_attention_heads": 2, "intermediate_size": 64}
-
-    def vision():
-        return Sam3VisionConfig(fpn_hidden_size=hidden, backbone_config=Sam3ViTConfig(
-            hidden_size=32, num_hidden_layers=2, image_size=size, patch_size=14, window_size=2,
-            global_attn_indexes=[1], pretrain_image_size=size, **small))
-
-    detector = Sam3Config(
-        vision_config=vision(),
-        text_config={"vocab_size": 100, "hidden_size": 32, "projection_dim": 32, "num_hidden_layers": 1,
-                     "max_position_embeddings": 32, "bos_token_id": 1, "eos_token_id": 99, "pad_token_id": 0, **small},
-        geometry_encoder_config=Sam3GeometryEncoderConfig(hidden_size=hidden, num_layers=1, **small),
-        detr_encoder_config=Sam3DETREncoderConfig(hidden_size=hidden, num_layers=1, **small),
-        detr_decoder_config=Sam3DETRDecoderConfig(hidden_size=hidden, num_layers=1, num_queries=2, **small),
-        mask_decoder_config=Sam3MaskDecoderConfig(hidden_size=hidden, num_upsampling_stages=2, num_attention_heads=2))
-    tracker = Sam3TrackerVideoConfig(
-        vision_config=vision(), prompt_encoder_config=Sam3TrackerVideoPromptEncoderConfig(hidden_size=hidden),
-        mask_decoder_config=Sam3TrackerVideoMaskDecoderConfig(hidden_size=hidden, mlp_dim=64, num_attention_heads=2,
-                                                              iou_head_hidden_dim=32),
-        memory_attention_hidden_size=hidden, memory_attention_num_layers=1, memory_attention_feed_forward_hidden_size=64,
-        memory_encoder_hidden_size=hidden, memory_encoder_output_channels=64, mask_downsampler_embed_dim=hidden,
-        memory_fuser_embed_dim=hidden, memory_fuser_intermediate_dim=64, memory_fuser_num_layers=1)
     # Random weights score every query near 0.25: thresholds at 0 so that objects are found and tracked.
-    config = Sam3VideoConfig(detector_config=detector, tracker_config=tracker, low_res_mask_size=16, hotstart_delay=0,
-                             score_threshold_detection=0.0, new_det_thresh=0.0, max_num_objects=3)
-    config.image_size = size
+    config = Sam3VideoConfig(
+        detector_config=_tiny_detector(),
+        tracker_config=_tiny_tracker(),
+        low_res_mask_size=16,
+        hotstart_delay=0,
+        score_threshold_detection=0.0,
+        new_det_thresh=0.0,
+        max_num_objects=3,
+    )
+    config.image_size = TINY_SIZE
     torch.manual_seed(0)
-    return Sam3VideoModel(config).eval(), size
+    return Sam3VideoModel(config).eval(), TINY_SIZE
 
 
 def test_adapter_end_to_end_on_a_tiny_random_sam3(sam3_lib, monkeypatch, tmp_path):
@@ -190,15 +274,16 @@ def test_adapter_end_to_end_on_a_tiny_random_sam3(sam3_lib, monkeypatch, tmp_pat
     # The whole stage on that model: two windows of 2 frames sharing 1.
     monkeypatch.setattr(sam3_model, "load", lambda conf: adapter)
     cap = Capture(name="c", path="/x", kind="video", images=frames, frame_names=["0", "1", "2"])
-    conf = SegmentationConfig(backend="sam3", sam3={"device": "cpu", "dtype": "float32", "window_frames": 2,
-                                                    "window_overlap": 1})
+    conf = SegmentationConfig(
+        backend="sam3", sam3={"device": "cpu", "dtype": "float32", "window_frames": 2, "window_overlap": 1}
+    )
     seg = segmentation.run(conf, cap, None, names=["chair", "table"])
     assert seg.label_maps.shape == (3, 30, 40) and seg.label_maps.dtype == np.int32
     present = {int(i) for i in np.unique(seg.label_maps) if i >= 0}
     assert present and present == set(seg.names) == set(seg.scores)
     assert set(seg.names.values()) <= {"chair", "table"}
     assert [w["frames"] for w in seg.info["windows"]] == [[0, 2], [1, 3]]
-    assert seg.info["nms_kernel"] is False and seg.info["transformers"]     # the kernel is kept out of tests
+    assert seg.info["nms_kernel"] is False and seg.info["transformers"]  # the kernel is kept out of tests
     seg.save(tmp_path)
     assert json.loads((tmp_path / "segmentation.json").read_text())["backend"] == "sam3"
 
@@ -211,14 +296,24 @@ def test_load_reads_a_saved_checkpoint_and_applies_the_settings(sam3_lib, monkey
     torch = sam3_lib.torch
     model, size = tiny_sam3_model(torch)
     model.save_pretrained(tmp_path / "ckpt")
-    monkeypatch.setattr(sam3_model, "check_packages", lambda: None)   # torchvision is missing here (see sam3_lib)
-    monkeypatch.setattr(transformers, "Sam3VideoProcessor", types.SimpleNamespace(
-        from_pretrained=lambda source, **kw: sam3_lib.Processor(size)))
-    conf = Sam3SegmentationConfig(model=str(tmp_path / "ckpt"), device="cpu", dtype="float32", score_threshold=0.3,
-                                  new_object_threshold=0.4, max_objects=2, mask_threshold=0.6)
+    monkeypatch.setattr(sam3_model, "check_packages", lambda: None)  # torchvision is missing here (see sam3_lib)
+    monkeypatch.setattr(
+        transformers,
+        "Sam3VideoProcessor",
+        types.SimpleNamespace(from_pretrained=lambda source, **kw: sam3_lib.Processor(size)),
+    )
+    conf = Sam3SegmentationConfig(
+        model=str(tmp_path / "ckpt"),
+        device="cpu",
+        dtype="float32",
+        score_threshold=0.3,
+        new_object_threshold=0.4,
+        max_objects=2,
+        mask_threshold=0.6,
+    )
     sam3_model.load.cache_clear()
     loaded = sam3_model.load(conf)
-    assert sam3_model.load(conf) is loaded                                   # both captures share one model
+    assert sam3_model.load(conf) is loaded  # both captures share one model
     m = loaded.model
     assert (m.score_threshold_detection, m.new_det_thresh, m.max_num_objects) == (0.3, 0.4, 2)
     assert next(m.parameters()).dtype == torch.float32 and loaded.offset == pytest.approx(np.log(1.5))
@@ -229,8 +324,11 @@ def test_load_reads_a_saved_checkpoint_and_applies_the_settings(sam3_lib, monkey
     # A broken checkpoint fails in load, naming the setting.
     (tmp_path / "ckpt/model.safetensors").write_bytes(b"not a safetensors file")
     sam3_model.load.cache_clear()
-    with pytest.raises(ConfigError, match=r"segmentation.sam3.model='.*ckpt' could not be loaded \(.*\); check the "
-                                          r"checkpoint or set segmentation.sam3.model to another one"):
+    with pytest.raises(
+        ConfigError,
+        match=r"segmentation.sam3.model='.*ckpt' could not be loaded \(.*\); check the "
+        r"checkpoint or set segmentation.sam3.model to another one",
+    ):
         sam3_model.load(conf)
     sam3_model.load.cache_clear()
 
@@ -239,8 +337,11 @@ def test_adapter_streams_frames_without_leaking_inference_mode(sam3_lib):
     torch = sam3_lib.torch
     left = np.where(np.arange(4) < 2, 2.0, -2.0)[None, :].repeat(4, 0)
     model = scripted_model(sam3_lib, {0: left}, {0: 0.9}, {0: 0})
-    frames = iter(sam3_model.Sam3Video(model, sam3_lib.Processor(8), "cpu", torch.float32)
-                  .segment(np.zeros((3, 8, 8, 3), np.uint8), ["chair"]))
+    frames = iter(
+        sam3_model.Sam3Video(model, sam3_lib.Processor(8), "cpu", torch.float32).segment(
+            np.zeros((3, 8, 8, 3), np.uint8), ["chair"]
+        )
+    )
     first = next(frames)
-    assert not torch.is_inference_mode_enabled()     # between frames the caller runs normally
+    assert not torch.is_inference_mode_enabled()  # between frames the caller runs normally
     assert first.names == ["chair"] and len(list(frames)) == 2

@@ -4,8 +4,16 @@ budget, context frames (REF above SRC) and side-by-side pair images."""
 import numpy as np
 import pytest
 
-from prose.stages.correspondence.set_of_marks import (DIM, OUTLINE, CaptureView, Renderer, fill_speckles, fit_scale, grid_shape,
-                                label_anchors)
+from prose.stages.correspondence.set_of_marks import (
+    DIM,
+    OUTLINE,
+    CaptureView,
+    Renderer,
+    fill_speckles,
+    fit_scale,
+    grid_shape,
+    label_anchors,
+)
 from tests.helpers import marked_scene
 
 RED, BLUE = (200, 30, 30), (40, 60, 200)
@@ -55,7 +63,7 @@ def test_grid_stamps_markers_with_a_halo_and_keeps_the_budget():
     cell = (w - 4) // cols - 4
     assert cell < 256  # cells shrank to fit
     # marker of the first cell: white text and a black halo at its top-left corner
-    corner = img[28 + 4:28 + 4 + cell // 4, 4:4 + cell // 4]
+    corner = img[28 + 4 : 28 + 4 + cell // 4, 4 : 4 + cell // 4]
     assert (corner == 255).all(-1).sum() > 10 and (corner == 0).all(-1).sum() > 10
 
 
@@ -80,7 +88,7 @@ def test_context_frame_shows_most_nodes():
 def test_pair_image_is_reference_left_source_right():
     r = renderer([(0.5, RED, (20, 30))], [(0.5, BLUE, (20, 30))], cell_px=100)
     img = r.pair_image(0, 0)
-    left, right = img[:, : img.shape[1] // 2].reshape(-1, 3), img[:, img.shape[1] // 2:].reshape(-1, 3)
+    left, right = img[:, : img.shape[1] // 2].reshape(-1, 3), img[:, img.shape[1] // 2 :].reshape(-1, 3)
     assert (left == RED).all(1).sum() > 500 and (left == BLUE).all(1).sum() == 0
     assert (right == BLUE).all(1).sum() > 500 and (right == RED).all(1).sum() == 0
 

@@ -37,7 +37,15 @@ def load_bundle(path: Path) -> dict:
     masks = np.array([np.array(Image.open(path / f["mask_path"])) for f in doc["frames"]])
     unit = doc.get("depth_unit_scale_factor", 0.001)
     instances = {int(k): v for k, v in json.loads((path / "instances.json").read_text()).items()}
-    return {"doc": doc, "K": K, "c2w": c2w, "depth_raw": depth, "depth": depth * unit, "masks": masks, "instances": instances}
+    return {
+        "doc": doc,
+        "K": K,
+        "c2w": c2w,
+        "depth_raw": depth,
+        "depth": depth * unit,
+        "masks": masks,
+        "instances": instances,
+    }
 
 
 def backproject(b: dict, frames=None) -> tuple[np.ndarray, np.ndarray]:
@@ -183,7 +191,12 @@ def test_masks_agree_with_depth(clean_pair, capture):
         structure = transform(np.array(gt["T_ref_src"]), structure)
     lx, ly, lz = gt["room_size"]
     near = lambda a, b: np.abs(a - b) < 0.01  # noqa: E731
-    on_shell = near(structure[:, 2], 0) | near(structure[:, 2], lz) | near(np.abs(structure[:, 0]), lx / 2) | near(np.abs(structure[:, 1]), ly / 2)
+    on_shell = (
+        near(structure[:, 2], 0)
+        | near(structure[:, 2], lz)
+        | near(np.abs(structure[:, 0]), lx / 2)
+        | near(np.abs(structure[:, 1]), ly / 2)
+    )
     assert on_shell.mean() > 0.999
 
 
@@ -284,7 +297,9 @@ def test_walk_is_egocentric_and_sees_the_room(default_small):
 
 
 def test_no_gravity_and_png_options(tmp_path):
-    conf = SynthConfig(width=64, height=48, n_frames=2, gravity=False, image_format="png", depth_dropout=0.0, edge_dropout=False)
+    conf = SynthConfig(
+        width=64, height=48, n_frames=2, gravity=False, image_format="png", depth_dropout=0.0, edge_dropout=False
+    )
     render_pair(tmp_path, 2, conf)
     for name in ("reference", "source"):
         b = load_bundle(tmp_path / name)
@@ -294,6 +309,7 @@ def test_no_gravity_and_png_options(tmp_path):
 
 def test_overlap_parameter_changes_shared_view(tmp_path):
     """Measured independently: share of object voxels (10 cm, reference frame) seen by both."""
+
     def shared(overlap: float, seed: int) -> float:
         out = tmp_path / f"{overlap}-{seed}"
         gt = render_pair(out, seed, SynthConfig(width=64, height=48, n_frames=12, overlap=overlap))

@@ -9,19 +9,32 @@ import pytest
 from PIL import Image as PILImage
 
 from prose.config import VLMConfig
-from prose.models.vlm import (POOL_SHARD_CONNECTIONS, Image, OpenAICompatibleVLM, Query, VLMError, make_vlm,
-                              retry_after_s)
+from prose.models.vlm import POOL_SHARD_CONNECTIONS, OpenAICompatibleVLM, make_vlm, retry_after_s
 from prose.models.vlm_parse import parse_json_answer, schema_error, strip_think
+from prose.models.vlm_types import Image, Query, VLMError
 from tests.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 
 LIST_SCHEMA = {"type": "array", "items": {"type": "string"}}
-PAIRS_SCHEMA = {"type": "array", "items": {"type": "object", "required": ["ref", "src"],
-                                           "properties": {"ref": {"type": "integer"}, "src": {"type": "integer"}}}}
+PAIRS_SCHEMA = {
+    "type": "array",
+    "items": {
+        "type": "object",
+        "required": ["ref", "src"],
+        "properties": {"ref": {"type": "integer"}, "src": {"type": "integer"}},
+    },
+}
 
 
 def conf_for(url: str, **kw) -> VLMConfig:
-    base = dict(base_url=url, model="test-model", backoff_s=0.001, backoff_max_s=3.0, max_retries=3,
-                connect_timeout_s=1.0, timeout_s=5.0)
+    base = dict(
+        base_url=url,
+        model="test-model",
+        backoff_s=0.001,
+        backoff_max_s=3.0,
+        max_retries=3,
+        connect_timeout_s=1.0,
+        timeout_s=5.0,
+    )
     return VLMConfig(**{**base, **kw})
 
 
@@ -32,11 +45,14 @@ def ask(conf: VLMConfig, *queries: Query, **client_kw):
     async def go():
         async with OpenAICompatibleVLM(conf, **client_kw) as vlm:
             return await asyncio.gather(*(vlm.ask(q) for q in queries), return_exceptions=True)
+
     return asyncio.run(go())
 
 
 def listing_query(**kw) -> Query:
-    return Query(prompt=kw.pop("prompt", "List the objects."), kind="listing", schema=kw.pop("schema", LIST_SCHEMA), **kw)
+    return Query(
+        prompt=kw.pop("prompt", "List the objects."), kind="listing", schema=kw.pop("schema", LIST_SCHEMA), **kw
+    )
 
 
 def test_request_shape_and_reply(monkeypatch):
@@ -56,7 +72,10 @@ def test_request_shape_and_reply(monkeypatch):
     assert body["model"] == "test-model"
     assert body["temperature"] == 0.0
     assert body["chat_template_kwargs"] == {"enable_thinking": False}
-    assert body["response_format"] == {"type": "json_schema", "json_schema": {"name": "prose_listing", "schema": LIST_SCHEMA}}
+    assert body["response_format"] == {
+        "type": "json_schema",
+        "json_schema": {"name": "prose_listing", "schema": LIST_SCHEMA},
+    }
     assert [m["role"] for m in body["messages"]] == ["system", "user"]
     assert body["messages"][0]["content"] == "You list objects."
     parts = body["messages"][1]["content"]
@@ -106,7 +125,10 @@ def test_gives_up_after_max_retries():
         (err,) = ask(conf_for(server.base_url, max_retries=2))
     assert len(server.received) == 3
     assert isinstance(err, VLMError)
-    assert f"VLM request to {server.base_url}/chat/completions (model test-model) failed after 3 attempt(s): HTTP 502" in str(err)
+    assert (
+        f"VLM request to {server.base_url}/chat/completions (model test-model) failed after 3 attempt(s): HTTP 502"
+        in str(err)
+    )
     assert "bad gateway" in str(err)
 
 
@@ -152,7 +174,9 @@ def test_connect_error_retried_then_fails_naming_server_and_model():
 
     (err,) = ask(conf_for(url, max_retries=2), listing_query(), sleep=fake_sleep)
     assert isinstance(err, VLMError)
-    assert str(err).startswith(f"VLM request to {url}/chat/completions (model test-model) failed after 3 attempt(s): ConnectError")
+    assert str(err).startswith(
+        f"VLM request to {url}/chat/completions (model test-model) failed after 3 attempt(s): ConnectError"
+    )
     assert len(waits) == 2
 
 
@@ -182,7 +206,12 @@ def test_timeout_retried_then_fails():
 
 
 def test_truncated_and_malformed_bodies_are_retried():
-    script = [Reply(text='["chair"]', truncate=True), Reply(raw=b'{"choices": [{"mess'), Reply(json={"no": "choices"}), '["desk"]']
+    script = [
+        Reply(text='["chair"]', truncate=True),
+        Reply(raw=b'{"choices": [{"mess'),
+        Reply(json={"no": "choices"}),
+        '["desk"]',
+    ]
     with FakeOpenAI(script) as server:
         (reply,) = ask(conf_for(server.base_url))
     assert reply.attempts == 4 and reply.value == ["desk"]
@@ -292,7 +321,11 @@ def test_fake_server_scripts_and_records():
         url = server.base_url + "/chat/completions"
         texts = [httpx.post(url, json={"model": "m", "n": i}, headers={"X-Test": str(i)}) for i in range(4)]
         assert [r.status_code for r in texts] == [200, 429, 200, 200]
-        assert [r.json()["choices"][0]["message"]["content"] for r in texts if r.status_code == 200] == ['["a"]', '["b"]', '["b"]']
+        assert [r.json()["choices"][0]["message"]["content"] for r in texts if r.status_code == 200] == [
+            '["a"]',
+            '["b"]',
+            '["b"]',
+        ]
         assert texts[1].headers["retry-after"] == "2" and texts[0].json()["model"] == "m"
         assert httpx.get(server.base_url + "/models").json()["data"][0]["id"] == "fake-model"
         assert httpx.post(server.base_url + "/embeddings", json={}).status_code == 404
@@ -306,37 +339,44 @@ def test_fake_server_scripts_and_records():
 
 # -- the parser -------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("text, schema, value", [
-    ('["chair", "table"]', LIST_SCHEMA, ["chair", "table"]),
-    ('```json\n["chair", "table"]\n```', LIST_SCHEMA, ["chair", "table"]),
-    ('```\n["a"]\n```\nThese are all.', LIST_SCHEMA, ["a"]),
-    ('Sure! Here is the list:\n["sofa", "lamp"]\nLet me know if you need more.', LIST_SCHEMA, ["sofa", "lamp"]),
-    ("['glasses', \"couch\"]", LIST_SCHEMA, ["glasses", "couch"]),
-    ('<think>The room has [a bed].</think>\n["bed"]', LIST_SCHEMA, ["bed"]),
-    ('reasoning without an opening tag</think>["bed"]', LIST_SCHEMA, ["bed"]),
-    ('["chair", "table", "flo', LIST_SCHEMA, ["chair", "table"]),
-    ('```json\n["chair", "table",\n  "lamp"', LIST_SCHEMA, ["chair", "table", "lamp"]),
-    ('[{"ref": 1, "src": 5}, {"ref": 2, "src"', PAIRS_SCHEMA, [{"ref": 1, "src": 5}]),
-    ('{"objects": ["mug", "kettle"]}', LIST_SCHEMA, ["mug", "kettle"]),
-    ('{"answer": "yes"}', {"type": "object", "required": ["answer"]}, {"answer": "yes"}),
-    ('Answer: {"same": true} because the colour matches', {"type": "object"}, {"same": True}),
-    ("[]", PAIRS_SCHEMA, []),
-    ('[3, "x"]', None, [3, "x"]),
-])
+
+@pytest.mark.parametrize(
+    "text, schema, value",
+    [
+        ('["chair", "table"]', LIST_SCHEMA, ["chair", "table"]),
+        ('```json\n["chair", "table"]\n```', LIST_SCHEMA, ["chair", "table"]),
+        ('```\n["a"]\n```\nThese are all.', LIST_SCHEMA, ["a"]),
+        ('Sure! Here is the list:\n["sofa", "lamp"]\nLet me know if you need more.', LIST_SCHEMA, ["sofa", "lamp"]),
+        ("['glasses', \"couch\"]", LIST_SCHEMA, ["glasses", "couch"]),
+        ('<think>The room has [a bed].</think>\n["bed"]', LIST_SCHEMA, ["bed"]),
+        ('reasoning without an opening tag</think>["bed"]', LIST_SCHEMA, ["bed"]),
+        ('["chair", "table", "flo', LIST_SCHEMA, ["chair", "table"]),
+        ('```json\n["chair", "table",\n  "lamp"', LIST_SCHEMA, ["chair", "table", "lamp"]),
+        ('[{"ref": 1, "src": 5}, {"ref": 2, "src"', PAIRS_SCHEMA, [{"ref": 1, "src": 5}]),
+        ('{"objects": ["mug", "kettle"]}', LIST_SCHEMA, ["mug", "kettle"]),
+        ('{"answer": "yes"}', {"type": "object", "required": ["answer"]}, {"answer": "yes"}),
+        ('Answer: {"same": true} because the colour matches', {"type": "object"}, {"same": True}),
+        ("[]", PAIRS_SCHEMA, []),
+        ('[3, "x"]', None, [3, "x"]),
+    ],
+)
 def test_parser_accepts(text, schema, value):
     assert parse_json_answer(text, schema) == (value, None)
 
 
-@pytest.mark.parametrize("text, schema, error", [
-    ("", LIST_SCHEMA, "empty answer"),
-    ("I see a chair and a table.", LIST_SCHEMA, "no JSON value found in the answer ('I see a chair and a table.')"),
-    ('<think>first, the room type is ["kit', LIST_SCHEMA, "the answer ends inside an unterminated <think> block"),
-    ("<think>done</think>", LIST_SCHEMA, "the answer holds only a <think> block"),
-    ('["chair", 3]', LIST_SCHEMA, "answer[1] is int, expected string"),
-    ('{"ref": 1}', PAIRS_SCHEMA, "answer is dict, expected array"),
-    ('[{"ref": 1}]', PAIRS_SCHEMA, "answer[0] lacks src"),
-    ('[{"ref": true, "src": 2}]', PAIRS_SCHEMA, "answer[0].ref is bool, expected integer"),
-])
+@pytest.mark.parametrize(
+    "text, schema, error",
+    [
+        ("", LIST_SCHEMA, "empty answer"),
+        ("I see a chair and a table.", LIST_SCHEMA, "no JSON value found in the answer ('I see a chair and a table.')"),
+        ('<think>first, the room type is ["kit', LIST_SCHEMA, "the answer ends inside an unterminated <think> block"),
+        ("<think>done</think>", LIST_SCHEMA, "the answer holds only a <think> block"),
+        ('["chair", 3]', LIST_SCHEMA, "answer[1] is int, expected string"),
+        ('{"ref": 1}', PAIRS_SCHEMA, "answer is dict, expected array"),
+        ('[{"ref": 1}]', PAIRS_SCHEMA, "answer[0] lacks src"),
+        ('[{"ref": true, "src": 2}]', PAIRS_SCHEMA, "answer[0].ref is bool, expected integer"),
+    ],
+)
 def test_parser_rejects(text, schema, error):
     value, why = parse_json_answer(text, schema)
     assert value is None and why.startswith(error)

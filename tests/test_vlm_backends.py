@@ -46,8 +46,11 @@ def test_a_backend_from_another_package_is_found_by_its_entry_point():
 
 
 def test_a_backend_nobody_installed_is_refused_naming_the_group():
-    with pytest.raises(ConfigError, match=r"^matcher.backend = 'nope': no installed package declares this VLM backend "
-                                          r"in the Python entry-point group 'prose.vlm_backends' \(installed: simulated\)"):
+    with pytest.raises(
+        ConfigError,
+        match=r"^matcher.backend = 'nope': no installed package declares this VLM backend "
+        r"in the Python entry-point group 'prose.vlm_backends' \(installed: simulated\)",
+    ):
         vlm_backends.backend("nope", declared())
     with pytest.raises(ConfigError, match=r"\(installed: none\)"):
         vlm_backends.check(MatcherConfig(backend="simulated"), entries=[])
@@ -64,7 +67,9 @@ def test_a_missing_backend_is_refused_before_any_stage(monkeypatch, tmp_path):
 
 
 def test_the_correspondence_stage_imports_no_evaluation_code():
-    code = ("import sys, prose.stages.correspondence, prose.stages.correspondence.vlm_backends; "
-            "print(sorted(m for m in sys.modules if m.startswith('prose.eval')))")
+    code = (
+        "import sys, prose.stages.correspondence, prose.stages.correspondence.vlm_backends; "
+        "print(sorted(m for m in sys.modules if m.startswith('prose.eval')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

@@ -8,14 +8,15 @@ import json
 import numpy as np
 import pytest
 
-from prose.io.capture import load_capture
+from prose.chain import ROLES, parse_capture, register_pair
 from prose.config import build_config
 from prose.eval.metrics import pair_error
-from prose.chain import ROLES, parse_capture, register_pair
-from prose.stages.correspondence.set_of_marks import CaptureView
 from prose.eval.synth import SynthConfig, render_pair
-from prose.stages.correspondence.vlm_matcher import Candidate, VLMMatcher
 from prose.eval.vlm_sim import node_objects
+from prose.io.capture import load_capture
+from prose.stages.correspondence.candidates import Candidate
+from prose.stages.correspondence.set_of_marks import CaptureView
+from prose.stages.correspondence.vlm_matcher import VLMMatcher
 from tests.fake_openai import FakeOpenAI, message_images, message_text
 
 pytestmark = pytest.mark.slow
@@ -32,7 +33,9 @@ def true_pairs(parsed, gt) -> set[tuple[int, int]]:
     """Node pairs showing the same GT object that did not move."""
     moved = set(gt["moved"])
     objs = [node_objects(p.capture.masks, p.fusion.label_maps, 0.5) for p in parsed]
-    return {(r, s) for r, g in objs[0].items() for s, h in objs[1].items() if g is not None and g == h and g not in moved}
+    return {
+        (r, s) for r, g in objs[0].items() for s, h in objs[1].items() if g is not None and g == h and g not in moved
+    }
 
 
 def build_script(conf, parsed, truth):
@@ -46,7 +49,8 @@ def build_script(conf, parsed, truth):
         back = {v: k for k, v in ask.markers.items()}
         hits = [(r, s) for r, s in sorted(truth) if ("reference", r) in back and ("source", s) in back]
         answers[tuple(i.data for i in ask.query.images)] = json.dumps(
-            [{"ref": back[("reference", r)], "src": back[("source", s)]} for r, s in hits])
+            [{"ref": back[("reference", r)], "src": back[("source", s)]} for r, s in hits]
+        )
         found.update(hits)
 
     ref_ids = np.array([n.id for n in views[0].graph.nodes])
@@ -79,8 +83,13 @@ def test_pipeline_with_the_vlm_matcher_over_http(pair, tmp_path):
         return '{"same": true}' if "the same physical object" in message_text(req.json) else '{"different": false}'
 
     with FakeOpenAI(script) as server:
-        conf = build_config({"matcher": {"backend": "vlm"}, "segmentation": {"backend": "provided"},
-                             "vlm": {"base_url": server.base_url, "max_retries": 0}})
+        conf = build_config(
+            {
+                "matcher": {"backend": "vlm"},
+                "segmentation": {"backend": "provided"},
+                "vlm": {"base_url": server.base_url, "max_retries": 0},
+            }
+        )
         result = register_pair(conf, out / "reference", out / "source", artifacts=tmp_path)
     assert server.errors == []
     corr = result.correspondences
@@ -96,5 +105,6 @@ def test_pipeline_with_the_vlm_matcher_over_http(pair, tmp_path):
     assert all((stage_dir / f).is_file() for q in doc["info"]["queries"] for f in q["images"])
     # the result's folder carries the Set-of-Marks images too
     assert {f"set_of_marks_{f.split('/')[-1]}" for q in doc["info"]["queries"] for f in q["images"]} == {
-        p.name for p in tmp_path.glob("set_of_marks_*.jpg")}
+        p.name for p in tmp_path.glob("set_of_marks_*.jpg")
+    }
     assert all(q["reply"]["model"] for q in doc["info"]["queries"])

@@ -7,11 +7,11 @@ import json
 
 import pytest
 
-from prose.stages import correspondence
 from prose.config import MatcherConfig, VLMConfig
-from prose.models.vlm import Reply, VLMError
+from prose.models.vlm_types import Reply, VLMError
+from prose.stages import correspondence
+from prose.stages.correspondence.candidates import Candidate, resolve_one_to_one
 from prose.stages.correspondence.prompts import markers_for, read_pairs, read_verdict
-from prose.stages.correspondence.vlm_matcher import Candidate, resolve_one_to_one
 from tests.helpers import marked_scene
 
 RED, GREEN, BLUE, GREY, YELLOW = (200, 30, 30), (30, 180, 40), (40, 60, 200), (120, 120, 120), (230, 220, 40)
@@ -19,8 +19,20 @@ RED, GREEN, BLUE, GREY, YELLOW = (200, 30, 30), (30, 180, 40), (40, 60, 200), (1
 # Reference and source scenes: nodes 0-3 at heights spread over 0.2-1.6 m. Truth: r0-s1, r1-s0,
 # r2-s3. r3 (1.6 m) and s2 (0.1 m) are the same object seen at very different heights: only the
 # cross-bin pass can bring them together. r4 and s4 look alike but are different objects.
-REF = [(0.2, RED, (20, 30)), (0.8, GREEN, (24, 20)), (1.2, BLUE, (16, 16)), (1.6, YELLOW, (18, 18)), (0.5, GREY, (10, 10))]
-SRC = [(0.82, GREEN, (24, 20)), (0.21, RED, (20, 30)), (0.1, YELLOW, (18, 18)), (1.19, BLUE, (16, 16)), (0.52, GREY, (10, 10))]
+REF = [
+    (0.2, RED, (20, 30)),
+    (0.8, GREEN, (24, 20)),
+    (1.2, BLUE, (16, 16)),
+    (1.6, YELLOW, (18, 18)),
+    (0.5, GREY, (10, 10)),
+]
+SRC = [
+    (0.82, GREEN, (24, 20)),
+    (0.21, RED, (20, 30)),
+    (0.1, YELLOW, (18, 18)),
+    (1.19, BLUE, (16, 16)),
+    (0.52, GREY, (10, 10)),
+]
 TRUTH = {(0, 1), (1, 0), (2, 3), (3, 2)}
 
 
@@ -49,8 +61,11 @@ class ScriptedVLM:
         if query.kind in ("bin", "cross_bin"):
             m = {int(k): tuple(v) for k, v in query.context["markers"].items()}
             back = {v: k for k, v in m.items()}
-            pairs = [p for p in sorted(self.truth | ({self.hallucinate} if self.hallucinate else set()))
-                     if ("reference", p[0]) in back and ("source", p[1]) in back]
+            pairs = [
+                p
+                for p in sorted(self.truth | ({self.hallucinate} if self.hallucinate else set()))
+                if ("reference", p[0]) in back and ("source", p[1]) in back
+            ]
             value = [{"ref": back[("reference", r)], "src": back[("source", s)]} for r, s in pairs]
             used = [x for d in value for x in d.values()]
             value = [d for d in value if used.count(d["ref"]) == 1 and used.count(d["src"]) == 1]
@@ -67,8 +82,14 @@ def captures():
 
 def run(vlm, **conf):
     ref, src = captures()
-    return correspondence.run(MatcherConfig(backend="vlm", **conf), ref.fusion.graph, src.fusion.graph,
-                        captures=(ref, src), vlm_conf=VLMConfig(), vlm=vlm)
+    return correspondence.run(
+        MatcherConfig(backend="vlm", **conf),
+        ref.fusion.graph,
+        src.fusion.graph,
+        captures=(ref, src),
+        vlm_conf=VLMConfig(),
+        vlm=vlm,
+    )
 
 
 def final(corr):
@@ -82,13 +103,25 @@ def test_markers_share_one_namespace():
 
 def test_read_pairs_accepts_listed_ids_once():
     m = markers_for([10, 11, 12], [20, 21])  # ref 1..3, src 4..5
-    pairs, rejected = read_pairs([{"ref": 1, "src": 4}, {"ref": 2, "src": 9}, {"ref": 4, "src": 1}, {"ref": True, "src": 5},
-                                  "1-5", {"ref": 3, "src": 5}], m)
+    pairs, rejected = read_pairs(
+        [
+            {"ref": 1, "src": 4},
+            {"ref": 2, "src": 9},
+            {"ref": 4, "src": 1},
+            {"ref": True, "src": 5},
+            "1-5",
+            {"ref": 3, "src": 5},
+        ],
+        m,
+    )
     assert pairs == [(10, 20), (12, 21)]
     assert [r["why"][:12] for r in rejected] == ["ref must be ", "ref must be ", "not an objec", "not an objec"]
     pairs, rejected = read_pairs([{"ref": 1, "src": 4}, {"ref": 2, "src": 4}, {"ref": 3, "src": 5}], m)
     assert pairs == [(12, 21)] and [r["item"] for r in rejected] == [{"ref": 1, "src": 4}, {"ref": 2, "src": 4}]
-    assert read_pairs({"ref": 1, "src": 4}, m) == ([], [{"item": {"ref": 1, "src": 4}, "why": "answer is not a JSON array"}])
+    assert read_pairs({"ref": 1, "src": 4}, m) == (
+        [],
+        [{"item": {"ref": 1, "src": 4}, "why": "answer is not a JSON array"}],
+    )
     assert read_pairs([], m) == ([], [])
 
 
@@ -102,11 +135,11 @@ def test_read_verdict_fails_closed():
 
 
 def test_one_to_one_keeps_best_supported_and_drops_equal_rivals():
-    a = Candidate(0, 0, ["bin-0", "bin-1"], 2, verified=True)   # support 1.0
-    b = Candidate(0, 1, ["bin-1"], 2, verified=True)            # 0.5, loses node r0 to a
-    c = Candidate(1, 2, ["bin-2"], 1, verified=True)            # 1.0, rival of d on s2
+    a = Candidate(0, 0, ["bin-0", "bin-1"], 2, verified=True)  # support 1.0
+    b = Candidate(0, 1, ["bin-1"], 2, verified=True)  # 0.5, loses node r0 to a
+    c = Candidate(1, 2, ["bin-2"], 1, verified=True)  # 1.0, rival of d on s2
     d = Candidate(2, 2, ["bin-2"], 1, verified=True)
-    e = Candidate(3, 3, ["bin-3"], 1, verified=False)           # rejected by verification
+    e = Candidate(3, 3, ["bin-3"], 1, verified=False)  # rejected by verification
     resolve_one_to_one([a, b, c, d, e])
     assert [x.kept for x in (a, b, c, d, e)] == [True, False, False, False, False]
     assert b.why == "a node of this pair has a better-supported match"

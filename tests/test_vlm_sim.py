@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from prose.config import SimulatorConfig
-from prose.models.vlm import Query
 from prose.eval.vlm_sim import NodeTruth, SimulatedVLM, node_objects
+from prose.models.vlm_types import Query
 from tests.helpers import marked_scene
 
 N = 1500  # queries per measured rate
@@ -46,8 +46,10 @@ def bin_query(pairs, views="crops+context"):
 
 
 def returned_rate(vlm, n_pairs_per_query=1, n=N, views="crops+context"):
-    queries = [bin_query([(i * n_pairs_per_query + k, i * n_pairs_per_query + k) for k in range(n_pairs_per_query)], views)
-               for i in range(n)]
+    queries = [
+        bin_query([(i * n_pairs_per_query + k, i * n_pairs_per_query + k) for k in range(n_pairs_per_query)], views)
+        for i in range(n)
+    ]
     replies = ask_all(vlm, queries)
     hits = 0
     for q, r in zip(queries, replies):
@@ -91,8 +93,9 @@ def test_hallucination_grows_with_similarity_and_height_difference():
     assert abs(apart - expect) < tol(expect) and apart > twins
     far = returned_rate(SimulatedVLM(conf, truth_pairs(N, True, dh=10 * conf.height_scale_m)))
     assert abs(far - 0.8) < tol(0.8)  # the height term saturates at 1 + height_growth
-    flat = returned_rate(SimulatedVLM(quiet(hallucination_rate=0.4, height_growth=0.0),
-                                      truth_pairs(N, True, dh=conf.height_scale_m)))
+    flat = returned_rate(
+        SimulatedVLM(quiet(hallucination_rate=0.4, height_growth=0.0), truth_pairs(N, True, dh=conf.height_scale_m))
+    )
     assert abs(flat - 0.4) < tol(0.4)
     unlike = truth_pairs(N, True)
     for node in unlike["source"].values():
@@ -155,12 +158,12 @@ def test_answers_are_one_to_one_and_use_listed_markers():
 def test_node_objects_by_mask_overlap():
     labels = np.full((2, 4, 4), -1, np.int32)
     gt = np.full((2, 4, 4), -1, np.int32)
-    labels[0, :2] = 0           # node 0: 8 px, 6 of GT 5, 2 of GT 6 -> 5
+    labels[0, :2] = 0  # node 0: 8 px, 6 of GT 5, 2 of GT 6 -> 5
     gt[0, :2] = 5
     gt[0, 0, :2] = 6
-    labels[1, :, 0] = 1         # node 1: 4 px, 2 of GT 7, 2 of nothing -> under 0.6: None
+    labels[1, :, 0] = 1  # node 1: 4 px, 2 of GT 7, 2 of nothing -> under 0.6: None
     gt[1, :2, 0] = 7
-    labels[1, :, 3] = 2         # node 2: no GT at all
+    labels[1, :, 3] = 2  # node 2: no GT at all
     assert node_objects(gt, labels, 0.6) == {0: 5, 1: None, 2: None}
     assert node_objects(gt, labels, 0.5) == {0: 5, 1: 7, 2: None}
     with pytest.raises(ValueError, match="differ"):
@@ -191,5 +194,5 @@ def test_hard_pairs_stay_missed_across_queries():
             if back[d["ref"]] == back[d["src"]] < n:
                 found[back[d["ref"]]] = True
     never = 1 - found.mean()
-    expect = conf.hard_rate + (1 - conf.hard_rate) * conf.miss_rate ** repeats
+    expect = conf.hard_rate + (1 - conf.hard_rate) * conf.miss_rate**repeats
     assert abs(never - expect) < tol(expect, n)

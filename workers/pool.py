@@ -84,8 +84,15 @@ class WorkerPool:
     ``groups``: the queues of each worker; ``module``: what each runs (a module taking
     ``--queues`` and ``--name``, :data:`WORKER_MODULE` unless a test gives its own)."""
 
-    def __init__(self, redis_url: str, groups: list[list[str]], env: dict[str, str] | None = None,
-                 log_dir: str | Path | None = None, check_s: float = 0.5, module: str = WORKER_MODULE):
+    def __init__(
+        self,
+        redis_url: str,
+        groups: list[list[str]],
+        env: dict[str, str] | None = None,
+        log_dir: str | Path | None = None,
+        check_s: float = 0.5,
+        module: str = WORKER_MODULE,
+    ):
         self.redis_url = redis_url
         self.groups = groups
         self.env = {**os.environ, **(env or {}), "PROSE_REDIS_URL": redis_url}
@@ -100,11 +107,15 @@ class WorkerPool:
     def _spawn(self, queues: list[str]) -> None:
         name = f"prose-{'-'.join(queues)}-{uuid.uuid4().hex[:8]}"
         out = open(self.log_dir / f"{name}.log", "ab") if self.log_dir else subprocess.DEVNULL
-        proc = subprocess.Popen([sys.executable, "-m", self.module, "--queues", ",".join(queues), "--name", name],
-                                env=self.env, stdout=out, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", self.module, "--queues", ",".join(queues), "--name", name],
+            env=self.env,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
         self.procs[name] = (proc, queues)
 
-    def start(self) -> "WorkerPool":
+    def start(self) -> WorkerPool:
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
         for queues in self.groups:
@@ -122,8 +133,9 @@ class WorkerPool:
             try:
                 for name, (proc, queues) in list(self.procs.items()):
                     if proc.poll() is not None and not self._stop.is_set():
-                        log.warning("worker %s exited with %s; recovering its stages and restarting it",
-                                    name, proc.returncode)
+                        log.warning(
+                            "worker %s exited with %s; recovering its stages and restarting it", name, proc.returncode
+                        )
                         del self.procs[name]
                         recover_dead_worker(conn, name)
                         self._spawn(queues)
@@ -161,12 +173,19 @@ class WorkerPool:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m workers.pool", description="Run supervised PROSE stage workers.")
-    p.add_argument("--queues", action="append", required=True,
-                   help=f"comma-separated queues of one worker ({', '.join(QUEUES)}); repeat for more workers")
+    p.add_argument(
+        "--queues",
+        action="append",
+        required=True,
+        help=f"comma-separated queues of one worker ({', '.join(QUEUES)}); repeat for more workers",
+    )
     p.add_argument("--log-dir", help="one log file per worker here (default: no worker logs)")
     p.add_argument("--module", default=WORKER_MODULE, help="the worker module to run")
-    p.add_argument("--parent-pid", type=int,
-                   help="stop when this process is no longer the pool's parent (it exited, even by SIGKILL)")
+    p.add_argument(
+        "--parent-pid",
+        type=int,
+        help="stop when this process is no longer the pool's parent (it exited, even by SIGKILL)",
+    )
     return p
 
 

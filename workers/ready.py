@@ -70,12 +70,20 @@ def enqueue_ready(queue: Queue, job_ids: list[str], attempts: int = HANDOFF_ATTE
         pending = _still_ready(queue.connection, registry, pending)
         if not pending:
             if attempt:
-                log.info("queue %s: dependents %s enqueued after %d retries of a contended hand-off",
-                         queue.name, list(job_ids), attempt)
+                log.info(
+                    "queue %s: dependents %s enqueued after %d retries of a contended hand-off",
+                    queue.name,
+                    list(job_ids),
+                    attempt,
+                )
             return []
-        time.sleep(random.uniform(0, min(0.05, 0.002 * 2 ** attempt)))
-    log.warning("queue %s: dependents %s still not enqueued after %d attempts; the stall sweep will enqueue them",
-                queue.name, pending, attempts)
+        time.sleep(random.uniform(0, min(0.05, 0.002 * 2**attempt)))
+    log.warning(
+        "queue %s: dependents %s still not enqueued after %d attempts; the stall sweep will enqueue them",
+        queue.name,
+        pending,
+        attempts,
+    )
     return pending
 
 
@@ -97,8 +105,12 @@ class ProseQueue(Queue):
                 found = super()._fetch_dequeued_job(connection, queue_key, job_id, **kwargs)
             except (RedisConnectionError, RedisTimeoutError) as exc:
                 if not failures:
-                    log.warning("dequeued job %s from %s, then lost Redis (%s); holding it until Redis answers",
-                                job_id, queue_key, exc)
+                    log.warning(
+                        "dequeued job %s from %s, then lost Redis (%s); holding it until Redis answers",
+                        job_id,
+                        queue_key,
+                        exc,
+                    )
                 failures += 1
                 time.sleep(delay)
                 delay = min(FETCH_RETRY_CAP_S, 2 * delay)
@@ -109,13 +121,18 @@ class ProseQueue(Queue):
 
     def enqueue_ready_jobs_by_queue(self, job_ids_by_queue_name: dict[str, list[str]]) -> None:
         for name, ids in job_ids_by_queue_name.items():
-            target = self.__class__(name, connection=self.connection, job_class=self.job_class,
-                                    serializer=self.serializer)
+            target = self.__class__(
+                name, connection=self.connection, job_class=self.job_class, serializer=self.serializer
+            )
             try:
                 enqueue_ready(target, ids)
             except RedisError as exc:
-                log.warning("queue %s: enqueue of ready dependents %s failed (%s); the stall sweep will "
-                            "enqueue them", name, ids, exc)
+                log.warning(
+                    "queue %s: enqueue of ready dependents %s failed (%s); the stall sweep will enqueue them",
+                    name,
+                    ids,
+                    exc,
+                )
 
 
 def _sweep_ready(queue: ProseQueue, cutoff: float) -> list[str]:
@@ -156,8 +173,9 @@ def _sweep_deferred(queue: ProseQueue, cutoff: float) -> list[str]:
 STRANDED = StrandedTracker()
 
 
-def sweep_stalled(conn: Redis, min_age_s: float = 1.0, deferred: bool = True,
-                  stranded: StrandedTracker | None = STRANDED) -> list[str]:
+def sweep_stalled(
+    conn: Redis, min_age_s: float = 1.0, deferred: bool = True, stranded: StrandedTracker | None = STRANDED
+) -> list[str]:
     """Enqueue stage jobs stuck between a finished dependency and their queue: ready jobs left in a
     ready registry for more than ``min_age_s`` and (``deferred``) deferred jobs, deferred more than
     ``min_age_s`` ago, whose dependencies have all finished; then (``stranded``) requeue queued jobs
@@ -170,8 +188,9 @@ def sweep_stalled(conn: Redis, min_age_s: float = 1.0, deferred: bool = True,
         if deferred:
             found += _sweep_deferred(queue, cutoff)
     if found:
-        log.warning("stall sweep: stage jobs %s had finished dependencies but were not on their queue; "
-                    "enqueued them now", found)
+        log.warning(
+            "stall sweep: stage jobs %s had finished dependencies but were not on their queue; enqueued them now", found
+        )
     if stranded is not None:
         found += stranded.sweep(conn)
     return found

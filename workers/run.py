@@ -17,7 +17,6 @@ from pathlib import Path
 from rq import get_current_job
 from rq.job import Job
 
-from prose.config import build_config
 from jobs.cancel import cancel_stage_jobs
 from jobs.metrics import record_stage
 from jobs.records import TERMINAL, JobRecord, JobRecords, PlanEntry, now_iso
@@ -25,6 +24,7 @@ from jobs.settings import Settings, get_settings
 from jobs.store import LocalStore
 from jobs.webhooks import enqueue_delivery
 from prose.chain import BY_NAME, Stage, StageInputs
+from prose.config import build_config
 
 log = logging.getLogger("prose.worker")
 
@@ -77,8 +77,9 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
             _fail(records, settings, rq_job, rec, stage, role, exc)
         raise
     duration = round(time.perf_counter() - start, 4)
-    records.update_progress(job_id, role, stage, state="done", finished_at=now_iso(), duration_s=duration,
-                            cached=cached, info=info)
+    records.update_progress(
+        job_id, role, stage, state="done", finished_at=now_iso(), duration_s=duration, cached=cached, info=info
+    )
     record_stage(records.conn, stage, duration, cached)
     if stage == "finalize" and records.transition(job_id, "succeeded", ("queued", "running")) == "succeeded":
         enqueue_delivery(records.conn, rec, settings)
@@ -126,16 +127,24 @@ def _upload_path(rec: JobRecord, role: str) -> str:
     return path
 
 
-def _fail(records: JobRecords, settings: Settings, rq_job: Job, rec: JobRecord, stage: str, role: str | None,
-          exc: Exception) -> None:
+def _fail(
+    records: JobRecords, settings: Settings, rq_job: Job, rec: JobRecord, stage: str, role: str | None, exc: Exception
+) -> None:
     """Record the stage error, fail the job, cancel its other stage jobs; no retry of this error."""
     rq_job.retries_left = 0  # the stage's own error: retrying would fail the same way
     where = f"{stage}" + (f" ({role})" if role else "")
     detail = f"stage {where} failed: {exc}"
     log.error("job %s: %s\n%s", rec.id, detail, traceback.format_exc())
     records.update_progress(rec.id, role, stage, state="failed", finished_at=now_iso(), error=str(exc))
-    problem = {"type": "https://prose.dev/problems/stage-failed", "title": "A stage failed", "status": 500,
-               "detail": detail, "stage": stage, "role": role, "error_type": type(exc).__name__}
+    problem = {
+        "type": "https://prose.dev/problems/stage-failed",
+        "title": "A stage failed",
+        "status": 500,
+        "detail": detail,
+        "stage": stage,
+        "role": role,
+        "error_type": type(exc).__name__,
+    }
     if records.transition(rec.id, "failed", ("queued", "running"), error=problem) == "failed":
         cancel_stage_jobs(records, rec, keep=rq_job.id)
         enqueue_delivery(records.conn, rec, settings)

@@ -42,13 +42,16 @@ def _queued(conn: Redis, job_ids: list[str]) -> dict[str, tuple[str, bytes]]:
         for job_id in job_ids:
             pipe.hmget(JOB_PREFIX + job_id, "status", "origin", "enqueued_at")
         rows = pipe.execute()
-    return {job_id: (origin.decode(), enqueued or b"") for job_id, (status, origin, enqueued) in zip(job_ids, rows)
-            if status is not None and status.decode() == JobStatus.QUEUED and origin is not None}
+    return {
+        job_id: (origin.decode(), enqueued or b"")
+        for job_id, (status, origin, enqueued) in zip(job_ids, rows)
+        if status is not None and status.decode() == JobStatus.QUEUED and origin is not None
+    }
 
 
 def _scan_job_ids(conn: Redis) -> list[str]:
     """Ids of every RQ job hash (``rq:job:<id>``; the job's other keys are not hashes)."""
-    return [key.decode()[len(JOB_PREFIX):] for key in conn.scan_iter(JOB_PREFIX + "*", count=1000, _type="hash")]
+    return [key.decode()[len(JOB_PREFIX) :] for key in conn.scan_iter(JOB_PREFIX + "*", count=1000, _type="hash")]
 
 
 def find_stranded(conn: Redis, queues: tuple[str, ...] = QUEUES) -> dict[str, tuple[str, bytes]]:
@@ -61,8 +64,11 @@ def find_stranded(conn: Redis, queues: tuple[str, ...] = QUEUES) -> dict[str, tu
         on_list[name] = {x.decode() for x in conn.lrange(q.key, 0, -1)}
         intermediate += [x.decode() for x in conn.lrange(q.intermediate_queue_key, 0, -1)]
     candidates = sorted(set(intermediate) | set(_scan_job_ids(conn)))
-    return {job_id: (origin, enqueued) for job_id, (origin, enqueued) in _queued(conn, candidates).items()
-            if origin in on_list and job_id not in on_list[origin]}
+    return {
+        job_id: (origin, enqueued)
+        for job_id, (origin, enqueued) in _queued(conn, candidates).items()
+        if origin in on_list and job_id not in on_list[origin]
+    }
 
 
 def requeue_stranded(conn: Redis, job_id: str, queue: str, enqueued_at: bytes) -> bool:
@@ -75,8 +81,11 @@ def requeue_stranded(conn: Redis, job_id: str, queue: str, enqueued_at: bytes) -
         try:
             pipe.watch(job_key, q.key, q.intermediate_queue_key)
             status, enqueued = pipe.hmget(job_key, "status", "enqueued_at")
-            if (status or b"").decode() != JobStatus.QUEUED or (enqueued or b"") != enqueued_at \
-                    or pipe.lpos(q.key, job_id) is not None:
+            if (
+                (status or b"").decode() != JobStatus.QUEUED
+                or (enqueued or b"") != enqueued_at
+                or pipe.lpos(q.key, job_id) is not None
+            ):
                 pipe.unwatch()
                 return False
             pipe.multi()
@@ -113,12 +122,19 @@ class StrandedTracker:
             stranded = find_stranded(conn, queues)
             seen = {(job_id, enq): self._seen.get((job_id, enq), now) for job_id, (_, enq) in stranded.items()}
             self._seen = seen
-            moved = [job_id for job_id, (queue, enq) in stranded.items()
-                     if seen[(job_id, enq)] < now and now - seen[(job_id, enq)] >= self.min_age_s
-                     and requeue_stranded(conn, job_id, queue, enq)]
+            moved = [
+                job_id
+                for job_id, (queue, enq) in stranded.items()
+                if seen[(job_id, enq)] < now
+                and now - seen[(job_id, enq)] >= self.min_age_s
+                and requeue_stranded(conn, job_id, queue, enq)
+            ]
             for job_id in moved:
                 self._seen.pop((job_id, stranded[job_id][1]), None)
         if moved:
-            log.warning("stranded-job sweep: stage jobs %s were queued but on no queue list (dequeued by a "
-                        "worker whose Redis connection dropped); put them back at the front of their queue", moved)
+            log.warning(
+                "stranded-job sweep: stage jobs %s were queued but on no queue list (dequeued by a "
+                "worker whose Redis connection dropped); put them back at the front of their queue",
+                moved,
+            )
         return moved

@@ -50,8 +50,13 @@ def _raise_stopped(signum, frame):
 def make_worker(conn: Redis, queues: list[str], name: str | None = None) -> Worker:
     cls = GpuWorker if set(queues) & set(IN_PROCESS_QUEUES) else Worker
     qs = [ProseQueue(q, connection=conn, serializer=JSONSerializer) for q in queues]
-    return cls(qs, connection=conn, serializer=JSONSerializer, queue_class=ProseQueue,
-               name=name or f"prose-{'-'.join(queues)}-{uuid.uuid4().hex[:8]}")
+    return cls(
+        qs,
+        connection=conn,
+        serializer=JSONSerializer,
+        queue_class=ProseQueue,
+        name=name or f"prose-{'-'.join(queues)}-{uuid.uuid4().hex[:8]}",
+    )
 
 
 def start_stall_sweep(redis_url: str, every_s: float = 2.0) -> threading.Event:

@@ -62,8 +62,9 @@ def _valid(T: np.ndarray) -> bool:
     return bool(np.isfinite(T).all() and abs(np.linalg.det(R) - 1) < 1e-3 and not np.allclose(T, np.eye(4)))
 
 
-def run_baseline(name: str, reference_cloud: np.ndarray, source_cloud: np.ndarray, voxel: float = 0.08,
-                 seed: int = 42) -> BaselineResult:
+def run_baseline(
+    name: str, reference_cloud: np.ndarray, source_cloud: np.ndarray, voxel: float = 0.08, seed: int = 42
+) -> BaselineResult:
     """Register ``source_cloud`` onto ``reference_cloud`` ((N, 3), (M, 3)) with one of :data:`BASELINES`."""
     import open3d as o3d
 
@@ -80,13 +81,25 @@ def run_baseline(name: str, reference_cloud: np.ndarray, source_cloud: np.ndarra
     src, src_feat = _prepare(source_cloud, voxel)
     times["features"] = time.perf_counter() - t0
     if name == "teaser_fpfh":
-        return _teaser(np.asarray(src.points), np.asarray(ref.points), np.asarray(src_feat.data).T,
-                       np.asarray(ref_feat.data).T, voxel, times)
+        return _teaser(
+            np.asarray(src.points),
+            np.asarray(ref.points),
+            np.asarray(src_feat.data).T,
+            np.asarray(ref_feat.data).T,
+            voxel,
+            times,
+        )
     t0 = time.perf_counter()
     distance = 1.5 * voxel
     result = reg.registration_ransac_based_on_feature_matching(
-        src, ref, src_feat, ref_feat, False, distance,
-        reg.TransformationEstimationPointToPoint(False), 3,
+        src,
+        ref,
+        src_feat,
+        ref_feat,
+        False,
+        distance,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
         reg.RANSACConvergenceCriteria(100_000, 0.999),
     )
@@ -95,8 +108,16 @@ def run_baseline(name: str, reference_cloud: np.ndarray, source_cloud: np.ndarra
     if name == "fpfh_ransac_icp":
         t0 = time.perf_counter()
         for d in (2 * voxel, voxel, voxel / 2):
-            T = np.asarray(reg.registration_icp(src, ref, d, T, reg.TransformationEstimationPointToPlane(),
-                                                reg.ICPConvergenceCriteria(max_iteration=30)).transformation)
+            T = np.asarray(
+                reg.registration_icp(
+                    src,
+                    ref,
+                    d,
+                    T,
+                    reg.TransformationEstimationPointToPlane(),
+                    reg.ICPConvergenceCriteria(max_iteration=30),
+                ).transformation
+            )
         times["icp"] = time.perf_counter() - t0
     return BaselineResult(T, _valid(T), float(result.fitness), _rounded(times))
 

@@ -22,8 +22,6 @@ printed) and ``rr_vs_overlap.png`` / ``rr_vs_moved.png`` (both from ``prose.eval
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import resource
 import shutil
 import time
@@ -33,21 +31,27 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from prose.chain import register_pair
 from prose.config import ConfigError, json_object, load_config, validate, with_overrides
 from prose.eval.baselines import available, run_baseline
+from prose.eval.bench_pairs import adt_pairs, random_frame, reframe_bundle, synthetic_pairs
 from prose.eval.bench_report import format_report, has_matplotlib, write_plots
-from prose.eval.metrics import (CorrespondenceCounts, PairError, correspondence_counts, gt_node_pairs, pair_error,
-                                summarize, summarize_correspondence)
+from prose.eval.metrics import (
+    CorrespondenceCounts,
+    PairError,
+    correspondence_counts,
+    gt_node_pairs,
+    pair_error,
+    summarize,
+    summarize_correspondence,
+)
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.artifacts import read_npz, write_json, write_npz
 from prose.io.capture import load_capture
 from prose.io.result import ROLES
 from prose.stages import geometry
 from prose.stages.registration.scale import scale_graph
-from prose.transforms import rotation_angle_deg
 
 CAPTURE_STAGES = ("decode", "geometry", "segmentation", "fusion")
 
@@ -64,16 +68,24 @@ class Level:
 
 DEFAULT = Level("default", None)
 _GRADED = (
-    Level("overlap-30", "overlap", {"overlap": 0.3}), DEFAULT, Level("overlap-80", "overlap", {"overlap": 0.8}),
-    Level("moved-0", "moved", {"n_moved": 0}), Level("moved-4", "moved", {"n_moved": 4}),
+    Level("overlap-30", "overlap", {"overlap": 0.3}),
+    DEFAULT,
+    Level("overlap-80", "overlap", {"overlap": 0.8}),
+    Level("moved-0", "moved", {"n_moved": 0}),
+    Level("moved-4", "moved", {"n_moved": 4}),
     Level("yaw", "rotation", {"rotation": "yaw"}),
     Level("noise-0", "noise", {"depth_noise": 0.0, "depth_dropout": 0.0, "edge_dropout": False}),
     Level("noise-x4", "noise", {"depth_noise": 0.01}),
 )
 # Non-metric source (scale 1/s in T_ref_src): needs the registration's scale estimation.
 _SCALE = (Level("scale-0.5", "scale", {"source_scale": 0.5}), Level("scale-2", "scale", {"source_scale": 2.0}))
-SUITES: dict[str, tuple[Level, ...]] = {"default": (DEFAULT,), "graded": _GRADED, "scale": _SCALE,
-                                        "all": _GRADED + _SCALE, "adt": ()}
+SUITES: dict[str, tuple[Level, ...]] = {
+    "default": (DEFAULT,),
+    "graded": _GRADED,
+    "scale": _SCALE,
+    "all": _GRADED + _SCALE,
+    "adt": (),
+}
 
 
 @dataclass(frozen=True)
@@ -115,82 +127,6 @@ def unavailable(name: str, config_path: str | None = None, preset: str | None = 
 # --------------------------------------------------------------------------- pairs
 
 
-def synthetic_pairs(levels, seed: int, n: int, out: Path, synth_options: dict) -> list[dict]:
-    """One spec per (level, seed); ``synth_options`` apply on top of every level."""
-    return [{"id": f"{lv.name}/{s}", "level": lv.name, "axis": lv.axis, "seed": s, "kind": "synthetic",
-             "synth": {**lv.synth, **synth_options}, "dir": str(out / "pairs" / f"{lv.name}-{s}")}
-            for s in range(seed, seed + n) for lv in levels]  # seed-major: a cut-short run still covers every level
-
-
-def adt_pairs(root: str | Path, out: Path) -> list[dict]:
-    """The pairs of every ``pair.json`` under ``root``, as ``prose import-adt`` writes it: a
-    ``pairs`` list of ``{"reference", "source", "T_ref_src"}``, bundle folders relative to the
-    pair.json's folder (a file holding one such object at its top level also works)."""
-    root = Path(root)
-    if not root.is_dir():
-        raise ConfigError(f"{root}: ADT dataset folder not found")
-    pairs = []
-    for path in sorted(root.rglob("pair.json")):
-        try:
-            doc = json.loads(path.read_text())
-            entries = doc["pairs"] if "pairs" in doc else [doc]
-            described = [(e["reference"], e["source"], np.asarray(e["T_ref_src"], float)) for e in entries]
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-            raise ConfigError(f"{path}: not a pair description ({type(exc).__name__}: {exc}); "
-                              "expected pairs of reference, source and T_ref_src") from None
-        for ref, src, T in described:
-            if T.shape != (4, 4):
-                raise ConfigError(f"{path}: T_ref_src must be 4x4, got shape {T.shape}")
-            k = len(pairs)
-            pairs.append({"id": f"adt/{path.parent.relative_to(root).as_posix()}/{ref}-{src}", "level": "adt",
-                          "axis": None, "seed": k, "kind": "adt", "dir": str(out / "pairs" / f"adt-{k:03d}"),
-                          "reference": str(path.parent / ref), "source": str(path.parent / src),
-                          "T_ref_src": T.tolist()})
-    if not pairs:
-        raise ConfigError(f"{root}: no pair.json found (see README, Benchmark)")
-    return pairs
-
-
-def random_frame(seed: int) -> np.ndarray:
-    """(4, 4) seeded random rigid motion: rotation of at least 20°, translation 1-5 m."""
-    rng = np.random.default_rng(seed)
-    G = np.eye(4)
-    while True:
-        G[:3, :3] = Rotation.random(random_state=rng).as_matrix()
-        if rotation_angle_deg(G[:3, :3]) >= 20.0:
-            break
-    v = rng.normal(size=3)
-    G[:3, 3] = v / np.linalg.norm(v) * rng.uniform(1.0, 5.0)
-    return G
-
-
-def reframe_bundle(bundle: str | Path, out: str | Path, G: np.ndarray) -> Path:
-    """A copy of capture bundle folder ``bundle`` at ``out`` whose world frame is moved by ``G``
-    ((4, 4) rigid, X_new = G X_old): camera-to-world poses become ``G @ c2w``, the gravity vector
-    ``R_G g``. Every other file is hard-linked (copied across file systems).
-
-    method.md's first trap: ADT windows share one frame (identity ground truth), which would
-    measure nothing; the benchmark registers a source in a frame of its own."""
-    bundle, out = Path(bundle), Path(out)
-    if not (bundle / "transforms.json").is_file():
-        raise ConfigError(f"{bundle}: the benchmark needs capture bundle folders with transforms.json")
-    for f in bundle.rglob("*"):
-        if f.is_file() and f != bundle / "transforms.json":
-            dst = out / f.relative_to(bundle)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                os.link(f, dst)
-            except OSError:
-                shutil.copy2(f, dst)
-    doc = json.loads((bundle / "transforms.json").read_text())
-    for frame in doc["frames"]:
-        frame["transform_matrix"] = (G @ np.asarray(frame["transform_matrix"], float)).tolist()
-    if "gravity" in doc:
-        doc["gravity"] = (G[:3, :3] @ np.asarray(doc["gravity"], float)).tolist()
-    (out / "transforms.json").write_text(json.dumps(doc, indent=1) + "\n")
-    return out
-
-
 # --------------------------------------------------------------------------- workers (fresh processes)
 
 
@@ -208,13 +144,20 @@ def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dic
         t0 = time.perf_counter()
         gt = render_pair(pair_dir, pair["seed"], SynthConfig(**pair["synth"]), overwrite=True)
         times["render"] = time.perf_counter() - t0
-        refs = {"reference": str(pair_dir / "reference"), "source": str(pair_dir / "source"), "T_ref_src": gt["T_ref_src"]}
+        refs = {
+            "reference": str(pair_dir / "reference"),
+            "source": str(pair_dir / "source"),
+            "T_ref_src": gt["T_ref_src"],
+        }
         info = {"overlap_measured": gt["overlap"]["measured"], "moved": gt["moved"], "removed": gt["removed"]}
     else:  # ADT: the source in a random frame of its own, T_ref_src composed accordingly
         G = random_frame(pair["seed"])
         source = reframe_bundle(pair["source"], pair_dir / "source", G)
-        refs = {"reference": pair["reference"], "source": str(source),
-                "T_ref_src": (np.asarray(pair["T_ref_src"], float) @ np.linalg.inv(G)).tolist()}
+        refs = {
+            "reference": pair["reference"],
+            "source": str(source),
+            "T_ref_src": (np.asarray(pair["T_ref_src"], float) @ np.linalg.inv(G)).tolist(),
+        }
     clouds = {}
     for role in ROLES:
         t0 = time.perf_counter()
@@ -240,11 +183,17 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
     t = doc["timings_s"]
     stages = {s: round(sum(t[r].get(s, 0.0) for r in ROLES), 3) for s in CAPTURE_STAGES}
     stages.update(correspondence=t["correspondence"], registration=t["registration"])
-    return {**_errors(err), "reason": doc["reason"], "registration_method": doc["registration"]["method"],
-            "nodes": [len(doc["scene_graphs"][r]["nodes"]) for r in ROLES],
-            "timings_s": stages, "total_s": t["total"], "peak_rss_mb": _peak_mb(),
-            "correspondence": correspondence_counts(predicted, gt).to_json(),
-            "correspondence_selected": correspondence_counts(selected, gt).to_json()}
+    return {
+        **_errors(err),
+        "reason": doc["reason"],
+        "registration_method": doc["registration"]["method"],
+        "nodes": [len(doc["scene_graphs"][r]["nodes"]) for r in ROLES],
+        "timings_s": stages,
+        "total_s": t["total"],
+        "peak_rss_mb": _peak_mb(),
+        "correspondence": correspondence_counts(predicted, gt).to_json(),
+        "correspondence_selected": correspondence_counts(selected, gt).to_json(),
+    }
 
 
 def _capture_frame_graph(parsed):
@@ -260,8 +209,13 @@ def run_scene_baseline(pair: dict, name: str) -> dict:
     b = run_baseline(name, clouds["reference"], clouds["source"])
     total = time.perf_counter() - t0
     err = pair_error(b.transform, np.asarray(pair["T_ref_src"], float), b.valid)
-    return {**_errors(err), "reason": None if b.valid else "degenerate transform", "timings_s": b.timings_s,
-            "total_s": round(total, 3), "peak_rss_mb": _peak_mb()}
+    return {
+        **_errors(err),
+        "reason": None if b.valid else "degenerate transform",
+        "timings_s": b.timings_s,
+        "total_s": round(total, 3),
+        "peak_rss_mb": _peak_mb(),
+    }
 
 
 def _finite(value):
@@ -280,16 +234,24 @@ def _errors(err) -> dict:
 
 
 def _failed(exc: BaseException) -> dict:
-    return {"valid": False, "registered": False, "rre_deg": float("nan"), "rte_m": float("nan"),
-            "reason": f"error: {type(exc).__name__}: {exc}", "timings_s": {}, "total_s": float("nan"),
-            "peak_rss_mb": float("nan")}
+    return {
+        "valid": False,
+        "registered": False,
+        "rre_deg": float("nan"),
+        "rte_m": float("nan"),
+        "reason": f"error: {type(exc).__name__}: {exc}",
+        "timings_s": {},
+        "total_s": float("nan"),
+        "peak_rss_mb": float("nan"),
+    }
 
 
 # --------------------------------------------------------------------------- run
 
 
-def run_pairs(pairs: list[dict], methods: list[str], config_path: str | None, preset: str | None, keep: bool,
-              on_pair=None) -> list[dict]:
+def run_pairs(
+    pairs: list[dict], methods: list[str], config_path: str | None, preset: str | None, keep: bool, on_pair=None
+) -> list[dict]:
     """Prepare each pair, run every method on it, each step in a fresh process; ``on_pair(records)``
     after each pair (the CLI rewrites bench.json, so an interrupted run keeps what it did)."""
     records = []
@@ -301,8 +263,9 @@ def run_pairs(pairs: list[dict], methods: list[str], config_path: str | None, pr
             try:
                 prepared = pool.submit(prepare_pair, pair, config_path, preset).result()
             except Exception as exc:  # a pair that cannot be prepared fails every method, and says why
-                record.update(prepare={"error": f"{type(exc).__name__}: {exc}"},
-                              methods={m: _failed(exc) for m in methods})
+                record.update(
+                    prepare={"error": f"{type(exc).__name__}: {exc}"}, methods={m: _failed(exc) for m in methods}
+                )
                 records.append(record)
                 print(f"{pair['id']}: could not be prepared: {exc}", flush=True)
                 continue
@@ -311,8 +274,11 @@ def run_pairs(pairs: list[dict], methods: list[str], config_path: str | None, pr
             record["methods"] = {}
             for name in methods:
                 m = METHODS[name]
-                job = (pool.submit(run_prose, pair, m.config, config_path, preset) if m.kind == "prose"
-                       else pool.submit(run_scene_baseline, pair, m.baseline))
+                job = (
+                    pool.submit(run_prose, pair, m.config, config_path, preset)
+                    if m.kind == "prose"
+                    else pool.submit(run_scene_baseline, pair, m.baseline)
+                )
                 try:
                     record["methods"][name] = job.result()
                 except Exception as exc:  # recorded in the row and counted as a failure
@@ -357,6 +323,7 @@ def run_bench(args: argparse.Namespace) -> int:
             print(f"{m}: not available ({why})")
     if not has_matplotlib():
         print("plots: skipped, matplotlib is not installed (pip install 'prose[dev]')")
+
     def write(records: list[dict]) -> dict:
         report = build_report(records, status, args.suite)
         write_json(out / "bench.json", _finite(report))
@@ -379,12 +346,18 @@ def build_report(records: list[dict], status: dict[str, str | None], suite: str)
     """The bench.json document: methods, every pair, summaries per level and over all pairs."""
     levels = list(dict.fromkeys(r["level"] for r in records))
     runnable = [m for m, why in status.items() if why is None]
-    summary = {lv: {m: summarize_method([r for r in records if r["level"] == lv], m) for m in runnable} for lv in levels}
-    return {"suite": suite, "methods": {m: {"available": why is None, "reason": why, "kind": METHODS[m].kind}
-                                        for m, why in status.items()},
-            "levels": levels, "summary": summary,
-            "summary_all": {m: summarize_method(records, m) for m in runnable},
-            "explain": failures_to_explain(records, runnable), "pairs": records}
+    summary = {
+        lv: {m: summarize_method([r for r in records if r["level"] == lv], m) for m in runnable} for lv in levels
+    }
+    return {
+        "suite": suite,
+        "methods": {m: {"available": why is None, "reason": why, "kind": METHODS[m].kind} for m, why in status.items()},
+        "levels": levels,
+        "summary": summary,
+        "summary_all": {m: summarize_method(records, m) for m in runnable},
+        "explain": failures_to_explain(records, runnable),
+        "pairs": records,
+    }
 
 
 def summarize_method(records: list[dict], method: str) -> dict:
@@ -395,8 +368,11 @@ def summarize_method(records: list[dict], method: str) -> dict:
     stages = list(dict.fromkeys(k for x in rows for k in x["timings_s"]))  # first-seen order: the stage order
     out["stage_s"] = {k: _nanmean([x["timings_s"].get(k, np.nan) for x in rows]) for k in stages}
     out["total_s"] = _nanmean([x["total_s"] for x in rows])
-    out["peak_rss_mb"] = float(np.nanmax([x["peak_rss_mb"] for x in rows])) if rows and not all(
-        np.isnan(x["peak_rss_mb"]) for x in rows) else float("nan")
+    out["peak_rss_mb"] = (
+        float(np.nanmax([x["peak_rss_mb"] for x in rows]))
+        if rows and not all(np.isnan(x["peak_rss_mb"]) for x in rows)
+        else float("nan")
+    )
     if METHODS[method].kind == "prose":
         for key in ("correspondence", "correspondence_selected"):
             counts = [CorrespondenceCounts(**x[key]) for x in rows if key in x]
@@ -417,6 +393,15 @@ def failures_to_explain(records: list[dict], methods: list[str]) -> list[dict]:
         for m in methods:
             x = r["methods"][m]
             if METHODS[m].kind == "prose" and not x["registered"] and ok_baselines:
-                out.append({"pair": r["id"], "method": m, "valid": x["valid"], "reason": x["reason"],
-                            "rre_deg": x["rre_deg"], "rte_m": x["rte_m"], "baselines_registered": ok_baselines})
+                out.append(
+                    {
+                        "pair": r["id"],
+                        "method": m,
+                        "valid": x["valid"],
+                        "reason": x["reason"],
+                        "rre_deg": x["rre_deg"],
+                        "rte_m": x["rte_m"],
+                        "baselines_registered": ok_baselines,
+                    }
+                )
     return out

@@ -95,31 +95,48 @@ def _layout(rng: np.random.Generator, n_objects: int) -> list[tuple[str, float, 
 def _sample_capture(rng: np.random.Generator, layout, n_points: int, crop_x: float):
     """Object point sets (id -> (n, 3)) and structure points of one capture, reference world."""
     w, d, h = ROOM_M
-    walls = [((0, 0, 0), (w, d, 0)), ((0, 0, 0), (0, d, h)), ((0, 0, 0), (w, 0, h)), ((w, 0, 0), (w, d, h)),
-             ((0, d, 0), (w, d, h))]
+    walls = [
+        ((0, 0, 0), (w, d, 0)),
+        ((0, 0, 0), (0, d, h)),
+        ((0, 0, 0), (w, 0, h)),
+        ((w, 0, 0), (w, d, h)),
+        ((0, d, 0), (w, d, h)),
+    ]
     wall_area = [np.prod([s for s in np.subtract(hi, lo) if s > 0]) for lo, hi in walls]
     obj_area = [_area(SHAPES[s]) * f * f for s, *_, f in layout]
     density = n_points / (sum(wall_area) + sum(obj_area))
     objects = {}
     for i, (shape, x, y, yaw, f) in enumerate(layout):
         boxes = SHAPES[shape]
-        pts = np.concatenate([_box_surface(rng, np.multiply(lo, f), np.multiply(hi, f),
-                                           rng.poisson(density * _area([(lo, hi)]) * f * f)) for lo, hi in boxes])
+        pts = np.concatenate(
+            [
+                _box_surface(
+                    rng, np.multiply(lo, f), np.multiply(hi, f), rng.poisson(density * _area([(lo, hi)]) * f * f)
+                )
+                for lo, hi in boxes
+            ]
+        )
         c, s = np.cos(yaw), np.sin(yaw)
         pts = pts @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]]) + [x, y, 0.0]
         objects[i + 1] = pts[pts[:, 0] < crop_x] + rng.normal(0, NOISE_M, (int((pts[:, 0] < crop_x).sum()), 3))
-    structure = np.concatenate([rng.uniform(lo, hi, (rng.poisson(density * a), 3)) for (lo, hi), a in zip(walls, wall_area)])
+    structure = np.concatenate(
+        [rng.uniform(lo, hi, (rng.poisson(density * a), 3)) for (lo, hi), a in zip(walls, wall_area)]
+    )
     structure = structure[structure[:, 0] < crop_x]
     return objects, structure + rng.normal(0, NOISE_M, structure.shape)
 
 
 def _graph(objects: dict[int, np.ndarray], structure: np.ndarray, T: np.ndarray, up: np.ndarray):
     """Scene graph (nodes = objects, points at 2 cm) and the whole downsampled cloud, mapped by T."""
+
     def apply(p):
         return p @ T[:3, :3].T + T[:3, 3]
 
-    down = {i: voxel_centroids(apply(p), DOWN_VOXEL_M * np.cbrt(abs(np.linalg.det(T[:3, :3]))))
-            for i, p in objects.items() if len(p)}
+    down = {
+        i: voxel_centroids(apply(p), DOWN_VOXEL_M * np.cbrt(abs(np.linalg.det(T[:3, :3]))))
+        for i, p in objects.items()
+        if len(p)
+    }
     nodes, pts, owner = [], [], []
     for i, p in down.items():
         if len(p) < 3:
@@ -135,8 +152,15 @@ def _graph(objects: dict[int, np.ndarray], structure: np.ndarray, T: np.ndarray,
     return graph, cloud
 
 
-def build_case(seed: int = 0, n_objects: int = 40, n_points: int = 300_000, scale: float = 1.0,
-               n_moved: int = 2, n_wrong: int = 4, crop: float = 0.8) -> Case:
+def build_case(
+    seed: int = 0,
+    n_objects: int = 40,
+    n_points: int = 300_000,
+    scale: float = 1.0,
+    n_moved: int = 2,
+    n_wrong: int = 4,
+    crop: float = 0.8,
+) -> Case:
     """The benchmark pair for ``seed`` (module docstring). ``scale`` s: source world = s x
     (rigid image of the reference world), so T_gt has scale 1 / s. ``crop``: the source sees
     the part of the room with x < crop * width. Pairs: every object both captures kept, with
@@ -161,10 +185,13 @@ def build_case(seed: int = 0, n_objects: int = 40, n_points: int = 300_000, scal
     common = [n.id for n in reference.nodes if n.id in src_ids][:40]
     targets = list(common)
     wrong = common[: min(n_wrong, len(common))]
-    for k, i in enumerate(wrong):  # cyclic swap among the first n_wrong
+    for k in range(len(wrong)):  # cyclic swap among the first n_wrong
         targets[k] = wrong[(k + 1) % len(wrong)]
     pairs = [(a, b) for a, b in zip(common, targets)]
-    n_raw = (sum(len(p) for p in ref_objs.values()) + len(ref_struct), sum(len(p) for p in src_objs.values()) + len(src_struct))
+    n_raw = (
+        sum(len(p) for p in ref_objs.values()) + len(ref_struct),
+        sum(len(p) for p in src_objs.values()) + len(src_struct),
+    )
     return Case(reference, source, ref_cloud, src_cloud, pairs, np.linalg.inv(S), n_raw)
 
 
@@ -174,9 +201,12 @@ def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], object
     runs, result = [], None
     for _ in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
-        result = register(case.reference, case.source, case.reference_cloud, case.source_cloud, case.pairs, conf,
-                          metric=metric)
-        runs.append({**result.timings_s, "total": time.perf_counter() - t0, "total CPU (all threads)": time.process_time() - c0})
+        result = register(
+            case.reference, case.source, case.reference_cloud, case.source_cloud, case.pairs, conf, metric=metric
+        )
+        runs.append(
+            {**result.timings_s, "total": time.perf_counter() - t0, "total CPU (all threads)": time.process_time() - c0}
+        )
     return runs, result
 
 
@@ -184,13 +214,17 @@ def run_bench_registration(args: argparse.Namespace) -> int:
     conf = load_config(args.config, args.preset).registration
     t0 = time.perf_counter()
     case = build_case(args.seed, args.objects, args.points, args.scale)
-    print(f"case: seed {args.seed}, {len(case.pairs)} matched pairs, raw points {case.n_raw_points[0]} + "
-          f"{case.n_raw_points[1]}, downsampled {len(case.reference_cloud)} + {len(case.source_cloud)} "
-          f"(built in {time.perf_counter() - t0:.1f} s)")
+    print(
+        f"case: seed {args.seed}, {len(case.pairs)} matched pairs, raw points {case.n_raw_points[0]} + "
+        f"{case.n_raw_points[1]}, downsampled {len(case.reference_cloud)} + {len(case.source_cloud)} "
+        f"(built in {time.perf_counter() - t0:.1f} s)"
+    )
     runs, result = time_registration(case, conf, args.repeat)
     err = pair_error(result.transform, case.T_gt, result.valid, result.scale)
-    print(f"valid={result.valid} method={result.method} RRE {err.rre_deg:.3f} deg RTE {err.rte_m * 100:.2f} cm "
-          f"scale {result.scale:.4f} (truth {1.0 / args.scale:.4f})")
+    print(
+        f"valid={result.valid} method={result.method} RRE {err.rre_deg:.3f} deg RTE {err.rte_m * 100:.2f} cm "
+        f"scale {result.scale:.4f} (truth {1.0 / args.scale:.4f})"
+    )
     print(f"| phase | min (s) | median (s) |  ({args.repeat} runs)")
     print("|---|---|---|")
     for key in runs[0]:
@@ -201,11 +235,20 @@ def run_bench_registration(args: argparse.Namespace) -> int:
 
 def add_parser(sub) -> argparse.ArgumentParser:
     """The ``bench-registration`` subcommand on ``sub``; returned, so the CLI adds its --config / --preset."""
-    p = sub.add_parser("bench-registration", help="time registration alone on a reproducible 40-pair, 2 x 300k-point case")
+    p = sub.add_parser(
+        "bench-registration", help="time registration alone on a reproducible 40-pair, 2 x 300k-point case"
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--objects", type=int, default=40, help="furniture pieces in the room (pairs: those both captures keep, at most 40)")
+    p.add_argument(
+        "--objects",
+        type=int,
+        default=40,
+        help="furniture pieces in the room (pairs: those both captures keep, at most 40)",
+    )
     p.add_argument("--points", type=int, default=300_000, help="raw points per capture before the 2 cm downsampling")
-    p.add_argument("--scale", type=float, default=1.0, help="scale of the source world (!= 1: non-metric source, Sim(3) path)")
+    p.add_argument(
+        "--scale", type=float, default=1.0, help="scale of the source world (!= 1: non-metric source, Sim(3) path)"
+    )
     p.add_argument("--repeat", type=int, default=3, help="registrations timed (min and median are printed)")
     p.set_defaults(func=run_bench_registration)
     return p

@@ -32,36 +32,55 @@ def _cm(v: float | None) -> str:
 def format_report(report: dict) -> str:
     """Markdown: registration per level and method, correspondence for PROSE, stage times, and
     the pairs PROSE failed while a baseline succeeded."""
-    lines = ["| difficulty | method | pairs | RR | VR | RRE mean / median (°) | RTE mean / median (cm) | time (s) | peak RSS (MB) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| difficulty | method | pairs | RR | VR | RRE mean / median (°) | RTE mean / median (cm) | time (s) | peak "
+        "RSS (MB) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     blocks = [(lv, report["summary"][lv]) for lv in report["levels"]]
     if len(blocks) > 1:
         blocks.append(("all", report["summary_all"]))
     for lv, per_method in blocks:
         for m, s in per_method.items():
-            lines.append(f"| {lv} | {m} | {s['pairs']} | {_pct(s['RR'])} | {_pct(s['VR'])} | "
-                         f"{_num(s['RRE_mean_deg'])} / {_num(s['RRE_median_deg'])} | "
-                         f"{_cm(s['RTE_mean_m'])} / {_cm(s['RTE_median_m'])} | "
-                         f"{_num(s['total_s'], '.1f')} | {_num(s['peak_rss_mb'], '.0f')} |")
+            lines.append(
+                f"| {lv} | {m} | {s['pairs']} | {_pct(s['RR'])} | {_pct(s['VR'])} | "
+                f"{_num(s['RRE_mean_deg'])} / {_num(s['RRE_median_deg'])} | "
+                f"{_cm(s['RTE_mean_m'])} / {_cm(s['RTE_median_m'])} | "
+                f"{_num(s['total_s'], '.1f')} | {_num(s['peak_rss_mb'], '.0f')} |"
+            )
     for m, st in report["methods"].items():
         if not st["available"]:
             lines.append(f"| all | {m} | — | not available | | | | | |")
     out = ["### Registration", "", *lines]
     prose = [m for m, st in report["methods"].items() if st["available"] and st["kind"] == "prose"]
     if prose:
-        out += ["", "### Correspondence (every reported match; in brackets: those supporting the transform)", "",
-                "| difficulty | method | NP | NR | F1 | CR |", "|---|---|---|---|---|---|"]
+        out += [
+            "",
+            "### Correspondence (every reported match; in brackets: those supporting the transform)",
+            "",
+            "| difficulty | method | NP | NR | F1 | CR |",
+            "|---|---|---|---|---|---|",
+        ]
         for lv, per_method in blocks:
             for m in prose:
                 c, s = per_method[m]["correspondence"], per_method[m]["correspondence_selected"]
-                out.append(f"| {lv} | {m} | " + " | ".join(f"{_pct(c[k])} ({_pct(s[k])})" for k in ("NP", "NR", "F1", "CR")) + " |")
+                out.append(
+                    f"| {lv} | {m} | "
+                    + " | ".join(f"{_pct(c[k])} ({_pct(s[k])})" for k in ("NP", "NR", "F1", "CR"))
+                    + " |"
+                )
     out += ["", "### Mean seconds per stage (all pairs; PROSE: both captures added together)", ""]
     for m, s in report["summary_all"].items():
-        out.append(f"- {m}: " + ", ".join(f"{k} {_num(v)}" for k, v in s["stage_s"].items()) + f"; total {_num(s['total_s'])}")
+        out.append(
+            f"- {m}: " + ", ".join(f"{k} {_num(v)}" for k, v in s["stage_s"].items()) + f"; total {_num(s['total_s'])}"
+        )
     out += ["", "### Pairs PROSE did not register while a baseline did", ""]
-    out += [f"- {e['pair']} ({e['method']}): " + (f"invalid ({e['reason']})" if not e["valid"] else
-            f"RRE {e['rre_deg']:.1f}°, RTE {e['rte_m'] * 100:.0f} cm") + f"; registered by {', '.join(e['baselines_registered'])}"
-            for e in report["explain"]] or ["- none"]
+    out += [
+        f"- {e['pair']} ({e['method']}): "
+        + (f"invalid ({e['reason']})" if not e["valid"] else f"RRE {e['rre_deg']:.1f}°, RTE {e['rte_m'] * 100:.0f} cm")
+        + f"; registered by {', '.join(e['baselines_registered'])}"
+        for e in report["explain"]
+    ] or ["- none"]
     return "\n".join(out)
 
 
@@ -83,15 +102,23 @@ def write_plots(report: dict, out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     written = []
-    for axis, key, xlabel, name in (("overlap", "overlap", "target shared view (overlap)", "rr_vs_overlap.png"),
-                                    ("moved", "n_moved", "objects moved between the captures", "rr_vs_moved.png")):
+    for axis, key, xlabel, name in (
+        ("overlap", "overlap", "target shared view (overlap)", "rr_vs_overlap.png"),
+        ("moved", "n_moved", "objects moved between the captures", "rr_vs_moved.png"),
+    ):
         points = _axis_values(report, axis, key)
         if not points:
             continue
         fig, ax = plt.subplots(figsize=(4.8, 3.2), dpi=100)
         for k, m in enumerate(report["summary_all"]):  # shrinking markers keep coinciding points visible
-            ax.plot([v for v, _ in points], [report["summary"][lv][m]["RR"] * 100 for _, lv in points],
-                    marker="osD^v"[k % 5], markersize=9 - 1.5 * k, linewidth=2.2 - 0.4 * k, label=m)
+            ax.plot(
+                [v for v, _ in points],
+                [report["summary"][lv][m]["RR"] * 100 for _, lv in points],
+                marker="osD^v"[k % 5],
+                markersize=9 - 1.5 * k,
+                linewidth=2.2 - 0.4 * k,
+                label=m,
+            )
         ax.set(xlabel=xlabel, ylabel="registration recall (%)", ylim=(-5, 105))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

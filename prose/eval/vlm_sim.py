@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from prose.config import MatcherConfig, SimulatorConfig, VLMConfig
-from prose.models.vlm import Query, Reply
+from prose.models.vlm_types import Query, Reply
 
 
 @dataclass
@@ -113,16 +113,20 @@ class SimulatedVLM:
         self.conf, self.truth = conf, truth
 
     @classmethod
-    def from_captures(cls, conf: SimulatorConfig, reference, source) -> "SimulatedVLM":
+    def from_captures(cls, conf: SimulatorConfig, reference, source) -> SimulatedVLM:
         """From two ``prose.stages.parsed.ParsedCapture`` whose captures carry GT masks."""
         truth = {}
         for role, parsed in (("reference", reference), ("source", source)):
             if parsed.capture.masks is None:
-                raise ValueError(f"the simulated VLM needs ground-truth instance masks: the {role} capture "
-                                 f"{parsed.capture.path} has no masks/ (use a synthetic bundle from `prose synth`)")
+                raise ValueError(
+                    f"the simulated VLM needs ground-truth instance masks: the {role} capture "
+                    f"{parsed.capture.path} has no masks/ (use a synthetic bundle from `prose synth`)"
+                )
             gt = node_objects(parsed.capture.masks, parsed.fusion.label_maps, conf.min_overlap)
-            truth[role] = {n.id: NodeTruth(gt.get(n.id), np.asarray(n.color, float), np.sort(n.obb.extent),
-                                           float(n.height)) for n in parsed.fusion.graph.nodes}
+            truth[role] = {
+                n.id: NodeTruth(gt.get(n.id), np.asarray(n.color, float), np.sort(n.obb.extent), float(n.height))
+                for n in parsed.fusion.graph.nodes
+            }
         return cls(conf, truth)
 
     def similarity(self, a: NodeTruth, b: NodeTruth) -> float:
@@ -139,8 +143,13 @@ class SimulatedVLM:
             await asyncio.sleep(self.conf.latency_s)
         rng = _stream(self.conf.seed, query)
         if rng.random() < self.conf.unparseable_rate:
-            return Reply("Looking at the images, I believe the objects are probably related.", None, self.name,
-                         self.conf.latency_s, parse_error="no JSON value in the answer")
+            return Reply(
+                "Looking at the images, I believe the objects are probably related.",
+                None,
+                self.name,
+                self.conf.latency_s,
+                parse_error="no JSON value in the answer",
+            )
         if query.kind in ("bin", "cross_bin"):
             value = self.bin_answer(query, rng)
         elif query.kind in ("verify_same", "verify_different"):
@@ -173,8 +182,17 @@ class SimulatedVLM:
                 true = self.same(a, b)
                 if true and _pair_uniform(c.seed, nr, ns) < c.hard_rate:
                     continue
-                p = detect if true else min(0.95, c.hallucination_rate * sim ** c.similarity_power
-                                            * (1 + c.height_growth * spread) * (1 + c.crowd_hallucination * excess))
+                p = (
+                    detect
+                    if true
+                    else min(
+                        0.95,
+                        c.hallucination_rate
+                        * sim**c.similarity_power
+                        * (1 + c.height_growth * spread)
+                        * (1 + c.crowd_hallucination * excess),
+                    )
+                )
                 if draws[i, j, 0] < p:
                     proposals.append((float(true) + sim + 0.1 * draws[i, j, 1], mr, ms))
         used: set[int] = set()
@@ -190,7 +208,9 @@ class SimulatedVLM:
         a, b = self._node("reference", query.context["reference"]), self._node("source", query.context["source"])
         look = self.similarity(a, b) ** c.similarity_power
         if query.kind == "verify_same":
-            p_yes = c.same_yes_true if self.same(a, b) else c.same_yes_floor + (c.same_yes_false - c.same_yes_floor) * look
+            p_yes = (
+                c.same_yes_true if self.same(a, b) else c.same_yes_floor + (c.same_yes_false - c.same_yes_floor) * look
+            )
             return {"same": bool(rng.random() < p_yes)}
         p_no = c.different_no_true if self.same(a, b) else c.different_no_false * look
         return {"different": not bool(rng.random() < p_no)}

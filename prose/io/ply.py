@@ -10,9 +10,11 @@ import numpy as np
 from prose.io.artifacts import write_bytes
 
 _VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-_HEADER = ("ply\nformat binary_little_endian 1.0\nelement vertex {n}\n"
-           "property float x\nproperty float y\nproperty float z\n"
-           "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+_HEADER = (
+    "ply\nformat binary_little_endian 1.0\nelement vertex {n}\n"
+    "property float x\nproperty float y\nproperty float z\n"
+    "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+)
 
 
 def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray) -> Path:

@@ -42,7 +42,8 @@ from prose import __version__
 from prose.config import PipelineConfig
 from prose.io.artifacts import write_bytes, write_json
 from prose.io.ply import read_ply, write_ply
-from prose.stages.correspondence.correspondences import ARTIFACT as CORRESPONDENCE_FILE, Correspondences
+from prose.stages.correspondence.correspondences import ARTIFACT as CORRESPONDENCE_FILE
+from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.parsed import ParsedCapture
 from prose.stages.registration.descriptors import DESCRIPTOR
 from prose.stages.registration.result import Registration
@@ -70,13 +71,21 @@ def transform_json(matrix: np.ndarray, scale: float = 1.0, scale_estimated: bool
 def input_json(parsed: ParsedCapture) -> dict:
     """The ``inputs.<role>`` block: what the capture was and how much geometry it gave."""
     cap, geo = parsed.capture, parsed.geometry
-    return {"kind": cap.kind, "n_frames": cap.n_frames, "image_size": list(cap.image_size),
-            "metric": bool(geo.metric), "capture_scale": geo.capture_scale, "n_points": int(len(geo.points)),
-            "n_points_downsampled": int(len(geo.down_points)), "fusion": parsed.fusion.stats}
+    return {
+        "kind": cap.kind,
+        "n_frames": cap.n_frames,
+        "image_size": list(cap.image_size),
+        "metric": bool(geo.metric),
+        "capture_scale": geo.capture_scale,
+        "n_points": int(len(geo.points)),
+        "n_points_downsampled": int(len(geo.down_points)),
+        "fusion": parsed.fusion.stats,
+    }
 
 
-def to_capture_frames(matrix: np.ndarray, scale: float, reference_scale: float,
-                      source_scale: float) -> tuple[np.ndarray, float]:
+def to_capture_frames(
+    matrix: np.ndarray, scale: float, reference_scale: float, source_scale: float
+) -> tuple[np.ndarray, float]:
     """A source -> reference similarity between the geometries (``[[s R, t], [0, 1]]``) expressed
     between the captures' own frames, given each geometry's ``capture_scale`` f (geometry =
     capture x f): ``diag(1/f_ref) @ T @ diag(f_src)``, scale ``s f_src / f_ref``."""
@@ -98,14 +107,21 @@ def cloud_in_capture_frame(parsed: ParsedCapture) -> tuple[np.ndarray, np.ndarra
     return geo.down_points / np.float32(geo.capture_scale), geo.down_colors
 
 
-def build_result(conf: PipelineConfig, reference: ParsedCapture, source: ParsedCapture,
-                 corr: Correspondences, reg: Registration, timings: dict) -> dict:
+def build_result(
+    conf: PipelineConfig,
+    reference: ParsedCapture,
+    source: ParsedCapture,
+    corr: Correspondences,
+    reg: Registration,
+    timings: dict,
+) -> dict:
     """The ``prose.result/1`` document (module docstring)."""
     reg_doc = reg.to_json()
     matrix, scale = reg.transform, reg.scale
     if reg.valid:
-        matrix, scale = to_capture_frames(matrix, scale, reference.geometry.capture_scale,
-                                          source.geometry.capture_scale)
+        matrix, scale = to_capture_frames(
+            matrix, scale, reference.geometry.capture_scale, source.geometry.capture_scale
+        )
     return {
         "schema": SCHEMA,
         "prose_version": __version__,
@@ -117,8 +133,12 @@ def build_result(conf: PipelineConfig, reference: ParsedCapture, source: ParsedC
         "scene_graphs": {"reference": graph_in_capture_frame(reference), "source": graph_in_capture_frame(source)},
         "inputs": {"reference": input_json(reference), "source": input_json(source)},
         "timings_s": timings,
-        "backends": {"geometry": conf.geometry.backend, "segmentation": conf.segmentation.backend,
-                     "matcher": conf.matcher.backend, "descriptor": DESCRIPTOR},
+        "backends": {
+            "geometry": conf.geometry.backend,
+            "segmentation": conf.segmentation.backend,
+            "matcher": conf.matcher.backend,
+            "descriptor": DESCRIPTOR,
+        },
     }
 
 
@@ -134,8 +154,14 @@ class Result:
     images: dict[str, bytes] = field(default_factory=dict, repr=False)
 
     @classmethod
-    def build(cls, conf: PipelineConfig, parsed: dict[str, ParsedCapture], corr: Correspondences,
-              reg: Registration, timings: dict) -> "Result":
+    def build(
+        cls,
+        conf: PipelineConfig,
+        parsed: dict[str, ParsedCapture],
+        corr: Correspondences,
+        reg: Registration,
+        timings: dict,
+    ) -> Result:
         """``selected`` marks the correspondences that support the returned transform."""
         corr.mark_selected(reg.supporting_pairs if reg.valid else [])
         document = build_result(conf, parsed["reference"], parsed["source"], corr, reg, timings)
@@ -154,13 +180,17 @@ class Result:
         write_json(directory / "result.json", self.document)
 
     @classmethod
-    def load(cls, directory: str | Path) -> "Result":
+    def load(cls, directory: str | Path) -> Result:
         directory = Path(directory)
         corr = Correspondences.from_json(json.loads((directory / CORRESPONDENCE_FILE).read_text()))
         images = {p.name: p.read_bytes() for p in sorted(directory.glob(f"{IMAGE_PREFIX}*.jpg"))}
-        return cls(json.loads((directory / "result.json").read_text()),
-                   {r: read_ply(directory / f"{r}_cloud.ply") for r in ROLES}, corr,
-                   Registration.load(directory), images)
+        return cls(
+            json.loads((directory / "result.json").read_text()),
+            {r: read_ply(directory / f"{r}_cloud.ply") for r in ROLES},
+            corr,
+            Registration.load(directory),
+            images,
+        )
 
 
 @dataclass
@@ -171,7 +201,7 @@ class ScanResult:
     cloud: tuple[np.ndarray, np.ndarray]
 
     @classmethod
-    def build(cls, parsed: ParsedCapture) -> "ScanResult":
+    def build(cls, parsed: ParsedCapture) -> ScanResult:
         info = {k: v for k, v in input_json(parsed).items() if k not in ("n_points", "capture_scale")}
         return cls({"scene_graph": graph_in_capture_frame(parsed), "input": info}, cloud_in_capture_frame(parsed))
 
@@ -182,6 +212,6 @@ class ScanResult:
         write_json(directory / "scan.json", self.document)
 
     @classmethod
-    def load(cls, directory: str | Path) -> "ScanResult":
+    def load(cls, directory: str | Path) -> ScanResult:
         directory = Path(directory)
         return cls(json.loads((directory / "scan.json").read_text()), read_ply(directory / "reference_cloud.ply"))

@@ -55,9 +55,14 @@ class Prediction:
     cam_to_world: np.ndarray
     intrinsics: np.ndarray
 
-    def take(self, frames: slice | np.ndarray) -> "Prediction":
-        return Prediction(self.depth[frames], self.confidence[frames], self.valid[frames],
-                          self.cam_to_world[frames], self.intrinsics[frames])
+    def take(self, frames: slice | np.ndarray) -> Prediction:
+        return Prediction(
+            self.depth[frames],
+            self.confidence[frames],
+            self.valid[frames],
+            self.cam_to_world[frames],
+            self.intrinsics[frames],
+        )
 
 
 def require_outputs(out: dict, shapes: dict[str, tuple], who: str) -> None:
@@ -75,14 +80,18 @@ def torch_device(device: str):
     try:
         import torch
     except ImportError:
-        raise ConfigError("geometry model backends need torch, which is not installed: pip install 'prose[gpu]'") from None
+        raise ConfigError(
+            "geometry model backends need torch, which is not installed: pip install 'prose[gpu]'"
+        ) from None
     if device == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("geometry.model.device = 'cuda' but torch sees no CUDA GPU; run on a GPU worker "
-                          "or set geometry.model.device = 'cpu' (very slow)")
+        raise ConfigError(
+            "geometry.model.device = 'cuda' but torch sees no CUDA GPU; run on a GPU worker "
+            "or set geometry.model.device = 'cpu' (very slow)"
+        )
     return torch.device(device)
 
 
-def autocast_dtype(precision: str, device) -> "object | None":
+def autocast_dtype(precision: str, device) -> object | None:
     """torch dtype for autocast, or None for full fp32. 'auto': bf16 on Ampere and newer
     (compute capability >= 8), fp16 on older GPUs, fp32 on CPU."""
     import torch

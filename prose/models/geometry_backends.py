@@ -35,13 +35,17 @@ def check_backend(conf: GeometryConfig) -> None:
     spec = spec_for(conf.backend)
     size = conf.model.input_size or spec.input_size
     if size % spec.patch:
-        raise ConfigError(f"geometry.model.input_size = {size} must be a multiple of {conf.backend}'s patch size {spec.patch}")
+        raise ConfigError(
+            f"geometry.model.input_size = {size} must be a multiple of {conf.backend}'s patch size {spec.patch}"
+        )
     window_size(spec, conf.model)
     check_weights(weights_for(conf), conf.model.allow_download)
     torch_device(conf.model.device)
     if importlib.util.find_spec(spec.package) is None:
-        raise ConfigError(f"geometry.backend = {conf.backend!r} needs the {spec.package!r} package, which is not "
-                          f"installed: {spec.install} (the GPU worker image has it)")
+        raise ConfigError(
+            f"geometry.backend = {conf.backend!r} needs the {spec.package!r} package, which is not "
+            f"installed: {spec.install} (the GPU worker image has it)"
+        )
 
 
 def make_adapter(backend: str, network, mconf: GeometryModelConfig):
@@ -55,7 +59,9 @@ def make_adapter(backend: str, network, mconf: GeometryModelConfig):
 def load_network(conf: GeometryConfig):
     """The released network of the configured backend, loaded once per process and setting
     (a pair's two captures share it)."""
-    return _cached_network(conf.backend, weights_for(conf), conf.model.device, conf.model.precision, conf.model.allow_download)
+    return _cached_network(
+        conf.backend, weights_for(conf), conf.model.device, conf.model.precision, conf.model.allow_download
+    )
 
 
 @lru_cache(maxsize=1)

@@ -128,7 +128,9 @@ def intrinsics_to_model(K_original: np.ndarray, grid: InputGrid) -> np.ndarray:
     return K
 
 
-def resample_to_original(maps: np.ndarray, grid: InputGrid, edge_ratio: float | None = 1.05) -> tuple[np.ndarray, np.ndarray]:
+def resample_to_original(
+    maps: np.ndarray, grid: InputGrid, edge_ratio: float | None = 1.05
+) -> tuple[np.ndarray, np.ndarray]:
     """Sample (S, h, w) model-grid maps at every original pixel centre.
 
     Bilinear, except where the four neighbours of a depth map disagree by more than
@@ -171,8 +173,9 @@ def plan_windows(n_frames: int, window: int, overlap: int) -> list[tuple[int, in
     ``overlap`` frames (the last pair possibly more). The windows of the geometry models and of
     the SAM 3 segmentation (``prose.stages.tracking``)."""
     if not 1 <= overlap < window:
-        raise ValueError(f"window overlap {overlap} must be in [1, {window - 1}] (overlap < window) "
-                         f"for windows of {window} frames")
+        raise ValueError(
+            f"window overlap {overlap} must be in [1, {window - 1}] (overlap < window) for windows of {window} frames"
+        )
     if n_frames <= window:
         return [(0, n_frames)]
     spans, start, step = [], 0, window - overlap
@@ -215,12 +218,14 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         D[2, 2] = -1
     R = U @ D @ Vt
-    var = (a ** 2).sum() / len(src)
+    var = (a**2).sum() / len(src)
     s = float(np.trace(np.diag(S) @ D) / var) if with_scale and var > 0 else 1.0
     return s, R, mu_d - s * R @ mu_s
 
 
-def robust_umeyama(src: np.ndarray, dst: np.ndarray, rounds: int = 2, keep: float = 3.0) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+def robust_umeyama(
+    src: np.ndarray, dst: np.ndarray, rounds: int = 2, keep: float = 3.0
+) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`umeyama` refitted ``rounds`` times on the pairs whose residual is at most
     ``keep`` times the median residual (outliers: a depth edge, a wrong confident pixel).
 
@@ -261,7 +266,7 @@ def align_cameras(pred_c2w: np.ndarray, given_c2w: np.ndarray) -> tuple[float, n
     R = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
     cp, cg = P[:, :3, 3], G[:, :3, 3]
     a, b = (cp - cp.mean(0)) @ R.T, cg - cg.mean(0)
-    spread = float((a ** 2).sum())
+    spread = float((a**2).sum())
     s = float((a * b).sum() / spread) if spread > 1e-12 and np.sqrt(spread / len(a)) > 1e-6 else 1.0
     t = cg.mean(0) - s * R @ cp.mean(0)
     moved = transform_cameras(P, s, R, t)
@@ -300,7 +305,7 @@ def prepare_images(images: np.ndarray, grid: InputGrid) -> np.ndarray:
     for i, frame in enumerate(np.asarray(images, np.uint8)):
         resized = np.asarray(Image.fromarray(frame).resize((w1, h1), Image.Resampling.BICUBIC), np.float32) / 255.0
         if oy <= 0 and ox <= 0:  # crop (or nothing)
-            out[i] = resized[-oy:-oy + h, -ox:-ox + w].transpose(2, 0, 1)
+            out[i] = resized[-oy : -oy + h, -ox : -ox + w].transpose(2, 0, 1)
         else:  # pad
-            out[i, :, oy:oy + h1, ox:ox + w1] = resized.transpose(2, 0, 1)
+            out[i, :, oy : oy + h1, ox : ox + w1] = resized.transpose(2, 0, 1)
     return out

@@ -20,20 +20,32 @@ git+https://github.com/facebookresearch/map-anything`` (not on PyPI).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
 from prose.models.base import ModelSpec, Prediction, autocast_dtype, require_outputs, torch_device
-from prose.models.geometry_math import intrinsics_to_model, intrinsics_to_original, plan_input_grid, prepare_images, resample_to_original
+from prose.models.geometry_math import (
+    intrinsics_to_model,
+    intrinsics_to_original,
+    plan_input_grid,
+    prepare_images,
+    resample_to_original,
+)
 
 # facebookresearch/map-anything README: "up to 2000 views on 140 GB" with memory-efficient
 # inference (always on here), i.e. about 0.07 GB per view; no smaller published points.
 MAPANYTHING = ModelSpec(
-    backend="mapanything", default_weights="facebook/map-anything-apache",
+    backend="mapanything",
+    default_weights="facebook/map-anything-apache",
     licence="facebook/map-anything-apache: Apache 2.0 (facebook/map-anything: CC BY-NC 4.0)",
-    package="mapanything", install="pip install git+https://github.com/facebookresearch/map-anything",
-    input_size=518, patch=14, metric=True, accepts_calibration=True, accepts_poses=True,
+    package="mapanything",
+    install="pip install git+https://github.com/facebookresearch/map-anything",
+    input_size=518,
+    patch=14,
+    metric=True,
+    accepts_calibration=True,
+    accepts_poses=True,
     memory_gb=((1, 0.07), (2000, 140.0)),
     memory_source="facebookresearch/map-anything README (2000 views on 140 GB, memory-efficient inference)",
 )
@@ -59,8 +71,13 @@ class MapAnythingAdapter:
         K = None if intrinsics is None else intrinsics_to_model(intrinsics, grid).astype(np.float32)
         views = []
         for i, img in enumerate(imgs):
-            view = {"img": img[None], "true_shape": np.int32([grid.model_hw]), "idx": i, "instance": str(i),
-                    "data_norm_type": ["dinov2"]}
+            view = {
+                "img": img[None],
+                "true_shape": np.int32([grid.model_hw]),
+                "idx": i,
+                "instance": str(i),
+                "data_norm_type": ["dinov2"],
+            }
             if K is not None:
                 view["intrinsics"] = K[i][None]
             if cam_to_world is not None:
@@ -69,14 +86,25 @@ class MapAnythingAdapter:
             views.append(view)
         return views
 
-    def predict(self, images: np.ndarray, intrinsics: np.ndarray | None = None,
-                cam_to_world: np.ndarray | None = None, metric_inputs: bool = True) -> Prediction:
+    def predict(
+        self,
+        images: np.ndarray,
+        intrinsics: np.ndarray | None = None,
+        cam_to_world: np.ndarray | None = None,
+        metric_inputs: bool = True,
+    ) -> Prediction:
         grid = plan_input_grid(images.shape[1:3], self.input_size, MAPANYTHING.patch, self.resize_mode)
         h, w = grid.model_hw
         preds = self.network(self.views(images, grid, intrinsics, cam_to_world, metric_inputs))
         if len(preds) != len(images):
             raise RuntimeError(f"mapanything: {len(preds)} predictions for {len(images)} views")
-        shapes = {"depth_z": (1, h, w, 1), "intrinsics": (1, 3, 3), "camera_poses": (1, 4, 4), "conf": (1, h, w), "mask": (1, h, w, 1)}
+        shapes = {
+            "depth_z": (1, h, w, 1),
+            "intrinsics": (1, 3, 3),
+            "camera_poses": (1, 4, 4),
+            "conf": (1, h, w),
+            "mask": (1, h, w, 1),
+        }
         for p in preds:
             require_outputs(p, shapes, "mapanything")
         mask = np.stack([np.asarray(p["mask"])[0, ..., 0] for p in preds]).astype(np.float32)
@@ -100,12 +128,21 @@ def load_network(weights, device: str, precision: str, allow_download: bool) -> 
     dtype = autocast_dtype(precision, dev)
 
     def to_torch(view: dict) -> dict:
-        return {k: torch.from_numpy(v).to(dev) if isinstance(v, np.ndarray) and k != "true_shape" else v for k, v in view.items()}
+        return {
+            k: torch.from_numpy(v).to(dev) if isinstance(v, np.ndarray) and k != "true_shape" else v
+            for k, v in view.items()
+        }
 
     def network(views: list) -> list:
-        preds = model.infer([to_torch(v) for v in views], memory_efficient_inference=True, use_amp=dtype is not None,
-                            amp_dtype="bf16" if dtype == torch.bfloat16 else "fp16", apply_mask=True, mask_edges=True,
-                            apply_confidence_mask=False)
+        preds = model.infer(
+            [to_torch(v) for v in views],
+            memory_efficient_inference=True,
+            use_amp=dtype is not None,
+            amp_dtype="bf16" if dtype == torch.bfloat16 else "fp16",
+            apply_mask=True,
+            mask_edges=True,
+            apply_confidence_mask=False,
+        )
         keys = ("depth_z", "intrinsics", "camera_poses", "conf", "mask")
         return [{k: p[k].float().cpu().numpy() for k in keys} for p in preds]
 

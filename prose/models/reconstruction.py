@@ -19,7 +19,7 @@ stages meaningful; it stays flagged non-metric, so registration still estimates 
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -27,8 +27,14 @@ from prose.config import ConfigError, GeometryModelConfig
 from prose.gravity import floor_height, up_axis
 from prose.io.capture import Capture
 from prose.models.base import ModelSpec, Prediction
-from prose.models.geometry_math import (align_cameras, frames_for_memory, plan_windows, robust_umeyama,
-                                        transform_cameras, unproject)
+from prose.models.geometry_math import (
+    align_cameras,
+    frames_for_memory,
+    plan_windows,
+    robust_umeyama,
+    transform_cameras,
+    unproject,
+)
 
 MIN_ALIGN_POINTS = 100  # below this many agreeing overlap pixels, windows are fitted on cameras
 
@@ -41,10 +47,14 @@ def window_size(spec: ModelSpec, mconf: GeometryModelConfig) -> int:
         try:
             window = frames_for_memory(mconf.gpu_memory_gb, spec.memory_gb)
         except ValueError as exc:
-            raise ConfigError(f"geometry.model.gpu_memory_gb = {mconf.gpu_memory_gb}: {exc} ({spec.memory_source})") from None
+            raise ConfigError(
+                f"geometry.model.gpu_memory_gb = {mconf.gpu_memory_gb}: {exc} ({spec.memory_source})"
+            ) from None
     if window <= mconf.window_overlap:
-        raise ConfigError(f"geometry.model: a window of {window} frames (window_frames / gpu_memory_gb) must be larger "
-                          f"than window_overlap = {mconf.window_overlap}")
+        raise ConfigError(
+            f"geometry.model: a window of {window} frames (window_frames / gpu_memory_gb) must be larger "
+            f"than window_overlap = {mconf.window_overlap}"
+        )
     return window
 
 
@@ -54,7 +64,9 @@ def confident(pred: Prediction, min_confidence: float, percentile: float) -> Pre
     values = pred.confidence[pred.valid]
     floor = max(min_confidence, float(np.percentile(values, percentile)) if percentile > 0 and values.size else 0.0)
     valid = pred.valid & (pred.confidence >= floor)
-    return Prediction(np.where(valid, pred.depth, 0).astype(np.float32), pred.confidence, valid, pred.cam_to_world, pred.intrinsics)
+    return Prediction(
+        np.where(valid, pred.depth, 0).astype(np.float32), pred.confidence, valid, pred.cam_to_world, pred.intrinsics
+    )
 
 
 def overlap_pairs(a: Prediction, b: Prediction, max_points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -75,29 +87,49 @@ def overlap_pairs(a: Prediction, b: Prediction, max_points: int) -> tuple[np.nda
     return np.concatenate(pa), np.concatenate(pb)
 
 
-def fit_window(merged: Prediction, window: Prediction, max_points: int = 20_000) -> tuple[float, np.ndarray, np.ndarray, dict]:
+def fit_window(
+    merged: Prediction, window: Prediction, max_points: int = 20_000
+) -> tuple[float, np.ndarray, np.ndarray, dict]:
     """Sim(3) taking ``window`` onto ``merged`` (both the overlap frames only)."""
     dst, src = overlap_pairs(merged, window, max_points)
     if len(src) >= MIN_ALIGN_POINTS:
         s, R, t, inl = robust_umeyama(src, dst)
         res = np.linalg.norm(dst[inl] - (s * src[inl] @ R.T + t), axis=1)
         depth_scale = float(np.median(merged.depth[merged.valid])) if merged.valid.any() else 1.0
-        return s, R, t, {"aligned_on": "overlap_points", "n_pairs": int(len(src)), "n_inliers": int(inl.sum()),
-                         "median_residual_rel": float(np.median(res) / depth_scale)}
+        return (
+            s,
+            R,
+            t,
+            {
+                "aligned_on": "overlap_points",
+                "n_pairs": int(len(src)),
+                "n_inliers": int(inl.sum()),
+                "median_residual_rel": float(np.median(res) / depth_scale),
+            },
+        )
     if len(window.cam_to_world) < 2:
-        raise RuntimeError(f"windows share {len(window.cam_to_world)} frame(s) with only {len(src)} agreeing pixels: "
-                           "too little to align them; raise geometry.model.window_overlap")
+        raise RuntimeError(
+            f"windows share {len(window.cam_to_world)} frame(s) with only {len(src)} agreeing pixels: "
+            "too little to align them; raise geometry.model.window_overlap"
+        )
     s, R, t, report = align_cameras(window.cam_to_world, merged.cam_to_world)
     return s, R, t, {"aligned_on": "overlap_cameras", "n_pairs": int(len(src)), **report}
 
 
 def moved(pred: Prediction, s: float, R: np.ndarray, t: np.ndarray) -> Prediction:
     """``pred`` after x -> s R x + t: poses moved, depths scaled by s."""
-    return Prediction((pred.depth * s).astype(np.float32), pred.confidence, pred.valid,
-                      transform_cameras(pred.cam_to_world, s, R, t), pred.intrinsics)
+    return Prediction(
+        (pred.depth * s).astype(np.float32),
+        pred.confidence,
+        pred.valid,
+        transform_cameras(pred.cam_to_world, s, R, t),
+        pred.intrinsics,
+    )
 
 
-def stitch(windows: Iterable[Prediction], spans: list[tuple[int, int]], given_c2w: np.ndarray | None = None) -> tuple[Prediction, list[dict]]:
+def stitch(
+    windows: Iterable[Prediction], spans: list[tuple[int, int]], given_c2w: np.ndarray | None = None
+) -> tuple[Prediction, list[dict]]:
     """One prediction for frames 0..spans[-1][1] from per-window ones, in the frame of
     ``given_c2w`` (F, 4, 4) when given, else of the first window. Overlap frames keep the
     earlier window's prediction. ``windows`` may be a generator: each window is merged as
@@ -109,8 +141,13 @@ def stitch(windows: Iterable[Prediction], spans: list[tuple[int, int]], given_c2
     for (start, stop), win in zip(spans, windows):
         if out is None:
             H, W = win.depth.shape[1:]
-            out = Prediction(np.zeros((F, H, W), np.float32), np.zeros((F, H, W), np.float32), np.zeros((F, H, W), bool),
-                             np.tile(np.eye(4), (F, 1, 1)), np.tile(np.eye(3), (F, 1, 1)))
+            out = Prediction(
+                np.zeros((F, H, W), np.float32),
+                np.zeros((F, H, W), np.float32),
+                np.zeros((F, H, W), bool),
+                np.tile(np.eye(4), (F, 1, 1)),
+                np.tile(np.eye(3), (F, 1, 1)),
+            )
         frames = np.arange(start, stop)
         if given_c2w is not None:
             s, R, t, rep = align_cameras(win.cam_to_world, given_c2w[frames])
@@ -121,8 +158,15 @@ def stitch(windows: Iterable[Prediction], spans: list[tuple[int, int]], given_c2
             shared = filled[frames]
             s, R, t, rep = fit_window(out.take(frames[shared]), win.take(np.flatnonzero(shared)))
         angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-        reports.append({"frames": [int(start), int(stop)], **rep, "scale": float(s), "rotation_deg": angle,
-                        "translation": [float(x) for x in t]})
+        reports.append(
+            {
+                "frames": [int(start), int(stop)],
+                **rep,
+                "scale": float(s),
+                "rotation_deg": angle,
+                "translation": [float(x) for x in t],
+            }
+        )
         win = moved(win, s, R, t)
         new = ~filled[frames]
         dst = frames[new]
@@ -132,8 +176,14 @@ def stitch(windows: Iterable[Prediction], spans: list[tuple[int, int]], given_c2
     return out, reports
 
 
-def camera_height_scale(pred: Prediction, height_m: float, stride: int = 8, gravity: np.ndarray | None = None,
-                        mode: str = "auto", where: str = "capture") -> tuple[float, dict]:
+def camera_height_scale(
+    pred: Prediction,
+    height_m: float,
+    stride: int = 8,
+    gravity: np.ndarray | None = None,
+    mode: str = "auto",
+    where: str = "capture",
+) -> tuple[float, dict]:
     """Factor that makes the median camera height above the floor ``height_m``.
 
     The prediction is first brought near metres (median depth 2 m) so the metre-based gravity
@@ -144,12 +194,22 @@ def camera_height_scale(pred: Prediction, height_m: float, stride: int = 8, grav
     depth when no floor is found.
     """
     width = pred.depth.shape[2]
-    pts = [unproject(pred.depth[f], pred.intrinsics[f], pred.cam_to_world[f], np.flatnonzero(pred.valid[f].reshape(-1))[::stride], width)
-           for f in range(len(pred.depth))]
+    pts = [
+        unproject(
+            pred.depth[f],
+            pred.intrinsics[f],
+            pred.cam_to_world[f],
+            np.flatnonzero(pred.valid[f].reshape(-1))[::stride],
+            width,
+        )
+        for f in range(len(pred.depth))
+    ]
     pts = np.concatenate(pts) if pts else np.zeros((0, 3))
     if len(pts) < 100:
-        raise RuntimeError("the geometry model left fewer than 100 confident points in this capture; "
-                           "lower geometry.model.confidence_percentile or geometry.min_confidence")
+        raise RuntimeError(
+            "the geometry model left fewer than 100 confident points in this capture; "
+            "lower geometry.model.confidence_percentile or geometry.min_confidence"
+        )
     s0 = 2.0 / float(np.median(pred.depth[pred.valid]))
     cams = pred.cam_to_world.copy()
     cams[:, :3, 3] *= s0
@@ -158,12 +218,17 @@ def camera_height_scale(pred: Prediction, height_m: float, stride: int = 8, grav
     cam_height = float(np.median(cams[:, :3, 3] @ up) - floor)
     if cam_height < 0.2:  # cameras at the floor: no usable floor under them
         return s0, {"camera_height_m": height_m, "factor": s0, "measured_height": None, "up_source": source}
-    return s0 * height_m / cam_height, {"camera_height_m": height_m, "factor": s0 * height_m / cam_height,
-                                        "measured_height": cam_height / s0, "up_source": source}
+    return s0 * height_m / cam_height, {
+        "camera_height_m": height_m,
+        "factor": s0 * height_m / cam_height,
+        "measured_height": cam_height / s0,
+        "up_source": source,
+    }
 
 
-def predict_capture(adapter, spec: ModelSpec, capture: Capture, mconf: GeometryModelConfig,
-                    min_confidence: float) -> tuple[Prediction, dict, bool]:
+def predict_capture(
+    adapter, spec: ModelSpec, capture: Capture, mconf: GeometryModelConfig, min_confidence: float
+) -> tuple[Prediction, dict, bool]:
     """Run ``adapter`` over the capture in windows and merge them.
 
     Returns the prediction, an info dict (windows, alignments, scale prior) and whether it is
@@ -174,16 +239,32 @@ def predict_capture(adapter, spec: ModelSpec, capture: Capture, mconf: GeometryM
     give_poses = use_poses and spec.accepts_poses
     window = window_size(spec, mconf)
     spans = plan_windows(capture.n_frames, window, mconf.window_overlap)
-    preds = (confident(adapter.predict(capture.images[start:stop],
-                                       intrinsics=capture.intrinsics[start:stop] if give_K else None,
-                                       cam_to_world=capture.cam_to_world[start:stop] if give_poses else None,
-                                       metric_inputs=capture.metric), min_confidence, mconf.confidence_percentile)
-             for start, stop in spans)
+    preds = (
+        confident(
+            adapter.predict(
+                capture.images[start:stop],
+                intrinsics=capture.intrinsics[start:stop] if give_K else None,
+                cam_to_world=capture.cam_to_world[start:stop] if give_poses else None,
+                metric_inputs=capture.metric,
+            ),
+            min_confidence,
+            mconf.confidence_percentile,
+        )
+        for start, stop in spans
+    )
     merged, reports = stitch(preds, spans, capture.cam_to_world if use_poses else None)
-    info = {"model": spec.backend, "window_frames": window, "window_overlap": mconf.window_overlap,
-            "memory_source": spec.memory_source, "windows": reports, "capture_poses_used": bool(use_poses),
-            "capture_poses_input": bool(give_poses), "capture_intrinsics_input": bool(give_K), "scale_prior": None,
-            "valid_pixel_fraction": float(merged.valid.mean())}
+    info = {
+        "model": spec.backend,
+        "window_frames": window,
+        "window_overlap": mconf.window_overlap,
+        "memory_source": spec.memory_source,
+        "windows": reports,
+        "capture_poses_used": bool(use_poses),
+        "capture_poses_input": bool(give_poses),
+        "capture_intrinsics_input": bool(give_K),
+        "scale_prior": None,
+        "valid_pixel_fraction": float(merged.valid.mean()),
+    }
     if capture.intrinsics is not None:
         # Diagnostic: how far the predicted focal lengths are from the capture's own.
         rel = merged.intrinsics[:, [0, 1], [0, 1]] / capture.intrinsics[:, [0, 1], [0, 1]] - 1

@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator, Sequence
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -35,8 +36,9 @@ def offline() -> bool:
 
 def _looks_like_path(model: str) -> bool:
     """A hub id is 'name' or 'owner/name'; anything else is meant as a directory."""
-    return (model.startswith(("/", ".", "~")) or "\\" in model or model.count("/") > 1
-            or model.endswith("/") or model == "")
+    return (
+        model.startswith(("/", ".", "~")) or "\\" in model or model.count("/") > 1 or model.endswith("/") or model == ""
+    )
 
 
 def resolve_weights(conf: Sam3SegmentationConfig) -> str:
@@ -47,15 +49,21 @@ def resolve_weights(conf: Sam3SegmentationConfig) -> str:
     what = f"{SETTING}.model={model!r}"
     if path.is_dir():
         if not (path / "config.json").is_file():
-            raise ConfigError(f"{what}: {path} has no config.json; point {SETTING}.model at a SAM 3 checkpoint "
-                              "directory (config.json, model.safetensors, processor files) or a hub id such as 'facebook/sam3'")
+            raise ConfigError(
+                f"{what}: {path} has no config.json; point {SETTING}.model at a SAM 3 checkpoint "
+                "directory (config.json, model.safetensors, processor files) or a hub id such as 'facebook/sam3'"
+            )
         if not any(path.glob("*.safetensors")) and not any(path.glob("*.bin")):
-            raise ConfigError(f"{what}: {path} holds no weights (*.safetensors); download the checkpoint into it "
-                              f"or set {SETTING}.model to a hub id such as 'facebook/sam3'")
+            raise ConfigError(
+                f"{what}: {path} holds no weights (*.safetensors); download the checkpoint into it "
+                f"or set {SETTING}.model to a hub id such as 'facebook/sam3'"
+            )
         return str(path)
     if _looks_like_path(model) or path.exists():
-        raise ConfigError(f"{what}: no such checkpoint directory; set {SETTING}.model to a SAM 3 checkpoint "
-                          "directory or a hub id such as 'facebook/sam3'")
+        raise ConfigError(
+            f"{what}: no such checkpoint directory; set {SETTING}.model to a SAM 3 checkpoint "
+            "directory or a hub id such as 'facebook/sam3'"
+        )
     if offline():
         from huggingface_hub import constants, try_to_load_from_cache
 
@@ -63,10 +71,12 @@ def resolve_weights(conf: Sam3SegmentationConfig) -> str:
         found = try_to_load_from_cache(model, "config.json", cache_dir=cache)
         snapshot = Path(found).parent if isinstance(found, str) else None
         if snapshot is None or not any(snapshot.glob("*.safetensors")):
-            raise ConfigError(f"{what}: the hub checkpoint is not in the local Hugging Face cache ({cache}) and "
-                              f"HF_HUB_OFFLINE is set; download it first (`hf download {model}`, the repository is "
-                              f"gated: accept its licence and log in), set {SETTING}.cache_dir to the cache that "
-                              f"holds it, or set {SETTING}.model to a local checkpoint directory")
+            raise ConfigError(
+                f"{what}: the hub checkpoint is not in the local Hugging Face cache ({cache}) and "
+                f"HF_HUB_OFFLINE is set; download it first (`hf download {model}`, the repository is "
+                f"gated: accept its licence and log in), set {SETTING}.cache_dir to the cache that "
+                f"holds it, or set {SETTING}.model to a local checkpoint directory"
+            )
     return model
 
 
@@ -74,8 +84,10 @@ def _import_torch():
     try:
         import torch
     except ImportError as exc:
-        raise ConfigError(f"segmentation.backend='sam3' needs torch, torchvision and transformers with SAM 3 "
-                          f"(pip install 'prose[gpu]'): {exc}") from None
+        raise ConfigError(
+            f"segmentation.backend='sam3' needs torch, torchvision and transformers with SAM 3 "
+            f"(pip install 'prose[gpu]'): {exc}"
+        ) from None
     return torch
 
 
@@ -89,12 +101,16 @@ def check_packages() -> None:
         raise ConfigError(f"segmentation.backend='sam3' needs transformers (pip install 'prose[gpu]'): {exc}") from None
     missing = [name for name in ("Sam3VideoModel", "Sam3VideoProcessor") if not hasattr(transformers, name)]
     if missing:
-        raise ConfigError(f"segmentation.backend='sam3' needs transformers with SAM 3 video ({', '.join(missing)} "
-                          f"missing from transformers {transformers.__version__}): pip install 'prose[gpu]'")
+        raise ConfigError(
+            f"segmentation.backend='sam3' needs transformers with SAM 3 video ({', '.join(missing)} "
+            f"missing from transformers {transformers.__version__}): pip install 'prose[gpu]'"
+        )
     if not is_torchvision_available():
-        raise ConfigError("segmentation.backend='sam3' needs torchvision (transformers' Sam3VideoProcessor "
-                          f"resizes frames with it; transformers {transformers.__version__} found it missing): "
-                          "pip install 'prose[gpu]' with the torchvision build that matches torch")
+        raise ConfigError(
+            "segmentation.backend='sam3' needs torchvision (transformers' Sam3VideoProcessor "
+            f"resizes frames with it; transformers {transformers.__version__} found it missing): "
+            "pip install 'prose[gpu]' with the torchvision build that matches torch"
+        )
 
 
 def check_device(conf: Sam3SegmentationConfig) -> None:
@@ -103,13 +119,17 @@ def check_device(conf: Sam3SegmentationConfig) -> None:
         return
     torch = _import_torch()
     if not torch.cuda.is_available():
-        raise ConfigError(f"{SETTING}.device={conf.device!r} but torch {torch.__version__} sees no CUDA GPU "
-                          f"(CUDA build: {torch.version.cuda}); run on a GPU worker, or set {SETTING}.device='cpu' "
-                          "(tests and debugging only: very slow)")
+        raise ConfigError(
+            f"{SETTING}.device={conf.device!r} but torch {torch.__version__} sees no CUDA GPU "
+            f"(CUDA build: {torch.version.cuda}); run on a GPU worker, or set {SETTING}.device='cpu' "
+            "(tests and debugging only: very slow)"
+        )
     index = int(conf.device.partition(":")[2] or 0)
     if index >= torch.cuda.device_count():
-        raise ConfigError(f"{SETTING}.device={conf.device!r} but only {torch.cuda.device_count()} CUDA device(s) "
-                          f"are visible; set {SETTING}.device to 'cuda:0'..'cuda:{torch.cuda.device_count() - 1}'")
+        raise ConfigError(
+            f"{SETTING}.device={conf.device!r} but only {torch.cuda.device_count()} CUDA device(s) "
+            f"are visible; set {SETTING}.device to 'cuda:0'..'cuda:{torch.cuda.device_count() - 1}'"
+        )
 
 
 def check(conf: Sam3SegmentationConfig) -> None:
@@ -143,7 +163,9 @@ def frame_masks(processed: dict, height: int, width: int) -> FrameMasks:
         return FrameMasks.empty(height, width)
     masks = _numpy(processed["masks"]).astype(bool)
     if masks.shape != (ids.size, height, width):
-        raise ValueError(f"SAM 3 returned masks of shape {masks.shape} for {ids.size} objects on a {height}x{width} frame")
+        raise ValueError(
+            f"SAM 3 returned masks of shape {masks.shape} for {ids.size} objects on a {height}x{width} frame"
+        )
     prompt_of = {int(i): text for text, obj in processed["prompt_to_obj_ids"].items() for i in obj}
     missing = [int(i) for i in ids if int(i) not in prompt_of]
     if missing:
@@ -169,7 +191,10 @@ class Sam3Video:
         import transformers
 
         modeling = importlib.import_module("transformers.models.sam3_video.modeling_sam3_video")
-        return {"transformers": transformers.__version__, "nms_kernel": bool(getattr(modeling, "cv_utils_kernel", None))}
+        return {
+            "transformers": transformers.__version__,
+            "nms_kernel": bool(getattr(modeling, "cv_utils_kernel", None)),
+        }
 
     def segment(self, frames: np.ndarray, prompts: Sequence[str]) -> Iterator[FrameMasks]:
         """frames: (T, H, W, 3) uint8 RGB, one window. Yields one FrameMasks per frame, in frame
@@ -183,14 +208,19 @@ class Sam3Video:
     def _propagate(self, frames: np.ndarray, prompts: list[str]) -> Iterator[FrameMasks]:
         n, height, width = frames.shape[:3]
         session = self.processor.init_video_session(
-            video=frames, inference_device=self.device, processing_device=self.device,
-            video_storage_device=self.device, dtype=self.dtype)
+            video=frames,
+            inference_device=self.device,
+            processing_device=self.device,
+            video_storage_device=self.device,
+            dtype=self.dtype,
+        )
         self.processor.add_text_prompt(session, prompts)
         expected = 0
         for output in self.model.propagate_in_video_iterator(inference_session=session):
             if int(output.frame_idx) != expected:
-                raise RuntimeError(f"SAM 3 returned frame {output.frame_idx} where frame {expected} of a "
-                                   f"{n}-frame window was due")
+                raise RuntimeError(
+                    f"SAM 3 returned frame {output.frame_idx} where frame {expected} of a {n}-frame window was due"
+                )
             if self.offset:
                 output.obj_id_to_mask = {k: v - self.offset for k, v in output.obj_id_to_mask.items()}
             yield frame_masks(self.processor.postprocess_outputs(session, output), height, width)
@@ -216,6 +246,8 @@ def load(conf: Sam3SegmentationConfig) -> Sam3Video:
         model = Sam3VideoModel.from_pretrained(source, config=config, dtype=dtype, **hub).to(conf.device).eval()
         processor = Sam3VideoProcessor.from_pretrained(source, **hub)
     except Exception as exc:  # any failure to load is a set-up problem, reported before the first frame
-        raise ConfigError(f"{SETTING}.model={conf.model!r} could not be loaded ({type(exc).__name__}: {exc}); "
-                          f"check the checkpoint or set {SETTING}.model to another one") from exc
+        raise ConfigError(
+            f"{SETTING}.model={conf.model!r} could not be loaded ({type(exc).__name__}: {exc}); "
+            f"check the checkpoint or set {SETTING}.model to another one"
+        ) from exc
     return Sam3Video(model, processor, conf.device, dtype, conf.mask_threshold)

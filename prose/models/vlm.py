@@ -17,153 +17,26 @@ Every answer is a :class:`Reply`; :meth:`Reply.record` is what a stage writes in
 from __future__ import annotations
 
 import asyncio
-import base64
 import email.utils
 import functools
-import io
 import json
 import logging
 import os
 import random
 import time
-from dataclasses import dataclass, field
-from datetime import timezone
-from typing import TYPE_CHECKING, Any, Callable, Protocol, runtime_checkable
-
-import numpy as np
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC
+from typing import TYPE_CHECKING, Any
 
 from prose.config import VLMConfig
 from prose.models.vlm_parse import parse_json_answer
+from prose.models.vlm_types import Query, Reply, VLMError
 
 if TYPE_CHECKING:
     import httpx
 
 log = logging.getLogger("prose.models.vlm")
-
-#: Query kinds; the simulated VLM dispatches on these.
-QUERY_KINDS = ("listing", "bin", "cross_bin", "verify_same", "verify_different")
-
-
-class VLMError(RuntimeError):
-    """A VLM request that failed for good (after the retries); the message names the server,
-    the model and the last error."""
-
-
-@dataclass(frozen=True)
-class Image:
-    """One JPEG image attached to a query. ``data``: the JPEG bytes; ``width``/``height`` in pixels."""
-
-    data: bytes
-    width: int
-    height: int
-    _url: str | None = field(default=None, init=False, repr=False, compare=False)
-
-    @classmethod
-    def from_array(cls, rgb: np.ndarray, long_side: int | None = None, quality: int = 90) -> "Image":
-        """Encode an (H, W, 3) uint8 RGB array as JPEG, shrunk so its long side is at most ``long_side``."""
-        from PIL import Image as PILImage
-
-        arr = np.asarray(rgb)
-        if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
-            raise ValueError(f"Image.from_array wants (H, W, 3) uint8, got {arr.shape} {arr.dtype}")
-        img = PILImage.fromarray(arr)
-        if long_side is not None and max(img.size) > long_side:
-            scale = long_side / max(img.size)
-            img = img.resize((max(1, round(img.width * scale)), max(1, round(img.height * scale))),
-                             PILImage.Resampling.LANCZOS)
-        buf = io.BytesIO()
-        img.save(buf, format="JPEG", quality=quality)
-        return cls(buf.getvalue(), img.width, img.height)
-
-    def capped(self, long_side: int, quality: int = 90) -> "Image":
-        """This image, or a re-encoded copy whose long side is at most ``long_side`` pixels."""
-        if max(self.width, self.height) <= long_side:
-            return self
-        from PIL import Image as PILImage
-
-        with PILImage.open(io.BytesIO(self.data)) as img:
-            rgb = np.asarray(img.convert("RGB"))
-        return Image.from_array(rgb, long_side=long_side, quality=quality)
-
-    def data_url(self) -> str:
-        """``data:image/jpeg;base64,...`` as the OpenAI ``image_url`` content part expects
-        (encoded on the first call, then kept)."""
-        if self._url is None:
-            object.__setattr__(self, "_url", "data:image/jpeg;base64," + base64.b64encode(self.data).decode("ascii"))
-        return self._url
-
-
-@dataclass
-class Query:
-    """One question to the VLM.
-
-    ``prompt``: the user text; ``images``: attached in order after the text; ``schema``: JSON
-    schema of the expected answer (sent as structured output when the server supports it, and
-    used to validate the parsed answer); ``kind``: one of :data:`QUERY_KINDS`; ``context``: what a
-    simulated VLM needs to answer (for example ``{"markers": {"3": ["source", 12]}}``), JSON-able
-    and never sent to a server; ``system``: optional system message. ``on_sent``: optional, called
-    (once, with no arguments) as soon as the request is on the wire, so a caller can hold other
-    work until then; a VLM without a wire calls it when it starts answering.
-    """
-
-    prompt: str
-    kind: str
-    images: list[Image] = field(default_factory=list)
-    schema: dict | None = None
-    context: dict = field(default_factory=dict)
-    system: str | None = None
-    max_tokens: int = 1024
-    on_sent: Callable[[], None] | None = field(default=None, repr=False, compare=False)
-    _encoded: dict = field(default_factory=dict, init=False, repr=False, compare=False)  # see encoded_body
-
-    def sent(self) -> None:
-        """Call ``on_sent`` (the first time only)."""
-        callback, self.on_sent = self.on_sent, None
-        if callback is not None:
-            callback()
-
-    def __post_init__(self) -> None:
-        if self.kind not in QUERY_KINDS:
-            raise ValueError(f"unknown query kind {self.kind!r}; known: {', '.join(QUERY_KINDS)}")
-
-
-@dataclass
-class Reply:
-    """The answer to one :class:`Query`.
-
-    ``text``: the raw completion text; ``value``: the parsed JSON answer, ``None`` when it could
-    not be parsed (callers fail closed on ``None``); ``parse_error``: why, when it could not;
-    ``usage``: ``{"prompt_tokens", "completion_tokens"}`` as the server reported them.
-    """
-
-    text: str
-    value: Any
-    model: str
-    latency_s: float
-    attempts: int = 1
-    usage: dict = field(default_factory=dict)
-    parse_error: str | None = None
-    finish_reason: str | None = None
-
-    def record(self) -> dict:
-        """The JSON-able record a stage stores in its artifact."""
-        return {"model": self.model, "latency_s": round(float(self.latency_s), 4), "attempts": int(self.attempts),
-                "usage": dict(self.usage), "text": self.text, "value": self.value, "parse_error": self.parse_error,
-                "finish_reason": self.finish_reason}
-
-
-@runtime_checkable
-class VLM(Protocol):
-    """What the listing and correspondence stages need from a VLM: ask one query, asynchronously.
-
-    Implementations bound their own concurrency, so a stage may ``asyncio.gather`` every query
-    of a round at once. ``ask`` raises :class:`VLMError` when the query fails for good; an
-    answer that arrives but cannot be parsed is a :class:`Reply` with ``value=None``.
-    """
-
-    name: str
-
-    async def ask(self, query: Query) -> Reply: ...
 
 
 # ---------------------------------------------------------------------------------------------
@@ -185,7 +58,7 @@ def retry_after_s(value: str | None, now: float | None = None) -> float | None:
     except (TypeError, ValueError, IndexError):
         return None
     if when.tzinfo is None:  # RFC 9110: HTTP dates are GMT
-        when = when.replace(tzinfo=timezone.utc)
+        when = when.replace(tzinfo=UTC)
     return max(0.0, when.timestamp() - (time.time() if now is None else now))
 
 
@@ -234,8 +107,14 @@ class OpenAICompatibleVLM:
     HTTP attempt (retries and the structured-output fallback included).
     """
 
-    def __init__(self, conf: VLMConfig, *, client: "httpx.AsyncClient | None" = None,
-                 sleep: Callable[[float], Any] = asyncio.sleep, rng: random.Random | None = None) -> None:
+    def __init__(
+        self,
+        conf: VLMConfig,
+        *,
+        client: httpx.AsyncClient | None = None,
+        sleep: Callable[[float], Any] = asyncio.sleep,
+        rng: random.Random | None = None,
+    ) -> None:
         self.conf = conf
         self.name = conf.model
         self.url = conf.base_url.rstrip("/") + "/chat/completions"
@@ -243,7 +122,7 @@ class OpenAICompatibleVLM:
         self._api_key = os.environ.get(conf.api_key_env) or None
         self._client = client
         self._owns_client = client is None
-        self._clients: list["httpx.AsyncClient"] = []  # the pool shards (see _shard)
+        self._clients: list[httpx.AsyncClient] = []  # the pool shards (see _shard)
         self._load: list[int] = []  # requests in flight per shard
         self._sleep = sleep
         self._rng = rng or random.Random()
@@ -253,7 +132,7 @@ class OpenAICompatibleVLM:
     def __repr__(self) -> str:
         return f"OpenAICompatibleVLM(url={self.url!r}, model={self.conf.model!r})"
 
-    async def __aenter__(self) -> "OpenAICompatibleVLM":
+    async def __aenter__(self) -> OpenAICompatibleVLM:
         return self
 
     async def __aexit__(self, *exc) -> None:
@@ -299,9 +178,13 @@ class OpenAICompatibleVLM:
         # The CA store costs ~40 ms to load: built once per process, and only for https (an
         # http:// base URL never opens a TLS connection; redirects are not followed).
         verify = _ssl_context() if self.url.startswith("https:") else False
-        self._clients.append(httpx.AsyncClient(
-            timeout=httpx.Timeout(self.conf.timeout_s, connect=self.conf.connect_timeout_s),
-            limits=httpx.Limits(max_connections=per), verify=verify))
+        self._clients.append(
+            httpx.AsyncClient(
+                timeout=httpx.Timeout(self.conf.timeout_s, connect=self.conf.connect_timeout_s),
+                limits=httpx.Limits(max_connections=per),
+                verify=verify,
+            )
+        )
         self._client = self._clients[0]
         self._load.append(0)
         return len(self._clients) - 1
@@ -310,21 +193,29 @@ class OpenAICompatibleVLM:
         """The JSON body of ``query`` (images capped, structured output as currently enabled)."""
         conf = self.conf
         if len(query.images) > conf.max_images_per_request:
-            raise ValueError(f"query {query.kind!r} has {len(query.images)} images; the server takes at most "
-                             f"vlm.max_images_per_request={conf.max_images_per_request} (batch them)")
+            raise ValueError(
+                f"query {query.kind!r} has {len(query.images)} images; the server takes at most "
+                f"vlm.max_images_per_request={conf.max_images_per_request} (batch them)"
+            )
         content: list[dict] = [{"type": "text", "text": query.prompt}]
         for image in query.images:
             url = image.capped(conf.image_long_side, conf.jpeg_quality).data_url()
             content.append({"type": "image_url", "image_url": {"url": url}})
-        messages = ([{"role": "system", "content": query.system}] if query.system else [])
+        messages = [{"role": "system", "content": query.system}] if query.system else []
         messages.append({"role": "user", "content": content})
-        body: dict[str, Any] = {"model": conf.model, "messages": messages, "temperature": conf.temperature,
-                                "max_tokens": query.max_tokens}
+        body: dict[str, Any] = {
+            "model": conf.model,
+            "messages": messages,
+            "temperature": conf.temperature,
+            "max_tokens": query.max_tokens,
+        }
         if conf.disable_thinking:
             body["chat_template_kwargs"] = {"enable_thinking": False}
         if self.structured and query.schema is not None:
-            body["response_format"] = {"type": "json_schema",
-                                       "json_schema": {"name": f"prose_{query.kind}", "schema": query.schema}}
+            body["response_format"] = {
+                "type": "json_schema",
+                "json_schema": {"name": f"prose_{query.kind}", "schema": query.schema},
+            }
         return body
 
     def encoded_body(self, query: Query) -> bytes:
@@ -362,8 +253,10 @@ class OpenAICompatibleVLM:
                 log.warning("%s rejected response_format; using the plain-text path from now on", self.url)
                 continue
             if not outcome.retryable or retries >= self.conf.max_retries:
-                raise VLMError(f"VLM request to {self.url} (model {self.conf.model}) failed after {attempts} "
-                               f"attempt(s): {outcome.error}")
+                raise VLMError(
+                    f"VLM request to {self.url} (model {self.conf.model}) failed after {attempts} "
+                    f"attempt(s): {outcome.error}"
+                )
             delay = self.backoff_s(retries, outcome.retry_after)
             retries += 1
             log.warning("VLM %s attempt %d failed (%s); retrying in %.2f s", self.url, attempts, outcome.error, delay)
@@ -374,7 +267,7 @@ class OpenAICompatibleVLM:
         full jitter, uniform in [0, backoff_s * 2**retry]; both capped at ``backoff_max_s``."""
         if retry_after is not None:
             return min(retry_after, self.conf.backoff_max_s)
-        return self._rng.uniform(0.0, min(self.conf.backoff_max_s, self.conf.backoff_s * 2.0 ** retry))
+        return self._rng.uniform(0.0, min(self.conf.backoff_max_s, self.conf.backoff_s * 2.0**retry))
 
     async def _attempt(self, body: bytes, with_format: bool, query: Query | None = None) -> _Outcome:
         """One HTTP attempt with the encoded ``body``; ``with_format``: it carries response_format;
@@ -394,13 +287,15 @@ class OpenAICompatibleVLM:
             start = time.monotonic()
             try:
                 async with asyncio.timeout(self.conf.timeout_s):
-                    resp = await self._clients[shard].post(self.url, content=body, headers=self._headers(),
-                                                           extensions=extensions)
+                    resp = await self._clients[shard].post(
+                        self.url, content=body, headers=self._headers(), extensions=extensions
+                    )
             except TimeoutError:
                 return _Outcome(error=f"no answer within vlm.timeout_s={self.conf.timeout_s} s", retryable=True)
             except httpx.TimeoutException as exc:
-                return _Outcome(error=f"{type(exc).__name__} (connect_timeout_s={self.conf.connect_timeout_s})",
-                                retryable=True)
+                return _Outcome(
+                    error=f"{type(exc).__name__} (connect_timeout_s={self.conf.connect_timeout_s})", retryable=True
+                )
             except httpx.TransportError as exc:
                 return _Outcome(error=self._redact(f"{type(exc).__name__}: {exc}"), retryable=True)
             finally:
@@ -408,7 +303,7 @@ class OpenAICompatibleVLM:
             latency = time.monotonic() - start
         return self._judge(resp, with_format, latency)
 
-    def _judge(self, resp: "httpx.Response", with_format: bool, latency: float) -> _Outcome:
+    def _judge(self, resp: httpx.Response, with_format: bool, latency: float) -> _Outcome:
         status = resp.status_code
         snippet = self._redact(resp.text[:300].strip())
         if status == 200:
@@ -416,14 +311,19 @@ class OpenAICompatibleVLM:
                 payload = resp.json()
                 _completion_text(payload)
             except (ValueError, KeyError, IndexError, TypeError) as exc:
-                return _Outcome(error=f"unreadable response body ({type(exc).__name__}): {snippet[:120]!r}",
-                                retryable=True)
+                return _Outcome(
+                    error=f"unreadable response body ({type(exc).__name__}): {snippet[:120]!r}", retryable=True
+                )
             return _Outcome(payload=payload, latency_s=latency)
         error = f"HTTP {status}: {snippet}"
         if status == 429 or status >= 500:
             return _Outcome(error=error, retryable=True, retry_after=retry_after_s(resp.headers.get("retry-after")))
-        if (status == 400 and with_format and self.conf.structured_output == "auto"
-                and ("response_format" in resp.text or "json_schema" in resp.text)):
+        if (
+            status == 400
+            and with_format
+            and self.conf.structured_output == "auto"
+            and ("response_format" in resp.text or "json_schema" in resp.text)
+        ):
             return _Outcome(error=error, fallback=True)
         return _Outcome(error=error)
 
@@ -432,10 +332,19 @@ class OpenAICompatibleVLM:
         text = _completion_text(payload)
         value, error = parse_json_answer(text, query.schema)
         usage = payload.get("usage") or {}
-        usage = {k: int(usage[k]) for k in ("prompt_tokens", "completion_tokens") if isinstance(usage.get(k), (int, float))}
-        return Reply(text=text, value=value, model=str(payload.get("model") or self.conf.model),
-                     latency_s=outcome.latency_s, attempts=attempts, usage=usage, parse_error=error,
-                     finish_reason=payload["choices"][0].get("finish_reason"))
+        usage = {
+            k: int(usage[k]) for k in ("prompt_tokens", "completion_tokens") if isinstance(usage.get(k), (int, float))
+        }
+        return Reply(
+            text=text,
+            value=value,
+            model=str(payload.get("model") or self.conf.model),
+            latency_s=outcome.latency_s,
+            attempts=attempts,
+            usage=usage,
+            parse_error=error,
+            finish_reason=payload["choices"][0].get("finish_reason"),
+        )
 
 
 def _completion_text(payload: dict) -> str:

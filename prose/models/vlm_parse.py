@@ -10,7 +10,8 @@ import ast
 import json
 import logging
 import re
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 log = logging.getLogger("prose.models.vlm")
 
@@ -38,7 +39,7 @@ def strip_think(text: str) -> tuple[str, bool]:
     lower = text.lower()
     close = lower.rfind("</think>")
     if close >= 0:
-        text, lower = text[close + len("</think>"):], lower[close + len("</think>"):]
+        text, lower = text[close + len("</think>") :], lower[close + len("</think>") :]
     opened = lower.find("<think>")
     if opened >= 0:
         return text[:opened].strip(), True
@@ -172,8 +173,11 @@ def parse_json_answer(text: str | None, schema: dict | None = None) -> tuple[Any
         return None, "empty answer"
     body, cut_thinking = strip_think(text)
     if not body:
-        return None, ("the answer ends inside an unterminated <think> block (out of tokens while thinking?)"
-                      if cut_thinking else "the answer holds only a <think> block")
+        return None, (
+            "the answer ends inside an unterminated <think> block (out of tokens while thinking?)"
+            if cut_thinking
+            else "the answer holds only a <think> block"
+        )
     want = (schema or {}).get("type")
     openers = {"array": "[", "object": "{"}.get(want, "[{") if isinstance(want, str) else "[{"
     sources = [m.group(1) for m in _FENCE.finditer(body) if m.group(1).strip()] + [body]

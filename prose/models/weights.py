@@ -46,7 +46,9 @@ def hub_cache_dir() -> Path:
     try:
         from huggingface_hub import constants
     except ImportError:
-        raise ConfigError("hub weights need huggingface_hub, which is not installed: pip install 'prose[gpu]'") from None
+        raise ConfigError(
+            "hub weights need huggingface_hub, which is not installed: pip install 'prose[gpu]'"
+        ) from None
     return Path(constants.HF_HUB_CACHE)
 
 
@@ -65,8 +67,10 @@ def check_weights(value: str, allow_download: bool, setting: str = "geometry.mod
     ref = resolve_weights(value)
     if ref.local is not None:
         if not ref.local.exists():
-            raise ConfigError(f"{setting} = {value!r}: no such file or folder; give an existing checkpoint "
-                              "path or a hub id that is in the local cache")
+            raise ConfigError(
+                f"{setting} = {value!r}: no such file or folder; give an existing checkpoint "
+                "path or a hub id that is in the local cache"
+            )
         return ref
     if not allow_download and not is_cached(ref):
         raise ConfigError(

@@ -53,15 +53,25 @@ class Fusion:
         directory = Path(directory)
         self.graph.save(directory)
         write_npz(directory / "fusion.npz", compress=True, label_maps=self.label_maps)
-        write_json(directory / "fusion.json", {"schema_version": SCHEMA_VERSION, "stats": self.stats,
-                                               "provenance": {str(k): v for k, v in self.provenance.items()}})
+        write_json(
+            directory / "fusion.json",
+            {
+                "schema_version": SCHEMA_VERSION,
+                "stats": self.stats,
+                "provenance": {str(k): v for k, v in self.provenance.items()},
+            },
+        )
 
     @classmethod
-    def load(cls, directory: str | Path) -> "Fusion":
+    def load(cls, directory: str | Path) -> Fusion:
         directory = Path(directory)
         doc = json.loads((directory / "fusion.json").read_text())
-        return cls(SceneGraph.load(directory), read_npz(directory / "fusion.npz")["label_maps"],
-                   {int(k): v for k, v in doc["provenance"].items()}, doc["stats"])
+        return cls(
+            SceneGraph.load(directory),
+            read_npz(directory / "fusion.npz")["label_maps"],
+            {int(k): v for k, v in doc["provenance"].items()},
+            doc["stats"],
+        )
 
 
 class UnionFind:
@@ -91,8 +101,9 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
     """Fuse one capture's raw instances into a scene graph."""
     n_frames, (height, width) = geometry.n_frames, geometry.image_size
     if segmentation.label_maps.shape != (n_frames, height, width):
-        raise ValueError(f"label maps {segmentation.label_maps.shape} do not match the geometry "
-                         f"({n_frames}, {height}, {width})")
+        raise ValueError(
+            f"label maps {segmentation.label_maps.shape} do not match the geometry ({n_frames}, {height}, {width})"
+        )
     pix = geometry.pixel_to_down()
     # Segmenter ids can be anything (ADT's are 64-bit); work on dense ids 0..n_raw-1.
     flat = segmentation.label_maps.reshape(-1)
@@ -118,11 +129,23 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
     label_maps = label_maps.reshape(n_frames, height, width).astype(np.int32)
     n_nodes = int(node_of_label.max()) + 1 if node_of_label.size else 0
     obs_node = lookup[point]
-    graph = build_graph(conf, geometry, upt, lookup[upt], frame_areas(label_maps, n_nodes),
-                        _node_names(obs_node, label, weight, segmentation, n_nodes, raw_ids))
+    graph = build_graph(
+        conf,
+        geometry,
+        upt,
+        lookup[upt],
+        frame_areas(label_maps, n_nodes),
+        _node_names(obs_node, label, weight, segmentation, n_nodes, raw_ids),
+    )
     provenance = {n.id: [int(raw_ids[r]) for r in np.flatnonzero(node_of_label[root] == n.id)] for n in graph.nodes}
-    stats = {"raw_instances": int(np.unique(label).size), "absorbed": n_absorbed, "merged": n_merged,
-             "nodes": len(graph.nodes), "edges": len(graph.edges), "observations": int(point.size)}
+    stats = {
+        "raw_instances": int(np.unique(label).size),
+        "absorbed": n_absorbed,
+        "merged": n_merged,
+        "nodes": len(graph.nodes),
+        "edges": len(graph.edges),
+        "observations": int(point.size),
+    }
     return Fusion(graph, label_maps, provenance, stats)
 
 
@@ -154,8 +177,7 @@ def voxel_majority(vox: np.ndarray, label: np.ndarray, weight: np.ndarray) -> np
     return out
 
 
-def absorb(uf: UnionFind, label: np.ndarray, voted: np.ndarray, weight: np.ndarray, n_raw: int,
-           ratio: float) -> int:
+def absorb(uf: UnionFind, label: np.ndarray, voted: np.ndarray, weight: np.ndarray, n_raw: int, ratio: float) -> int:
     """Merge every instance with ≥ ``ratio`` of its weight relabelled to one other instance."""
     total = np.bincount(label, weights=weight, minlength=n_raw)
     moved = voted != label
@@ -175,15 +197,17 @@ def absorb(uf: UnionFind, label: np.ndarray, voted: np.ndarray, weight: np.ndarr
     return int(hits.size)
 
 
-def near_duplicates(vox: np.ndarray, label: np.ndarray, point: np.ndarray, down_points: np.ndarray,
-                    conf: FusionConfig) -> list[tuple[int, int]]:
+def near_duplicates(
+    vox: np.ndarray, label: np.ndarray, point: np.ndarray, down_points: np.ndarray, conf: FusionConfig
+) -> list[tuple[int, int]]:
     """Pairs (a, b) of instances with voxel containment ≥ conf.containment and Chamfer ≤ conf.chamfer_m."""
     if label.size == 0:
         return []
     n_lab = int(label.max()) + 1
     occ = np.unique(vox.astype(np.int64) * n_lab + label)
-    inc = sparse.csr_matrix((np.ones(occ.size, np.float32), (occ // n_lab, occ % n_lab)),
-                            shape=(int(vox.max()) + 1, n_lab))
+    inc = sparse.csr_matrix(
+        (np.ones(occ.size, np.float32), (occ // n_lab, occ % n_lab)), shape=(int(vox.max()) + 1, n_lab)
+    )
     size = np.asarray(inc.sum(axis=0)).ravel()
     inter = sparse.triu(inc.T @ inc, k=1).tocoo()
     contain = inter.data / np.maximum(np.minimum(size[inter.row], size[inter.col]), 1)
@@ -245,12 +269,23 @@ def _node_names(obs_node, label, weight, segmentation: Segmentation, n_nodes: in
     for i in range(n_nodes):
         mine = node == i
         best = raw[mine][np.argmax(w[mine])]
-        out.append((segmentation.names.get(int(raw_ids[best]), "object"), float(np.average(scores[raw[mine]], weights=w[mine]))))
+        out.append(
+            (
+                segmentation.names.get(int(raw_ids[best]), "object"),
+                float(np.average(scores[raw[mine]], weights=w[mine])),
+            )
+        )
     return out
 
 
-def build_graph(conf: FusionConfig, geometry: Geometry, points: np.ndarray, node: np.ndarray,
-                areas: np.ndarray, names: list[tuple[str, float]]) -> SceneGraph:
+def build_graph(
+    conf: FusionConfig,
+    geometry: Geometry,
+    points: np.ndarray,
+    node: np.ndarray,
+    areas: np.ndarray,
+    names: list[tuple[str, float]],
+) -> SceneGraph:
     """Nodes and edges from the downsampled points ``points`` (indices) labelled ``node``."""
     keep = node >= 0
     points, node = points[keep], node[keep]
@@ -261,17 +296,33 @@ def build_graph(conf: FusionConfig, geometry: Geometry, points: np.ndarray, node
     bounds = np.searchsorted(node, np.arange(len(names) + 1))
     nodes = []
     for i, (name, score) in enumerate(names):
-        p = xyz[bounds[i]:bounds[i + 1]].astype(np.float64)
+        p = xyz[bounds[i] : bounds[i + 1]].astype(np.float64)
         centroid = p.mean(axis=0)
-        nodes.append(Node(
-            id=i, label=name, centroid=centroid, obb=pca_obb(p), n_points=len(p),
-            frames=[int(f) for f in np.flatnonzero(areas[:, i])], best_frame=int(np.argmax(areas[:, i])),
-            height=float(centroid @ geometry.up - geometry.floor_height),
-            color=rgb[bounds[i]:bounds[i + 1]].mean(axis=0) / 255.0, score=score,
-        ))
+        nodes.append(
+            Node(
+                id=i,
+                label=name,
+                centroid=centroid,
+                obb=pca_obb(p),
+                n_points=len(p),
+                frames=[int(f) for f in np.flatnonzero(areas[:, i])],
+                best_frame=int(np.argmax(areas[:, i])),
+                height=float(centroid @ geometry.up - geometry.floor_height),
+                color=rgb[bounds[i] : bounds[i + 1]].mean(axis=0) / 255.0,
+                score=score,
+            )
+        )
     edges = knn_edges(np.array([n.centroid for n in nodes]).reshape(-1, 3), geometry.up, conf.knn, conf.edge_radius_m)
-    return SceneGraph(nodes, edges, np.asarray(geometry.up, float), geometry.floor_height,
-                      points=xyz, colors=rgb, point_node=node.astype(np.int32), up_source=geometry.up_source)
+    return SceneGraph(
+        nodes,
+        edges,
+        np.asarray(geometry.up, float),
+        geometry.floor_height,
+        points=xyz,
+        colors=rgb,
+        point_node=node.astype(np.int32),
+        up_source=geometry.up_source,
+    )
 
 
 def pca_obb(points: np.ndarray) -> OBB:

@@ -94,7 +94,7 @@ class Geometry:
         write_json(directory / "geometry.json", {"schema_version": SCHEMA_VERSION, **scalars})
 
     @classmethod
-    def load(cls, directory: str | Path) -> "Geometry":
+    def load(cls, directory: str | Path) -> Geometry:
         directory = Path(directory)
         meta = json.loads((directory / "geometry.json").read_text())
         meta.pop("schema_version", None)
@@ -139,8 +139,9 @@ def _run_rgbd(conf: GeometryConfig, capture: Capture) -> Geometry:
         depths = depths * np.float32(factor)
         cam_to_world = np.array(cam_to_world, np.float64)
         cam_to_world[:, :3, 3] *= factor
-    geo = from_depth(capture, depths, capture.intrinsics, cam_to_world, conf, confidence=None,
-                     metric=capture.metric, backend="rgbd")
+    geo = from_depth(
+        capture, depths, capture.intrinsics, cam_to_world, conf, confidence=None, metric=capture.metric, backend="rgbd"
+    )
     if prior is not None:
         geo.info = {"scale_prior": prior, "capture_scale": float(prior["factor"])}
     return geo
@@ -154,14 +155,22 @@ def depth_scale_prior(capture: Capture, conf: GeometryConfig) -> tuple[float, di
     (:func:`prose.gravity.up_axis`)."""
     depths = capture.depths
     valid = (depths > 0) & np.isfinite(depths)
-    pred = Prediction(depths, np.broadcast_to(np.float32(1.0), depths.shape), valid,
-                      np.asarray(capture.cam_to_world, np.float64), np.asarray(capture.intrinsics, np.float64))
+    pred = Prediction(
+        depths,
+        np.broadcast_to(np.float32(1.0), depths.shape),
+        valid,
+        np.asarray(capture.cam_to_world, np.float64),
+        np.asarray(capture.intrinsics, np.float64),
+    )
     try:
-        return camera_height_scale(pred, conf.model.camera_height_m, gravity=capture.gravity, mode=conf.gravity,
-                                   where=str(capture.path))
+        return camera_height_scale(
+            pred, conf.model.camera_height_m, gravity=capture.gravity, mode=conf.gravity, where=str(capture.path)
+        )
     except RuntimeError as exc:
-        raise CaptureError(f"{capture.path}: cannot apply the camera-height scale prior to this non-metric capture "
-                           f"({exc}); set geometry.model.camera_height_m = null to keep the bundle's units") from None
+        raise CaptureError(
+            f"{capture.path}: cannot apply the camera-height scale prior to this non-metric capture "
+            f"({exc}); set geometry.model.camera_height_m = null to keep the bundle's units"
+        ) from None
 
 
 def _run_model(conf: GeometryConfig, capture: Capture, network) -> Geometry:
@@ -176,21 +185,41 @@ def _run_model(conf: GeometryConfig, capture: Capture, network) -> Geometry:
     if not in_capture_frame:
         # The bundle's gravity is in the capture's world frame, not the model's.
         if conf.gravity == "bundle":
-            raise CaptureError(f"{capture.path}: geometry.gravity='bundle' needs the prediction in the capture's own frame "
-                               "(a capture with poses and geometry.model.use_capture_poses = true); use 'auto' to estimate it")
+            raise CaptureError(
+                f"{capture.path}: geometry.gravity='bundle' needs the prediction in the capture's own frame "
+                "(a capture with poses and geometry.model.use_capture_poses = true); use 'auto' to estimate it"
+            )
         capture = replace(capture, gravity=None)
     if not metric and info["scale_prior"] is None:
-        conf = conf.model_copy(update={"min_depth_m": 0.0, "max_depth_m": float("inf")})  # metre limits mean nothing here
+        conf = conf.model_copy(
+            update={"min_depth_m": 0.0, "max_depth_m": float("inf")}
+        )  # metre limits mean nothing here
     info["weights"] = geometry_backends.weights_for(conf)
     info["licence"] = spec.licence
-    geo = from_depth(capture, pred.depth, pred.intrinsics, pred.cam_to_world, conf, confidence=pred.confidence,
-                     metric=metric, backend=conf.backend)
+    geo = from_depth(
+        capture,
+        pred.depth,
+        pred.intrinsics,
+        pred.cam_to_world,
+        conf,
+        confidence=pred.confidence,
+        metric=metric,
+        backend=conf.backend,
+    )
     geo.info = info
     return geo
 
 
-def from_depth(capture: Capture, depths: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray,
-               conf: GeometryConfig, confidence: np.ndarray | None, metric: bool, backend: str) -> Geometry:
+def from_depth(
+    capture: Capture,
+    depths: np.ndarray,
+    intrinsics: np.ndarray,
+    cam_to_world: np.ndarray,
+    conf: GeometryConfig,
+    confidence: np.ndarray | None,
+    metric: bool,
+    backend: str,
+) -> Geometry:
     """Back-project per-frame depth into one world cloud with its 2D-3D index.
 
     depths: (F, H, W) metres (0 = none); intrinsics: (F, 3, 3); cam_to_world: (F, 4, 4) OpenCV;
@@ -209,21 +238,38 @@ def from_depth(capture: Capture, depths: np.ndarray, intrinsics: np.ndarray, cam
     pixel_to_point = np.full(n_frames * height * width, -1, np.int32)
     pixel_to_point[flat] = np.arange(flat.size, dtype=np.int32)
     colors = capture.images.reshape(-1, 3)[flat]
-    conf_values = np.ones(flat.size, np.float32) if confidence is None else confidence.reshape(-1)[flat].astype(np.float32)
+    conf_values = (
+        np.ones(flat.size, np.float32) if confidence is None else confidence.reshape(-1)[flat].astype(np.float32)
+    )
     point_to_down, down_points, down_colors, down_counts = voxel_downsample(points, colors, conf.down_voxel_m)
     up, up_source = up_axis(capture.gravity, down_points, cam_to_world, conf.gravity, str(capture.path))
     return Geometry(
-        points=points, colors=colors, confidence=conf_values, point_frame=frame, point_pixel=pixel,
-        pixel_to_point=pixel_to_point, point_to_down=point_to_down, down_points=down_points,
-        down_colors=down_colors, down_counts=down_counts, intrinsics=np.asarray(intrinsics, np.float64),
-        cam_to_world=np.asarray(cam_to_world, np.float64), up=up,
-        floor_height=floor_height(down_points, up), image_size=(height, width), n_frames=n_frames,
-        down_voxel=conf.down_voxel_m, up_source=up_source, metric=metric, backend=backend,
+        points=points,
+        colors=colors,
+        confidence=conf_values,
+        point_frame=frame,
+        point_pixel=pixel,
+        pixel_to_point=pixel_to_point,
+        point_to_down=point_to_down,
+        down_points=down_points,
+        down_colors=down_colors,
+        down_counts=down_counts,
+        intrinsics=np.asarray(intrinsics, np.float64),
+        cam_to_world=np.asarray(cam_to_world, np.float64),
+        up=up,
+        floor_height=floor_height(down_points, up),
+        image_size=(height, width),
+        n_frames=n_frames,
+        down_voxel=conf.down_voxel_m,
+        up_source=up_source,
+        metric=metric,
+        backend=backend,
     )
 
 
-def backproject(depth: np.ndarray, u: np.ndarray, v: np.ndarray, frame: np.ndarray,
-                intrinsics: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
+def backproject(
+    depth: np.ndarray, u: np.ndarray, v: np.ndarray, frame: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray
+) -> np.ndarray:
     """World points (N, 3) float32 of pixels (u, v) in ``frame`` with z-depth ``depth`` (N,).
 
     The ray of pixel (u, v) passes through (u + 0.5, v + 0.5): pixel centres, nerfstudio's

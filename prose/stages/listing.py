@@ -24,10 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.io.capture import Capture
 from prose.config import ListingConfig, VLMConfig
 from prose.io.artifacts import write_json
-from prose.models.vlm import VLM, Image, Query, VLMError, make_vlm
+from prose.io.capture import Capture
+from prose.models.vlm import make_vlm
+from prose.models.vlm_types import VLM, Image, Query, VLMError
 
 SCHEMA_VERSION = 1
 
@@ -42,6 +43,7 @@ class ListingError(VLMError):
 # ---------------------------------------------------------------------------------------------
 # Frames
 # ---------------------------------------------------------------------------------------------
+
 
 def sharpness(image: np.ndarray) -> float:
     """Variance of the 4-neighbour Laplacian of the grey image; ``image``: (H, W, 3) uint8 RGB.
@@ -88,21 +90,98 @@ def split_batches(frames: list[int], batch_size: int) -> list[list[int]]:
 
 # Plural forms no suffix rule gets right, and words whose final s is not a plural.
 _IRREGULAR = {
-    "people": "person", "men": "man", "women": "woman", "children": "child", "feet": "foot", "teeth": "tooth",
-    "mice": "mouse", "geese": "goose", "cacti": "cactus", "shelves": "shelf", "knives": "knife",
-    "leaves": "leaf", "loaves": "loaf", "halves": "half", "scarves": "scarf", "wolves": "wolf", "wives": "wife",
-    "potatoes": "potato", "tomatoes": "tomato", "volcanoes": "volcano", "heroes": "hero", "echoes": "echo",
-    "movies": "movie", "cookies": "cookie", "pies": "pie", "ties": "tie", "buses": "bus", "lenses": "lens",
-    "canvases": "canvas", "gases": "gas", "menus": "menu", "quizzes": "quiz", "indices": "index", "matrices": "matrix",
+    "people": "person",
+    "men": "man",
+    "women": "woman",
+    "children": "child",
+    "feet": "foot",
+    "teeth": "tooth",
+    "mice": "mouse",
+    "geese": "goose",
+    "cacti": "cactus",
+    "shelves": "shelf",
+    "knives": "knife",
+    "leaves": "leaf",
+    "loaves": "loaf",
+    "halves": "half",
+    "scarves": "scarf",
+    "wolves": "wolf",
+    "wives": "wife",
+    "potatoes": "potato",
+    "tomatoes": "tomato",
+    "volcanoes": "volcano",
+    "heroes": "hero",
+    "echoes": "echo",
+    "movies": "movie",
+    "cookies": "cookie",
+    "pies": "pie",
+    "ties": "tie",
+    "buses": "bus",
+    "lenses": "lens",
+    "canvases": "canvas",
+    "gases": "gas",
+    "menus": "menu",
+    "quizzes": "quiz",
+    "indices": "index",
+    "matrices": "matrix",
 }
 _INVARIANT = {
-    "glasses", "sunglasses", "eyeglasses", "scissors", "headphones", "earphones", "pants", "trousers",
-    "jeans", "shorts", "tongs", "pliers", "binoculars", "goggles", "tweezers", "clothes", "series", "species",
-    "news", "sheep", "fish", "deer", "aircraft", "lens", "canvas", "atlas", "gas", "bus", "chaos", "bias",
-    "stairs", "electronics",
+    "glasses",
+    "sunglasses",
+    "eyeglasses",
+    "scissors",
+    "headphones",
+    "earphones",
+    "pants",
+    "trousers",
+    "jeans",
+    "shorts",
+    "tongs",
+    "pliers",
+    "binoculars",
+    "goggles",
+    "tweezers",
+    "clothes",
+    "series",
+    "species",
+    "news",
+    "sheep",
+    "fish",
+    "deer",
+    "aircraft",
+    "lens",
+    "canvas",
+    "atlas",
+    "gas",
+    "bus",
+    "chaos",
+    "bias",
+    "stairs",
+    "electronics",
 }
-_COUNT_WORDS = {"a", "an", "the", "some", "several", "many", "multiple", "various", "two", "three", "four",
-                "five", "six", "seven", "eight", "nine", "ten", "pair", "pairs", "set", "sets"}
+_COUNT_WORDS = {
+    "a",
+    "an",
+    "the",
+    "some",
+    "several",
+    "many",
+    "multiple",
+    "various",
+    "two",
+    "three",
+    "four",
+    "five",
+    "six",
+    "seven",
+    "eight",
+    "nine",
+    "ten",
+    "pair",
+    "pairs",
+    "set",
+    "sets",
+}
 
 
 def singular(word: str) -> str:
@@ -150,8 +229,9 @@ def head_noun(name: str) -> str:
     return words[words.index("of") - 1] if "of" in words[1:] else words[-1]
 
 
-def merge_names(batches: list[list[str]], max_objects: int,
-                excluded: tuple[str, ...] = ()) -> tuple[list[str], list[dict]]:
+def merge_names(
+    batches: list[list[str]], max_objects: int, excluded: tuple[str, ...] = ()
+) -> tuple[list[str], list[dict]]:
     """Merge the raw name lists of several batches into one list, and say what was dropped.
 
     Names are normalised and de-duplicated; a name whose normalised form or head noun is in
@@ -187,37 +267,51 @@ def merge_names(batches: list[list[str]], max_objects: int,
 # Prompt
 # ---------------------------------------------------------------------------------------------
 
-_TASK = ("The {n} images are frames of one video recorded while walking through an indoor space. "
-         "Name the physical objects you can see in them. Each name is later used to find and track "
-         "that object in the video, so pick concrete, separate things a person could point at, not "
-         "parts of objects, materials, surfaces or areas. Use a short everyday name of one to three "
-         "words, in the singular, and name each kind of object only once even when there are several "
-         "of it. Some frames are blurred by motion: when an object is still recognisable, give your "
-         "best guess.")
+_TASK = (
+    "The {n} images are frames of one video recorded while walking through an indoor space. "
+    "Name the physical objects you can see in them. Each name is later used to find and track "
+    "that object in the video, so pick concrete, separate things a person could point at, not "
+    "parts of objects, materials, surfaces or areas. Use a short everyday name of one to three "
+    "words, in the singular, and name each kind of object only once even when there are several "
+    "of it. Some frames are blurred by motion: when an object is still recognisable, give your "
+    "best guess."
+)
 
 #: The five additions of method.md §2, keyed by their ListingConfig switch, in prompt order.
 PROMPT_ADDITIONS = {
-    "landmark_salience": ("Give priority to the objects that define the place and would let someone recognise "
-                          "it again: furniture, appliances, fixtures and other medium to large items. Small "
-                          "things still belong in the list when they are distinctive, such as a wall clock, a "
-                          "potted plant or a framed picture."),
-    "static_rigid": ("Only list things that stay where they are and keep their shape. Leave out people, hands, "
-                     "pets and anything else that moves by itself, and leave out the bare structure of the room: "
-                     "walls, floor and ceiling."),
-    "hallucination_guard": ("Only list what is really in the frames. Do not add variants or sub-types of an object "
-                            "you already named, and do not add objects just because they are common in such places. "
-                            "A short list of objects you are sure about is better than a long one with doubtful "
-                            "entries; stop when the clear objects run out instead of filling the list up to the limit."),
-    "occlusion_recovery": ("Do include objects that appear in only a few frames, that are partly hidden behind other "
-                           "things or cut off by the image border, or that are in poor light, as long as you can tell "
-                           "what they are."),
-    "scene_prior": ("Before you answer, decide for yourself what kind of room this is (a kitchen, an office, a "
-                    "bedroom, ...). Use that to recognise the objects such a room usually holds, and include those "
-                    "of them that are visible in the frames."),
+    "landmark_salience": (
+        "Give priority to the objects that define the place and would let someone recognise "
+        "it again: furniture, appliances, fixtures and other medium to large items. Small "
+        "things still belong in the list when they are distinctive, such as a wall clock, a "
+        "potted plant or a framed picture."
+    ),
+    "static_rigid": (
+        "Only list things that stay where they are and keep their shape. Leave out people, hands, "
+        "pets and anything else that moves by itself, and leave out the bare structure of the room: "
+        "walls, floor and ceiling."
+    ),
+    "hallucination_guard": (
+        "Only list what is really in the frames. Do not add variants or sub-types of an object "
+        "you already named, and do not add objects just because they are common in such places. "
+        "A short list of objects you are sure about is better than a long one with doubtful "
+        "entries; stop when the clear objects run out instead of filling the list up to the limit."
+    ),
+    "occlusion_recovery": (
+        "Do include objects that appear in only a few frames, that are partly hidden behind other "
+        "things or cut off by the image border, or that are in poor light, as long as you can tell "
+        "what they are."
+    ),
+    "scene_prior": (
+        "Before you answer, decide for yourself what kind of room this is (a kitchen, an office, a "
+        "bedroom, ...). Use that to recognise the objects such a room usually holds, and include those "
+        "of them that are visible in the frames."
+    ),
 }
 
-_FORMAT = ("List at most {cap} objects. Answer with a JSON list of strings and nothing else, for example "
-           '["sofa", "floor lamp", "bookshelf"].')
+_FORMAT = (
+    "List at most {cap} objects. Answer with a JSON list of strings and nothing else, for example "
+    '["sofa", "floor lamp", "bookshelf"].'
+)
 
 
 def build_prompt(conf: ListingConfig, n_images: int) -> str:
@@ -232,6 +326,7 @@ def build_prompt(conf: ListingConfig, n_images: int) -> str:
 # ---------------------------------------------------------------------------------------------
 # Artifact
 # ---------------------------------------------------------------------------------------------
+
 
 @dataclass
 class Listing:
@@ -257,23 +352,42 @@ class Listing:
     backend: str = "vlm"
 
     def to_json(self) -> dict:
-        return {"schema_version": SCHEMA_VERSION, "backend": self.backend, "server": self.server,
-                "model": self.model, "names": list(self.names), "frames": [int(f) for f in self.frames],
-                "prompt": self.prompt, "batches": self.batches, "failures": self.failures, "dropped": self.dropped}
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "backend": self.backend,
+            "server": self.server,
+            "model": self.model,
+            "names": list(self.names),
+            "frames": [int(f) for f in self.frames],
+            "prompt": self.prompt,
+            "batches": self.batches,
+            "failures": self.failures,
+            "dropped": self.dropped,
+        }
 
     def save(self, directory: str | Path) -> None:
         write_json(Path(directory) / "listing.json", self.to_json())
 
     @classmethod
-    def load(cls, directory: str | Path) -> "Listing":
+    def load(cls, directory: str | Path) -> Listing:
         doc = json.loads((Path(directory) / "listing.json").read_text())
-        return cls(doc["names"], doc["frames"], doc["batches"], doc["failures"], doc["dropped"],
-                   doc["server"], doc["model"], doc["prompt"], doc["backend"])
+        return cls(
+            doc["names"],
+            doc["frames"],
+            doc["batches"],
+            doc["failures"],
+            doc["dropped"],
+            doc["server"],
+            doc["model"],
+            doc["prompt"],
+            doc["backend"],
+        )
 
 
 # ---------------------------------------------------------------------------------------------
 # Stage
 # ---------------------------------------------------------------------------------------------
+
 
 def _limits(vlm: VLM) -> VLMConfig:
     """The client's vlm section (image limit, image size), or the defaults for a VLM without one."""
@@ -281,13 +395,19 @@ def _limits(vlm: VLM) -> VLMConfig:
     return conf if isinstance(conf, VLMConfig) else VLMConfig()
 
 
-async def _ask_batch(conf: ListingConfig, vlm: VLM, capture: Capture, frames: list[int],
-                     vconf: VLMConfig) -> dict:
+async def _ask_batch(conf: ListingConfig, vlm: VLM, capture: Capture, frames: list[int], vconf: VLMConfig) -> dict:
     """One batch: ask, re-ask while the answer is unusable (``reask_unusable`` times)."""
-    images = [Image.from_array(capture.images[i], long_side=vconf.image_long_side, quality=vconf.jpeg_quality)
-              for i in frames]
-    query = Query(prompt=build_prompt(conf, len(frames)), kind="listing", images=images, schema=ANSWER_SCHEMA,
-                  max_tokens=conf.max_tokens, context={"capture": capture.name, "frames": list(frames)})
+    images = [
+        Image.from_array(capture.images[i], long_side=vconf.image_long_side, quality=vconf.jpeg_quality) for i in frames
+    ]
+    query = Query(
+        prompt=build_prompt(conf, len(frames)),
+        kind="listing",
+        images=images,
+        schema=ANSWER_SCHEMA,
+        max_tokens=conf.max_tokens,
+        context={"capture": capture.name, "frames": list(frames)},
+    )
     record = {"frames": list(frames), "names": None, "usable": False, "calls": [], "error": None}
     for _ in range(1 + conf.reask_unusable):
         try:
@@ -306,8 +426,10 @@ async def _ask_batch(conf: ListingConfig, vlm: VLM, capture: Capture, frames: li
 
 def _server_of(vlm: VLM) -> tuple[str, str]:
     conf = getattr(vlm, "conf", None)
-    return (str(getattr(vlm, "url", None) or getattr(conf, "base_url", "") or vlm.name),
-            str(getattr(conf, "model", None) or vlm.name))
+    return (
+        str(getattr(vlm, "url", None) or getattr(conf, "base_url", "") or vlm.name),
+        str(getattr(conf, "model", None) or vlm.name),
+    )
 
 
 async def run_async(conf: ListingConfig, vlm: VLM, capture: Capture, vlm_conf: VLMConfig | None = None) -> Listing:
@@ -319,22 +441,26 @@ async def run_async(conf: ListingConfig, vlm: VLM, capture: Capture, vlm_conf: V
     frames = select_frames(capture.images, conf.frames, conf.prefer_sharp)
     batches = split_batches(frames, min(conf.batch_size, vconf.max_images_per_request))
     records = await asyncio.gather(*(_ask_batch(conf, vlm, capture, b, vconf) for b in batches))
-    failures = [{"batch": i, "frames": r["frames"], "error": r["error"]} for i, r in enumerate(records) if not r["usable"]]
+    failures = [
+        {"batch": i, "frames": r["frames"], "error": r["error"]} for i, r in enumerate(records) if not r["usable"]
+    ]
     server, model = _server_of(vlm)
     where = f"listing of capture {capture.name!r}: the VLM at {server} (model {model})"
     if len(failures) == len(records):
-        raise ListingError(f"{where} gave no usable object list in {len(records)} batch(es); "
-                           f"last error: {failures[-1]['error']}")
+        raise ListingError(
+            f"{where} gave no usable object list in {len(records)} batch(es); last error: {failures[-1]['error']}"
+        )
     names, dropped = merge_names([r["names"] for r in records if r["usable"]], conf.max_objects, conf.excluded_classes)
     if not names:
-        raise ListingError(f"{where} listed no objects besides structure "
-                           f"(dropped: {', '.join(d['name'] for d in dropped) or 'none'})")
-    return Listing(names, frames, list(records), failures, dropped, server, model,
-                   build_prompt(conf, len(batches[0])))
+        raise ListingError(
+            f"{where} listed no objects besides structure (dropped: {', '.join(d['name'] for d in dropped) or 'none'})"
+        )
+    return Listing(names, frames, list(records), failures, dropped, server, model, build_prompt(conf, len(batches[0])))
 
 
 def run(conf: ListingConfig, vlm_conf: VLMConfig, capture: Capture) -> Listing:
     """:func:`run_async` with a client built from ``vlm_conf`` (opened and closed here)."""
+
     async def go() -> Listing:
         async with make_vlm(vlm_conf) as vlm:
             return await run_async(conf, vlm, capture)

@@ -34,7 +34,7 @@ class OBB:
         return {"center": _r(self.center), "rotation": _r(self.rotation), "extent": _r(self.extent)}
 
     @classmethod
-    def from_json(cls, d: dict) -> "OBB":
+    def from_json(cls, d: dict) -> OBB:
         return cls(np.asarray(d["center"], float), np.asarray(d["rotation"], float), np.asarray(d["extent"], float))
 
 
@@ -73,7 +73,7 @@ class Node:
         }
 
     @classmethod
-    def from_json(cls, d: dict) -> "Node":
+    def from_json(cls, d: dict) -> Node:
         return cls(
             id=int(d["id"]),
             label=str(d["label"]),
@@ -99,8 +99,12 @@ class Edge:
     relation: str
 
     def to_json(self) -> dict:
-        return {"source": int(self.source), "target": int(self.target),
-                "distance": round(float(self.distance), 5), "relation": self.relation}
+        return {
+            "source": int(self.source),
+            "target": int(self.target),
+            "distance": round(float(self.distance), 5),
+            "relation": self.relation,
+        }
 
 
 @dataclass
@@ -137,11 +141,13 @@ class SceneGraph:
         }
 
     @classmethod
-    def from_json(cls, d: dict, arrays: dict[str, np.ndarray] | None = None) -> "SceneGraph":
+    def from_json(cls, d: dict, arrays: dict[str, np.ndarray] | None = None) -> SceneGraph:
         arrays = arrays or {}
         return cls(
             nodes=[Node.from_json(n) for n in d["nodes"]],
-            edges=[Edge(int(e["source"]), int(e["target"]), float(e["distance"]), str(e["relation"])) for e in d["edges"]],
+            edges=[
+                Edge(int(e["source"]), int(e["target"]), float(e["distance"]), str(e["relation"])) for e in d["edges"]
+            ],
             up=np.asarray(d["up"], float),
             floor_height=float(d["floor_height"]),
             points=arrays.get("points", np.zeros((0, 3), np.float32)),
@@ -156,7 +162,7 @@ class SceneGraph:
         write_json(directory / "scene_graph.json", self.to_json())
 
     @classmethod
-    def load(cls, directory: str | Path) -> "SceneGraph":
+    def load(cls, directory: str | Path) -> SceneGraph:
         directory = Path(directory)
         arrays = read_npz(directory / "scene_graph.npz")
         return cls.from_json(json.loads((directory / "scene_graph.json").read_text()), arrays)

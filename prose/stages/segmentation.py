@@ -49,8 +49,10 @@ class Segmentation:
         return {
             "schema_version": SCHEMA_VERSION,
             "backend": self.backend,
-            "instances": [{"id": int(i), "name": self.names[i], "score": round(float(self.scores.get(i, 1.0)), 5)}
-                          for i in sorted(self.names)],
+            "instances": [
+                {"id": int(i), "name": self.names[i], "score": round(float(self.scores.get(i, 1.0)), 5)}
+                for i in sorted(self.names)
+            ],
             "info": self.info,
         }
 
@@ -60,26 +62,31 @@ class Segmentation:
         write_json(directory / "segmentation.json", self.to_json())
 
     @classmethod
-    def load(cls, directory: str | Path) -> "Segmentation":
+    def load(cls, directory: str | Path) -> Segmentation:
         directory = Path(directory)
         doc = json.loads((directory / "segmentation.json").read_text())
         names = {int(d["id"]): d["name"] for d in doc["instances"]}
         scores = {int(d["id"]): float(d["score"]) for d in doc["instances"]}
-        return cls(read_npz(directory / "segmentation.npz")["label_maps"], names, scores, doc["backend"], doc.get("info", {}))
+        return cls(
+            read_npz(directory / "segmentation.npz")["label_maps"], names, scores, doc["backend"], doc.get("info", {})
+        )
 
 
 def check(path: str, has_masks: bool, conf: SegmentationConfig) -> None:
     """Refuse, before any stage runs, a capture the configured backend cannot segment, or a
     ``sam3`` set-up that cannot run (packages, weights, GPU: ConfigError naming the setting)."""
     if conf.backend == "provided" and not has_masks:
-        raise CaptureError(f"{path}: segmentation.backend='provided' but the capture ships no masks/ "
-                           "(frames[].mask_path and instances.json)")
+        raise CaptureError(
+            f"{path}: segmentation.backend='provided' but the capture ships no masks/ "
+            "(frames[].mask_path and instances.json)"
+        )
     if conf.backend == "sam3":
         sam3_model.check(conf.sam3)
 
 
-def run(conf: SegmentationConfig, capture: Capture, geometry: Geometry | None,
-        names: Sequence[str] | None = None) -> Segmentation:
+def run(
+    conf: SegmentationConfig, capture: Capture, geometry: Geometry | None, names: Sequence[str] | None = None
+) -> Segmentation:
     """Segment one capture with the configured backend; ``names`` (the listing stage's object
     names) are the text prompts of ``sam3`` and are ignored by the other backends."""
     if conf.backend == "provided":
@@ -144,8 +151,15 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
         below, above = (side < -conf.boundary_tolerance_m).mean(), (side > conf.boundary_tolerance_m).mean()
         behind = min(below, above)
         kind = "boundary" if behind <= conf.boundary_outlier_frac else "object"
-        planes.append({"normal": np.round(normal, 4).tolist(), "offset": round(float(offset), 4),
-                       "n_points": int(inl.size), "beyond_fraction": round(float(behind), 5), "kind": kind})
+        planes.append(
+            {
+                "normal": np.round(normal, 4).tolist(),
+                "offset": round(float(offset), 4),
+                "n_points": int(inl.size),
+                "beyond_fraction": round(float(behind), 5),
+                "kind": kind,
+            }
+        )
         if kind == "boundary":
             # Everything beyond the plane and within the band in front of it is structure: noisy
             # far-range depth turns a wall into a slab several centimetres thick.
@@ -155,11 +169,14 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
     return structural, planes
 
 
-def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator,
-                     max_score_points: int = 20_000) -> tuple[np.ndarray, float]:
+def fit_plane_ransac(
+    points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator, max_score_points: int = 20_000
+) -> tuple[np.ndarray, float]:
     """Dominant plane n·x = d of ``points`` (n unit): seeded, vectorised RANSAC scored on a
     subsample, then a least-squares refit on the inliers of the whole set."""
-    sample = points if len(points) <= max_score_points else points[rng.choice(len(points), max_score_points, replace=False)]
+    sample = (
+        points if len(points) <= max_score_points else points[rng.choice(len(points), max_score_points, replace=False)]
+    )
     tri = sample[rng.integers(0, len(sample), size=(iterations, 3))].astype(np.float64)
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(normals, axis=1)
@@ -168,8 +185,8 @@ def fit_plane_ransac(points: np.ndarray, threshold: float, iterations: int, rng:
     offsets = np.einsum("ij,ij->i", normals, tri[:, 0])
     counts = np.zeros(len(normals), np.int64)
     for start in range(0, len(normals), 64):  # chunks bound the (hypotheses x points) matrix
-        d = np.abs(sample @ normals[start:start + 64].T - offsets[start:start + 64])
-        counts[start:start + 64] = (d <= threshold).sum(axis=0)
+        d = np.abs(sample @ normals[start : start + 64].T - offsets[start : start + 64])
+        counts[start : start + 64] = (d <= threshold).sum(axis=0)
     best = int(np.argmax(counts))
     normal, offset = normals[best], offsets[best]
     inliers = points[np.abs(points @ normal - offset) <= threshold].astype(np.float64)
@@ -203,11 +220,23 @@ def mean_colors(labels: np.ndarray, colors: np.ndarray, n: int) -> np.ndarray:
     """(n, 3) mean RGB in [0, 1] of the points of each label 0..n-1."""
     sel = labels >= 0
     cnt = np.maximum(np.bincount(labels[sel], minlength=n), 1)
-    return np.stack([np.bincount(labels[sel], weights=colors[sel, i] / 255.0, minlength=n) for i in range(3)], 1) / cnt[:, None]
+    return (
+        np.stack([np.bincount(labels[sel], weights=colors[sel, i] / 255.0, minlength=n) for i in range(3)], 1)
+        / cnt[:, None]
+    )
 
 
-_HUES = [(15, "red"), (40, "orange"), (70, "yellow"), (165, "green"), (195, "cyan"), (255, "blue"),
-         (290, "purple"), (335, "pink"), (360, "red")]
+_HUES = [
+    (15, "red"),
+    (40, "orange"),
+    (70, "yellow"),
+    (165, "green"),
+    (195, "cyan"),
+    (255, "blue"),
+    (290, "purple"),
+    (335, "pink"),
+    (360, "red"),
+]
 
 
 def color_name(rgb: np.ndarray) -> str:
@@ -240,7 +269,8 @@ def prompt_names(names: Sequence[str] | None) -> list[str]:
         raise SegmentationError(
             "segmentation.backend='sam3' prompts SAM 3 with the object names of the listing stage, and "
             "got none: run the listing stage first (if it ran, its VLM returned no usable names), or "
-            "use segmentation.backend='geometric'")
+            "use segmentation.backend='geometric'"
+        )
     return prompts
 
 
@@ -251,6 +281,11 @@ def sam3(conf: Sam3SegmentationConfig, capture: Capture, names: Sequence[str] | 
     model = sam3_model.load(conf)  # fails here, before the first frame, on weights / device / packages
     maps, inst_names, scores, info = track_in_windows(
         lambda start, end: model.segment(capture.images[start:end], prompts),
-        capture.images.shape[0], capture.images.shape[1:3], conf.window_frames, conf.window_overlap, conf.link_iou)
+        capture.images.shape[0],
+        capture.images.shape[1:3],
+        conf.window_frames,
+        conf.window_overlap,
+        conf.link_iou,
+    )
     info.update(prompts=prompts, model=conf.model, **model.describe())
     return Segmentation(maps, inst_names, scores, "sam3", info)

@@ -36,7 +36,7 @@ class FrameMasks:
     names: list[str]
 
     @classmethod
-    def empty(cls, height: int, width: int) -> "FrameMasks":
+    def empty(cls, height: int, width: int) -> FrameMasks:
         return cls(np.zeros(0, np.int64), np.zeros((0, height, width), bool), np.zeros(0, np.float32), [])
 
 
@@ -108,13 +108,22 @@ def _to_global(fm: FrameMasks, to_global: dict[int, int], names: dict[int, str])
             to_global[int(i)] = len(names)
             names[len(names)] = name
     keep = np.array([int(i) in to_global for i in fm.ids], bool).reshape(-1)
-    return FrameMasks(np.array([to_global[int(i)] for i in fm.ids[keep]], np.int64), fm.masks[keep],
-                      fm.scores[keep], [n for n, k in zip(fm.names, keep) if k])
+    return FrameMasks(
+        np.array([to_global[int(i)] for i in fm.ids[keep]], np.int64),
+        fm.masks[keep],
+        fm.scores[keep],
+        [n for n, k in zip(fm.names, keep) if k],
+    )
 
 
-def track_in_windows(segment: Callable[[int, int], Iterable[FrameMasks]], n_frames: int,
-                     image_size: tuple[int, int], window_frames: int, window_overlap: int,
-                     link_iou: float) -> tuple[np.ndarray, dict[int, str], dict[int, float], dict]:
+def track_in_windows(
+    segment: Callable[[int, int], Iterable[FrameMasks]],
+    n_frames: int,
+    image_size: tuple[int, int],
+    window_frames: int,
+    window_overlap: int,
+    link_iou: float,
+) -> tuple[np.ndarray, dict[int, str], dict[int, float], dict]:
     """Run ``segment(start, end)`` (one FrameMasks per frame of [start, end), in order) on every
     window of :func:`plan_windows` and merge the windows into one capture-wide labelling.
 
@@ -141,7 +150,9 @@ def track_in_windows(segment: Callable[[int, int], Iterable[FrameMasks]], n_fram
         carried = []
         for offset, fm in enumerate(chain(head, frames)):
             if offset >= end - start:
-                raise SegmentationError(f"the segmenter returned more than {end - start} frames for window [{start}, {end})")
+                raise SegmentationError(
+                    f"the segmenter returned more than {end - start} frames for window [{start}, {end})"
+                )
             fm = _to_global(fm, to_global, names)
             for i, sc in zip(fm.ids, fm.scores):
                 scores[int(i)] = max(scores.get(int(i), 0.0), float(sc))
@@ -155,5 +166,7 @@ def track_in_windows(segment: Callable[[int, int], Iterable[FrameMasks]], n_fram
             raise SegmentationError(f"the segmenter returned {count} frames for window [{start}, {end})")
         written = end
         report.append({"frames": [start, end], "instances": len(seen), "linked": len(links)})
-    present = {int(i) for i in np.unique(maps) if i >= 0}  # an id seen only on frames another window labelled is dropped
+    present = {
+        int(i) for i in np.unique(maps) if i >= 0
+    }  # an id seen only on frames another window labelled is dropped
     return maps, {i: n for i, n in names.items() if i in present}, {i: scores[i] for i in present}, {"windows": report}

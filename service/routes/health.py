@@ -38,8 +38,9 @@ async def readyz(conn: QueueDep):
         return problem_response(503, "not-ready", f"Redis is unreachable: {exc}", "/readyz")
     missing = [q for q, n in counts.items() if n == 0]
     if missing:
-        return problem_response(503, "not-ready", f"no worker listens on queue(s) {', '.join(missing)}",
-                                "/readyz", workers=counts)
+        return problem_response(
+            503, "not-ready", f"no worker listens on queue(s) {', '.join(missing)}", "/readyz", workers=counts
+        )
     return {"status": "ready", "redis": "ok", "workers": counts}
 
 

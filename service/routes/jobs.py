@@ -22,8 +22,12 @@ from service.views import artifact_list, read_json, status_response
 
 router = APIRouter(prefix="/jobs")
 
-CANCELED = {"type": "urn:prose:problem:canceled", "title": "Canceled", "status": 409,
-            "detail": "the job was canceled by DELETE /jobs/{id}"}
+CANCELED = {
+    "type": "urn:prose:problem:canceled",
+    "title": "Canceled",
+    "status": 409,
+    "detail": "the job was canceled by DELETE /jobs/{id}",
+}
 
 
 @router.get("/{job_id}", response_model=models.JobStatus, responses=responses(401, 404, 503))
@@ -31,13 +35,21 @@ async def job(rec: OwnedJob, store: StoreDep, settings: SettingsDep):
     return await status_response(rec, store, settings.poll_after_s)
 
 
-@router.get("/{job_id}/result", response_model=dict[str, Any], responses=responses(401, 404, 409, 503),
-            summary="The result document (prose.result/1) of a succeeded job")
+@router.get(
+    "/{job_id}/result",
+    response_model=dict[str, Any],
+    responses=responses(401, 404, 409, 503),
+    summary="The result document (prose.result/1) of a succeeded job",
+)
 async def result(rec: OwnedJob, store: StoreDep):
     if rec.status != "succeeded":
         why = f": {rec.error['detail']}" if rec.error else ""
-        raise ProblemError(409, "not-ready", f"job {rec.id} is {rec.status}{why}",
-                           {"Retry-After": "1"} if rec.status not in TERMINAL else None)
+        raise ProblemError(
+            409,
+            "not-ready",
+            f"job {rec.id} is {rec.status}{why}",
+            {"Retry-After": "1"} if rec.status not in TERMINAL else None,
+        )
     doc = await run_in_threadpool(read_json, store.job_dir(rec.id) / "result.json")
     if doc is None:
         raise ProblemError(404, "not-found", f"the result of job {rec.id} was deleted (retention)")
@@ -49,8 +61,10 @@ async def artifacts(rec: OwnedJob, store: StoreDep):
     return {"artifacts": await run_in_threadpool(artifact_list, store, rec.id)}
 
 
-@router.get("/{job_id}/artifacts/{name}", responses={200: {"content": {"application/octet-stream": {}}},
-                                                     **responses(401, 404, 503)})
+@router.get(
+    "/{job_id}/artifacts/{name}",
+    responses={200: {"content": {"application/octet-stream": {}}}, **responses(401, 404, 503)},
+)
 async def artifact(job_id: str, name: str, rec: OwnedJob, store: StoreDep):
     known = {a["name"]: a for a in await run_in_threadpool(artifact_list, store, rec.id)}
     if name not in known:
@@ -58,11 +72,17 @@ async def artifact(job_id: str, name: str, rec: OwnedJob, store: StoreDep):
     return FileResponse(store.job_dir(job_id) / name, media_type=known[name]["media_type"])
 
 
-@router.delete("/{job_id}", response_model=models.JobStatus, responses=responses(401, 404, 503),
-               summary="Cancel a job (queued stages removed, the running one stopped) and free its storage")
+@router.delete(
+    "/{job_id}",
+    response_model=models.JobStatus,
+    responses=responses(401, 404, 503),
+    summary="Cancel a job (queued stages removed, the running one stopped) and free its storage",
+)
 async def delete(rec: OwnedJob, records: RecordsDep, queue_conn: QueueDep, store: StoreDep, settings: SettingsDep):
-    if rec.status not in TERMINAL and await records.transition(rec.id, "canceled", ("queued", "running"),
-                                                               error=CANCELED) == "canceled":
+    if (
+        rec.status not in TERMINAL
+        and await records.transition(rec.id, "canceled", ("queued", "running"), error=CANCELED) == "canceled"
+    ):
         for e in await run_in_threadpool(stop_stage_jobs, queue_conn, rec):
             await records.update_progress(rec.id, e.role, e.stage, state="canceled")
         await run_in_threadpool(enqueue_delivery, queue_conn, rec, settings)

@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
-from prose.config import ConfigError
 from jobs.submission import create_job, new_id
+from prose.config import ConfigError
 from service import models
 from service.deps import Resources, ResourcesDep, Submitter
 from service.problems import ProblemError, responses
@@ -16,19 +16,67 @@ from service.views import accepted_response
 router = APIRouter()
 _ERRORS = responses(400, 401, 404, 409, 413, 415, 422, 429, 503)
 
-_MULTIPART_REGISTER = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-    "type": "object", "properties": {
-        "reference": {"type": "string", "format": "binary", "description": "Reference capture (.zip bundle or images, or a video)."},
-        "source": {"type": "string", "format": "binary", "description": "Source capture, registered onto the reference."},
-        "reference_scan": {"type": "string", "description": "Id of a stored scan used as the reference (instead of the file)."},
-        "source_scan": {"type": "string", "description": "Id of a stored scan used as the source."},
-        "options": {"type": "string", "description": "JSON object: any part of the pipeline configuration (backends, thresholds, frame sampling)."},
-        "callback_url": {"type": "string", "format": "uri", "description": "Webhook called on completion (Standard Webhooks signature)."}}}}}}}
-_MULTIPART_SCAN = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-    "type": "object", "required": ["capture"], "properties": {
-        "capture": {"type": "string", "format": "binary", "description": "The capture to parse into a scene graph."},
-        "options": {"type": "string", "description": "JSON object: pipeline configuration."},
-        "callback_url": {"type": "string", "format": "uri"}}}}}}}
+_MULTIPART_REGISTER = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "reference": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "Reference capture (.zip bundle or images, or a video).",
+                        },
+                        "source": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "Source capture, registered onto the reference.",
+                        },
+                        "reference_scan": {
+                            "type": "string",
+                            "description": "Id of a stored scan used as the reference (instead of the file).",
+                        },
+                        "source_scan": {"type": "string", "description": "Id of a stored scan used as the source."},
+                        "options": {
+                            "type": "string",
+                            "description": "JSON object: any part of the pipeline configuration (backends, thresholds, "
+                            "frame sampling).",
+                        },
+                        "callback_url": {
+                            "type": "string",
+                            "format": "uri",
+                            "description": "Webhook called on completion (Standard Webhooks signature).",
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
+_MULTIPART_SCAN = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["capture"],
+                    "properties": {
+                        "capture": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "The capture to parse into a scene graph.",
+                        },
+                        "options": {"type": "string", "description": "JSON object: pipeline configuration."},
+                        "callback_url": {"type": "string", "format": "uri"},
+                    },
+                }
+            }
+        },
+    }
+}
 
 
 async def _submit(request: Request, kind: str, owner: str, res: Resources) -> JSONResponse:
@@ -58,13 +106,25 @@ async def _submit(request: Request, kind: str, owner: str, res: Resources) -> JS
     return accepted_response(rec)
 
 
-@router.post("/register", status_code=202, response_model=models.Accepted, responses=_ERRORS,
-             openapi_extra=_MULTIPART_REGISTER, summary="Submit a registration of two captures")
+@router.post(
+    "/register",
+    status_code=202,
+    response_model=models.Accepted,
+    responses=_ERRORS,
+    openapi_extra=_MULTIPART_REGISTER,
+    summary="Submit a registration of two captures",
+)
 async def register(request: Request, owner: Submitter, res: ResourcesDep):
     return await _submit(request, "registration", owner, res)
 
 
-@router.post("/scans", status_code=202, response_model=models.Accepted, responses=_ERRORS,
-             openapi_extra=_MULTIPART_SCAN, summary="Parse one capture into a reusable scan")
+@router.post(
+    "/scans",
+    status_code=202,
+    response_model=models.Accepted,
+    responses=_ERRORS,
+    openapi_extra=_MULTIPART_SCAN,
+    summary="Parse one capture into a reusable scan",
+)
 async def scans(request: Request, owner: Submitter, res: ResourcesDep):
     return await _submit(request, "scan", owner, res)

@@ -10,41 +10,100 @@ import pytest
 import redis.asyncio as aredis
 
 from jobs.keys import job_key, progress_key
-from jobs.records import (AsyncJobRecords, JobRecord, JobRecords, PlanEntry, StageProgress, WebhookDelivery,
-                          decode_record, encode_record)
+from jobs.records import (
+    AsyncJobRecords,
+    JobRecord,
+    JobRecords,
+    PlanEntry,
+    StageProgress,
+    WebhookDelivery,
+    decode_record,
+    encode_record,
+)
 
 
 def record(job_id: str = "job_abc", owner: str = "key_0123") -> JobRecord:
-    plan = [PlanEntry(stage="decode", role="reference", queue="cpu", rq_id=f"{job_id}-reference-decode", key="k1",
-                      enqueue=True),
-            PlanEntry(stage="listing", role="reference", queue="vlm", rq_id=f"{job_id}-reference-listing", key=None,
-                      enqueue=False),
-            PlanEntry(stage="finalize", role=None, queue="cpu", rq_id=f"{job_id}-pair-finalize", key="k3",
-                      enqueue=True, depends_on=[f"{job_id}-reference-decode"])]
-    progress = [StageProgress(stage="finalize", role=None, queue="cpu", state="pending", attempts=0, skipped=False),
-                StageProgress(stage="decode", role="reference", queue="cpu", state="pending", attempts=0, skipped=False),
-                StageProgress(stage="listing", role="reference", queue="vlm", state="done", attempts=0, skipped=True)]
-    return JobRecord(id=job_id, kind="registration", owner=owner, status="queued", created_at="2026-01-01T00:00:00.000Z",
-                     created_at_ts=1767225600.25, updated_at="2026-01-01T00:00:00.000Z",
-                     options={"fusion": {"knn": 4}}, plan=plan, callback_url=None, scans={"source": "scn_1"},
-                     digests={"reference": "d" * 64}, uploads={"reference": "/store/uploads/job_abc/reference.zip"},
-                     keys={"reference": {"decode": "k1", "listing": None}, "pair": {"finalize": "k3"}},
-                     progress=progress)
+    plan = [
+        PlanEntry(
+            stage="decode", role="reference", queue="cpu", rq_id=f"{job_id}-reference-decode", key="k1", enqueue=True
+        ),
+        PlanEntry(
+            stage="listing", role="reference", queue="vlm", rq_id=f"{job_id}-reference-listing", key=None, enqueue=False
+        ),
+        PlanEntry(
+            stage="finalize",
+            role=None,
+            queue="cpu",
+            rq_id=f"{job_id}-pair-finalize",
+            key="k3",
+            enqueue=True,
+            depends_on=[f"{job_id}-reference-decode"],
+        ),
+    ]
+    progress = [
+        StageProgress(stage="finalize", role=None, queue="cpu", state="pending", attempts=0, skipped=False),
+        StageProgress(stage="decode", role="reference", queue="cpu", state="pending", attempts=0, skipped=False),
+        StageProgress(stage="listing", role="reference", queue="vlm", state="done", attempts=0, skipped=True),
+    ]
+    return JobRecord(
+        id=job_id,
+        kind="registration",
+        owner=owner,
+        status="queued",
+        created_at="2026-01-01T00:00:00.000Z",
+        created_at_ts=1767225600.25,
+        updated_at="2026-01-01T00:00:00.000Z",
+        options={"fusion": {"knn": 4}},
+        plan=plan,
+        callback_url=None,
+        scans={"source": "scn_1"},
+        digests={"reference": "d" * 64},
+        uploads={"reference": "/store/uploads/job_abc/reference.zip"},
+        keys={"reference": {"decode": "k1", "listing": None}, "pair": {"finalize": "k3"}},
+        progress=progress,
+    )
 
 
 def test_encoding_is_the_documented_layout():
     fields, progress = encode_record(record())
-    assert set(fields) == {"id", "kind", "owner", "status", "created_at", "created_at_ts", "updated_at", "options",
-                           "plan", "callback_url", "scans", "digests", "uploads", "keys", "stage"}  # no error, webhook yet
+    assert set(fields) == {
+        "id",
+        "kind",
+        "owner",
+        "status",
+        "created_at",
+        "created_at_ts",
+        "updated_at",
+        "options",
+        "plan",
+        "callback_url",
+        "scans",
+        "digests",
+        "uploads",
+        "keys",
+        "stage",
+    }  # no error, webhook yet
     assert fields["callback_url"] == "" and fields["stage"] == "" and fields["created_at_ts"] == "1767225600.25"
     assert json.loads(fields["options"]) == {"fusion": {"knn": 4}}
-    assert json.loads(fields["plan"])[2] == {"stage": "finalize", "role": None, "queue": "cpu",
-                                             "rq_id": "job_abc-pair-finalize", "key": "k3", "enqueue": True,
-                                             "depends_on": ["job_abc-reference-decode"]}
+    assert json.loads(fields["plan"])[2] == {
+        "stage": "finalize",
+        "role": None,
+        "queue": "cpu",
+        "rq_id": "job_abc-pair-finalize",
+        "key": "k3",
+        "enqueue": True,
+        "depends_on": ["job_abc-reference-decode"],
+    }
     assert set(progress) == {"pair/finalize", "reference/decode", "reference/listing"}
     # only the fields set so far: a pending stage has no timings
-    assert json.loads(progress["reference/decode"]) == {"stage": "decode", "role": "reference", "queue": "cpu",
-                                                        "state": "pending", "attempts": 0, "skipped": False}
+    assert json.loads(progress["reference/decode"]) == {
+        "stage": "decode",
+        "role": "reference",
+        "queue": "cpu",
+        "state": "pending",
+        "attempts": 0,
+        "skipped": False,
+    }
 
 
 def in_plan_order(rec: JobRecord) -> JobRecord:
@@ -57,11 +116,20 @@ def test_decode_round_trip_orders_progress_by_plan():
     fields, progress = encode_record(record())
     raw = {k.encode(): v.encode() for k, v in fields.items()}
     back = decode_record(raw, {k.encode(): v.encode() for k, v in progress.items()})
-    assert [(p.role, p.stage) for p in back.progress] == [("reference", "decode"), ("reference", "listing"),
-                                                          (None, "finalize")]
+    assert [(p.role, p.stage) for p in back.progress] == [
+        ("reference", "decode"),
+        ("reference", "listing"),
+        (None, "finalize"),
+    ]
     assert back == in_plan_order(record())
-    assert back.progress[0].model_dump(exclude_unset=True) == {"stage": "decode", "role": "reference", "queue": "cpu",
-                                                               "state": "pending", "attempts": 0, "skipped": False}
+    assert back.progress[0].model_dump(exclude_unset=True) == {
+        "stage": "decode",
+        "role": "reference",
+        "queue": "cpu",
+        "state": "pending",
+        "attempts": 0,
+        "skipped": False,
+    }
     assert decode_record({}, {}) is None  # unknown or expired
 
 
@@ -103,11 +171,25 @@ def test_progress_updates_merge(conn, redis_url):
     canceled = asyncio.run(create_and_cancel())
     assert canceled.state == "canceled" and canceled.attempts == 0
     # the worker that ran the stage records how it ended: neither write loses the other's fields
-    done = records.update_progress("job_abc", "reference", "decode", finished_at="2026-01-01T00:00:01.000Z",
-                                   info={"n_frames": 8, "kind": "bundle"}, duration_s=0.1188)
+    done = records.update_progress(
+        "job_abc",
+        "reference",
+        "decode",
+        finished_at="2026-01-01T00:00:01.000Z",
+        info={"n_frames": 8, "kind": "bundle"},
+        duration_s=0.1188,
+    )
     assert done.model_dump(exclude_unset=True) == {
-        "stage": "decode", "role": "reference", "queue": "cpu", "state": "canceled", "attempts": 0, "skipped": False,
-        "finished_at": "2026-01-01T00:00:01.000Z", "info": {"n_frames": 8, "kind": "bundle"}, "duration_s": 0.1188}
+        "stage": "decode",
+        "role": "reference",
+        "queue": "cpu",
+        "state": "canceled",
+        "attempts": 0,
+        "skipped": False,
+        "finished_at": "2026-01-01T00:00:01.000Z",
+        "info": {"n_frames": 8, "kind": "bundle"},
+        "duration_s": 0.1188,
+    }
     assert records.get("job_abc").progress[0] == done
     pair = records.update_progress("job_abc", None, "finalize", error="boom / failed")
     assert pair.role is None and pair.error == "boom / failed"

@@ -65,8 +65,13 @@ class Service:
         path.write_text("armed")
         return path
 
-    def wait(self, client: httpx.Client, path: str, until=lambda b: b["status"] in ("succeeded", "failed", "canceled"),
-             timeout: float = 90.0) -> dict:
+    def wait(
+        self,
+        client: httpx.Client,
+        path: str,
+        until=lambda b: b["status"] in ("succeeded", "failed", "canceled"),
+        timeout: float = 90.0,
+    ) -> dict:
         deadline = time.monotonic() + timeout
         while True:
             body = client.get(path).json()
@@ -77,8 +82,9 @@ class Service:
             time.sleep(0.1)
 
 
-def start_service(tmp: Path, env: dict | None = None, workers: list[list[str]] | None = None,
-                  hold_s: dict[str, float] | None = None) -> Service:
+def start_service(
+    tmp: Path, env: dict | None = None, workers: list[list[str]] | None = None, hold_s: dict[str, float] | None = None
+) -> Service:
     """Redis + API subprocess (+ a worker pool when ``workers``), all sharing one store. The
     workers are :mod:`tests.service.slow_worker`: ``hold_s`` (stage -> seconds) is how long an
     armed stage sleeps (:meth:`Service.arm`)."""
@@ -90,15 +96,41 @@ def start_service(tmp: Path, env: dict | None = None, workers: list[list[str]] |
     redis_url = red.start()
     hold_s = {"decode": 6.0, "geometry": 6.0, "registration": 6.0, **(hold_s or {})}
     holds = ",".join(f"{s}:{t}:{tmp / ('arm-' + s)}" for s, t in hold_s.items())
-    full_env = {**os.environ, "PYTHONPATH": str(ROOT), "PROSE_REDIS_URL": redis_url, "PROSE_STORE_DIR": str(store),
-                "PROSE_TEST_HOLD": holds, "PROSE_WEBHOOK_BACKOFF_S": "0.2", **(env or {})}
-    pool = (WorkerPool(redis_url, workers, env=full_env, log_dir=tmp / "logs", module=SLOW_WORKER).start()
-            if workers else None)
+    full_env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "PROSE_REDIS_URL": redis_url,
+        "PROSE_STORE_DIR": str(store),
+        "PROSE_TEST_HOLD": holds,
+        "PROSE_WEBHOOK_BACKOFF_S": "0.2",
+        **(env or {}),
+    }
+    pool = (
+        WorkerPool(redis_url, workers, env=full_env, log_dir=tmp / "logs", module=SLOW_WORKER).start()
+        if workers
+        else None
+    )
     port = free_port()
     api_log = open(tmp / "api.log", "ab")
-    api = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.app:create_app", "--host",
-                            "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-                           env=full_env, cwd=ROOT, stdout=api_log, stderr=subprocess.STDOUT)
+    api = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "uvicorn",
+            "--factory",
+            "service.app:create_app",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--log-level",
+            "warning",
+        ],
+        env=full_env,
+        cwd=ROOT,
+        stdout=api_log,
+        stderr=subprocess.STDOUT,
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         wait_until_up(url, "/healthz", api, timeout_s=30.0, interval_s=0.1)

@@ -60,10 +60,11 @@ def receiver():
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    s = start_service(tmp_path_factory.mktemp("svc"), {"PROSE_WEBHOOK_SECRET": SECRET,
-                                                       "PROSE_ALLOW_PRIVATE_CALLBACKS": "true",
-                                                       "PROSE_MAX_UPLOAD_BYTES": str(LIMIT)},
-                      workers=[["gpu"], ["vlm"], ["cpu"]])
+    s = start_service(
+        tmp_path_factory.mktemp("svc"),
+        {"PROSE_WEBHOOK_SECRET": SECRET, "PROSE_ALLOW_PRIVATE_CALLBACKS": "true", "PROSE_MAX_UPLOAD_BYTES": str(LIMIT)},
+        workers=[["gpu"], ["vlm"], ["cpu"]],
+    )
     wait_workers(s)
     yield s
     stop_service(s)
@@ -71,6 +72,7 @@ def svc(tmp_path_factory):
 
 def files(pair, variant: str = "", **extra):
     """The pair's uploads; a ``variant`` changes the zip bytes (its comment) so nothing is cached."""
+
     def data(role):
         raw = pair[role].read_bytes()
         if not variant:
@@ -78,8 +80,11 @@ def files(pair, variant: str = "", **extra):
         tag = variant.encode()  # a zip comment: the end record's last field (length, then text)
         return raw[:-2] + len(tag).to_bytes(2, "little") + tag
 
-    return {"reference": ("reference.zip", data("reference"), "application/zip"),
-            "source": ("source.zip", data("source"), "application/zip"), **extra}
+    return {
+        "reference": ("reference.zip", data("reference"), "application/zip"),
+        "source": ("source.zip", data("source"), "application/zip"),
+        **extra,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -120,8 +125,15 @@ def test_result_and_artifacts(svc, done_job):
         assert result.status_code == 200 and result.json() == done_job["result"]
         listing = c.get(f"/jobs/{jid}/artifacts").json()["artifacts"]
         names = {a["name"] for a in listing}
-        assert {"result.json", "reference_cloud.ply", "source_cloud.ply", "reference_scene_graph.json",
-                "source_scene_graph.json", "correspondence.json", "registration.json"} <= names
+        assert {
+            "result.json",
+            "reference_cloud.ply",
+            "source_cloud.ply",
+            "reference_scene_graph.json",
+            "source_scene_graph.json",
+            "correspondence.json",
+            "registration.json",
+        } <= names
         ply = c.get(f"/jobs/{jid}/artifacts/reference_cloud.ply")
         assert ply.status_code == 200 and ply.content.startswith(b"ply\nformat binary_little_endian 1.0\n")
         n = int(ply.content.split(b"element vertex ")[1].split(b"\n")[0])
@@ -139,7 +151,7 @@ def test_webhook_signed_and_retried(svc, done_job, receiver):
     assert len(receiver.calls) == 2  # 500 first, then delivered
     first, second = receiver.calls
     assert first["headers"]["webhook-id"] == second["headers"]["webhook-id"]
-    key = base64.b64decode(SECRET[len("whsec_"):])
+    key = base64.b64decode(SECRET[len("whsec_") :])
     for call in receiver.calls:
         h = call["headers"]
         signed = f"{h['webhook-id']}.{h['webhook-timestamp']}.".encode() + call["body"]
@@ -161,8 +173,11 @@ def test_scan_reused_as_reference(svc, pair, done_job):
         assert scan["scene_graph"] == done_job["result"]["scene_graphs"]["reference"]
         # the reference was parsed by done_job already: every stage artifact is reused from the store
         assert all(p["cached"] for p in scan["progress"] if p["stage"] != "finalize" and not p["skipped"])
-        r = c.post("/register", data={"reference_scan": scan["id"]},
-                   files={"source": ("source.zip", pair["source"].read_bytes(), "application/zip")})
+        r = c.post(
+            "/register",
+            data={"reference_scan": scan["id"]},
+            files={"source": ("source.zip", pair["source"].read_bytes(), "application/zip")},
+        )
         assert r.status_code == 202, r.text
         job = svc.wait(c, r.headers["location"])
     assert job["status"] == "succeeded", job["error"]
@@ -175,16 +190,26 @@ def test_scan_reused_as_reference(svc, pair, done_job):
 
 def test_scan_errors(svc, pair):
     with svc.client() as c:
-        r = c.post("/register", data={"reference_scan": "scn_doesnotexist"},
-                   files={"source": ("s.zip", pair["source"].read_bytes(), "application/zip")})
+        r = c.post(
+            "/register",
+            data={"reference_scan": "scn_doesnotexist"},
+            files={"source": ("s.zip", pair["source"].read_bytes(), "application/zip")},
+        )
         assert r.status_code == 404 and r.json()["detail"] == "scan 'scn_doesnotexist' not found"
-        scan = c.post("/scans", files={"capture": ("ref.zip", pair["reference"].read_bytes(), "application/zip")}).json()
+        scan = c.post(
+            "/scans", files={"capture": ("ref.zip", pair["reference"].read_bytes(), "application/zip")}
+        ).json()
         svc.wait(c, f"/scans/{scan['id']}")
-        r = c.post("/register", data={"reference_scan": scan["id"], "options": json.dumps({"fusion": {"knn": 3}})},
-                   files={"source": ("s.zip", pair["source"].read_bytes(), "application/zip")})
+        r = c.post(
+            "/register",
+            data={"reference_scan": scan["id"], "options": json.dumps({"fusion": {"knn": 3}})},
+            files={"source": ("s.zip", pair["source"].read_bytes(), "application/zip")},
+        )
         assert r.status_code == 409
-        assert r.json()["detail"] == (f"scan {scan['id']} was parsed with a different configuration of fusion; submit "
-                                      "with the scan's options for those sections, or create a new scan")
+        assert r.json()["detail"] == (
+            f"scan {scan['id']} was parsed with a different configuration of fusion; submit "
+            "with the scan's options for those sections, or create a new scan"
+        )
 
 
 def _problem(r, status: int) -> dict:
@@ -197,23 +222,33 @@ def _problem(r, status: int) -> dict:
 
 def test_bad_requests(svc, pair):
     with svc.client() as c:
-        assert _problem(c.post("/register", files={"reference": ("r.zip", b"x", "application/zip")}), 400)["detail"] == \
-            "missing 'source': send a capture file part or a 'source_scan' id"
-        assert _problem(c.post("/register", files=files(pair), data={"options": "{not json"}), 400)["detail"].startswith(
-            "options: not valid JSON")
-        assert _problem(c.post("/register", files=files(pair), data={"bogus": "1"}), 400)["detail"] == \
-            "unknown form field 'bogus'; this endpoint takes reference, source, options, callback_url, reference_scan, source_scan"
+        assert (
+            _problem(c.post("/register", files={"reference": ("r.zip", b"x", "application/zip")}), 400)["detail"]
+            == "missing 'source': send a capture file part or a 'source_scan' id"
+        )
+        assert _problem(c.post("/register", files=files(pair), data={"options": "{not json"}), 400)[
+            "detail"
+        ].startswith("options: not valid JSON")
+        assert (
+            _problem(c.post("/register", files=files(pair), data={"bogus": "1"}), 400)["detail"]
+            == "unknown form field 'bogus'; this endpoint takes reference, source, options, callback_url, "
+            "reference_scan, source_scan"
+        )
         d = _problem(c.post("/register", files=files(pair), data={"options": '{"fusion": {"knn": 0}}'}), 422)["detail"]
         assert d == "invalid configuration: fusion.knn: Input should be greater than or equal to 1"
         d = _problem(c.post("/register", files=files(pair, source=("s.zip", b"not a zip", "application/zip"))), 422)
         assert "s" in d["detail"] and "zip" in d["detail"].lower()
-        assert _problem(c.post("/register", content=b"{}", headers={"content-type": "application/json"}), 415)["detail"] == \
-            "expected a multipart/form-data body, got 'application/json'"
+        assert (
+            _problem(c.post("/register", content=b"{}", headers={"content-type": "application/json"}), 415)["detail"]
+            == "expected a multipart/form-data body, got 'application/json'"
+        )
         d = _problem(c.post("/register", files=files(pair, source=("s.tar", b"x", "application/x-tar"))), 415)["detail"]
         assert d == "source: 's.tar' is not a supported capture upload; send a .zip, .mp4, .mov, .webm file"
         assert _problem(c.get("/jobs/job_unknown"), 404)["detail"] == "job 'job_unknown' not found"
         assert _problem(c.get("/scans/job_unknown"), 404)["detail"] == "scan 'job_unknown' not found"
-        d = _problem(c.post("/register", files=files(pair), data={"callback_url": "ftp://example.com/x"}), 422)["detail"]
+        d = _problem(c.post("/register", files=files(pair), data={"callback_url": "ftp://example.com/x"}), 422)[
+            "detail"
+        ]
         assert d == "callback_url must be an absolute http(s) URL, got 'ftp://example.com/x'"
 
 
@@ -234,8 +269,10 @@ def _read_all(s: socket.socket) -> bytes:
 
 def test_declared_length_over_limit_is_refused_before_reading(svc):
     with socket.create_connection(("127.0.0.1", int(svc.url.rsplit(":", 1)[1]))) as s:
-        s.sendall(b"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
-                  b"Content-Length: 10000000000\r\n\r\n")
+        s.sendall(
+            b"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
+            b"Content-Length: 10000000000\r\n\r\n"
+        )
         head = _read_all(s)
     assert head.startswith(b"HTTP/1.1 413 ")
     assert b"the request body (10000000000 bytes) is larger than the 5242880-byte limit" in head
@@ -247,11 +284,15 @@ def test_streamed_upload_over_limit_stops_early(svc):
 
     total, chunk = 100 * 1024 * 1024, b"0" * 65536
     sent = 0
-    pre = (b"--b\r\nContent-Disposition: form-data; name=\"reference\"; filename=\"r.zip\"\r\n"
-           b"Content-Type: application/zip\r\n\r\n")
+    pre = (
+        b'--b\r\nContent-Disposition: form-data; name="reference"; filename="r.zip"\r\n'
+        b"Content-Type: application/zip\r\n\r\n"
+    )
     with socket.create_connection(("127.0.0.1", int(svc.url.rsplit(":", 1)[1]))) as s:
-        s.sendall(b"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
-                  b"Transfer-Encoding: chunked\r\n\r\n" + b"%x\r\n%s\r\n" % (len(pre), pre))
+        s.sendall(
+            b"POST /register HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
+            b"Transfer-Encoding: chunked\r\n\r\n" + b"%x\r\n%s\r\n" % (len(pre), pre)
+        )
         try:
             while sent < total:
                 if select.select([s], [], [], 0)[0]:
@@ -276,8 +317,9 @@ def test_idempotency(svc, pair):
         assert a.status_code == b.status_code == 202
         assert a.json()["id"] == b.json()["id"] and b.headers["idempotent-replayed"] == "true"
         other = c.post("/register", files=files(pair), headers=h, data={"options": '{"fusion": {"knn": 4}}'})
-        assert _problem(other, 422)["detail"] == ("this Idempotency-Key was used with a different payload; "
-                                                 "use a new key for a new request")
+        assert _problem(other, 422)["detail"] == (
+            "this Idempotency-Key was used with a different payload; use a new key for a new request"
+        )
         c.delete(f"/jobs/{a.json()['id']}")
 
 
@@ -297,8 +339,10 @@ def test_cancel_queued_and_running(svc, pair):
         after = c.get(f"/jobs/{running}").json()
         assert after["status"] == "canceled"
         assert not [p for p in after["progress"] if p["state"] == "done" and not p.get("skipped")]
-        assert _problem(c.get(f"/jobs/{running}/result"), 409)["detail"] == \
-            f"job {running} is canceled: the job was canceled by DELETE /jobs/{{id}}"
+        assert (
+            _problem(c.get(f"/jobs/{running}/result"), 409)["detail"]
+            == f"job {running} is canceled: the job was canceled by DELETE /jobs/{{id}}"
+        )
         assert not (svc.store / "uploads" / running).exists()  # retention 'delete' freed the uploads
         conn = svc.conn()
         for role in ("reference", "source"):
@@ -312,9 +356,14 @@ def test_metrics_and_health(svc, done_job):
         ready = c.get("/readyz")
         assert ready.status_code == 200 and ready.json()["workers"] == {"gpu": 1, "vlm": 1, "cpu": 1}
         text = c.get("/metrics").text
-    for series in ("prose_http_request_duration_seconds_bucket", 'prose_queue_depth{queue="gpu"}',
-                   'prose_stage_duration_seconds_count{stage="registration"}', 'prose_stage_runs_total{',
-                   "prose_vlm_request_duration_seconds_count", 'prose_workers{queue="cpu"} 1.0'):
+    for series in (
+        "prose_http_request_duration_seconds_bucket",
+        'prose_queue_depth{queue="gpu"}',
+        'prose_stage_duration_seconds_count{stage="registration"}',
+        "prose_stage_runs_total{",
+        "prose_vlm_request_duration_seconds_count",
+        'prose_workers{queue="cpu"} 1.0',
+    ):
         assert series in text, series
     assert 'route="/jobs/{job_id}"' in text
 
@@ -331,8 +380,24 @@ def test_python_client_and_cli(svc, pair, done_job, tmp_path):
             client.status("job_nope")
         assert err.value.status == 404 and err.value.problem["detail"] == "job 'job_nope' not found"
     out = tmp_path / "result.json"
-    run = subprocess.run([sys.executable, "-m", "prose.cli", "submit", str(pair["reference"]), str(pair["source"]),
-                          "--url", svc.url, "-o", str(out)], env=svc.env, capture_output=True, text=True, timeout=120)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "prose.cli",
+            "submit",
+            str(pair["reference"]),
+            str(pair["source"]),
+            "--url",
+            svc.url,
+            "-o",
+            str(out),
+        ],
+        env=svc.env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == f"valid; wrote {out}"
     assert json.loads(out.read_text())["transform"] == done_job["result"]["transform"]
@@ -345,12 +410,22 @@ def test_cancel_running_stage_on_gpu_worker(svc, pair):
     gpu_pids = svc.pool.pids("gpu")
     with svc.client() as c:
         jid = c.post("/register", files=files(pair, "cancel-gpu")).json()["id"]
-        svc.wait(c, f"/jobs/{jid}", until=lambda b: not arm.exists()
-                 and any(p["stage"] == "geometry" and p["state"] == "running" for p in b["progress"]))
+        svc.wait(
+            c,
+            f"/jobs/{jid}",
+            until=lambda b: (
+                not arm.exists() and any(p["stage"] == "geometry" and p["state"] == "running" for p in b["progress"])
+            ),
+        )
         started = time.monotonic()
         assert c.delete(f"/jobs/{jid}").json()["status"] == "canceled"
-        stopped = svc.wait(c, f"/jobs/{jid}", until=lambda b: any(
-            p["stage"] == "geometry" and p["state"] == "canceled" and p.get("finished_at") for p in b["progress"]))
+        stopped = svc.wait(
+            c,
+            f"/jobs/{jid}",
+            until=lambda b: any(
+                p["stage"] == "geometry" and p["state"] == "canceled" and p.get("finished_at") for p in b["progress"]
+            ),
+        )
         assert time.monotonic() - started < 5.0  # interrupted, not left to finish its 6 s hold
         rq_job = Job.fetch(f"{jid}-reference-geometry", connection=svc.conn(), serializer=JSONSerializer)
         other = Job.fetch(f"{jid}-source-geometry", connection=svc.conn(), serializer=JSONSerializer)

@@ -12,10 +12,10 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
+from jobs.settings import Settings
 from prose import cli
 from service.app import create_app
 from service.redis_embedded import free_port
-from jobs.settings import Settings
 from tests.service.conftest import ROOT, start_service, stop_service
 from tests.test_cli import declared_commands, env_with_commands
 
@@ -29,9 +29,14 @@ def digest(key: str) -> str:
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    s = start_service(tmp_path_factory.mktemp("auth"), {
-        "PROSE_API_KEYS": f"{digest(KEY_A)}, {digest(KEY_B)}", "PROSE_RATE_LIMIT_PER_MINUTE": str(RATE),
-        "PROSE_WEBHOOK_SECRET": "test-secret"})
+    s = start_service(
+        tmp_path_factory.mktemp("auth"),
+        {
+            "PROSE_API_KEYS": f"{digest(KEY_A)}, {digest(KEY_B)}",
+            "PROSE_RATE_LIMIT_PER_MINUTE": str(RATE),
+            "PROSE_WEBHOOK_SECRET": "test-secret",
+        },
+    )
     yield s
     stop_service(s)
 
@@ -70,21 +75,28 @@ def test_a_key_sees_only_its_own_jobs(svc, pair):
 
 def test_callback_urls_restricted(svc, pair):
     with svc.client(headers={"X-API-Key": KEY_A}) as c:
-        for url, addr in (("http://127.0.0.1:9/hook", "127.0.0.1"), ("http://10.1.2.3/hook", "10.1.2.3"),
-                          ("http://169.254.169.254/latest", "169.254.169.254")):
+        for url, addr in (
+            ("http://127.0.0.1:9/hook", "127.0.0.1"),
+            ("http://10.1.2.3/hook", "10.1.2.3"),
+            ("http://169.254.169.254/latest", "169.254.169.254"),
+        ):
             r = c.post("/register", files=files(pair), data={"callback_url": url})
             assert r.status_code == 422
             host = url.split("/")[2].split(":")[0]
-            assert r.json()["detail"] == (f"callback_url host {host!r} resolves to {addr}, a loopback/private/reserved "
-                                          "address; such callbacks are refused unless PROSE_ALLOW_PRIVATE_CALLBACKS=true")
+            assert r.json()["detail"] == (
+                f"callback_url host {host!r} resolves to {addr}, a loopback/private/reserved "
+                "address; such callbacks are refused unless PROSE_ALLOW_PRIVATE_CALLBACKS=true"
+            )
 
 
 def test_rate_limit(svc):
     if time.time() % 60 > 50:  # the limit counts per clock minute: stay inside one
         time.sleep(61 - time.time() % 60)
     with svc.client(headers={"X-API-Key": KEY_B}) as c:
-        codes = [c.post("/register", content=b"", headers={"content-type": "text/plain"}).status_code
-                 for _ in range(RATE + 2)]
+        codes = [
+            c.post("/register", content=b"", headers={"content-type": "text/plain"}).status_code
+            for _ in range(RATE + 2)
+        ]
         assert 429 in codes
         r = c.post("/register", content=b"", headers={"content-type": "text/plain"})
         assert r.status_code == 429 and 1 <= int(r.headers["retry-after"]) <= 61
@@ -112,10 +124,16 @@ def test_serve_refuses_public_bind_without_keys(tmp_path, monkeypatch, capsys):
 
 
 def test_prose_serve_command_refuses_public_bind_without_keys(tmp_path):
-    env = env_with_commands({"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "PROSE_STORE_DIR": str(tmp_path)},
-                            tmp_path)
-    out = subprocess.run([sys.executable, "-m", "prose.cli", "serve", "--host", "0.0.0.0"], env=env,
-                         capture_output=True, text=True, timeout=60)
+    env = env_with_commands(
+        {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "PROSE_STORE_DIR": str(tmp_path)}, tmp_path
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "prose.cli", "serve", "--host", "0.0.0.0"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2
     assert out.stderr.startswith(REFUSAL)
     assert not (tmp_path / "redis").exists()

@@ -17,7 +17,8 @@ def test_submission_options_win_over_the_defaults_key_by_key():
     s = Settings(default_options=DEFAULTS)
     assert s.with_default_options({"vlm": {"model": "mine"}, "listing": {"backend": "off"}}) == {
         "vlm": {"base_url": "http://vlm:8000/v1", "model": "mine", "max_images_per_request": 4},
-        "listing": {"backend": "off"}}
+        "listing": {"backend": "off"},
+    }
     assert s.with_default_options({}) == DEFAULTS and s.default_options == DEFAULTS  # not mutated
 
 

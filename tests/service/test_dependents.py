@@ -180,8 +180,12 @@ def test_gpu_worker_process_sweeps_stalled_jobs(conn, redis_url, concurrent_hand
     child = _stuck_ready(conn, concurrent_handoff, queue="cpu")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PROSE_REDIS_URL": redis_url}
     log_path = tmp_path / "worker.log"
-    proc = subprocess.Popen([sys.executable, "-m", "workers.worker", "--queues", "gpu", "--name", "test-sweep"],
-                            env=env, stdout=open(log_path, "wb"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workers.worker", "--queues", "gpu", "--name", "test-sweep"],
+        env=env,
+        stdout=open(log_path, "wb"),
+        stderr=subprocess.STDOUT,
+    )
 
     def alive() -> None:
         assert proc.poll() is None, log_path.read_text()

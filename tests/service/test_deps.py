@@ -29,11 +29,25 @@ OWNER_A = "key_" + digest(KEY_A)[:16]
 
 
 def job(job_id: str, kind: str, owner: str = OWNER_A) -> JobRecord:
-    plan = [PlanEntry(stage="decode", role="reference", queue="cpu", rq_id=f"{job_id}-reference-decode", key="k",
-                      enqueue=True)]
-    progress = [StageProgress(stage="decode", role="reference", queue="cpu", state="pending", attempts=0, skipped=False)]
-    return JobRecord(id=job_id, kind=kind, owner=owner, status="queued", created_at="2026-01-01T00:00:00.000Z",
-                     created_at_ts=0.0, updated_at="2026-01-01T00:00:00.000Z", plan=plan, progress=progress)
+    plan = [
+        PlanEntry(
+            stage="decode", role="reference", queue="cpu", rq_id=f"{job_id}-reference-decode", key="k", enqueue=True
+        )
+    ]
+    progress = [
+        StageProgress(stage="decode", role="reference", queue="cpu", state="pending", attempts=0, skipped=False)
+    ]
+    return JobRecord(
+        id=job_id,
+        kind=kind,
+        owner=owner,
+        status="queued",
+        created_at="2026-01-01T00:00:00.000Z",
+        created_at_ts=0.0,
+        updated_at="2026-01-01T00:00:00.000Z",
+        plan=plan,
+        progress=progress,
+    )
 
 
 def with_records(redis_url: str, work):
@@ -73,18 +87,39 @@ def client(redis_url, tmp_path):
 def test_the_owner_sees_its_job(client):
     r = client.get("/jobs/job_a", headers={"X-API-Key": KEY_A})
     assert r.status_code == 200 and r.headers["retry-after"] == "1"
-    assert r.json() == {"id": "job_a", "kind": "registration", "status": "queued", "stage": None, "error": None,
-                        "progress": [{"stage": "decode", "role": "reference", "queue": "cpu", "state": "pending",
-                                      "attempts": 0, "skipped": False}],
-                        "created_at": "2026-01-01T00:00:00.000Z", "updated_at": "2026-01-01T00:00:00.000Z",
-                        "links": {"self": "/jobs/job_a", "result": "/jobs/job_a/result",
-                                  "artifacts": "/jobs/job_a/artifacts"}}
+    assert r.json() == {
+        "id": "job_a",
+        "kind": "registration",
+        "status": "queued",
+        "stage": None,
+        "error": None,
+        "progress": [
+            {
+                "stage": "decode",
+                "role": "reference",
+                "queue": "cpu",
+                "state": "pending",
+                "attempts": 0,
+                "skipped": False,
+            }
+        ],
+        "created_at": "2026-01-01T00:00:00.000Z",
+        "updated_at": "2026-01-01T00:00:00.000Z",
+        "links": {"self": "/jobs/job_a", "result": "/jobs/job_a/result", "artifacts": "/jobs/job_a/artifacts"},
+    }
     assert client.get("/scans/scn_a", headers={"X-API-Key": KEY_A}).json()["links"] == {"self": "/scans/scn_a"}
 
 
-@pytest.mark.parametrize("method,path", [("GET", "/jobs/job_a"), ("GET", "/jobs/job_a/result"),
-                                         ("GET", "/jobs/job_a/artifacts"), ("GET", "/jobs/job_a/artifacts/result.json"),
-                                         ("DELETE", "/jobs/job_a")])
+@pytest.mark.parametrize(
+    "method,path",
+    [
+        ("GET", "/jobs/job_a"),
+        ("GET", "/jobs/job_a/result"),
+        ("GET", "/jobs/job_a/artifacts"),
+        ("GET", "/jobs/job_a/artifacts/result.json"),
+        ("DELETE", "/jobs/job_a"),
+    ],
+)
 def test_another_tenants_job_is_not_found(client, method, path):
     r = client.request(method, path, headers={"X-API-Key": KEY_B})
     assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
@@ -103,8 +138,11 @@ def test_ownership_dependencies(redis_url):
     async def check(records: AsyncJobRecords) -> None:
         assert (await deps.owned_job("job_a", OWNER_A, records)).id == "job_a"
         assert (await deps.owned_scan("scn_a", OWNER_A, records)).kind == "scan"
-        for call in (deps.owned_job("job_a", "key_other", records), deps.owned_job("job_gone", OWNER_A, records),
-                     deps.owned_scan("job_a", OWNER_A, records)):
+        for call in (
+            deps.owned_job("job_a", "key_other", records),
+            deps.owned_job("job_gone", OWNER_A, records),
+            deps.owned_scan("job_a", OWNER_A, records),
+        ):
             with pytest.raises(ProblemError) as err:
                 await call
             assert err.value.status == 404 and err.value.slug == "not-found"

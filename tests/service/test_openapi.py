@@ -16,12 +16,22 @@ def test_spec_documents_every_route_and_error():
     spec = json.loads(DEFAULT_PATH.read_text(encoding="utf-8"))
     assert spec["openapi"].startswith("3.1")
     ops = {(path, method) for path, methods in spec["paths"].items() for method in methods}
-    assert ops == {("/register", "post"), ("/scans", "post"), ("/scans/{scan_id}", "get"), ("/jobs/{job_id}", "get"),
-                   ("/jobs/{job_id}", "delete"), ("/jobs/{job_id}/result", "get"), ("/jobs/{job_id}/artifacts", "get"),
-                   ("/jobs/{job_id}/artifacts/{name}", "get"), ("/healthz", "get"), ("/readyz", "get"),
-                   ("/metrics", "get")}
+    assert ops == {
+        ("/register", "post"),
+        ("/scans", "post"),
+        ("/scans/{scan_id}", "get"),
+        ("/jobs/{job_id}", "get"),
+        ("/jobs/{job_id}", "delete"),
+        ("/jobs/{job_id}/result", "get"),
+        ("/jobs/{job_id}/artifacts", "get"),
+        ("/jobs/{job_id}/artifacts/{name}", "get"),
+        ("/healthz", "get"),
+        ("/readyz", "get"),
+        ("/metrics", "get"),
+    }
     register = spec["paths"]["/register"]["post"]
     assert set(register["responses"]) == {"202", "400", "401", "404", "409", "413", "415", "422", "429", "503"}
     assert "multipart/form-data" in register["requestBody"]["content"]
     assert register["responses"]["413"]["content"] == {
-        "application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
+        "application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}
+    }

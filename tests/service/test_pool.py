@@ -59,8 +59,20 @@ def gone(pid: int) -> bool:
 
 
 def test_pool_process_stops_its_workers_on_sigterm(conn, redis_url, tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "workers.pool", "--queues", "cpu", "--queues", "gpu,vlm",
-                             "--log-dir", str(tmp_path / "logs")], env=env(redis_url))
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "workers.pool",
+            "--queues",
+            "cpu",
+            "--queues",
+            "gpu,vlm",
+            "--log-dir",
+            str(tmp_path / "logs"),
+        ],
+        env=env(redis_url),
+    )
     try:
         workers = registered(conn, 2)
         assert sorted(tuple(w.queue_names()) for w in workers) == [("cpu",), ("gpu", "vlm")]
@@ -76,10 +88,19 @@ def test_pool_process_stops_its_workers_on_sigterm(conn, redis_url, tmp_path):
 
 def test_pool_process_stops_when_its_parent_exits(conn, redis_url, tmp_path):
     """The parent may die by SIGKILL (no chance to stop anything): the pool notices by itself."""
-    parent = subprocess.Popen([sys.executable, "-c", (
-        "import os, subprocess, sys, time\n"
-        "subprocess.Popen([sys.executable, '-m', 'workers.pool', '--queues', 'cpu', '--parent-pid', str(os.getpid())])\n"
-        "time.sleep(600)\n")], env=env(redis_url))
+    parent = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import os, subprocess, sys, time\n"
+                "subprocess.Popen([sys.executable, '-m', 'workers.pool', '--queues', 'cpu', '--parent-pid', "
+                "str(os.getpid())])\n"
+                "time.sleep(600)\n"
+            ),
+        ],
+        env=env(redis_url),
+    )
     try:
         workers = registered(conn, 1)
         parent.kill()
@@ -94,7 +115,12 @@ def test_pool_process_stops_when_its_parent_exits(conn, redis_url, tmp_path):
 
 
 def test_pool_refuses_unknown_queues(redis_url):
-    out = subprocess.run([sys.executable, "-m", "workers.pool", "--queues", "cpu,tpu"], env=env(redis_url),
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "workers.pool", "--queues", "cpu,tpu"],
+        env=env(redis_url),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 2
     assert out.stderr.strip() == "worker pool: error: unknown queue(s) ['tpu']; use gpu, vlm, cpu"

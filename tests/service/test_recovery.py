@@ -9,15 +9,18 @@ import time
 import numpy as np
 import pytest
 
-from prose.eval.metrics import pair_error
 from jobs.metrics import stage_runs
+from prose.eval.metrics import pair_error
 from tests.service.conftest import start_service, stop_service, wait_workers
 
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    s = start_service(tmp_path_factory.mktemp("recovery"), workers=[["gpu"], ["vlm"], ["cpu"]],
-                      hold_s={"geometry": 30.0, "decode": 8.0})
+    s = start_service(
+        tmp_path_factory.mktemp("recovery"),
+        workers=[["gpu"], ["vlm"], ["cpu"]],
+        hold_s={"geometry": 30.0, "decode": 8.0},
+    )
     wait_workers(s)
     yield s
     stop_service(s)
@@ -30,8 +33,14 @@ def test_gpu_worker_killed_mid_stage(svc, pair):
     with svc.client() as c:
         files = {r: (f"{r}.zip", pair[r].read_bytes(), "application/zip") for r in ("reference", "source")}
         jid = c.post("/register", files=files).json()["id"]
-        svc.wait(c, f"/jobs/{jid}", until=lambda b: not arm.exists()
-                 and any(p["stage"] == "geometry" and p["state"] == "running" for p in b["progress"]), timeout=60)
+        svc.wait(
+            c,
+            f"/jobs/{jid}",
+            until=lambda b: (
+                not arm.exists() and any(p["stage"] == "geometry" and p["state"] == "running" for p in b["progress"])
+            ),
+            timeout=60,
+        )
         os.kill(victim[0], signal.SIGKILL)
         start = time.monotonic()
         job = svc.wait(c, f"/jobs/{jid}", timeout=90)

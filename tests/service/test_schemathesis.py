@@ -28,14 +28,19 @@ LIMIT = 1 << 20
 #:   covers the 200), so "no 5xx" does not apply to it;
 #: - the upload routes: a schema-valid multipart body carries arbitrary bytes under an arbitrary
 #:   file name, which the service must refuse (415 for a .png, 422 for a zip that is no capture).
-EXCLUDED = {("GET", "/readyz"): [not_a_server_error],
-            ("POST", "/register"): [positive_data_acceptance], ("POST", "/scans"): [positive_data_acceptance]}
+EXCLUDED = {
+    ("GET", "/readyz"): [not_a_server_error],
+    ("POST", "/register"): [positive_data_acceptance],
+    ("POST", "/scans"): [positive_data_acceptance],
+}
 
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory):
-    s = start_service(tmp_path_factory.mktemp("schemathesis"), {"PROSE_MAX_UPLOAD_BYTES": str(LIMIT),
-                                                                "PROSE_RATE_LIMIT_PER_MINUTE": "0"})
+    s = start_service(
+        tmp_path_factory.mktemp("schemathesis"),
+        {"PROSE_MAX_UPLOAD_BYTES": str(LIMIT), "PROSE_RATE_LIMIT_PER_MINUTE": "0"},
+    )
     yield s
     stop_service(s)
 
@@ -51,16 +56,31 @@ def queued_job(svc, pair) -> str:
 
 
 @SCHEMA.parametrize()
-@settings(max_examples=50, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
-                                 HealthCheck.filter_too_much, HealthCheck.data_too_large])
+@settings(
+    max_examples=50,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[
+        HealthCheck.function_scoped_fixture,
+        HealthCheck.too_slow,
+        HealthCheck.filter_too_much,
+        HealthCheck.data_too_large,
+    ],
+)
 def test_api_conforms_to_its_openapi_document(case, svc):
     excluded = EXCLUDED.get((case.operation.method.upper(), case.operation.path), [])
     case.call_and_validate(base_url=svc.url, timeout=30, excluded_checks=excluded)
 
 
-@pytest.mark.parametrize("method,path", [("GET", "/jobs/{job_id}"), ("GET", "/jobs/{job_id}/result"),
-                                         ("GET", "/jobs/{job_id}/artifacts"), ("DELETE", "/jobs/{job_id}")])
+@pytest.mark.parametrize(
+    "method,path",
+    [
+        ("GET", "/jobs/{job_id}"),
+        ("GET", "/jobs/{job_id}/result"),
+        ("GET", "/jobs/{job_id}/artifacts"),
+        ("DELETE", "/jobs/{job_id}"),
+    ],
+)
 def test_routes_of_an_existing_job_conform(svc, queued_job, method, path):
     """The generated ids are unknown (404); these cases use a real job: 200 (status), 409 (result)."""
     case = SCHEMA[path][method].Case(path_parameters={"job_id": queued_job})

@@ -48,11 +48,18 @@ def test_serve_runs_the_whole_service_and_stops_it(tmp_path):
     env.pop("PROSE_REDIS_URL", None)
     env.pop("PROSE_API_KEYS", None)
     log = open(tmp_path / "serve.log", "wb")
-    serve = subprocess.Popen([sys.executable, "-c", f"import sys; from service.serve import serve; sys.exit(serve(port={port}))"],
-                             env=env, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    serve = subprocess.Popen(
+        [sys.executable, "-c", f"import sys; from service.serve import serve; sys.exit(serve(port={port}))"],
+        env=env,
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     children: set[int] = set()
     try:
-        wait_until_up(f"http://127.0.0.1:{port}", "/readyz", serve, timeout_s=120.0, interval_s=0.2)  # a worker on every queue
+        wait_until_up(
+            f"http://127.0.0.1:{port}", "/readyz", serve, timeout_s=120.0, interval_s=0.2
+        )  # a worker on every queue
         children = descendants(serve.pid)
         assert len(children) >= 3, children  # redis-server, the pool, its worker
         serve.send_signal(signal.SIGTERM)

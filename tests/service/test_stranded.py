@@ -68,11 +68,17 @@ def _wait(cond, what: str, timeout: float = 20.0) -> None:
 def test_worker_runs_the_job_it_dequeued_when_redis_restarted(red, conn, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PROSE_REDIS_URL": red.url}
     log_path = tmp_path / "worker.log"
-    proc = subprocess.Popen([sys.executable, "-m", "workers.worker", "--queues", "cpu", "--name", "test-restart"],
-                            env=env, stdout=open(log_path, "wb"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "workers.worker", "--queues", "cpu", "--name", "test-restart"],
+        env=env,
+        stdout=open(log_path, "wb"),
+        stderr=subprocess.STDOUT,
+    )
     try:
-        _wait(lambda: any(w.name == "test-restart" and w.get_state() == "idle" for w in Worker.all(connection=conn)),
-              "the worker did not register")
+        _wait(
+            lambda: any(w.name == "test-restart" and w.get_state() == "idle" for w in Worker.all(connection=conn)),
+            "the worker did not register",
+        )
         time.sleep(0.3)  # in its BLMOVE now
         os.kill(proc.pid, signal.SIGSTOP)
         q = _queue(conn)
@@ -85,9 +91,11 @@ def test_worker_runs_the_job_it_dequeued_when_redis_restarted(red, conn, tmp_pat
         time.sleep(6.0)  # longer than redis-py's own retries (10, 10 ms doubling to 1 s, jittered)
         red.start()
         conn = redis.Redis.from_url(red.url)
-        _wait(lambda: _status(conn, b.id) == JobStatus.FINISHED and _status(conn, a.id) == JobStatus.FINISHED,
-              f"A and B did not both finish: A {_status(conn, a.id)}, B {_status(conn, b.id)}, "
-              f"intermediate {conn.lrange(inter, 0, -1)}; log:\n{log_path.read_text()}")
+        _wait(
+            lambda: _status(conn, b.id) == JobStatus.FINISHED and _status(conn, a.id) == JobStatus.FINISHED,
+            f"A and B did not both finish: A {_status(conn, a.id)}, B {_status(conn, b.id)}, "
+            f"intermediate {conn.lrange(inter, 0, -1)}; log:\n{log_path.read_text()}",
+        )
     finally:
         os.kill(proc.pid, signal.SIGCONT)
         proc.terminate()

@@ -26,9 +26,13 @@ def _source_frame(rng: np.random.Generator, conf: SynthConfig) -> np.ndarray:
         if conf.rotation == "full":
             q = _unit(rng.normal(size=4))  # uniform on SO(3)
             w, x, y, z = q
-            R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                          [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                          [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+            R = np.array(
+                [
+                    [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                    [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                    [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+                ]
+            )
         else:
             a = rng.uniform(-math.pi, math.pi)
             R = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
@@ -61,7 +65,7 @@ def _write_capture(bundle: Path, scene: _Scene, c2w: np.ndarray, conf: SynthConf
     chunk = max(1, 1_500_000 // len(dirs_cam))  # ~1.5 M rays per cast keeps memory small
     noise = _NoiseBank(rng, 3 * chunk * len(dirs_cam), conf.image_noise)
     for start in range(0, len(c2w), chunk):
-        hits = _cast(scene, c2w[start:start + chunk], dirs_cam)
+        hits = _cast(scene, c2w[start : start + chunk], dirs_cam)
         n = len(hits.depth) // len(dirs_cam)
         rgb = _shade(scene, hits, noise.take(len(hits.gid))).reshape(n, *shape, 3)
         masks = (np.take(scene.object_id, np.maximum(hits.gid, 0)) * (hits.gid >= 0)).reshape(n, *shape)
@@ -72,7 +76,9 @@ def _write_capture(bundle: Path, scene: _Scene, c2w: np.ndarray, conf: SynthConf
     return counts
 
 
-def _write_frame(bundle: Path, index: int, rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, conf: SynthConfig) -> None:
+def _write_frame(
+    bundle: Path, index: int, rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, conf: SynthConfig
+) -> None:
     name = f"{index:06d}"
     image = Image.fromarray(rgb)
     if conf.image_format == "jpg":
@@ -88,22 +94,41 @@ def _write_frame(bundle: Path, index: int, rgb: np.ndarray, depth_m: np.ndarray,
 
 def _transforms(c2w_cv: np.ndarray, conf: SynthConfig, gravity: np.ndarray, metric: bool) -> dict[str, Any]:
     K = _intrinsics(conf.width, conf.height, conf.fov_deg)
-    doc: dict[str, Any] = {"fl_x": K[0, 0], "fl_y": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "w": conf.width, "h": conf.height,
-                           "depth_unit_scale_factor": 0.001, "metric": metric}
+    doc: dict[str, Any] = {
+        "fl_x": K[0, 0],
+        "fl_y": K[1, 1],
+        "cx": K[0, 2],
+        "cy": K[1, 2],
+        "w": conf.width,
+        "h": conf.height,
+        "depth_unit_scale_factor": 0.001,
+        "metric": metric,
+    }
     if conf.gravity:
         doc["gravity"] = gravity.tolist()
-    doc["frames"] = [{"file_path": f"images/{i:06d}.{conf.image_format}", "depth_file_path": f"depth/{i:06d}.png",
-                      "mask_path": f"masks/{i:06d}.png", "transform_matrix": (c2w_cv[i] @ GL_TO_CV).tolist(),
-                      "timestamp": i * FRAME_INTERVAL_S} for i in range(len(c2w_cv))]
+    doc["frames"] = [
+        {
+            "file_path": f"images/{i:06d}.{conf.image_format}",
+            "depth_file_path": f"depth/{i:06d}.png",
+            "mask_path": f"masks/{i:06d}.png",
+            "transform_matrix": (c2w_cv[i] @ GL_TO_CV).tolist(),
+            "timestamp": i * FRAME_INTERVAL_S,
+        }
+        for i in range(len(c2w_cv))
+    ]
     return doc
 
 
 def _instances(objects: list[_Object], counts: np.ndarray) -> dict[str, str]:
     """id -> category for the objects that appear in the capture's masks."""
-    return {str(o.id): o.category for o in sorted(objects, key=lambda o: o.id) if o.id < len(counts) and counts[o.id] > 0}
+    return {
+        str(o.id): o.category for o in sorted(objects, key=lambda o: o.id) if o.id < len(counts) and counts[o.id] > 0
+    }
 
 
-def _ground_truth(seed: int, conf: SynthConfig, room: _Room, src_objects, changes, G, counts, overlap) -> dict[str, Any]:
+def _ground_truth(
+    seed: int, conf: SynthConfig, room: _Room, src_objects, changes, G, counts, overlap
+) -> dict[str, Any]:
     moved, removed = changes
     s = conf.source_scale
     S = np.diag([s, s, s, 1.0]) @ G  # reference world -> source world
@@ -119,12 +144,33 @@ def _ground_truth(seed: int, conf: SynthConfig, room: _Room, src_objects, change
         # One centre per object state, taken in the reference world (z up) and mapped: an AABB
         # centre taken in the rotated source frame would not be the same point.
         c_src = (S[:3, :3] @ _centre(src[o.id]) + S[:3, 3]).tolist() if o.id in src else None
-        objects.append({"id": o.id, "category": o.category, "in_reference": True, "in_source": o.id in src,
-                        "moved": o.id in moved, "removed": o.id in removed,
-                        "center_reference": _centre(o).tolist(), "center_source": c_src,
-                        "aabb_reference": box(v_ref), "aabb_source": box(v_src),
-                        "pixels_reference": int(counts[0][o.id]), "pixels_source": int(counts[1][o.id]) if o.id in src else 0})
-    return {"version": GT_VERSION, "seed": seed, "config": conf.model_dump(mode="json"), "T_ref_src": T.tolist(),
-            "scale_ref_src": 1.0 / s, "objects": objects, "moved": moved, "removed": removed,
-            "up_reference": [0.0, 0.0, 1.0], "up_source": (G[:3, :3] @ [0.0, 0.0, 1.0]).tolist(),
-            "room_size": list(room.size), "overlap": {"target": conf.overlap, "measured": overlap[0], "yaw_offset_deg": overlap[1]}}
+        objects.append(
+            {
+                "id": o.id,
+                "category": o.category,
+                "in_reference": True,
+                "in_source": o.id in src,
+                "moved": o.id in moved,
+                "removed": o.id in removed,
+                "center_reference": _centre(o).tolist(),
+                "center_source": c_src,
+                "aabb_reference": box(v_ref),
+                "aabb_source": box(v_src),
+                "pixels_reference": int(counts[0][o.id]),
+                "pixels_source": int(counts[1][o.id]) if o.id in src else 0,
+            }
+        )
+    return {
+        "version": GT_VERSION,
+        "seed": seed,
+        "config": conf.model_dump(mode="json"),
+        "T_ref_src": T.tolist(),
+        "scale_ref_src": 1.0 / s,
+        "objects": objects,
+        "moved": moved,
+        "removed": removed,
+        "up_reference": [0.0, 0.0, 1.0],
+        "up_source": (G[:3, :3] @ [0.0, 0.0, 1.0]).tolist(),
+        "room_size": list(room.size),
+        "overlap": {"target": conf.overlap, "measured": overlap[0], "yaw_offset_deg": overlap[1]},
+    }

@@ -30,9 +30,11 @@ def _rects_overlap(rect: np.ndarray, others: np.ndarray, margin: float) -> np.nd
         return np.zeros(0, bool)
     grown = rect + np.array([0, 0, 0, margin, margin])
     ca, cb = _corners(grown), _corners(others)  # (4, 2), (M, 4, 2)
+
     def axes(r):
         c, s = np.cos(r[..., 2]), np.sin(r[..., 2])
         return np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], -2)
+
     ax = np.concatenate([np.broadcast_to(axes(grown), (len(others), 2, 2)), axes(others)], 1)  # (M, 4, 2)
     pa, pb = np.einsum("mad,kd->mak", ax, ca), np.einsum("mad,mkd->mak", ax, cb)
     separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
@@ -82,9 +84,15 @@ class _Layout:
             strip[4] = 0.26
             tall = [o.rect() for o in others if o.placement in _FLOOR_MODES and o.height > pose[2] - 0.02]
             pics = [o.rect() for o in others if o.placement == "picture"]
-            return not (_rects_overlap(strip, np.array(tall).reshape(-1, 5), 0).any()
-                        or _rects_overlap(rect, np.array(pics).reshape(-1, 5), 0.1).any())
-        blockers = [o.rect() for o in others if o.placement in _FLOOR_MODES or (o.placement == "picture" and o.pose[2] < obj.height + 0.02)]
+            return not (
+                _rects_overlap(strip, np.array(tall).reshape(-1, 5), 0).any()
+                or _rects_overlap(rect, np.array(pics).reshape(-1, 5), 0.1).any()
+            )
+        blockers = [
+            o.rect()
+            for o in others
+            if o.placement in _FLOOR_MODES or (o.placement == "picture" and o.pose[2] < obj.height + 0.02)
+        ]
         return not _rects_overlap(rect, np.array(blockers).reshape(-1, 5), _GAP).any()
 
     def _fits_surface(self, rect: np.ndarray, on: int | None, others: list[_Object]) -> bool:
@@ -122,11 +130,17 @@ class _Layout:
             hx, hy = lx / 2 - 0.3 - max(obj.half), ly / 2 - 0.3 - max(obj.half)
             if hx <= 0 or hy <= 0:
                 return None
-            yaw = rng.integers(4) * math.pi / 2 + rng.normal(0, 0.05) if obj.category == "table" else rng.uniform(0, 2 * math.pi)
+            yaw = (
+                rng.integers(4) * math.pi / 2 + rng.normal(0, 0.05)
+                if obj.category == "table"
+                else rng.uniform(0, 2 * math.pi)
+            )
             return (rng.uniform(-hx, hx), rng.uniform(-hy, hy), 0.0, yaw), None
         if mode == "around":
             return self._sample_around(obj)
-        supports = [o for o in self.objects if o.surface is not None and (obj.category != "tv" or o.category == "cabinet")]
+        supports = [
+            o for o in self.objects if o.surface is not None and (obj.category != "tv" or o.category == "cabinet")
+        ]
         if not supports:
             return None
         sup = supports[rng.integers(len(supports))]

@@ -23,7 +23,7 @@ class _Material:
     scale: float = 8.0
     axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
 
-    def darker(self, factor: float = 0.55) -> "_Material":
+    def darker(self, factor: float = 0.55) -> _Material:
         dark = tuple(float(c) * factor for c in self.albedo)
         return _Material(dark, dark)
 
@@ -85,7 +85,9 @@ class _Object:
 
     def world_vertices(self) -> np.ndarray:
         """(V, 3) float64 vertices of all parts, reference world."""
-        return _pose_matrix(self.pose)[:3] @ np.vstack([np.c_[p.vertices, np.ones(len(p.vertices))] for p in self.parts]).T
+        return (
+            _pose_matrix(self.pose)[:3] @ np.vstack([np.c_[p.vertices, np.ones(len(p.vertices))] for p in self.parts]).T
+        )
 
 
 def _pose_matrix(pose) -> np.ndarray:
@@ -110,8 +112,14 @@ class _Palette:
             hue = self._hues.pop() if self._hues else float(self._rng.uniform())
         return colorsys.hsv_to_rgb(hue % 1.0, self._rng.uniform(*sat), self._rng.uniform(*val))
 
-    def material(self, textures=(_PLAIN, _STRIPES, _CHECKER, _NOISE, _WOOD), sat=(0.35, 0.75), val=(0.35, 0.85),
-                 hue: float | None = None, contrast_hue: bool = False) -> _Material:
+    def material(
+        self,
+        textures=(_PLAIN, _STRIPES, _CHECKER, _NOISE, _WOOD),
+        sat=(0.35, 0.75),
+        val=(0.35, 0.85),
+        hue: float | None = None,
+        contrast_hue: bool = False,
+    ) -> _Material:
         rng = self._rng
         base = self.colour(sat, val, hue)
         h, s, v = colorsys.rgb_to_hsv(*base)
@@ -135,7 +143,9 @@ def _table(rng, pal: _Palette) -> _Object:
     parts = [_box((length, width, 0.04), (0, 0, height - 0.02), top)]
     ix, iy = length / 2 - 0.07, width / 2 - 0.07
     parts += [_cylinder(0.03, height - 0.04, (sx * ix, sy * iy, 0), top.darker()) for sx in (-1, 1) for sy in (-1, 1)]
-    return _Object("table", parts, (length / 2, width / 2), height, "free", surface=(height, length / 2 - 0.06, width / 2 - 0.06))
+    return _Object(
+        "table", parts, (length / 2, width / 2), height, "free", surface=(height, length / 2 - 0.06, width / 2 - 0.06)
+    )
 
 
 def _chair_factory(rng, pal: _Palette):
@@ -143,9 +153,15 @@ def _chair_factory(rng, pal: _Palette):
     w, seat_h, back_h = rng.uniform(0.42, 0.5), rng.uniform(0.43, 0.47), rng.uniform(0.38, 0.5)
     mat = pal.material((_PLAIN, _NOISE, _WOOD))
     legs = mat.darker(0.6)
-    parts = [_box((w, w, 0.05), (0, 0, seat_h - 0.025), mat), _box((w, 0.04, back_h), (0, -w / 2 + 0.02, seat_h + back_h / 2), mat)]
-    parts += [_box((0.04, 0.04, seat_h - 0.05), (sx * (w / 2 - 0.03), sy * (w / 2 - 0.03), (seat_h - 0.05) / 2), legs)
-              for sx in (-1, 1) for sy in (-1, 1)]
+    parts = [
+        _box((w, w, 0.05), (0, 0, seat_h - 0.025), mat),
+        _box((w, 0.04, back_h), (0, -w / 2 + 0.02, seat_h + back_h / 2), mat),
+    ]
+    parts += [
+        _box((0.04, 0.04, seat_h - 0.05), (sx * (w / 2 - 0.03), sy * (w / 2 - 0.03), (seat_h - 0.05) / 2), legs)
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
     return lambda: _Object("chair", parts, (w / 2, w / 2), seat_h + back_h, "around", movable=True)
 
 
@@ -154,14 +170,21 @@ def _sofa(rng, pal: _Palette) -> _Object:
     fabric = pal.material((_NOISE, _PLAIN, _CHECKER), val=(0.3, 0.7))
     cushion = replace(fabric, albedo=tuple(min(1.0, c * 1.15) for c in fabric.albedo))
     arm, n_seats = 0.16, int(rng.integers(2, 4))
-    parts = [_box((length, depth, 0.3), (0, 0, 0.22), fabric),
-             _box((length, 0.2, 0.78), (0, -depth / 2 + 0.1, 0.46), fabric)]
+    parts = [
+        _box((length, depth, 0.3), (0, 0, 0.22), fabric),
+        _box((length, 0.2, 0.78), (0, -depth / 2 + 0.1, 0.46), fabric),
+    ]
     parts += [_box((arm, depth, 0.55), (sx * (length / 2 - arm / 2), 0, 0.345), fabric) for sx in (-1, 1)]
-    parts += [_cylinder(0.03, 0.07, (sx * (length / 2 - 0.08), sy * (depth / 2 - 0.08), 0), fabric.darker(0.3))
-              for sx in (-1, 1) for sy in (-1, 1)]
+    parts += [
+        _cylinder(0.03, 0.07, (sx * (length / 2 - 0.08), sy * (depth / 2 - 0.08), 0), fabric.darker(0.3))
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
     seat_w = (length - 2 * arm) / n_seats
-    parts += [_box((seat_w - 0.02, depth - 0.24, 0.12), (-length / 2 + arm + (k + 0.5) * seat_w, 0.1, 0.43), cushion)
-              for k in range(n_seats)]
+    parts += [
+        _box((seat_w - 0.02, depth - 0.24, 0.12), (-length / 2 + arm + (k + 0.5) * seat_w, 0.1, 0.43), cushion)
+        for k in range(n_seats)
+    ]
     return _Object("sofa", parts, (length / 2, depth / 2), 0.85, "wall")
 
 
@@ -195,15 +218,21 @@ def _floor_lamp(rng, pal: _Palette) -> _Object:
     height, shade_r, shade_h = rng.uniform(1.5, 1.8), rng.uniform(0.17, 0.22), rng.uniform(0.26, 0.32)
     metal = _Material((0.25, 0.25, 0.27), (0.25, 0.25, 0.27))
     shade = pal.material((_PLAIN, _NOISE), sat=(0.1, 0.5), val=(0.7, 0.95))
-    parts = [_cylinder(0.14, 0.03, (0, 0, 0), metal), _cylinder(0.015, height - shade_h, (0, 0, 0.03), metal),
-             _cylinder(shade_r, shade_h, (0, 0, height - shade_h), shade)]
+    parts = [
+        _cylinder(0.14, 0.03, (0, 0, 0), metal),
+        _cylinder(0.015, height - shade_h, (0, 0, 0.03), metal),
+        _cylinder(shade_r, shade_h, (0, 0, height - shade_h), shade),
+    ]
     return _Object("floor lamp", parts, (shade_r, shade_r), height, "wall", movable=True)
 
 
 def _plant(rng, pal: _Palette) -> _Object:
     pot_r, pot_h = rng.uniform(0.12, 0.2), rng.uniform(0.25, 0.4)
     pot = pal.material((_PLAIN, _STRIPES, _NOISE))
-    parts = [_cylinder(pot_r, pot_h, (0, 0, 0), pot), _cylinder(0.015, 0.25, (0, 0, pot_h), _Material((0.3, 0.22, 0.1), (0.3, 0.22, 0.1)))]
+    parts = [
+        _cylinder(pot_r, pot_h, (0, 0, 0), pot),
+        _cylinder(0.015, 0.25, (0, 0, pot_h), _Material((0.3, 0.22, 0.1), (0.3, 0.22, 0.1))),
+    ]
     leaf = pal.material((_NOISE,), sat=(0.5, 0.85), val=(0.25, 0.6), hue=rng.uniform(0.22, 0.4))
     spread, top = pot_r, pot_h
     for _ in range(int(rng.integers(4, 8))):
@@ -219,18 +248,30 @@ def _cabinet(rng, pal: _Palette) -> _Object:
     width, depth, height = rng.uniform(0.8, 1.4), rng.uniform(0.4, 0.5), rng.uniform(0.55, 0.85)
     body = pal.material((_PLAIN, _WOOD, _NOISE))
     handle = _Material((0.7, 0.7, 0.72), (0.7, 0.7, 0.72))
-    parts = [_box((width, depth, height - 0.06), (0, 0, 0.03 + (height - 0.06) / 2), body),
-             _box((width - 0.04, depth - 0.04, 0.06), (0, 0, 0.03), body.darker(0.4)),
-             _box((width + 0.02, depth + 0.02, 0.03), (0, 0, height - 0.015), body.darker(0.8))]
+    parts = [
+        _box((width, depth, height - 0.06), (0, 0, 0.03 + (height - 0.06) / 2), body),
+        _box((width - 0.04, depth - 0.04, 0.06), (0, 0, 0.03), body.darker(0.4)),
+        _box((width + 0.02, depth + 0.02, 0.03), (0, 0, height - 0.015), body.darker(0.8)),
+    ]
     parts += [_box((0.12, 0.02, 0.02), (sx * width / 4, depth / 2 + 0.01, height - 0.12), handle) for sx in (-1, 1)]
-    return _Object("cabinet", parts, (width / 2 + 0.01, depth / 2 + 0.02), height, "wall", surface=(height, width / 2 - 0.03, depth / 2 - 0.03))
+    return _Object(
+        "cabinet",
+        parts,
+        (width / 2 + 0.01, depth / 2 + 0.02),
+        height,
+        "wall",
+        surface=(height, width / 2 - 0.03, depth / 2 - 0.03),
+    )
 
 
 def _tv(rng, pal: _Palette) -> _Object:
     width, height = rng.uniform(0.7, 1.0), rng.uniform(0.42, 0.6)
     black = _Material((0.04, 0.04, 0.05), (0.08, 0.09, 0.12), _NOISE, 3.0)
-    parts = [_box((0.3, 0.2, 0.02), (0, 0, 0.01), black), _box((0.05, 0.04, 0.12), (0, -0.03, 0.08), black),
-             _box((width, 0.05, height), (0, -0.03, 0.14 + height / 2), black)]
+    parts = [
+        _box((0.3, 0.2, 0.02), (0, 0, 0.01), black),
+        _box((0.05, 0.04, 0.12), (0, -0.03, 0.08), black),
+        _box((width, 0.05, height), (0, -0.03, 0.14 + height / 2), black),
+    ]
     return _Object("tv", parts, (width / 2, 0.1), 0.14 + height, "surface")
 
 
@@ -249,7 +290,14 @@ def _item(rng, pal: _Palette) -> _Object:
         parts = [_cylinder(r, h, (0, 0, 0), mat), _cone(r * 1.4, 0.06, (0, 0, h - 0.01), mat)]
         return _Object(kind, parts, (1.4 * r, 1.4 * r), h + 0.05, "surface", movable=True)
     size = rng.uniform([0.15, 0.11, 0.02], [0.25, 0.17, 0.05]) if kind == "book" else rng.uniform(0.12, 0.3, 3)
-    return _Object(kind, [_box(size, (0, 0, size[2] / 2), mat)], (size[0] / 2, size[1] / 2), float(size[2]), "surface", movable=True)
+    return _Object(
+        kind,
+        [_box(size, (0, 0, size[2] / 2), mat)],
+        (size[0] / 2, size[1] / 2),
+        float(size[2]),
+        "surface",
+        movable=True,
+    )
 
 
 def _picture(rng, pal: _Palette) -> _Object:
@@ -257,6 +305,8 @@ def _picture(rng, pal: _Palette) -> _Object:
     width, height = rng.uniform(0.4, 1.0), rng.uniform(0.3, 0.8)
     frame = pal.material((_PLAIN,), val=(0.1, 0.5))
     canvas = pal.material((_STRIPES, _CHECKER, _NOISE, _WOOD), sat=(0.4, 0.9), val=(0.5, 0.95), contrast_hue=True)
-    parts = [_box((width, 0.025, height), (0, -0.0025, height / 2), frame),
-             _box((width - 0.06, 0.03, height - 0.06), (0, 0, height / 2), canvas)]
+    parts = [
+        _box((width, 0.025, height), (0, -0.0025, height / 2), frame),
+        _box((width - 0.06, 0.03, height - 0.06), (0, 0, height / 2), canvas),
+    ]
     return _Object("picture", parts, (width / 2, 0.015), height, "picture")

@@ -18,16 +18,24 @@ from prose.eval.synth.room import _change_scene, _furnish_room
 from prose.eval.synth.walks import _choose_walks
 from prose.io.artifacts import write_json
 
+
 def _reuse_or_clear(out: Path, seed: int, conf: SynthConfig, overwrite: bool) -> dict[str, Any] | None:
     """The finished pair already in ``out`` for this (seed, conf), else make room for a new one."""
     gt_path = out / "gt.json"
     if gt_path.is_file() and not overwrite:
         gt = json.loads(gt_path.read_text())
-        if gt.get("version") == GT_VERSION and gt.get("seed") == seed and gt.get("config") == json.loads(json.dumps(conf.model_dump(mode="json"))):
+        if (
+            gt.get("version") == GT_VERSION
+            and gt.get("seed") == seed
+            and gt.get("config") == json.loads(json.dumps(conf.model_dump(mode="json")))
+        ):
             return gt
     stale = [p for p in (out / "reference", out / "source", gt_path) if p.exists()]
     if stale and not overwrite:
-        raise FileExistsError(f"{out}: holds another (or an unfinished) synthetic pair; pass overwrite=True (CLI: --overwrite) to replace it")
+        raise FileExistsError(
+            f"{out}: holds another (or an unfinished) synthetic pair; pass overwrite=True (CLI: --overwrite) to "
+            "replace it"
+        )
     for p in stale:  # only the paths this module writes: OUT itself may hold other things
         if p.is_dir():
             shutil.rmtree(p)
@@ -36,7 +44,9 @@ def _reuse_or_clear(out: Path, seed: int, conf: SynthConfig, overwrite: bool) ->
     return None
 
 
-def render_pair(out_dir: str | Path, seed: int, conf: SynthConfig | None = None, *, overwrite: bool = False) -> dict[str, Any]:
+def render_pair(
+    out_dir: str | Path, seed: int, conf: SynthConfig | None = None, *, overwrite: bool = False
+) -> dict[str, Any]:
     """Render one synthetic pair into ``out_dir`` (reference/, source/, gt.json); returns gt.json.
 
     A finished pair with the same seed and configuration is reused (gt.json is written last,
@@ -51,7 +61,9 @@ def render_pair(out_dir: str | Path, seed: int, conf: SynthConfig | None = None,
     if cached is not None:
         return cached
     # Independent streams: changing how one step draws numbers leaves the others unchanged.
-    rng_room, rng_change, rng_walk, rng_frame, rng_ref, rng_src = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6))
+    rng_room, rng_change, rng_walk, rng_frame, rng_ref, rng_src = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6)
+    )
     room = _furnish_room(rng_room)
     src_objects, moved, removed = _change_scene(rng_change, room, conf)
     scenes = (_build_scene(room.structure, room.objects), _build_scene(room.structure, src_objects))
@@ -61,7 +73,10 @@ def render_pair(out_dir: str | Path, seed: int, conf: SynthConfig | None = None,
     counts_src = _write_capture(out / "source", scenes[1], src_walk, conf, rng_src, conf.source_scale)
     down = np.array([0.0, 0.0, -1.0])
     write_json(out / "reference" / "transforms.json", _transforms(ref_walk, conf, down, True))
-    write_json(out / "source" / "transforms.json", _transforms(_to_source(G, conf.source_scale, src_walk), conf, G[:3, :3] @ down, conf.source_scale == 1.0))
+    write_json(
+        out / "source" / "transforms.json",
+        _transforms(_to_source(G, conf.source_scale, src_walk), conf, G[:3, :3] @ down, conf.source_scale == 1.0),
+    )
     write_json(out / "reference" / "instances.json", _instances(room.objects, counts_ref))
     write_json(out / "source" / "instances.json", _instances(src_objects, counts_src))
     gt = _ground_truth(seed, conf, room, src_objects, (moved, removed), G, (counts_ref, counts_src), (shared, shift))

@@ -52,10 +52,17 @@ def _build_scene(structure: list[_Part], objects: list[_Object]) -> _Scene:
             rows.append((oid, p.material, pose))
     mats = [r[1] for r in rows]
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
-    return _Scene(raycaster, np.array([r[0] for r in rows], np.int32), f32([m.albedo for m in mats]),
-                  f32([m.albedo2 for m in mats]), np.array([m.texture for m in mats], np.int8),
-                  f32([m.scale for m in mats]), f32([m.axis for m in mats]),
-                  f32([(math.cos(r[2][3]), math.sin(r[2][3])) for r in rows]), f32([r[2][:3] for r in rows]))
+    return _Scene(
+        raycaster,
+        np.array([r[0] for r in rows], np.int32),
+        f32([m.albedo for m in mats]),
+        f32([m.albedo2 for m in mats]),
+        np.array([m.texture for m in mats], np.int8),
+        f32([m.scale for m in mats]),
+        f32([m.axis for m in mats]),
+        f32([(math.cos(r[2][3]), math.sin(r[2][3])) for r in rows]),
+        f32([r[2][:3] for r in rows]),
+    )
 
 
 def _intrinsics(width: int, height: int, fov_deg: float) -> np.ndarray:
@@ -158,7 +165,7 @@ class _NoiseBank:
         if 3 * n_pixels > self._size:
             raise ValueError(f"noise bank holds {self._size // 3} pixels, asked for {n_pixels}")
         start = int(self._rng.integers(0, 65_536))
-        return self._bank[start:start + 3 * n_pixels].reshape(-1, 3)
+        return self._bank[start : start + 3 * n_pixels].reshape(-1, 3)
 
 
 def _corrupt_depth(depth: np.ndarray, rng: np.random.Generator, conf: SynthConfig) -> np.ndarray:

@@ -31,6 +31,7 @@ from prose.eval.synth.objects import (
     _tv,
 )
 
+
 @dataclass
 class _Room:
     size: tuple[float, float, float]
@@ -41,14 +42,21 @@ class _Room:
 def _structure(rng, pal: _Palette, size) -> list[_Part]:
     lx, ly, lz = size
     # Floor tiles / planks of 12-25 cm: finer patterns alias into moire at a few metres.
-    floor = replace(pal.material((_WOOD, _CHECKER), sat=(0.2, 0.5), val=(0.35, 0.7)), scale=float(rng.uniform(2.0, 4.0)))
+    floor = replace(
+        pal.material((_WOOD, _CHECKER), sat=(0.2, 0.5), val=(0.35, 0.7)), scale=float(rng.uniform(2.0, 4.0))
+    )
     wall = pal.material((_PLAIN, _NOISE), sat=(0.03, 0.2), val=(0.75, 0.95))
     wall = replace(wall, albedo2=tuple(c * 0.93 for c in wall.albedo), scale=1.5)  # subtle blotches only
     ceiling = _Material((0.92, 0.92, 0.9), (0.92, 0.92, 0.9))
     big_x, big_y = lx + 0.4, ly + 0.4
-    return [_box((big_x, big_y, 0.1), (0, 0, -0.05), floor), _box((big_x, big_y, 0.1), (0, 0, lz + 0.05), ceiling),
-            _box((big_x, 0.1, lz), (0, -ly / 2 - 0.05, lz / 2), wall), _box((big_x, 0.1, lz), (0, ly / 2 + 0.05, lz / 2), wall),
-            _box((0.1, big_y, lz), (-lx / 2 - 0.05, 0, lz / 2), wall), _box((0.1, big_y, lz), (lx / 2 + 0.05, 0, lz / 2), wall)]
+    return [
+        _box((big_x, big_y, 0.1), (0, 0, -0.05), floor),
+        _box((big_x, big_y, 0.1), (0, 0, lz + 0.05), ceiling),
+        _box((big_x, 0.1, lz), (0, -ly / 2 - 0.05, lz / 2), wall),
+        _box((big_x, 0.1, lz), (0, ly / 2 + 0.05, lz / 2), wall),
+        _box((0.1, big_y, lz), (-lx / 2 - 0.05, 0, lz / 2), wall),
+        _box((0.1, big_y, lz), (lx / 2 + 0.05, 0, lz / 2), wall),
+    ]
 
 
 def _furnish_room(rng: np.random.Generator) -> _Room:
@@ -96,7 +104,9 @@ def _place_core(layout: _Layout, rng, pal: _Palette) -> None:
             layout.place(obj, modes=("free",))
 
 
-def _change_scene(rng: np.random.Generator, room: _Room, conf: SynthConfig) -> tuple[list[_Object], list[int], list[int]]:
+def _change_scene(
+    rng: np.random.Generator, room: _Room, conf: SynthConfig
+) -> tuple[list[_Object], list[int], list[int]]:
     """The source scene: ``n_removed`` movable objects gone, ``n_moved`` others moved >= 0.6 m.
 
     Supports (tables, cabinets) never move, and at most 40 % of the objects change, so most of
@@ -109,11 +119,17 @@ def _change_scene(rng: np.random.Generator, room: _Room, conf: SynthConfig) -> t
     objects = [replace(o) for o in room.objects if o.id not in removed]
     layout = _Layout(room.size, rng, objects)
     moved: list[int] = []
-    for oid in order[len(removed):]:
+    for oid in order[len(removed) :]:
         if len(moved) >= min(conf.n_moved, budget - len(removed)):
             break
         obj = next(o for o in objects if o.id == oid)
-        modes = ("surface",) if obj.placement == "surface" else ("wall", "free", "around") if obj.category == "chair" else ("wall", "free")
+        modes = (
+            ("surface",)
+            if obj.placement == "surface"
+            else ("wall", "free", "around")
+            if obj.category == "chair"
+            else ("wall", "free")
+        )
         if layout.place(obj, tries=200, away_from=_centre(obj), modes=modes):
             moved.append(oid)
     return objects, sorted(moved), removed

@@ -32,7 +32,21 @@ from prose.io.capture.pixels import DEPTH_SUFFIXES
 from prose.io.capture.sampling import sample_by_time
 
 __all__ = [
-    "ARTIFACT_VERSION", "DEPTH_SUFFIXES", "GL_TO_CV", "IMAGE_SUFFIXES", "INSTANCES", "RIGID_TOL", "SUPPORTED",
-    "TRANSFORMS", "VIDEO_SUFFIXES", "Capture", "CaptureError", "CaptureInfo", "copy_capped", "load_capture",
-    "natural_key", "probe_capture", "sample_by_time",
+    "ARTIFACT_VERSION",
+    "DEPTH_SUFFIXES",
+    "GL_TO_CV",
+    "IMAGE_SUFFIXES",
+    "INSTANCES",
+    "RIGID_TOL",
+    "SUPPORTED",
+    "TRANSFORMS",
+    "VIDEO_SUFFIXES",
+    "Capture",
+    "CaptureError",
+    "CaptureInfo",
+    "copy_capped",
+    "load_capture",
+    "natural_key",
+    "probe_capture",
+    "sample_by_time",
 ]

@@ -120,7 +120,7 @@ class _ZipSource(_Source):
             raise CaptureError(f"{self.show(rel)}: corrupt archive member ({_why(exc)})") from None
 
     def top_files(self) -> list[str]:
-        tails = (name[len(self.prefix):] for name in self.members if name.startswith(self.prefix))
+        tails = (name[len(self.prefix) :] for name in self.members if name.startswith(self.prefix))
         return [tail for tail in tails if "/" not in tail]
 
 
@@ -157,13 +157,17 @@ def _checked_members(zf: zipfile.ZipFile, label: str, conf: CaptureConfig) -> di
     """
     infos = zf.infolist()
     if len(infos) > conf.max_archive_entries:
-        raise CaptureError(f"{label}: {len(infos)} entries, more than capture.max_archive_entries = {conf.max_archive_entries}")
+        raise CaptureError(
+            f"{label}: {len(infos)} entries, more than capture.max_archive_entries = {conf.max_archive_entries}"
+        )
     members: dict[str, zipfile.ZipInfo] = {}
     total = 0
     for info in infos:
         parts = _member_parts(info.filename)
         if parts is None:
-            raise CaptureError(f"{label}: entry {info.filename!r} escapes the archive (absolute path or '..'); archive refused")
+            raise CaptureError(
+                f"{label}: entry {info.filename!r} escapes the archive (absolute path or '..'); archive refused"
+            )
         if stat.S_ISLNK(info.external_attr >> 16):
             raise CaptureError(f"{label}: entry {info.filename!r} is a symbolic link; archive refused")
         if info.flag_bits & 0x1:
@@ -172,7 +176,9 @@ def _checked_members(zf: zipfile.ZipFile, label: str, conf: CaptureConfig) -> di
         if parts and not info.is_dir() and not _is_junk(parts):
             members["/".join(parts)] = info
     if total > conf.max_archive_bytes:
-        raise CaptureError(f"{label}: expands to {total} bytes, more than capture.max_archive_bytes = {conf.max_archive_bytes}")
+        raise CaptureError(
+            f"{label}: expands to {total} bytes, more than capture.max_archive_bytes = {conf.max_archive_bytes}"
+        )
     return members
 
 

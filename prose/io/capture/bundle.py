@@ -152,8 +152,10 @@ def _parse_frame(frame: Any, i: int, top: dict[str, Any], source: _Source, where
     at = f"{at} ({image})"
     _check_pinhole(frame, at)
     pinhole, size = _frame_intrinsics(frame, top, at)
-    optional = {key: None if frame.get(key) is None else _reference(frame[key], where, f"frames[{i}].{key}", source)
-                for key in ("depth_file_path", "mask_path")}
+    optional = {
+        key: None if frame.get(key) is None else _reference(frame[key], where, f"frames[{i}].{key}", source)
+        for key in ("depth_file_path", "mask_path")
+    }
     timestamp = frame.get("timestamp")
     return _FrameSpec(
         index=i,
@@ -215,6 +217,7 @@ def _frame_intrinsics(
     frame: dict[str, Any], top: dict[str, Any], at: str
 ) -> tuple[tuple[float, float, float, float], tuple[int, int] | None]:
     """(fx, fy, cx, cy) and the declared (w, h); each key per frame if present, else top level."""
+
     def pick(key: str) -> Any:
         return frame[key] if key in frame else top.get(key)
 
@@ -240,8 +243,11 @@ def _rigid_pose(value: Any, at: str) -> np.ndarray:
     Accepted within RIGID_TOL, then the rotation is snapped to the nearest exact rotation so
     that later back-projection does not inherit a tiny scale or shear.
     """
-    if not (isinstance(value, list) and len(value) == 4
-            and all(isinstance(row, list) and len(row) == 4 and all(map(_is_number, row)) for row in value)):
+    if not (
+        isinstance(value, list)
+        and len(value) == 4
+        and all(isinstance(row, list) and len(row) == 4 and all(map(_is_number, row)) for row in value)
+    ):
         raise CaptureError(f"{at}: transform_matrix must be a 4x4 array of numbers, not {value!r:.80}")
     m = np.array(value, dtype=np.float64)
     if not np.isfinite(m).all():
@@ -251,7 +257,9 @@ def _rigid_pose(value: Any, at: str) -> np.ndarray:
     rot = m[:3, :3]
     off = np.abs(rot.T @ rot - np.eye(3)).max()
     if off > RIGID_TOL:
-        raise CaptureError(f"{at}: transform_matrix is not rigid: |R^T R - I| = {off:.3g} > {RIGID_TOL} (scale or shear)")
+        raise CaptureError(
+            f"{at}: transform_matrix is not rigid: |R^T R - I| = {off:.3g} > {RIGID_TOL} (scale or shear)"
+        )
     det = float(np.linalg.det(rot))
     if abs(det - 1.0) > RIGID_TOL:
         raise CaptureError(f"{at}: transform_matrix is not rigid: det(R) = {det:.3g}, not +1 (a reflection)")
@@ -284,7 +292,6 @@ def _check_time_order(specs: list[_FrameSpec], where: str) -> None:
         last = spec
 
 
-
 def _gravity(value: Any, where: str) -> np.ndarray | None:
     """The bundle's gravity as a unit vector (world frame, pointing down), or None."""
     if value is None:
@@ -305,7 +312,7 @@ def _instance_names(source: _Source) -> dict[int, str]:
     where = source.show(INSTANCES)
     doc = _read_json(source, INSTANCES)
     if not isinstance(doc, dict):
-        raise CaptureError(f"{where}: must be an object {{\"<id>\": \"<name>\"}}, not {_json_type(doc)}")
+        raise CaptureError(f'{where}: must be an object {{"<id>": "<name>"}}, not {_json_type(doc)}')
     names: dict[int, str] = {}
     for key, value in doc.items():
         if not re.fullmatch(r"[0-9]+", key) or int(key) == 0:

@@ -12,6 +12,7 @@ from prose.io.capture.model import IMAGE_SUFFIXES, SUPPORTED, VIDEO_SUFFIXES, Ca
 from prose.io.capture.pixels import _decode_bundle, _read_rgb_stack
 from prose.io.capture.video import _check_video_header, _is_video, _load_video
 
+
 def probe_capture(path: str | Path, conf: CaptureConfig | None = None) -> CaptureInfo:
     """Kind, depth presence and frame count of an upload; validates the container, decodes nothing.
 
@@ -49,7 +50,6 @@ def load_capture(path: str | Path, conf: CaptureConfig | None = None, name: str 
             images = _read_rgb_stack(source, plan.files)
             return Capture(name, str(path), "images", images, list(plan.files), metric=False)
         return _decode_bundle(plan, source, conf, name, str(path))
-
 
 
 def _upload_path(path: str | Path) -> Path:

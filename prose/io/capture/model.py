@@ -29,7 +29,6 @@ SUPPORTED = (
 )
 
 
-
 class CaptureError(ValueError):
     """An upload that cannot be used; the message names the file and the problem."""
 
@@ -86,22 +85,38 @@ class Capture:
         arrays.update({k: getattr(self, k) for k in _OPTIONAL_ARRAYS if getattr(self, k) is not None})
         for key, array in arrays.items():
             write_npy(directory / f"{key}.npy", array)
-        write_json(directory / "capture.json", {
-            "schema_version": ARTIFACT_VERSION, "name": self.name, "path": self.path, "kind": self.kind,
-            "frame_names": list(self.frame_names), "metric": bool(self.metric),
-            "instance_names": {str(k): v for k, v in self.instance_names.items()},
-            "n_frames": self.n_frames, "image_size": list(self.image_size), "arrays": sorted(arrays),
-        })
+        write_json(
+            directory / "capture.json",
+            {
+                "schema_version": ARTIFACT_VERSION,
+                "name": self.name,
+                "path": self.path,
+                "kind": self.kind,
+                "frame_names": list(self.frame_names),
+                "metric": bool(self.metric),
+                "instance_names": {str(k): v for k, v in self.instance_names.items()},
+                "n_frames": self.n_frames,
+                "image_size": list(self.image_size),
+                "arrays": sorted(arrays),
+            },
+        )
 
     @classmethod
-    def load(cls, directory: str | Path) -> "Capture":
+    def load(cls, directory: str | Path) -> Capture:
         """The :class:`Capture` written by :meth:`save`, its arrays memory-mapped (read-only)."""
         directory = Path(directory)
         meta = json.loads((directory / "capture.json").read_text())
         arrays = {key: read_npy(directory / f"{key}.npy") for key in meta["arrays"]}
-        return cls(meta["name"], meta["path"], meta["kind"], arrays["images"], list(meta["frame_names"]),
-                   instance_names={int(k): v for k, v in meta["instance_names"].items()}, metric=meta["metric"],
-                   **{k: arrays.get(k) for k in _OPTIONAL_ARRAYS})
+        return cls(
+            meta["name"],
+            meta["path"],
+            meta["kind"],
+            arrays["images"],
+            list(meta["frame_names"]),
+            instance_names={int(k): v for k, v in meta["instance_names"].items()},
+            metric=meta["metric"],
+            **{k: arrays.get(k) for k in _OPTIONAL_ARRAYS},
+        )
 
 
 @dataclass(frozen=True)
@@ -122,7 +137,6 @@ class CaptureInfo:
     n_frames: int | None
     has_masks: bool = False
     metric: bool = False
-
 
 
 def _why(exc: BaseException) -> str:

@@ -22,8 +22,14 @@ _MASK_MODES = ("L", "P", "I;16", "I;16B", "I;16L", "I")
 _PIL_ERRORS = (OSError, ValueError, SyntaxError, Image.DecompressionBombError)
 
 
-def _read_pixels(path: Path, label: str, what: str, expect: tuple[tuple[int, int], str] | None,
-                 convert: str | None = None, modes: tuple[str, ...] | None = None) -> np.ndarray:
+def _read_pixels(
+    path: Path,
+    label: str,
+    what: str,
+    expect: tuple[tuple[int, int], str] | None,
+    convert: str | None = None,
+    modes: tuple[str, ...] | None = None,
+) -> np.ndarray:
     """Decode one image file: (H, W, 3) when ``convert='RGB'``, else (H, W) in its own dtype.
 
     ``expect`` is ((W, H), label of the file that fixes the size); the header is checked against
@@ -64,7 +70,9 @@ def _read_depth(
     elif suffix in DEPTH_SUFFIXES:
         raw = _read_pixels(path, label, "depth image", expect, modes=_DEPTH_MODES)
     else:
-        raise CaptureError(f"{label}: unsupported depth format '{suffix}'; supported: 16-bit .png, 32-bit float .tif/.tiff, .npy")
+        raise CaptureError(
+            f"{label}: unsupported depth format '{suffix}'; supported: 16-bit .png, 32-bit float .tif/.tiff, .npy"
+        )
     # Integer depth counts units of depth_unit_scale_factor; floating-point depth is metres.
     factor = scale if np.issubdtype(raw.dtype, np.integer) else 1.0
     np.multiply(raw, np.float32(factor), out=out, casting="unsafe")
@@ -82,7 +90,9 @@ def _read_npy(path: Path, label: str, expect: tuple[tuple[int, int], str]) -> np
         raise CaptureError(f"{label}: depth array must be (H, W) numbers, got shape {raw.shape} dtype {raw.dtype}")
     (ew, eh), other = expect
     if raw.shape != (eh, ew):
-        raise CaptureError(f"{label}: depth array is {raw.shape[1]}x{raw.shape[0]} but {other} is {ew}x{eh}; sizes must match")
+        raise CaptureError(
+            f"{label}: depth array is {raw.shape[1]}x{raw.shape[0]} but {other} is {ew}x{eh}; sizes must match"
+        )
     return raw
 
 
@@ -101,18 +111,28 @@ def _decode_bundle(plan: _BundlePlan, source: _DirSource, conf: CaptureConfig, n
                 f"says w={fr.size[0]}, h={fr.size[1]}"
             )
         if depths is not None:
-            _read_depth(source.path(fr.depth), source.show(fr.depth), expect, plan.depth_scale, conf.max_depth_m, depths[i])
+            _read_depth(
+                source.path(fr.depth), source.show(fr.depth), expect, plan.depth_scale, conf.max_depth_m, depths[i]
+            )
         if masks is not None:
             masks[i] = _read_pixels(source.path(fr.mask), source.show(fr.mask), "mask", expect, modes=_MASK_MODES)
     if masks is not None:
         masks[masks <= 0] = -1  # formats.md: 0 in the PNG is "no instance"; -1 inside prose/
     timestamps = [np.nan if f.timestamp is None else f.timestamp for f in frames]
     return Capture(
-        name=name, path=path, kind="bundle", images=images, frame_names=[f.image for f in frames],
-        depths=depths, intrinsics=_k_matrices(frames),
+        name=name,
+        path=path,
+        kind="bundle",
+        images=images,
+        frame_names=[f.image for f in frames],
+        depths=depths,
+        intrinsics=_k_matrices(frames),
         cam_to_world=np.stack([f.c2w_gl for f in frames]) @ GL_TO_CV,
         timestamps=None if np.isnan(timestamps).all() else np.array(timestamps, np.float64),
-        gravity=plan.gravity, masks=masks, instance_names=plan.instance_names, metric=plan.metric,
+        gravity=plan.gravity,
+        masks=masks,
+        instance_names=plan.instance_names,
+        metric=plan.metric,
     )
 
 

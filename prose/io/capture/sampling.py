@@ -45,7 +45,6 @@ class _TimeSampler:
         return True
 
 
-
 def _check_frame_count(kept: int, total: int | None, where: str, conf: CaptureConfig) -> None:
     """At least 2 and at most ``conf.max_frames`` frames; ``total`` is the count before sampling."""
     how = f" after sampling one every {conf.sample_interval_s} s" if kept != total else ""

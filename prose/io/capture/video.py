@@ -32,13 +32,14 @@ def _check_video_header(path: Path) -> None:
         raise CaptureError(f"{path}: not an MP4, QuickTime or WebM video (unrecognised header)")
 
 
-
 def _import_av(path: Path) -> Any:
     """PyAV, imported only when a video is actually decoded (optional extra)."""
     try:
         import av
     except ImportError:
-        raise CaptureError(f"{path}: reading video needs PyAV, which is not installed: pip install prose[video]") from None
+        raise CaptureError(
+            f"{path}: reading video needs PyAV, which is not installed: pip install prose[video]"
+        ) from None
     return av
 
 
@@ -61,17 +62,22 @@ def _load_video(path: Path, conf: CaptureConfig, name: str) -> Capture:
                 if not sampler.take(t):
                     continue
                 if len(frames) == conf.max_frames:
-                    raise CaptureError(f"{path}: more than capture.max_frames = {conf.max_frames} frames "
-                                       f"after sampling one every {conf.sample_interval_s} s")
+                    raise CaptureError(
+                        f"{path}: more than capture.max_frames = {conf.max_frames} frames "
+                        f"after sampling one every {conf.sample_interval_s} s"
+                    )
                 rgb = frame.to_ndarray(format="rgb24")
                 if frames and rgb.shape != frames[0].shape:
-                    raise CaptureError(f"{path}: frame {index} is {rgb.shape[1]}x{rgb.shape[0]} but the first frame is "
-                                       f"{frames[0].shape[1]}x{frames[0].shape[0]}; sizes must match")
+                    raise CaptureError(
+                        f"{path}: frame {index} is {rgb.shape[1]}x{rgb.shape[0]} but the first frame is "
+                        f"{frames[0].shape[1]}x{frames[0].shape[0]}; sizes must match"
+                    )
                 frames.append(rgb)
                 times.append(np.nan if t is None else t)
                 names.append(f"frame_{index:06d}")
     except av.error.FFmpegError as exc:
         raise CaptureError(f"{path}: cannot decode video ({_why(exc)})") from None
     _check_frame_count(len(frames), None, str(path), conf)
-    return Capture(name, str(path), "video", np.stack(frames), names,
-                   timestamps=np.array(times, np.float64), metric=False)
+    return Capture(
+        name, str(path), "video", np.stack(frames), names, timestamps=np.array(times, np.float64), metric=False
+    )

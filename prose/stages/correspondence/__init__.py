@@ -20,8 +20,15 @@ def check(conf: MatcherConfig) -> None:
     vlm_backends.check(conf)
 
 
-def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures=None, vlm_conf=None,
-        vlm=None, metric: tuple[bool, bool] = (True, True)) -> Correspondences:
+def run(
+    conf: MatcherConfig,
+    reference: SceneGraph,
+    source: SceneGraph,
+    captures=None,
+    vlm_conf=None,
+    vlm=None,
+    metric: tuple[bool, bool] = (True, True),
+) -> Correspondences:
     """Correspondences between two scene graphs with the configured matcher.
 
     ``metric``: the captures' metric flags (``Geometry.metric``, reference then source); the
@@ -35,5 +42,7 @@ def run(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, captures
     if conf.backend == "appearance":
         return appearance.match(conf, reference, source, metric)
     if captures is None:
-        raise ValueError(f"matcher backend {conf.backend!r} renders the captures' frames: pass captures=(reference, source)")
+        raise ValueError(
+            f"matcher backend {conf.backend!r} renders the captures' frames: pass captures=(reference, source)"
+        )
     return vlm_matcher.run(conf, vlm_conf or VLMConfig(), *captures, vlm=vlm)

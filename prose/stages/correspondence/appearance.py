@@ -7,10 +7,11 @@ histograms), OBB extents and height above the floor, assigns one-to-one with the
 algorithm, and keeps the largest subset whose pairwise centroid distances agree in both captures
 (distances are invariant to the unknown rigid motion; a moved object or a swapped twin breaks
 them: :func:`~prose.stages.correspondence.correspondences.consistent_subset`). Every assigned
-pair is reported with its score and whether it is in that consistent set. All of them go to registration, consistent ones first: the voting there
-is robust to wrong pairs, while with only two or three pairs a wrong set can be consistent by
-chance and a right one can be broken by a partial view's shifted centroid. After registration
-``selected`` marks the pairs that support the returned transform.
+pair is reported with its score and whether it is in that consistent set. All of them go to
+registration, consistent ones first: the voting there is robust to wrong pairs, while with only
+two or three pairs a wrong set can be consistent by chance and a right one can be broken by a
+partial view's shifted centroid. After registration ``selected`` marks the pairs that support
+the returned transform.
 
 Scale. Extents, heights and centroid distances are lengths, so they only compare when both
 captures share a unit. When either capture is non-metric (``metric`` flags), the relative scale
@@ -31,8 +32,9 @@ from prose.stages.correspondence.correspondences import Correspondences, Match, 
 from prose.stages.scene_graph import SceneGraph
 
 
-def match(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph,
-          metric: tuple[bool, bool] = (True, True)) -> Correspondences:
+def match(
+    conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, metric: tuple[bool, bool] = (True, True)
+) -> Correspondences:
     """One-to-one appearance matching followed by the pairwise-distance consistency check; with a
     non-metric capture, at the relative scale found by :func:`search_scale` (module docstring)."""
     if not reference.nodes or not source.nodes:
@@ -43,8 +45,17 @@ def match(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph,
     if not all(metric):
         s, scale_info = search_scale(conf, reference, source, color)
     score, rows, cols, consistent = _assign(conf, reference, source, color, s)
-    matches = [Match(reference.nodes[i].id, source.nodes[j].id, reference.nodes[i].label, source.nodes[j].label,
-                     float(score[i, j]), bool(ok)) for i, j, ok in zip(rows, cols, consistent)]
+    matches = [
+        Match(
+            reference.nodes[i].id,
+            source.nodes[j].id,
+            reference.nodes[i].label,
+            source.nodes[j].label,
+            float(score[i, j]),
+            bool(ok),
+        )
+        for i, j, ok in zip(rows, cols, consistent)
+    ]
     matches.sort(key=lambda m: -m.score)
     info = {"assigned": int(rows.size), "consistent": int(consistent.sum())}
     if scale_info is not None:
@@ -65,8 +76,9 @@ def _assign(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, colo
     return score, rows, cols, consistent
 
 
-def search_scale(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph,
-                 color: np.ndarray | None = None) -> tuple[float, dict]:
+def search_scale(
+    conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, color: np.ndarray | None = None
+) -> tuple[float, dict]:
     """Relative scale s (reference units per source unit) of two scene graphs, and a report.
 
     Every s of a log grid over ``conf.scale_range`` (steps of ``conf.scale_step`` in log s)
@@ -93,8 +105,15 @@ def search_scale(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph,
             break
         s, refined = ratio, refined + 1
     _, rows, cols, ok = _assign(conf, reference, source, color, s)
-    return s, {"estimated": True, "relative": s, "grid_best": best, "grid_consistent": best_key[0],
-               "refined": refined, "consistent": int(ok.sum()), "range": list(conf.scale_range)}
+    return s, {
+        "estimated": True,
+        "relative": s,
+        "grid_best": best,
+        "grid_consistent": best_key[0],
+        "refined": refined,
+        "consistent": int(ok.sum()),
+        "range": list(conf.scale_range),
+    }
 
 
 def _distance_ratio(reference: SceneGraph, source: SceneGraph, rows: np.ndarray, cols: np.ndarray) -> float | None:
@@ -119,8 +138,13 @@ def color_similarity(reference: SceneGraph, source: SceneGraph) -> np.ndarray:
     return np.sqrt(hr[:, None, :] * hs[None, :, :]).sum(-1) / 2.0  # two normalised histograms -> [0, 1]
 
 
-def appearance_scores(conf: MatcherConfig, reference: SceneGraph, source: SceneGraph, source_scale: float = 1.0,
-                      color: np.ndarray | None = None) -> np.ndarray:
+def appearance_scores(
+    conf: MatcherConfig,
+    reference: SceneGraph,
+    source: SceneGraph,
+    source_scale: float = 1.0,
+    color: np.ndarray | None = None,
+) -> np.ndarray:
     """(N_ref, N_src) similarity in [0, 1]: weighted colour, shape and height similarities, the
     source's lengths (OBB extents, heights) multiplied by ``source_scale`` first. ``color``: the
     :func:`color_similarity` of the two graphs, when already computed (it does not depend on scale)."""
@@ -129,8 +153,10 @@ def appearance_scores(conf: MatcherConfig, reference: SceneGraph, source: SceneG
     er = np.array([np.sort(n.obb.extent) for n in reference.nodes]) + 0.02
     es = np.array([np.sort(n.obb.extent) for n in source.nodes]) * source_scale + 0.02
     shape = np.exp(-np.abs(np.log(er[:, None, :] / es[None, :, :])).mean(-1) / 0.35)
-    dh = np.abs(np.array([n.height for n in reference.nodes])[:, None]
-                - np.array([n.height for n in source.nodes])[None, :] * source_scale)
+    dh = np.abs(
+        np.array([n.height for n in reference.nodes])[:, None]
+        - np.array([n.height for n in source.nodes])[None, :] * source_scale
+    )
     height = np.exp(-dh / conf.height_scale_m)
     total = conf.w_color + conf.w_shape + conf.w_height
     return (conf.w_color * color + conf.w_shape * shape + conf.w_height * height) / max(total, 1e-9)
@@ -144,7 +170,9 @@ def color_histograms(graph: SceneGraph, chroma_bins: int = 6, bright_bins: int =
     rgb = graph.colors.astype(np.float64) + 1.0
     s = rgb.sum(axis=1)
     r, g = rgb[:, 0] / s, rgb[:, 1] / s
-    ci = np.minimum((r * chroma_bins).astype(int), chroma_bins - 1) * chroma_bins + np.minimum((g * chroma_bins).astype(int), chroma_bins - 1)
+    ci = np.minimum((r * chroma_bins).astype(int), chroma_bins - 1) * chroma_bins + np.minimum(
+        (g * chroma_bins).astype(int), chroma_bins - 1
+    )
     bi = np.minimum((s / (3 * 256.0) * bright_bins).astype(int), bright_bins - 1)
     node = np.searchsorted([nd.id for nd in graph.nodes], graph.point_node)
     chroma = np.bincount(node * chroma_bins**2 + ci, minlength=n * chroma_bins**2).reshape(n, -1).astype(float)

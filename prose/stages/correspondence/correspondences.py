@@ -33,10 +33,15 @@ class Match:
     selected: bool = False
 
     def to_json(self) -> dict:
-        return {"reference_node": int(self.reference_node), "source_node": int(self.source_node),
-                "reference_label": self.reference_label, "source_label": self.source_label,
-                "score": round(float(self.score), 5), "consistent": bool(self.consistent),
-                "selected": bool(self.selected)}
+        return {
+            "reference_node": int(self.reference_node),
+            "source_node": int(self.source_node),
+            "reference_label": self.reference_label,
+            "source_label": self.source_label,
+            "score": round(float(self.score), 5),
+            "consistent": bool(self.consistent),
+            "selected": bool(self.selected),
+        }
 
 
 @dataclass
@@ -60,14 +65,27 @@ class Correspondences:
             m.selected = (m.reference_node, m.source_node) in keep
 
     def to_json(self) -> dict:
-        return {"schema_version": SCHEMA_VERSION, "backend": self.backend,
-                "matches": [m.to_json() for m in self.matches], "info": self.info}
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "backend": self.backend,
+            "matches": [m.to_json() for m in self.matches],
+            "info": self.info,
+        }
 
     @classmethod
-    def from_json(cls, doc: dict) -> "Correspondences":
-        matches = [Match(int(m["reference_node"]), int(m["source_node"]), m["reference_label"], m["source_label"],
-                         float(m["score"]), bool(m["consistent"]), bool(m.get("selected", False)))
-                   for m in doc["matches"]]
+    def from_json(cls, doc: dict) -> Correspondences:
+        matches = [
+            Match(
+                int(m["reference_node"]),
+                int(m["source_node"]),
+                m["reference_label"],
+                m["source_label"],
+                float(m["score"]),
+                bool(m["consistent"]),
+                bool(m.get("selected", False)),
+            )
+            for m in doc["matches"]
+        ]
         return cls(matches, doc["backend"], doc.get("info", {}))
 
     def save(self, directory: str | Path) -> None:
@@ -79,15 +97,16 @@ class Correspondences:
         write_json(directory / ARTIFACT, self.to_json())
 
     @classmethod
-    def load(cls, directory: str | Path) -> "Correspondences":
+    def load(cls, directory: str | Path) -> Correspondences:
         directory = Path(directory)
         corr = cls.from_json(json.loads((directory / ARTIFACT).read_text()))
         corr.images = {f"{IMAGE_DIR}/{p.name}": p.read_bytes() for p in sorted((directory / IMAGE_DIR).glob("*.jpg"))}
         return corr
 
 
-def consistent_subset(ref_centroids: np.ndarray, src_centroids: np.ndarray, scores: np.ndarray,
-                      tol: float, rel: float) -> np.ndarray:
+def consistent_subset(
+    ref_centroids: np.ndarray, src_centroids: np.ndarray, scores: np.ndarray, tol: float, rel: float
+) -> np.ndarray:
     """(n,) bool, the pairs kept: drop the pair with most violations (the lowest-scoring one on a
     tie) until every two kept pairs have |d_ref - d_src| ≤ tol + rel·d_ref, d being the centroid
     distance within each capture."""

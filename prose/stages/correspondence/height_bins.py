@@ -42,10 +42,16 @@ class HeightBin:
     def to_json(self, reference_ids=None, source_ids=None) -> dict:
         ref = self.reference if reference_ids is None else np.asarray(reference_ids)[self.reference]
         src = self.source if source_ids is None else np.asarray(source_ids)[self.source]
-        return {"index": self.index, "lo": round(self.lo, 5), "hi": round(self.hi, 5),
-                "core": [round(self.core[0], 5), round(self.core[1], 5)],
-                "reference": [int(i) for i in ref], "source": [int(i) for i in src],
-                "queried": self.queried, "duplicate_of": self.duplicate_of}
+        return {
+            "index": self.index,
+            "lo": round(self.lo, 5),
+            "hi": round(self.hi, 5),
+            "core": [round(self.core[0], 5), round(self.core[1], 5)],
+            "reference": [int(i) for i in ref],
+            "source": [int(i) for i in src],
+            "queried": self.queried,
+            "duplicate_of": self.duplicate_of,
+        }
 
 
 def bin_edges(heights: np.ndarray, k: int, alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -71,8 +77,9 @@ def bin_edges(heights: np.ndarray, k: int, alpha: float) -> tuple[np.ndarray, np
     return q, lo, hi
 
 
-def height_bins(reference_heights: np.ndarray, source_heights: np.ndarray, k: int = 5,
-                alpha: float = 0.2) -> list[HeightBin]:
+def height_bins(
+    reference_heights: np.ndarray, source_heights: np.ndarray, k: int = 5, alpha: float = 0.2
+) -> list[HeightBin]:
     """The ``k`` expanded bins over the pooled heights of both captures (module docstring).
 
     ``reference_heights`` (N,), ``source_heights`` (M,): node heights in metres above each

@@ -9,17 +9,34 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
-from prose.models.vlm import Reply
+from prose.models.vlm_types import Reply
 
-BIN_SCHEMA = {"type": "array", "items": {"type": "object", "additionalProperties": False, "required": ["ref", "src"],
-                                         "properties": {"ref": {"type": "integer"}, "src": {"type": "integer"}}}}
-SAME_SCHEMA = {"type": "object", "additionalProperties": False, "required": ["same"],
-               "properties": {"same": {"type": "boolean"}}}
-DIFFERENT_SCHEMA = {"type": "object", "additionalProperties": False, "required": ["different"],
-                    "properties": {"different": {"type": "boolean"}}}
+BIN_SCHEMA = {
+    "type": "array",
+    "items": {
+        "type": "object",
+        "additionalProperties": False,
+        "required": ["ref", "src"],
+        "properties": {"ref": {"type": "integer"}, "src": {"type": "integer"}},
+    },
+}
+SAME_SCHEMA = {
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["same"],
+    "properties": {"same": {"type": "boolean"}},
+}
+DIFFERENT_SCHEMA = {
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["different"],
+    "properties": {"different": {"type": "boolean"}},
+}
 
-SYSTEM = ("You compare objects between two captures of the same indoor room taken at different times. "
-          "You answer with JSON only, exactly in the requested form.")
+SYSTEM = (
+    "You compare objects between two captures of the same indoor room taken at different times. "
+    "You answer with JSON only, exactly in the requested form."
+)
 
 
 def markers_for(reference_ids: list[int], source_ids: list[int]) -> dict[int, tuple[str, int]]:
@@ -36,41 +53,57 @@ def _id_list(markers: dict[int, tuple[str, int]], role: str) -> str:
 def bin_prompt(markers: dict[int, tuple[str, int]], cross: bool, views: str) -> str:
     """The per-bin (or cross-bin) question of method.md §5, in this project's words."""
     if views == "context":
-        images = ("The image shows one wide frame of each capture, the REFERENCE capture on top and the SOURCE "
-                  "capture below; the objects in question are outlined in yellow and numbered.")
+        images = (
+            "The image shows one wide frame of each capture, the REFERENCE capture on top and the SOURCE "
+            "capture below; the objects in question are outlined in yellow and numbered."
+        )
     else:
-        images = ("Image 1 is a grid of crops of objects from the REFERENCE capture, each outlined in yellow with "
-                  "its number at the top-left. Image 2 is the same for the SOURCE capture. Image 3 shows one wide "
-                  "frame of each capture (reference on top, source below) with the same objects outlined and "
-                  "numbered, so you can see what surrounds them.")
-    band = ("These objects were not matched by earlier questions and may sit at different heights."
-            if cross else "All these objects sit in the same narrow band of height above the floor, so height "
-                          "does not tell them apart.")
-    return "\n".join([
-        "Two captures of the same room were taken at different times; some objects were moved, removed or added.",
-        images, band,
-        f"Reference objects: {_id_list(markers, 'reference')}.",
-        f"Source objects: {_id_list(markers, 'source')}.",
-        "Find the reference objects that are the same physical object as a source object. Judge the object "
-        "itself: its colour, material, shape, size and the things next to it. Never judge by the numbers, "
-        "which were assigned arbitrarily.",
-        "Most objects appear in only one of the two captures, so expect few matches or none. A wrong match "
-        "does more harm than a missed one: leave out any pair you are not sure of.",
-        "Use only the numbers listed above, a reference number with a source number, each number at most once.",
-        'Answer with a JSON array only, for example [{"ref": 2, "src": 7}], or [] when nothing matches.',
-    ])
+        images = (
+            "Image 1 is a grid of crops of objects from the REFERENCE capture, each outlined in yellow with "
+            "its number at the top-left. Image 2 is the same for the SOURCE capture. Image 3 shows one wide "
+            "frame of each capture (reference on top, source below) with the same objects outlined and "
+            "numbered, so you can see what surrounds them."
+        )
+    band = (
+        "These objects were not matched by earlier questions and may sit at different heights."
+        if cross
+        else "All these objects sit in the same narrow band of height above the floor, so height "
+        "does not tell them apart."
+    )
+    return "\n".join(
+        [
+            "Two captures of the same room were taken at different times; some objects were moved, removed or added.",
+            images,
+            band,
+            f"Reference objects: {_id_list(markers, 'reference')}.",
+            f"Source objects: {_id_list(markers, 'source')}.",
+            "Find the reference objects that are the same physical object as a source object. Judge the object "
+            "itself: its colour, material, shape, size and the things next to it. Never judge by the numbers, "
+            "which were assigned arbitrarily.",
+            "Most objects appear in only one of the two captures, so expect few matches or none. A wrong match "
+            "does more harm than a missed one: leave out any pair you are not sure of.",
+            "Use only the numbers listed above, a reference number with a source number, each number at most once.",
+            'Answer with a JSON array only, for example [{"ref": 2, "src": 7}], or [] when nothing matches.',
+        ]
+    )
 
 
 def verify_prompt(kind: str) -> str:
     """'Same?' (kind verify_same) or the negated 'different?' (verify_different) for one pair image."""
-    head = ("The left crop comes from the reference capture and the right crop from the source capture of the "
-            "same room, taken at different times; each shows one object outlined in yellow. ")
+    head = (
+        "The left crop comes from the reference capture and the right crop from the source capture of the "
+        "same room, taken at different times; each shows one object outlined in yellow. "
+    )
     if kind == "verify_same":
-        return head + ("Is the outlined object on the left the same physical object as the outlined object on the "
-                       "right (the very same item, possibly seen from another side or moved), not merely a similar "
-                       'one? Answer with JSON only: {"same": true} or {"same": false}.')
-    return head + ("Are the two outlined objects different physical objects (two distinct items, even if they look "
-                   'alike)? Answer with JSON only: {"different": true} or {"different": false}.')
+        return head + (
+            "Is the outlined object on the left the same physical object as the outlined object on the "
+            "right (the very same item, possibly seen from another side or moved), not merely a similar "
+            'one? Answer with JSON only: {"same": true} or {"same": false}.'
+        )
+    return head + (
+        "Are the two outlined objects different physical objects (two distinct items, even if they look "
+        'alike)? Answer with JSON only: {"different": true} or {"different": false}.'
+    )
 
 
 def read_pairs(value: Any, markers: dict[int, tuple[str, int]]) -> tuple[list[tuple[int, int]], list[dict]]:
@@ -89,7 +122,9 @@ def read_pairs(value: Any, markers: dict[int, tuple[str, int]]) -> tuple[list[tu
         if not (isinstance(ref, int) and isinstance(src, int)) or isinstance(ref, bool) or isinstance(src, bool):
             rejected.append({"item": item, "why": "not an object with integer ref and src"})
         elif markers.get(ref, ("", 0))[0] != "reference" or markers.get(src, ("", 0))[0] != "source":
-            rejected.append({"item": item, "why": "ref must be a listed reference number and src a listed source number"})
+            rejected.append(
+                {"item": item, "why": "ref must be a listed reference number and src a listed source number"}
+            )
         else:
             good.append((ref, src))
     uses = Counter([r for r, _ in good] + [s for _, s in good])

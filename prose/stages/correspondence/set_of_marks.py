@@ -60,8 +60,10 @@ class CaptureView:
 
     def __post_init__(self) -> None:
         if self.images.shape[:3] != self.label_maps.shape:
-            raise ValueError(f"images {self.images.shape} and fused label maps {self.label_maps.shape} "
-                             "differ in frames or size; render from the capture the fusion was run on")
+            raise ValueError(
+                f"images {self.images.shape} and fused label maps {self.label_maps.shape} "
+                "differ in frames or size; render from the capture the fusion was run on"
+            )
         n = max((nd.id for nd in self.graph.nodes), default=-1) + 1
         self.areas = frame_areas(self.label_maps, n)  # (F, n) pixels of every node in every frame
         self._clean: dict[int, np.ndarray] = {}
@@ -148,7 +150,7 @@ def label_anchors(labels: np.ndarray, sel: np.ndarray, min_pixels: int = 16) -> 
     for node, a, n in zip(ids, starts, counts):
         if n < min_pixels:
             continue
-        y, x = ys[a:a + n], xs[a:a + n]
+        y, x = ys[a : a + n], xs[a : a + n]
         k = np.argmin((y - np.median(y)) ** 2 + (x - np.median(x)) ** 2)
         out[int(node)] = (int(x[k]), int(y[k]))
     return out
@@ -168,6 +170,7 @@ def fit_scale(width: int, height: int, pixels: int, long_side: int) -> float:
 def grid_cell(rows: int, cols: int, cell_px: int, pixels: int, long_side: int) -> int:
     """Largest cell side ≤ ``cell_px`` whose grid (gutters and header included) fits the pixel
     budget and the long side; never below MIN_CELL_PX (a crop smaller than that is unreadable)."""
+
     def size(c):
         return cols * (c + GUTTER_PX) + GUTTER_PX, rows * (c + GUTTER_PX) + GUTTER_PX + HEADER_PX
 
@@ -180,8 +183,15 @@ def grid_cell(rows: int, cols: int, cell_px: int, pixels: int, long_side: int) -
 class Renderer:
     """Crops, grids, context and pair images of one pair of captures (module docstring)."""
 
-    def __init__(self, reference: CaptureView, source: CaptureView, cell_px: int = 256, padding: float = 0.25,
-                 pixels: int = 1 << 20, long_side: int = 1024):
+    def __init__(
+        self,
+        reference: CaptureView,
+        source: CaptureView,
+        cell_px: int = 256,
+        padding: float = 0.25,
+        pixels: int = 1 << 20,
+        long_side: int = 1024,
+    ):
         self.views = {"reference": reference, "source": source}
         self.cell_px, self.padding, self.pixels, self.long_side = cell_px, padding, pixels, long_side
         self._crops: dict[tuple[str, int], np.ndarray] = {}
@@ -208,8 +218,10 @@ class Renderer:
         win = np.full((side, side, 3), BACKGROUND, np.uint8)
         win_mask = np.zeros((side, side), bool)
         y0, y1, x0, x1 = max(top, 0), min(top + side, h), max(left, 0), min(left + side, w)
-        win[y0 - top:y1 - top, x0 - left:x1 - left] = view.images[frame, y0:y1, x0:x1]
-        win_mask[y0 - top:y1 - top, x0 - left:x1 - left] = fill_speckles(view.label_maps[frame, y0:y1, x0:x1]) == node_id
+        win[y0 - top : y1 - top, x0 - left : x1 - left] = view.images[frame, y0:y1, x0:x1]
+        win_mask[y0 - top : y1 - top, x0 - left : x1 - left] = (
+            fill_speckles(view.label_maps[frame, y0:y1, x0:x1]) == node_id
+        )
         img = np.asarray(PILImage.fromarray(win).resize((c, c), PILImage.Resampling.BILINEAR))
         m = np.asarray(PILImage.fromarray(win_mask).resize((c, c), PILImage.Resampling.NEAREST))
         out = np.where(m[..., None], img, (img * DIM).astype(np.uint8))
@@ -229,7 +241,7 @@ class Renderer:
                 crop = np.asarray(PILImage.fromarray(crop).resize((cell, cell), PILImage.Resampling.BILINEAR))
             r, q = divmod(k, cols)
             y, x = HEADER_PX + GUTTER_PX + r * step, GUTTER_PX + q * step
-            canvas[y:y + cell, x:x + cell] = crop
+            canvas[y : y + cell, x : x + cell] = crop
         img = PILImage.fromarray(canvas)
         stamp(img, title, (GUTTER_PX, HEADER_PX // 2), HEADER_PX - 8, anchor="lm")
         size = max(14, cell // 6)
@@ -281,8 +293,8 @@ class Renderer:
         top, shown_r = self._context_panel("reference", ref_marked, scale, "REFERENCE (context)")
         bottom, shown_s = self._context_panel("source", src_marked, scale, "SOURCE (context)")
         out = np.full((top.shape[0] + bottom.shape[0] + GUTTER_PX, max(top.shape[1], bottom.shape[1]), 3), 32, np.uint8)
-        out[:top.shape[0], :top.shape[1]] = top
-        out[top.shape[0] + GUTTER_PX:, :bottom.shape[1]] = bottom
+        out[: top.shape[0], : top.shape[1]] = top
+        out[top.shape[0] + GUTTER_PX :, : bottom.shape[1]] = bottom
         return out, shown_r + shown_s
 
     def pair_image(self, reference_node: int, source_node: int) -> np.ndarray:
@@ -290,13 +302,15 @@ class Renderer:
         a, b = self.crop("reference", reference_node), self.crop("source", source_node)
         c = a.shape[0]
         canvas = np.full((c + HEADER_PX + 2 * GUTTER_PX, 2 * c + 3 * GUTTER_PX, 3), 32, np.uint8)
-        canvas[HEADER_PX + GUTTER_PX:HEADER_PX + GUTTER_PX + c, GUTTER_PX:GUTTER_PX + c] = a
-        canvas[HEADER_PX + GUTTER_PX:HEADER_PX + GUTTER_PX + c, 2 * GUTTER_PX + c:2 * GUTTER_PX + 2 * c] = b
+        canvas[HEADER_PX + GUTTER_PX : HEADER_PX + GUTTER_PX + c, GUTTER_PX : GUTTER_PX + c] = a
+        canvas[HEADER_PX + GUTTER_PX : HEADER_PX + GUTTER_PX + c, 2 * GUTTER_PX + c : 2 * GUTTER_PX + 2 * c] = b
         pil = PILImage.fromarray(canvas)
         stamp(pil, "LEFT: reference", (GUTTER_PX, HEADER_PX // 2), HEADER_PX - 10, anchor="lm")
         stamp(pil, "RIGHT: source", (2 * GUTTER_PX + c, HEADER_PX // 2), HEADER_PX - 10, anchor="lm")
         scale = fit_scale(canvas.shape[1], canvas.shape[0], self.pixels, self.long_side)
         if scale < 1:
-            pil = pil.resize((max(1, round(canvas.shape[1] * scale)), max(1, round(canvas.shape[0] * scale))),
-                             PILImage.Resampling.BILINEAR)
+            pil = pil.resize(
+                (max(1, round(canvas.shape[1] * scale)), max(1, round(canvas.shape[0] * scale))),
+                PILImage.Resampling.BILINEAR,
+            )
         return np.asarray(pil)

@@ -15,7 +15,8 @@ from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
 from prose.config import ConfigError, MatcherConfig, VLMConfig
-from prose.models.vlm import VLM, make_vlm
+from prose.models.vlm import make_vlm
+from prose.models.vlm_types import VLM
 
 #: The entry-point group of the VLM matcher backends.
 GROUP = "prose.vlm_backends"
@@ -44,7 +45,8 @@ def entry_point(name: str, entries: Iterable[EntryPoint] | None = None) -> Entry
         raise ConfigError(
             f"matcher.backend = {name!r}: no installed package declares this VLM backend in the Python "
             f"entry-point group {GROUP!r} (installed: {', '.join(sorted(found)) or 'none'}); install the package "
-            "that provides it. prose declares 'simulated' itself: reinstall prose (pip install -e .) if it is missing")
+            "that provides it. prose declares 'simulated' itself: reinstall prose (pip install -e .) if it is missing"
+        )
     return found[name]
 
 

@@ -38,7 +38,6 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,73 +45,25 @@ from typing import Any
 import numpy as np
 
 from prose.config import MatcherConfig, VLMConfig
-from prose.models.vlm import VLM, Image, Query, Reply, VLMError
+from prose.models.vlm_types import VLM, Image, Query, Reply, VLMError
+from prose.stages.correspondence.candidates import Candidate, largest_first, resolve_one_to_one
 from prose.stages.correspondence.correspondences import IMAGE_DIR, Correspondences, Match, consistent_subset
 from prose.stages.correspondence.height_bins import HeightBin, height_bins, single_bin
-from prose.stages.correspondence.prompts import (BIN_SCHEMA, DIFFERENT_SCHEMA, SAME_SCHEMA, SYSTEM, bin_prompt,
-                                                 markers_for, read_pairs, read_verdict, verify_prompt)
+from prose.stages.correspondence.prompts import (
+    BIN_SCHEMA,
+    DIFFERENT_SCHEMA,
+    SAME_SCHEMA,
+    SYSTEM,
+    bin_prompt,
+    markers_for,
+    read_pairs,
+    read_verdict,
+    verify_prompt,
+)
 from prose.stages.correspondence.set_of_marks import CaptureView, Renderer
 from prose.stages.correspondence.vlm_backends import make_backend_vlm
-from prose.stages.scene_graph import SceneGraph
 
 ROUNDS = ("bins", "cross_bin", "verify_same", "verify_different")
-
-
-@dataclass
-class Candidate:
-    """One proposed pair. ``proposed_by``: names of the queries that returned it; ``shown``:
-    how many queries showed both nodes; ``same`` / ``different``: verification answers (None:
-    not asked or unreadable); ``kept``: in the final one-to-one set; ``why``: why not."""
-
-    reference_node: int
-    source_node: int
-    proposed_by: list[str] = field(default_factory=list)
-    shown: int = 0
-    same: bool | None = None
-    different: bool | None = None
-    verified: bool = False
-    kept: bool = False
-    why: str | None = None
-
-    @property
-    def support(self) -> float:
-        return len(self.proposed_by) / max(self.shown, 1)
-
-    def to_json(self) -> dict:
-        return {"reference_node": self.reference_node, "source_node": self.source_node, "proposed_by": self.proposed_by,
-                "shown_together": self.shown, "support": round(self.support, 4), "same": self.same,
-                "different": self.different, "verified": self.verified, "kept": self.kept, "why": self.why}
-
-
-def resolve_one_to_one(candidates: list[Candidate]) -> None:
-    """Mark the verified candidates ``kept`` one-to-one (module docstring); others get a ``why``."""
-    pool = sorted((c for c in candidates if c.verified), key=lambda c: (-c.support, c.reference_node, c.source_node))
-    taken_ref: set[int] = set()
-    taken_src: set[int] = set()
-    i = 0
-    while i < len(pool):
-        level = [c for c in pool[i:] if c.support == pool[i].support]
-        i += len(level)
-        live = []
-        for c in level:
-            if c.reference_node in taken_ref or c.source_node in taken_src:
-                c.why = "a node of this pair has a better-supported match"
-            else:
-                live.append(c)
-        n_ref = Counter(c.reference_node for c in live)
-        n_src = Counter(c.source_node for c in live)
-        for c in live:
-            c.kept = n_ref[c.reference_node] == 1 and n_src[c.source_node] == 1
-            c.why = None if c.kept else "equally supported rival pairs share a node"
-            taken_ref.add(c.reference_node)
-            taken_src.add(c.source_node)
-
-
-def largest_first(graph: SceneGraph, node_ids, cap: int) -> list[int]:
-    """At most ``cap`` of ``node_ids``, most fused points first (ties: smaller id), returned by id."""
-    sizes = {n.id: n.n_points for n in graph.nodes}
-    chosen = sorted(node_ids, key=lambda i: (-sizes[i], i))[:cap]
-    return sorted(chosen)
 
 
 @dataclass
@@ -136,18 +87,34 @@ class Ask:
         return "bins" if self.query.kind == "bin" else self.query.kind
 
     def record(self) -> dict:
-        return {"name": self.name, "kind": self.query.kind, "prompt": self.query.prompt,
-                "markers": {str(m): [r, n] for m, (r, n) in sorted(self.markers.items())},
-                "pair": list(self.pair) if self.pair else None, "images": self.files,
-                "sent_s": round(self.span[0], 4), "answered_s": round(self.span[1], 4), "after": self.after,
-                "reply": self.reply.record() if self.reply is not None else None, "error": self.error, **self.parsed}
+        return {
+            "name": self.name,
+            "kind": self.query.kind,
+            "prompt": self.query.prompt,
+            "markers": {str(m): [r, n] for m, (r, n) in sorted(self.markers.items())},
+            "pair": list(self.pair) if self.pair else None,
+            "images": self.files,
+            "sent_s": round(self.span[0], 4),
+            "answered_s": round(self.span[1], 4),
+            "after": self.after,
+            "reply": self.reply.record() if self.reply is not None else None,
+            "error": self.error,
+            **self.parsed,
+        }
 
 
 class VLMMatcher:
     """The four rounds over one pair of captures (module docstring)."""
 
-    def __init__(self, conf: MatcherConfig, vlm: VLM, reference: CaptureView, source: CaptureView,
-                 long_side: int = 1024, quality: int = 88):
+    def __init__(
+        self,
+        conf: MatcherConfig,
+        vlm: VLM,
+        reference: CaptureView,
+        source: CaptureView,
+        long_side: int = 1024,
+        quality: int = 88,
+    ):
         self.conf, self.vlm = conf, vlm
         self.graphs = {"reference": reference.graph, "source": source.graph}
         self.render_s = self.render_cpu_s = 0.0
@@ -203,12 +170,20 @@ class VLMMatcher:
             images = [self._encode(files[0], context)]
         else:
             files = [f"{IMAGE_DIR}/{name}-reference.jpg", f"{IMAGE_DIR}/{name}-source.jpg"] + files
-            images = [self._encode(files[0], self.renderer.grid("reference", ref_m, "REFERENCE objects")),
-                      self._encode(files[1], self.renderer.grid("source", src_m, "SOURCE objects")),
-                      self._encode(files[2], context)]
-        query = Query(bin_prompt(markers, kind == "cross_bin", self.conf.views), kind, images, BIN_SCHEMA,
-                      {"markers": {str(m): [r, n] for m, (r, n) in markers.items()}, "views": self.conf.views},
-                      SYSTEM, max_tokens=512)
+            images = [
+                self._encode(files[0], self.renderer.grid("reference", ref_m, "REFERENCE objects")),
+                self._encode(files[1], self.renderer.grid("source", src_m, "SOURCE objects")),
+                self._encode(files[2], context),
+            ]
+        query = Query(
+            bin_prompt(markers, kind == "cross_bin", self.conf.views),
+            kind,
+            images,
+            BIN_SCHEMA,
+            {"markers": {str(m): [r, n] for m, (r, n) in markers.items()}, "views": self.conf.views},
+            SYSTEM,
+            max_tokens=512,
+        )
         return Ask(name, self._prepared(query), markers, files=files)
 
     def verify_ask(self, cand: Candidate, kind: str, after: tuple[str, ...] | list[str] = ()) -> Ask:
@@ -216,8 +191,15 @@ class VLMMatcher:
         file = f"{IMAGE_DIR}/pair-r{pair[0]}-s{pair[1]}.jpg"
         with self.rendering():
             image = self.images.get(file) or self._encode(file, self.renderer.pair_image(*pair))
-            query = Query(verify_prompt(kind), kind, [image], SAME_SCHEMA if kind == "verify_same" else DIFFERENT_SCHEMA,
-                          {"reference": pair[0], "source": pair[1]}, SYSTEM, max_tokens=32)
+            query = Query(
+                verify_prompt(kind),
+                kind,
+                [image],
+                SAME_SCHEMA if kind == "verify_same" else DIFFERENT_SCHEMA,
+                {"reference": pair[0], "source": pair[1]},
+                SYSTEM,
+                max_tokens=32,
+            )
             query = self._prepared(query)
         return Ask(f"{kind}-r{pair[0]}-s{pair[1]}", query, pair=pair, files=[file], after=list(after))
 
@@ -256,8 +238,11 @@ class VLMMatcher:
         ref_ids = np.array([n.id for n in self.graphs["reference"].nodes], int)
         src_ids = np.array([n.id for n in self.graphs["source"].nodes], int)
         bins = self.bins()
-        groups = [self.group_ask(f"bin-{b.index}", "bin", ref_ids[b.reference].tolist(), src_ids[b.source].tolist())
-                  for b in bins if b.queried]
+        groups = [
+            self.group_ask(f"bin-{b.index}", "bin", ref_ids[b.reference].tolist(), src_ids[b.source].tolist())
+            for b in bins
+            if b.queried
+        ]
         groups = [a for a in groups if a is not None]
         cands: dict[tuple[int, int], Candidate] = {}
         try:
@@ -292,8 +277,11 @@ class VLMMatcher:
             raise group.exceptions[0] from None
         candidates = [cands[k] for k in sorted(cands)]
         for c in candidates:
-            c.shown = sum(1 for a in groups if {("reference", c.reference_node), ("source", c.source_node)}
-                          <= set(a.markers.values()))
+            c.shown = sum(
+                1
+                for a in groups
+                if {("reference", c.reference_node), ("source", c.source_node)} <= set(a.markers.values())
+            )
         resolve_one_to_one(candidates)
         return self.correspondences(bins, candidates, ref_ids, src_ids)
 
@@ -305,9 +293,16 @@ class VLMMatcher:
             asks = [a for a in self.asks if a.phase == name]
             if asks:
                 first, last = min(a.span[0] for a in asks), max(a.span[1] for a in asks)
-                out.append({"name": name, "queries": len(asks), "failed": sum(a.error is not None for a in asks),
-                            "first_sent_s": round(first, 4), "last_answered_s": round(last, 4),
-                            "wall_s": round(last - first, 4)})
+                out.append(
+                    {
+                        "name": name,
+                        "queries": len(asks),
+                        "failed": sum(a.error is not None for a in asks),
+                        "first_sent_s": round(first, 4),
+                        "last_answered_s": round(last, 4),
+                        "wall_s": round(last - first, 4),
+                    }
+                )
         return out
 
     def cross_bin_ask(self, ref_ids: np.ndarray, src_ids: np.ndarray, cands: dict) -> Ask | None:
@@ -361,8 +356,10 @@ class VLMMatcher:
         c.different = read_verdict(a.reply, "different")
         a.parsed = {"answer": c.different}
         c.verified = c.different is False
-        c.why = {None: "'different?' answer unreadable (rejected)",
-                 True: "answered different objects (disagrees with 'same?')"}.get(c.different)
+        c.why = {
+            None: "'different?' answer unreadable (rejected)",
+            True: "answered different objects (disagrees with 'same?')",
+        }.get(c.different)
 
     def correspondences(self, bins: list[HeightBin], candidates: list[Candidate], ref_ids, src_ids) -> Correspondences:
         ref, src = self.graphs["reference"], self.graphs["source"]
@@ -371,22 +368,36 @@ class VLMMatcher:
         cs = np.array([src.node(c.source_node).centroid for c in kept]).reshape(-1, 3)
         scores = np.array([c.support for c in kept])
         consistent = consistent_subset(cr, cs, scores, self.conf.consistency_tol_m, self.conf.consistency_rel)
-        matches = [Match(c.reference_node, c.source_node, ref.node(c.reference_node).label,
-                         src.node(c.source_node).label, c.support, bool(ok)) for c, ok in zip(kept, consistent)]
+        matches = [
+            Match(
+                c.reference_node,
+                c.source_node,
+                ref.node(c.reference_node).label,
+                src.node(c.source_node).label,
+                c.support,
+                bool(ok),
+            )
+            for c, ok in zip(kept, consistent)
+        ]
         matches.sort(key=lambda m: (-m.score, m.reference_node))
         order = {name: i for i, name in enumerate(ROUNDS)}
         self.asks.sort(key=lambda a: (order[a.phase], a.pair or (), a.name))  # answers come in any order
         rounds = self.phases()
-        info = {"vlm": getattr(self.vlm, "name", type(self.vlm).__name__), "n_rounds": len(rounds),
-                "rounds": rounds, "render_s": round(self.render_s, 4),
-                "render_cpu_s": round(self.render_cpu_s, 4),
-                "bins": [b.to_json(ref_ids, src_ids) for b in bins],
-                "queries": [a.record() for a in self.asks],
-                "candidates": [c.to_json() for c in candidates],
-                "final": [[c.reference_node, c.source_node] for c in kept],
-                "images": sorted(self.images),
-                "settings": self.conf.model_dump(mode="json", exclude={"simulator"})
-                if self.conf.backend != "simulated" else self.conf.model_dump(mode="json")}
+        info = {
+            "vlm": getattr(self.vlm, "name", type(self.vlm).__name__),
+            "n_rounds": len(rounds),
+            "rounds": rounds,
+            "render_s": round(self.render_s, 4),
+            "render_cpu_s": round(self.render_cpu_s, 4),
+            "bins": [b.to_json(ref_ids, src_ids) for b in bins],
+            "queries": [a.record() for a in self.asks],
+            "candidates": [c.to_json() for c in candidates],
+            "final": [[c.reference_node, c.source_node] for c in kept],
+            "images": sorted(self.images),
+            "settings": self.conf.model_dump(mode="json", exclude={"simulator"})
+            if self.conf.backend != "simulated"
+            else self.conf.model_dump(mode="json"),
+        }
         return Correspondences(matches, self.conf.backend, info)
 
 

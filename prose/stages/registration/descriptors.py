@@ -35,7 +35,9 @@ def descriptor_voxel(point_sets: Sequence[np.ndarray], voxel: float, max_points:
     return voxel
 
 
-def fpfh_features(points: np.ndarray, voxel: float, max_points: int | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def fpfh_features(
+    points: np.ndarray, voxel: float, max_points: int | None = None, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """FPFH descriptors of a cloud (Open3D).
 
     points: (N, 3). The cloud is voxel-downsampled at ``voxel``; normals come from a hybrid search

@@ -20,8 +20,9 @@ from prose.stages.registration.scoring import Support, VoteScorer, supporting_pa
 from prose.stages.scene_graph import SceneGraph
 
 
-def full_cloud_hypothesis(reference_cloud: np.ndarray, source_cloud: np.ndarray, scorer: VoteScorer,
-                          conf: RegistrationConfig) -> Hypothesis | None:
+def full_cloud_hypothesis(
+    reference_cloud: np.ndarray, source_cloud: np.ndarray, scorer: VoteScorer, conf: RegistrationConfig
+) -> Hypothesis | None:
     """The fallback's hypothesis, scored: FPFH of the whole clouds (Q, 3) + mutual NN + RANSAC
     (threshold scaled to the voxel); None when it finds fewer than 3 correspondences or inliers."""
     voxel = conf.fallback_voxel_m
@@ -31,7 +32,11 @@ def full_cloud_hypothesis(reference_cloud: np.ndarray, source_cloud: np.ndarray,
     if len(corr) < 3:
         return None
     T, mask = ransac_rigid(
-        src_down[corr[:, 0]], ref_down[corr[:, 1]], conf.ransac_iterations, conf.fallback_threshold_factor * voxel, conf.seed,
+        src_down[corr[:, 0]],
+        ref_down[corr[:, 1]],
+        conf.ransac_iterations,
+        conf.fallback_threshold_factor * voxel,
+        conf.seed,
         conf.ransac_confidence,
     )
     if mask.sum() < 3:
@@ -42,8 +47,16 @@ def full_cloud_hypothesis(reference_cloud: np.ndarray, source_cloud: np.ndarray,
 
 
 def register_fallback(
-    reference: SceneGraph, source: SceneGraph, ref_cloud: np.ndarray, src_cloud: np.ndarray, scorer: VoteScorer,
-    support: Support, hypotheses: list[Hypothesis], skipped: list, icp: PointToPlaneICP | None, conf: RegistrationConfig,
+    reference: SceneGraph,
+    source: SceneGraph,
+    ref_cloud: np.ndarray,
+    src_cloud: np.ndarray,
+    scorer: VoteScorer,
+    support: Support,
+    hypotheses: list[Hypothesis],
+    skipped: list,
+    icp: PointToPlaneICP | None,
+    conf: RegistrationConfig,
 ) -> Registration:
     """The result of the full-cloud fallback, competing after the pair ``hypotheses``: valid
     (method "fallback") when its hypothesis is usable and not ambiguous, else invalid; the
@@ -58,15 +71,28 @@ def register_fallback(
         hypotheses = hypotheses + [fallback]
     best_score = max((h.score for h in hypotheses), default=0.0)
     if fallback is None or not usable(fallback, conf):
-        detail = "fewer than 3 consistent correspondences" if fallback is None else (
-            f"best score {best_score:.3f} < min_score {conf.min_score:g}")
-        return invalid(f"{why}; full-cloud fallback found no consistent alignment ({detail})", best_score, hypotheses, skipped)
+        detail = (
+            "fewer than 3 consistent correspondences"
+            if fallback is None
+            else (f"best score {best_score:.3f} < min_score {conf.min_score:g}")
+        )
+        return invalid(
+            f"{why}; full-cloud fallback found no consistent alignment ({detail})", best_score, hypotheses, skipped
+        )
     ambiguous = ambiguity(fallback, hypotheses, src_cloud.mean(axis=0), conf)
     if ambiguous:
         return invalid(f"{why}; full-cloud fallback {ambiguous}", fallback.score, hypotheses, skipped)
     T, score, polished = final_icp(fallback.transform, fallback.score, icp, scorer, conf)
     return Registration(
-        transform=T, scale=1.0, valid=True, reason=f"{why}; used the full-cloud fallback",
-        method="fallback", winner=None, score=score, hypotheses=hypotheses,
-        supporting_pairs=supporting_pairs(T, support.pairs, reference, source, conf), skipped=skipped, icp=polished,
+        transform=T,
+        scale=1.0,
+        valid=True,
+        reason=f"{why}; used the full-cloud fallback",
+        method="fallback",
+        winner=None,
+        score=score,
+        hypotheses=hypotheses,
+        supporting_pairs=supporting_pairs(T, support.pairs, reference, source, conf),
+        skipped=skipped,
+        icp=polished,
     )

@@ -48,8 +48,9 @@ def fit_yaw_translation_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndar
     return out
 
 
-def _icp_yaw_batch(T: np.ndarray, src: np.ndarray, tree: cKDTree, ref: np.ndarray, up: np.ndarray,
-                   distance: float, iterations: int) -> np.ndarray:
+def _icp_yaw_batch(
+    T: np.ndarray, src: np.ndarray, tree: cKDTree, ref: np.ndarray, up: np.ndarray, distance: float, iterations: int
+) -> np.ndarray:
     """4-DOF point-to-point ICP of B starts T (B, 4, 4) at once (correspondences closer than
     ``distance``); a start left with fewer than 3 correspondences stops moving."""
     T = T.copy()
@@ -67,9 +68,17 @@ def _icp_yaw_batch(T: np.ndarray, src: np.ndarray, tree: cKDTree, ref: np.ndarra
     return T
 
 
-def gravity_pair_hypotheses(ref_points: np.ndarray, src_points: np.ndarray, up_ref: np.ndarray,
-                            up_src: np.ndarray, threshold: float, n_yaw: int = 24, keep: int = 3,
-                            min_separation_deg: float = 30.0, max_points: int = 400) -> list[tuple[np.ndarray, float]]:
+def gravity_pair_hypotheses(
+    ref_points: np.ndarray,
+    src_points: np.ndarray,
+    up_ref: np.ndarray,
+    up_src: np.ndarray,
+    threshold: float,
+    n_yaw: int = 24,
+    keep: int = 3,
+    min_separation_deg: float = 30.0,
+    max_points: int = 400,
+) -> list[tuple[np.ndarray, float]]:
     """Align one matched instance pair under the gravity constraint.
 
     The source instance is tilted so its up matches the reference up, then every yaw of a

@@ -71,8 +71,9 @@ class HypothesisSearch:
         return [c.hypothesis for c in self.candidates]
 
 
-def fpfh_hypothesis(reference: SceneGraph, source: SceneGraph, pair: tuple[int, int], conf: RegistrationConfig,
-                    clock: PhaseClock) -> PairOutcome:
+def fpfh_hypothesis(
+    reference: SceneGraph, source: SceneGraph, pair: tuple[int, int], conf: RegistrationConfig, clock: PhaseClock
+) -> PairOutcome:
     """The method.md hypothesis of one matched pair: FPFH of both instances (one shared voxel,
     :func:`~prose.stages.registration.descriptors.descriptor_voxel`), mutual nearest neighbours,
     RANSAC; or why it makes none."""
@@ -90,36 +91,56 @@ def fpfh_hypothesis(reference: SceneGraph, source: SceneGraph, pair: tuple[int, 
         return PairOutcome(skipped=f"{len(corr)} mutual {descriptors.DESCRIPTOR.upper()} correspondences (< 3)")
     evidence = PairEvidence(src_down[corr[:, 0]], ref_down[corr[:, 1]])
     with clock("ransac"):
-        T, mask = ransac_rigid(evidence.src, evidence.dst, conf.ransac_iterations, conf.inlier_threshold_m, conf.seed,
-                               conf.ransac_confidence)
+        T, mask = ransac_rigid(
+            evidence.src,
+            evidence.dst,
+            conf.ransac_iterations,
+            conf.inlier_threshold_m,
+            conf.seed,
+            conf.ransac_confidence,
+        )
     n_inliers = int(mask.sum())
     if n_inliers < 3:
         return PairOutcome(skipped=f"RANSAC found no consistent alignment ({n_inliers} inliers of {len(corr)})")
     return PairOutcome([Candidate(Hypothesis(pair[0], pair[1], len(corr), n_inliers, 0.0, T), evidence)])
 
 
-def gravity_hypotheses(reference: SceneGraph, source: SceneGraph, pair: tuple[int, int],
-                       conf: RegistrationConfig) -> PairOutcome:
+def gravity_hypotheses(
+    reference: SceneGraph, source: SceneGraph, pair: tuple[int, int], conf: RegistrationConfig
+) -> PairOutcome:
     """Gravity-constrained hypotheses of one pair, each with its nearest-neighbour
     correspondences (which the refinement can reuse); or why it makes none."""
     ref_pts = reference.node_points(pair[0]).astype(np.float64)
     src_pts = source.node_points(pair[1]).astype(np.float64)
     smallest = min(len(ref_pts), len(src_pts))
     if smallest < conf.min_instance_points:
-        return PairOutcome(skipped=f"gravity: instance has {smallest} points (< min_instance_points {conf.min_instance_points})")
+        return PairOutcome(
+            skipped=f"gravity: instance has {smallest} points (< min_instance_points {conf.min_instance_points})"
+        )
     tree = cKDTree(ref_pts)
     out = PairOutcome()
-    for T, _ in gravity_pair_hypotheses(ref_pts, src_pts, reference.up, source.up, conf.inlier_threshold_m,
-                                        keep=conf.gravity_candidates):
+    for T, _ in gravity_pair_hypotheses(
+        ref_pts, src_pts, reference.up, source.up, conf.inlier_threshold_m, keep=conf.gravity_candidates
+    ):
         d, idx = tree.query(transform_points(T, src_pts), distance_upper_bound=conf.inlier_threshold_m)
         ok = np.isfinite(d)
-        out.candidates.append(Candidate(Hypothesis(pair[0], pair[1], len(src_pts), int(ok.sum()), 0.0, T, kind="gravity"),
-                                        PairEvidence(src_pts[ok], ref_pts[idx[ok]])))
+        out.candidates.append(
+            Candidate(
+                Hypothesis(pair[0], pair[1], len(src_pts), int(ok.sum()), 0.0, T, kind="gravity"),
+                PairEvidence(src_pts[ok], ref_pts[idx[ok]]),
+            )
+        )
     return out
 
 
-def make_hypotheses(reference: SceneGraph, source: SceneGraph, pairs: list[tuple[int, int]], scorer: VoteScorer,
-                    support: Support, conf: RegistrationConfig) -> HypothesisSearch:
+def make_hypotheses(
+    reference: SceneGraph,
+    source: SceneGraph,
+    pairs: list[tuple[int, int]],
+    scorer: VoteScorer,
+    support: Support,
+    conf: RegistrationConfig,
+) -> HypothesisSearch:
     """Every pair's hypotheses (FPFH, then gravity-constrained ones), scored by ``scorer``.
 
     Early exit (``conf.early_exit_score``): the kinds are made in :data:`SEARCH_ORDER`, pairs
@@ -170,5 +191,7 @@ def early_exit(hypotheses: Sequence[Hypothesis], support: Support, conf: Registr
     n = len(support(best.transform))
     if n < conf.early_exit_support or 2 * n <= len(support.pairs):
         return None
-    return (f"hypothesis not needed: early exit after the {best.kind} hypothesis of pair ({best.reference_node}, "
-            f"{best.source_node}) scored {best.score:.3f} and aligned {n} of {len(support.pairs)} matched pairs")
+    return (
+        f"hypothesis not needed: early exit after the {best.kind} hypothesis of pair ({best.reference_node}, "
+        f"{best.source_node}) scored {best.score:.3f} and aligned {n} of {len(support.pairs)} matched pairs"
+    )

@@ -58,8 +58,9 @@ class PointToPlaneICP:
             self.normals[need] = normals
         return self.normals[idx]
 
-    def __call__(self, T: np.ndarray, distances: tuple[float, ...], iterations: int,
-                 max_points: int | None = None) -> np.ndarray:
+    def __call__(
+        self, T: np.ndarray, distances: tuple[float, ...], iterations: int, max_points: int | None = None
+    ) -> np.ndarray:
         """Refine ``T`` (4, 4) coarse to fine over the correspondence ``distances``, on at most
         ``max_points`` of the source points (evenly strided; None: all kept at construction)."""
         T = np.asarray(T, np.float64).copy()
@@ -109,8 +110,9 @@ def polish(hypotheses: list[Hypothesis], icp: PointToPlaneICP, scorer: VoteScore
             scorer.score(h)
 
 
-def final_icp(T: np.ndarray, score: float, icp: PointToPlaneICP | None, scorer: VoteScorer,
-              conf: RegistrationConfig) -> tuple[np.ndarray, float, bool]:
+def final_icp(
+    T: np.ndarray, score: float, icp: PointToPlaneICP | None, scorer: VoteScorer, conf: RegistrationConfig
+) -> tuple[np.ndarray, float, bool]:
     """Fine point-to-plane ICP on the whole clouds; kept only when the score does not drop."""
     if icp is None:
         return T, score, False

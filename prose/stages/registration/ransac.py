@@ -22,8 +22,9 @@ RANSAC_CHUNK_ELEMENTS = 1 << 20
 RANSAC_BLOCK = 500
 
 
-def kabsch_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None,
-                 with_scale: bool = False) -> np.ndarray:
+def kabsch_batch(
+    src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None, with_scale: bool = False
+) -> np.ndarray:
     """Least-squares rigid (or, ``with_scale``, similarity) transforms of many sets at once.
 
     src, dst: (N, K, 3), ``dst[n, k]`` corresponds to ``src[n, k]``; weights: (N, K) >= 0 or None.
@@ -154,8 +155,13 @@ def ransac_iterations_needed(inlier_ratio: float, confidence: float, sample_size
 
 
 def ransac_rigid(
-    src_pts: np.ndarray, dst_pts: np.ndarray, iterations: int, threshold: float, seed: int,
-    confidence: float = 1.0, info: dict | None = None,
+    src_pts: np.ndarray,
+    dst_pts: np.ndarray,
+    iterations: int,
+    threshold: float,
+    seed: int,
+    confidence: float = 1.0,
+    info: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Robust rigid fit over putative correspondences ``src_pts[k] <-> dst_pts[k]`` (K, 3).
 
@@ -202,7 +208,9 @@ def ransac_rigid(
     return _refit_on_inliers(best, src, dst, threshold)
 
 
-def _refit_on_inliers(T: np.ndarray, src: np.ndarray, dst: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+def _refit_on_inliers(
+    T: np.ndarray, src: np.ndarray, dst: np.ndarray, threshold: float
+) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC's local refit: least squares on the inliers of ``T``, repeated (at most 5 times)
     while it does not lose any. Returns ``(T, inlier_mask)``."""
     mask = inlier_mask(T, src, dst, threshold)

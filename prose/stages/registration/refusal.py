@@ -34,8 +34,9 @@ def select_winner(hypotheses: Sequence[Hypothesis], conf: RegistrationConfig) ->
     return max(candidates, key=lambda i: (hypotheses[i].score, hypotheses[i].n_support))
 
 
-def ambiguity(winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.ndarray,
-              conf: RegistrationConfig) -> str | None:
+def ambiguity(
+    winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.ndarray, conf: RegistrationConfig
+) -> str | None:
     """Why the winner cannot be trusted, or None (always None when ``min_margin`` is None).
 
     A shapeless or symmetric scene lets several different transforms score about the same; the
@@ -52,14 +53,18 @@ def ambiguity(winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.n
         if h is winner:
             continue
         angle = rotation_error_deg(h.transform[:3, :3], winner.transform[:3, :3])
-        moved = np.linalg.norm(transform_points(h.transform, centre[None]) - transform_points(winner.transform, centre[None]))
+        moved = np.linalg.norm(
+            transform_points(h.transform, centre[None]) - transform_points(winner.transform, centre[None])
+        )
         if (angle >= 10.0 or moved >= 1.0) and (rival is None or h.score > rival.score):
             rival = h
     if rival is None or winner.score >= conf.min_margin * rival.score:
         return None
-    return (f"ambiguous: the best hypothesis (score {winner.score:.3f}, pair {winner.reference_node}-{winner.source_node}) "
-            f"is within {conf.min_margin:g}x of a disagreeing one (score {rival.score:.3f}, pair "
-            f"{rival.reference_node}-{rival.source_node}); the scene does not tell them apart")
+    return (
+        f"ambiguous: the best hypothesis (score {winner.score:.3f}, pair {winner.reference_node}-{winner.source_node}) "
+        f"is within {conf.min_margin:g}x of a disagreeing one (score {rival.score:.3f}, pair "
+        f"{rival.reference_node}-{rival.source_node}); the scene does not tell them apart"
+    )
 
 
 def why_fallback(pairs: list, hypotheses: list[Hypothesis], skipped: list, conf: RegistrationConfig) -> str:
@@ -70,7 +75,11 @@ def why_fallback(pairs: list, hypotheses: list[Hypothesis], skipped: list, conf:
         more = ", ..." if len(skipped) > 1 else ""
         return f"none of the {len(pairs)} matched pairs made a hypothesis ({skipped[0][1]}{more})"
     best = max(hypotheses, key=lambda h: h.score)
-    floor = f"min_score {conf.min_score:g}" if best.score < conf.min_score else f"fallback_below_score {conf.fallback_below_score:g}"
+    floor = (
+        f"min_score {conf.min_score:g}"
+        if best.score < conf.min_score
+        else f"fallback_below_score {conf.fallback_below_score:g}"
+    )
     return (
         f"no pair hypothesis reached {floor} (best {best.score:.3f} from pair "
         f"({best.reference_node}, {best.source_node}) of {len(hypotheses)} hypotheses)"
@@ -80,6 +89,14 @@ def why_fallback(pairs: list, hypotheses: list[Hypothesis], skipped: list, conf:
 def invalid(reason: str, score: float, hypotheses: list[Hypothesis], skipped: list) -> Registration:
     """The refused result: identity, ``valid`` False, ``reason`` says why."""
     return Registration(
-        transform=np.eye(4), scale=1.0, valid=False, reason=reason, method="none", winner=None,
-        score=score, hypotheses=hypotheses, supporting_pairs=[], skipped=skipped,
+        transform=np.eye(4),
+        scale=1.0,
+        valid=False,
+        reason=reason,
+        method="none",
+        winner=None,
+        score=score,
+        hypotheses=hypotheses,
+        supporting_pairs=[],
+        skipped=skipped,
     )

@@ -102,8 +102,15 @@ def _check_pairs(pairs, reference: SceneGraph, source: SceneGraph) -> list[tuple
     return out
 
 
-def _register_similarity(reference: SceneGraph, source: SceneGraph, ref_cloud: np.ndarray, src_cloud: np.ndarray,
-                         pairs: list[tuple[int, int]], conf: RegistrationConfig, clock: PhaseClock) -> Registration:
+def _register_similarity(
+    reference: SceneGraph,
+    source: SceneGraph,
+    ref_cloud: np.ndarray,
+    src_cloud: np.ndarray,
+    pairs: list[tuple[int, int]],
+    conf: RegistrationConfig,
+    clock: PhaseClock,
+) -> Registration:
     """Sim(3): the rigid search on the source rescaled by a coarse scale, the winner refined with
     scale. Candidates (:func:`scale_candidates`) are tried in order until a strong one (at
     least 3 pairs, 3 agreeing ratios) registers validly; otherwise the valid result with the
@@ -113,12 +120,22 @@ def _register_similarity(reference: SceneGraph, source: SceneGraph, ref_cloud: n
     best: Registration | None = None
     tried = []
     for s0, info in candidates:
-        result, scorer = _register_rigid(reference, scale_graph(source, s0), ref_cloud, src_cloud * s0, pairs, conf, clock)
+        result, scorer = _register_rigid(
+            reference, scale_graph(source, s0), ref_cloud, src_cloud * s0, pairs, conf, clock
+        )
         with clock("scale"):
             finish_similarity(result, s0, info, scorer, ref_cloud, src_cloud * s0, conf)
         sym = result.scale_info["symmetric_score"]
-        tried.append({"from": info["from"], "initial": s0, "valid": result.valid, "score": float(result.score),
-                      "symmetric_score": sym, "scale": float(result.scale)})
+        tried.append(
+            {
+                "from": info["from"],
+                "initial": s0,
+                "valid": result.valid,
+                "score": float(result.score),
+                "symmetric_score": sym,
+                "scale": float(result.scale),
+            }
+        )
         if best is None or (result.valid and (not best.valid or sym > best.scale_info["symmetric_score"])):
             best = result
         if result.valid and info["strong"]:
@@ -127,9 +144,15 @@ def _register_similarity(reference: SceneGraph, source: SceneGraph, ref_cloud: n
     return best
 
 
-def _register_rigid(reference: SceneGraph, source: SceneGraph, ref_cloud: np.ndarray, src_cloud: np.ndarray,
-                    pairs: list[tuple[int, int]], conf: RegistrationConfig,
-                    clock: PhaseClock) -> tuple[Registration, VoteScorer]:
+def _register_rigid(
+    reference: SceneGraph,
+    source: SceneGraph,
+    ref_cloud: np.ndarray,
+    src_cloud: np.ndarray,
+    pairs: list[tuple[int, int]],
+    conf: RegistrationConfig,
+    clock: PhaseClock,
+) -> tuple[Registration, VoteScorer]:
     """The rigid search (hypotheses, vote, fallback, refinement) on clouds of one scale, and its
     scorer."""
     with clock("vote"):
@@ -149,14 +172,33 @@ def _register_rigid(reference: SceneGraph, source: SceneGraph, ref_cloud: np.nda
     if best is None or hypotheses[best].score < conf.fallback_below_score:
         # No pair, or only weak ones: the full-cloud fallback competes (all pairs may be wrong).
         with clock("fallback"):
-            fallback = register_fallback(reference, source, ref_cloud, src_cloud, scorer, support, hypotheses, skipped,
-                                         icp, conf)
+            fallback = register_fallback(
+                reference, source, ref_cloud, src_cloud, scorer, support, hypotheses, skipped, icp, conf
+            )
         if best is None or (fallback.valid and fallback.score > hypotheses[best].score):
             return fallback, scorer
     winner = hypotheses[best]
     ambiguous = ambiguity(winner, hypotheses, src_cloud.mean(axis=0), conf)
     if ambiguous:
         return invalid(ambiguous, winner.score, hypotheses, skipped), scorer
+    return _winner_result(search, best, pairs, reference, source, support, scorer, icp, conf, clock), scorer
+
+
+def _winner_result(
+    search: HypothesisSearch,
+    best: int,
+    pairs: list[tuple[int, int]],
+    reference: SceneGraph,
+    source: SceneGraph,
+    support: Support,
+    scorer: VoteScorer,
+    icp: PointToPlaneICP | None,
+    conf: RegistrationConfig,
+    clock: PhaseClock,
+) -> Registration:
+    """The registration of the winning pair hypothesis: refined (refit or whole-cloud ICP) and
+    with the pairs that support the final transform."""
+    hypotheses, winner = search.hypotheses, search.hypotheses[best]
     T, score, refined = winner.transform, winner.score, False
     # ICP on the whole clouds supersedes the refit on pair correspondences, which (scored by a
     # 5 cm inlier ratio) can trade a centimetre-accurate winner for a slightly worse fit.
@@ -168,14 +210,24 @@ def _register_rigid(reference: SceneGraph, source: SceneGraph, ref_cloud: np.nda
     with clock("support"):
         supporting_final = supporting_pairs(T, pairs, reference, source, conf)
     return Registration(
-        transform=T, scale=1.0, valid=True, reason=None, method="pairs",
-        winner=(winner.reference_node, winner.source_node), score=score, hypotheses=hypotheses,
-        supporting_pairs=supporting_final, refined=refined, skipped=skipped, icp=polished,
-    ), scorer
+        transform=T,
+        scale=1.0,
+        valid=True,
+        reason=None,
+        method="pairs",
+        winner=(winner.reference_node, winner.source_node),
+        score=score,
+        hypotheses=hypotheses,
+        supporting_pairs=supporting_final,
+        refined=refined,
+        skipped=search.skipped,
+        icp=polished,
+    )
 
 
-def _refine(search: HypothesisSearch, best: int, support: Support, scorer: VoteScorer,
-            conf: RegistrationConfig) -> tuple[np.ndarray, float, bool]:
+def _refine(
+    search: HypothesisSearch, best: int, support: Support, scorer: VoteScorer, conf: RegistrationConfig
+) -> tuple[np.ndarray, float, bool]:
     """Refit the winner ``search.candidates[best]`` on the correspondences of the pairs it aligns
     that agree with it (within the RANSAC threshold under the winner's T); keep the refit only
     when it does not score lower. Returns ``(T, score, refined)``."""
@@ -183,8 +235,11 @@ def _refine(search: HypothesisSearch, best: int, support: Support, scorer: VoteS
     # The winner's own correspondences always take part (a partial view can move its centroid
     # past the support distance), then those of every pair it aligns.
     supporting = support(winner.transform)
-    evidence = [c.evidence for i, c in enumerate(search.candidates)
-                if i == best or (c.hypothesis.reference_node, c.hypothesis.source_node) in supporting]
+    evidence = [
+        c.evidence
+        for i, c in enumerate(search.candidates)
+        if i == best or (c.hypothesis.reference_node, c.hypothesis.source_node) in supporting
+    ]
     src = np.concatenate([e.src for e in evidence]) if evidence else np.zeros((0, 3))
     dst = np.concatenate([e.dst for e in evidence]) if evidence else np.zeros((0, 3))
     best_T, best_score, refined = winner.transform, winner.score, False

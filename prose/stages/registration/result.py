@@ -61,12 +61,19 @@ class Hypothesis:
         }
 
     @classmethod
-    def from_json(cls, doc: dict) -> "Hypothesis":
-        return cls(reference_node=doc["reference_node"], source_node=doc["source_node"],
-                   n_correspondences=int(doc["n_correspondences"]), n_inliers=int(doc["n_inliers"]),
-                   score=float(doc["score"]), transform=np.asarray(doc["transform"], float),
-                   n_support=int(doc["n_support"]), kind=doc["kind"], score_before_icp=doc["score_before_icp"],
-                   scores=dict(doc["scores"]))
+    def from_json(cls, doc: dict) -> Hypothesis:
+        return cls(
+            reference_node=doc["reference_node"],
+            source_node=doc["source_node"],
+            n_correspondences=int(doc["n_correspondences"]),
+            n_inliers=int(doc["n_inliers"]),
+            score=float(doc["score"]),
+            transform=np.asarray(doc["transform"], float),
+            n_support=int(doc["n_support"]),
+            kind=doc["kind"],
+            score_before_icp=doc["score_before_icp"],
+            scores=dict(doc["scores"]),
+        )
 
 
 @dataclass
@@ -125,22 +132,30 @@ class Registration:
         }
 
     @classmethod
-    def from_json(cls, doc: dict) -> "Registration":
+    def from_json(cls, doc: dict) -> Registration:
         """The inverse of :meth:`to_json`."""
         return cls(
-            transform=np.asarray(doc["transform"], float), scale=float(doc["scale"]), valid=bool(doc["valid"]),
-            reason=doc["reason"], method=doc["method"],
+            transform=np.asarray(doc["transform"], float),
+            scale=float(doc["scale"]),
+            valid=bool(doc["valid"]),
+            reason=doc["reason"],
+            method=doc["method"],
             winner=None if doc["winner"] is None else (int(doc["winner"][0]), int(doc["winner"][1])),
-            score=float(doc["score"]), hypotheses=[Hypothesis.from_json(h) for h in doc["hypotheses"]],
-            supporting_pairs=[(int(a), int(b)) for a, b in doc["supporting_pairs"]], refined=bool(doc["refined"]),
+            score=float(doc["score"]),
+            hypotheses=[Hypothesis.from_json(h) for h in doc["hypotheses"]],
+            supporting_pairs=[(int(a), int(b)) for a, b in doc["supporting_pairs"]],
+            refined=bool(doc["refined"]),
             skipped=[((int(s["pair"][0]), int(s["pair"][1])), s["why"]) for s in doc["skipped"]],
-            icp=bool(doc["icp"]), scale_estimated=bool(doc["scale_estimated"]), scale_info=doc["scale_info"],
-            timings_s=dict(doc["timings_s"]))
+            icp=bool(doc["icp"]),
+            scale_estimated=bool(doc["scale_estimated"]),
+            scale_info=doc["scale_info"],
+            timings_s=dict(doc["timings_s"]),
+        )
 
     def save(self, directory: str | Path) -> None:
         """``registration.json`` in ``directory``."""
         write_json(Path(directory) / ARTIFACT, self.to_json())
 
     @classmethod
-    def load(cls, directory: str | Path) -> "Registration":
+    def load(cls, directory: str | Path) -> Registration:
         return cls.from_json(json.loads((Path(directory) / ARTIFACT).read_text()))

@@ -40,8 +40,13 @@ def robust_log_mode(values: np.ndarray, window: float) -> tuple[float, int]:
     return float(np.median(v[i : i + counts[i]])), int(counts[i])
 
 
-def estimate_scale(reference: SceneGraph, source: SceneGraph, pairs: Sequence[tuple[int, int]],
-                   reference_cloud: np.ndarray, source_cloud: np.ndarray) -> tuple[float, dict]:
+def estimate_scale(
+    reference: SceneGraph,
+    source: SceneGraph,
+    pairs: Sequence[tuple[int, int]],
+    reference_cloud: np.ndarray,
+    source_cloud: np.ndarray,
+) -> tuple[float, dict]:
     """Coarse relative scale s (reference units per source unit), before any descriptor.
 
     Pools the log-ratios reference / source of (a) the centroid distance of every two matched
@@ -71,8 +76,13 @@ def estimate_scale(reference: SceneGraph, source: SceneGraph, pairs: Sequence[tu
     pool = pool[np.isfinite(pool)]
     if len(pool) >= 3:
         log_s, agree = robust_log_mode(pool, SCALE_LOG_WINDOW)
-        return float(np.exp(log_s)), {"initial": float(np.exp(log_s)), "from": "pairs", "n_ratios": int(len(pool)),
-                                      "n_agreeing": agree, "strong": bool(len(pairs) >= 3 and agree >= 3)}
+        return float(np.exp(log_s)), {
+            "initial": float(np.exp(log_s)),
+            "from": "pairs",
+            "n_ratios": int(len(pool)),
+            "n_agreeing": agree,
+            "strong": bool(len(pairs) >= 3 and agree >= 3),
+        }
     rms = [np.sqrt(((c - c.mean(axis=0)) ** 2).sum(axis=1).mean()) for c in (reference_cloud, source_cloud)]
     s = float(rms[0] / rms[1]) if rms[1] > 0 else 1.0
     return s, {"initial": s, "from": "clouds", "n_ratios": int(len(pool)), "n_agreeing": 0, "strong": False}
@@ -85,8 +95,13 @@ def vertical_extent(cloud: np.ndarray, up: np.ndarray) -> float:
     return float(np.percentile(h, 98) - np.percentile(h, 2)) if len(h) else 0.0
 
 
-def scale_candidates(reference: SceneGraph, source: SceneGraph, pairs: Sequence[tuple[int, int]],
-                     reference_cloud: np.ndarray, source_cloud: np.ndarray) -> list[tuple[float, dict]]:
+def scale_candidates(
+    reference: SceneGraph,
+    source: SceneGraph,
+    pairs: Sequence[tuple[int, int]],
+    reference_cloud: np.ndarray,
+    source_cloud: np.ndarray,
+) -> list[tuple[float, dict]]:
     """Distinct coarse scales to try, best first: :func:`estimate_scale` (the matched pairs, or
     the clouds' spreads without them), then the ratio of the clouds' vertical extents along
     each capture's up (independent of the pairs, which may all be wrong). A candidate within
@@ -103,16 +118,28 @@ def scale_candidates(reference: SceneGraph, source: SceneGraph, pairs: Sequence[
 def scale_graph(graph: SceneGraph, s: float) -> SceneGraph:
     """A copy of ``graph`` with every length multiplied by ``s`` (points, centroids, boxes,
     heights, edge distances); ids, labels and colours unchanged."""
-    nodes = [replace(n, centroid=np.asarray(n.centroid, np.float64) * s, height=n.height * s,
-                     obb=type(n.obb)(np.asarray(n.obb.center) * s, n.obb.rotation, np.asarray(n.obb.extent) * s))
-             for n in graph.nodes]
+    nodes = [
+        replace(
+            n,
+            centroid=np.asarray(n.centroid, np.float64) * s,
+            height=n.height * s,
+            obb=type(n.obb)(np.asarray(n.obb.center) * s, n.obb.rotation, np.asarray(n.obb.extent) * s),
+        )
+        for n in graph.nodes
+    ]
     edges = [replace(e, distance=e.distance * s) for e in graph.edges]
-    return replace(graph, nodes=nodes, edges=edges, floor_height=graph.floor_height * s,
-                   points=(np.asarray(graph.points, np.float64) * s).astype(np.float32))
+    return replace(
+        graph,
+        nodes=nodes,
+        edges=edges,
+        floor_height=graph.floor_height * s,
+        points=(np.asarray(graph.points, np.float64) * s).astype(np.float32),
+    )
 
 
-def scaled_icp(T: np.ndarray, source: np.ndarray, reference: np.ndarray, tree: cKDTree,
-               distances: Sequence[float], iterations: int) -> np.ndarray:
+def scaled_icp(
+    T: np.ndarray, source: np.ndarray, reference: np.ndarray, tree: cKDTree, distances: Sequence[float], iterations: int
+) -> np.ndarray:
     """Point-to-point ICP that also fits scale: Umeyama on the nearest-neighbour pairs closer
     than each of ``distances`` (coarse to fine), taken both ways (each source point to the
     reference and each reference point to the moved source). One-way pairs would let the scale
@@ -137,8 +164,9 @@ def scaled_icp(T: np.ndarray, source: np.ndarray, reference: np.ndarray, tree: c
     return T
 
 
-def symmetric_inlier_ratio(T: np.ndarray, source: np.ndarray, reference: np.ndarray, reference_tree: cKDTree,
-                           distance: float) -> float:
+def symmetric_inlier_ratio(
+    T: np.ndarray, source: np.ndarray, reference: np.ndarray, reference_tree: cKDTree, distance: float
+) -> float:
     """Geometric mean of the two inlier ratios of a similarity ``T``: source points near the
     reference and reference points near the moved source. Unlike the one-way ratio it does not
     reward a shrunken source, so it can compare results at different scales.
@@ -151,8 +179,15 @@ def symmetric_inlier_ratio(T: np.ndarray, source: np.ndarray, reference: np.ndar
     return float(np.sqrt(forward * backward))
 
 
-def finish_similarity(result: Registration, s0: float, info: dict, scorer: VoteScorer,
-                      ref_cloud: np.ndarray, scaled_src_cloud: np.ndarray, conf: RegistrationConfig) -> None:
+def finish_similarity(
+    result: Registration,
+    s0: float,
+    info: dict,
+    scorer: VoteScorer,
+    ref_cloud: np.ndarray,
+    scaled_src_cloud: np.ndarray,
+    conf: RegistrationConfig,
+) -> None:
     """Turn the rigid result on the source rescaled by ``s0`` into a similarity, in place.
 
     The result is refined by :func:`scaled_icp` on the whole clouds (``icp_voxel_m``), which

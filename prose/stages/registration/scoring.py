@@ -28,9 +28,7 @@ def inlier_ratio(T: np.ndarray, source_cloud: np.ndarray, reference_tree: cKDTre
     src = np.asarray(source_cloud, np.float64)
     if len(src) == 0 or reference_tree.n == 0:
         return 0.0
-    dist, _ = reference_tree.query(
-        transform_points(T, src), k=1, distance_upper_bound=np.nextafter(distance, np.inf)
-    )
+    dist, _ = reference_tree.query(transform_points(T, src), k=1, distance_upper_bound=np.nextafter(distance, np.inf))
     return float(np.count_nonzero(dist <= distance)) / len(src)
 
 
@@ -91,8 +89,14 @@ class VoteScorer:
         h.score = self.combine(h.scores)
 
 
-def voting_scorer(reference: SceneGraph, source: SceneGraph, ref_cloud: np.ndarray, src_cloud: np.ndarray,
-                  conf: RegistrationConfig, clock: PhaseClock) -> VoteScorer:
+def voting_scorer(
+    reference: SceneGraph,
+    source: SceneGraph,
+    ref_cloud: np.ndarray,
+    src_cloud: np.ndarray,
+    conf: RegistrationConfig,
+    clock: PhaseClock,
+) -> VoteScorer:
     """The scorer that votes between hypotheses (``conf.vote_on``).
 
     "cloud" is method.md's inlier ratio of the whole source cloud. It is fooled by symmetric
@@ -106,16 +110,21 @@ def voting_scorer(reference: SceneGraph, source: SceneGraph, ref_cloud: np.ndarr
     cloud = CloudScorer(ref_cloud, src_cloud, conf)
     if conf.vote_on == "cloud" or not len(reference.points) or not len(source.points):
         return VoteScorer({"cloud": cloud}, clock)
-    objects = CloudScorer(as_points(reference.points, "reference node points"),
-                          as_points(source.points, "source node points"), conf)
-    return VoteScorer({"objects": objects} if conf.vote_on == "objects" else {"objects": objects, "cloud": cloud}, clock)
+    objects = CloudScorer(
+        as_points(reference.points, "reference node points"), as_points(source.points, "source node points"), conf
+    )
+    return VoteScorer(
+        {"objects": objects} if conf.vote_on == "objects" else {"objects": objects, "cloud": cloud}, clock
+    )
 
 
 class Support:
     """Which matched pairs a transform aligns: centroids within ``support_distance_m`` (the
     vote's tie-break, the early exit, the refinement). pairs: (reference node, source node)."""
 
-    def __init__(self, pairs: list[tuple[int, int]], reference: SceneGraph, source: SceneGraph, conf: RegistrationConfig):
+    def __init__(
+        self, pairs: list[tuple[int, int]], reference: SceneGraph, source: SceneGraph, conf: RegistrationConfig
+    ):
         self.pairs = pairs
         self.ref = node_centroids(reference, [a for a, _ in pairs])
         self.src = node_centroids(source, [b for _, b in pairs])
@@ -125,8 +134,14 @@ class Support:
         return [p for p, ok in zip(self.pairs, aligned_pairs(T, self.ref, self.src, self.distance)) if ok]
 
 
-def supporting_pairs(T: np.ndarray, pairs: Sequence[tuple[int, int]], reference: SceneGraph, source: SceneGraph,
-                     conf: RegistrationConfig, min_overlap: float = 0.3) -> list[tuple[int, int]]:
+def supporting_pairs(
+    T: np.ndarray,
+    pairs: Sequence[tuple[int, int]],
+    reference: SceneGraph,
+    source: SceneGraph,
+    conf: RegistrationConfig,
+    min_overlap: float = 0.3,
+) -> list[tuple[int, int]]:
     """The matched pairs that ``T`` lays onto each other: centroids within
     ``support_distance_m``, or at least ``min_overlap`` of either instance's points within
     ``score_distance_m`` of the other (each capture may have seen only part of the object,
@@ -140,8 +155,10 @@ def supporting_pairs(T: np.ndarray, pairs: Sequence[tuple[int, int]], reference:
         if np.linalg.norm(moved.mean(axis=0) - ref_pts.mean(axis=0)) <= conf.support_distance_m:
             out.append((a, b))  # close centroids: the overlap (two KD-trees) need not be measured
             continue
-        overlap = max(inlier_ratio(np.eye(4), moved, cKDTree(ref_pts), conf.score_distance_m),
-                      inlier_ratio(np.eye(4), ref_pts, cKDTree(moved), conf.score_distance_m))
+        overlap = max(
+            inlier_ratio(np.eye(4), moved, cKDTree(ref_pts), conf.score_distance_m),
+            inlier_ratio(np.eye(4), ref_pts, cKDTree(moved), conf.score_distance_m),
+        )
         if overlap >= min_overlap:
             out.append((a, b))
     return out

@@ -1,0 +1,126 @@
+"""Typed configuration of every stage.
+
+Each stage has one pydantic model; :class:`PipelineConfig` nests them. Unknown keys are
+rejected (a typo in an option must not silently fall back to a default). Presets are named
+partial overrides merged onto the defaults (see :data:`PRESETS`).
+
+The defaults take the numbers of ``shared/docs/method.md`` where it gives them (fusion voxels
+and thresholds, RANSAC iterations, inlier distance and seed, ...), but they are not method.md
+throughout: the backends default to the CPU stand-ins (the paper's models are the
+``foundation`` preset), and registration departs from method.md §6 in several settings, each
+marked "project choice" in its field's description (README, "Registration": default vs §6 vs
+why). The ``method-registration`` preset is §6 as written; ``paper`` is the foundation chain
+with it.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from prose.config.base import ConfigError, ConfigModel, deep_merge, validate
+from prose.config.capture import CaptureConfig
+from prose.config.geometry import GeometryConfig
+from prose.config.matcher import MatcherConfig
+from prose.config.registration import RegistrationConfig
+from prose.config.segmentation import FusionConfig, SegmentationConfig
+from prose.config.vlm import ListingConfig, VLMConfig
+
+
+class PipelineConfig(ConfigModel):
+    """The whole chain; one section per stage."""
+
+    capture: CaptureConfig = CaptureConfig()
+    geometry: GeometryConfig = GeometryConfig()
+    segmentation: SegmentationConfig = SegmentationConfig()
+    fusion: FusionConfig = FusionConfig()
+    matcher: MatcherConfig = MatcherConfig()
+    registration: RegistrationConfig = RegistrationConfig()
+    vlm: VLMConfig = VLMConfig()
+    listing: ListingConfig = ListingConfig()
+
+
+#: The foundation-model chain of method.md on a GPU worker with a VLM server: VGGT geometry
+#: (skipped for captures that carry depth), VLM object listing, SAM 3 prompted by the listed
+#: names, VLM correspondence (bins, Set-of-Marks, verification).
+_FOUNDATION: dict[str, Any] = {
+    "geometry": {"backend": "vggt"},
+    "listing": {"backend": "vlm"},
+    "segmentation": {"backend": "sam3"},
+    "matcher": {"backend": "vlm"},
+}
+
+
+#: Registration as method.md §6 writes it: FPFH pair hypotheses (mutual NN, RANSAC with 10 000
+#: fixed iterations, 3 cm, seed 42: no adaptive stopping, no early exit), each scored by the inlier ratio of
+#: the whole source cloud, highest wins; no gravity hypotheses, no ICP, no refit of the winner,
+#: no ambiguity refusal; the full-cloud fallback only when no hypothesis is usable (min_score
+#: 0.08 rejects only "all scores tiny", for which §6 gives no number). Kept from the defaults,
+#: where §6 fixes nothing: the voxels and distances, the descriptor / voting / fallback point
+#: caps, the tie-break by supporting pairs, and Sim(3) for non-metric captures (method.md §1).
+_METHOD_REGISTRATION: dict[str, Any] = {
+    "registration": {
+        "ransac_confidence": 1.0,
+        "early_exit_score": None,
+        "vote_on": "cloud",
+        "gravity_hypotheses": False,
+        "icp": False,
+        "refine": False,
+        "min_margin": None,
+        "fallback_below_score": 0.0,
+        "min_score": 0.08,
+    }
+}
+
+
+#: Named partial configurations, merged onto the defaults.
+PRESETS: dict[str, dict[str, Any]] = {
+    "cpu": {},
+    "provided-masks": {"segmentation": {"backend": "provided"}},
+    # RGB-only captures on a GPU worker (README, "GPU worker: RGB-only captures").
+    "rgb-vggt": {"geometry": {"backend": "vggt"}},
+    "rgb-mapanything": {"geometry": {"backend": "mapanything"}},
+    "foundation": _FOUNDATION,
+    # The VLM correspondence stage answered by the simulated VLM from ground truth (synthetic
+    # bundles with masks/): measures the stage without a GPU.
+    "simulated-vlm": {"matcher": {"backend": "simulated"}},
+    "method-registration": _METHOD_REGISTRATION,
+    # The paper's configuration where it differs from the defaults: the foundation chain with
+    # registration as method.md §6 writes it. The descriptor stays FPFH (the only one here).
+    "paper": deep_merge(_FOUNDATION, _METHOD_REGISTRATION),
+}
+
+
+def build_config(overrides: dict[str, Any] | None = None, preset: str | None = None) -> PipelineConfig:
+    """Defaults, then ``preset``, then ``overrides``; raises :class:`ConfigError` with the bad field."""
+    data: dict[str, Any] = {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
+        data = deep_merge(data, PRESETS[preset])
+    return validate(PipelineConfig, deep_merge(data, overrides or {}), "configuration")
+
+
+def with_overrides(conf: PipelineConfig, overrides: dict[str, Any]) -> PipelineConfig:
+    """``conf`` with a partial configuration merged on (ConfigError naming a bad field)."""
+    return validate(PipelineConfig, deep_merge(conf.model_dump(mode="json"), overrides), "configuration")
+
+
+def load_config(path: str | Path | None, preset: str | None = None) -> PipelineConfig:
+    """Read a JSON configuration file (a partial :class:`PipelineConfig`)."""
+    if path is None:
+        return build_config(None, preset)
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: configuration file not found") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a JSON object")
+    try:
+        return build_config(data, preset)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
