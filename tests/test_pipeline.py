@@ -113,7 +113,15 @@ def test_artifacts_round_trip(pair, registered):
     fused = Fusion.load(dirs[("fusion", "reference")])
     assert seg.label_maps.shape == fused.label_maps.shape == (geo.n_frames, *geo.image_size)
     graph = fused.graph
-    assert graph.to_json() == registered["scene_graphs"]["reference"]
+    doc_graph = dict(registered["scene_graphs"]["reference"])
+    cameras = doc_graph.pop("cameras")
+    assert graph.to_json() == doc_graph
+    # Every frame's camera, in the capture's own frame: the bundle's poses (metric RGB-D).
+    assert [c["frame"] for c in cameras] == list(capture.frame_names) and registered["inputs"]["reference"][
+        "frame"
+    ] == "capture"
+    np.testing.assert_allclose([c["cam_to_world"] for c in cameras], capture.cam_to_world, atol=1e-6)
+    np.testing.assert_allclose([c["intrinsics"] for c in cameras], capture.intrinsics, atol=1e-5)
     # Canonical ids: the fused label maps use exactly the graph's node ids.
     assert set(np.unique(fused.label_maps)) - {-1} == {n.id for n in graph.nodes}
     node = graph.nodes[0]

@@ -10,13 +10,14 @@ from prose.config.base import ConfigModel
 
 
 class GeometryModelConfig(ConfigModel):
-    """Geometry model backends (``prose.models``: VGGT-1B, VGGT-Omega, MapAnything), for RGB-only captures."""
+    """Geometry model backends (``prose.models``: VGGT-1B, VGGT-Omega, MapAnything, Depth Anything 3), for
+    RGB-only captures."""
 
     weights: str | None = Field(
         None,
         description="Local checkpoint path, or hub id 'org/name' (optionally '/file' in it); None: the backend's "
         "default (vggt: facebook/VGGT-1B, vggt_omega: facebook/VGGT-Omega/vggt_omega_1b_512.pt, "
-        "mapanything: facebook/map-anything-apache).",
+        "mapanything: facebook/map-anything-apache, da3: depth-anything/DA3-BASE).",
     )
     allow_download: bool = Field(
         False,
@@ -82,10 +83,11 @@ class GeometryModelConfig(ConfigModel):
 class GeometryConfig(ConfigModel):
     """Stage 1: per-capture geometry (``prose.stages.geometry``)."""
 
-    backend: Literal["rgbd", "vggt", "vggt_omega", "mapanything"] = Field(
+    backend: Literal["rgbd", "vggt", "vggt_omega", "mapanything", "da3"] = Field(
         "rgbd",
-        description="'rgbd' back-projects the capture's own depth; 'vggt' (VGGT-1B), 'vggt_omega', 'mapanything' run a "
-        "geometry model on RGB-only captures (GPU workers, prose[gpu] + the model package).",
+        description="'rgbd' back-projects the capture's own depth; 'vggt' (VGGT-1B), 'vggt_omega', 'mapanything', "
+        "'da3' (Depth Anything 3) run a geometry model on RGB-only captures (GPU workers, prose[gpu] + the model "
+        "package).",
     )
     down_voxel_m: float = Field(
         0.02, gt=0, description="Voxel size of the downsampled cloud every later stage works on."

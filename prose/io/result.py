@@ -10,13 +10,23 @@
                   "hypotheses": [...]},
  "correspondences": [{"reference_node", "source_node", "reference_label", "source_label",
                       "score", "consistent", "selected"}],
- "scene_graphs": {"reference": SceneGraph, "source": SceneGraph},
- "inputs": {"reference": {...}, "source": {...}},
+ "scene_graphs": {"reference": SceneGraph + {"cameras": [Camera]}, "source": ...},
+ "inputs": {"reference": {"kind", "n_frames", "image_size", "metric", "frame", "capture_scale",
+                          "n_points", "n_points_downsampled", "fusion"}, "source": {...}},
  "timings_s": {"reference": {"decode", "geometry", ["listing",] "segmentation", "fusion"},
                "source": {...}, "correspondence", "registration", "total"},
  "backends": {"geometry", "segmentation", "matcher", "descriptor"}}
 ```
 Scene graphs follow ``prose.stages.scene_graph.SceneGraph.to_json``. Node ids are the fused ids.
+Each scene graph also carries ``cameras``: one ``{"frame": name, "index": i, "timestamp": s | null,
+"cam_to_world": 4x4 (OpenCV camera axes), "intrinsics": 3x3 (pixels of the decoded frame)}`` per
+frame the geometry used, in the same frame as the graph: for an RGB-only capture these are the
+geometry model's estimated poses. ``inputs.<role>.frame`` says which frame that is: ``"capture"``
+(the capture's own world frame: its depth and poses, or a model aligned to the device's poses) or
+``"model"`` (the geometry model's frame: its first camera, at the scale of the camera-height
+prior); ``inputs.<role>.metric`` whether its lengths are metres. ``transform`` maps the source's
+frame into the reference's, so with two ``"capture"`` frames it relates the devices' own world
+frames.
 The transform and the scene graphs are in the captures' own frames: where geometry rescaled a
 non-metric RGB-D bundle (``inputs.*.capture_scale`` != 1, the camera-height prior), they are
 mapped back (the registration artifact stays in the rescaled geometry frames).
@@ -76,6 +86,7 @@ def input_json(parsed: ParsedCapture) -> dict:
         "n_frames": cap.n_frames,
         "image_size": list(cap.image_size),
         "metric": bool(geo.metric),
+        "frame": geo.info.get("frame", "capture"),
         "capture_scale": geo.capture_scale,
         "n_points": int(len(geo.points)),
         "n_points_downsampled": int(len(geo.down_points)),
@@ -96,9 +107,28 @@ def to_capture_frames(
 
 
 def graph_in_capture_frame(parsed: ParsedCapture) -> dict:
-    """The capture's scene graph JSON in its own frame (lengths divided by ``capture_scale``)."""
+    """The capture's scene graph JSON in its own frame (lengths divided by ``capture_scale``),
+    with the cameras of its frames."""
     graph, f = parsed.graph, parsed.geometry.capture_scale
-    return (graph if f == 1.0 else scale_graph(graph, 1.0 / f)).to_json()
+    return {**(graph if f == 1.0 else scale_graph(graph, 1.0 / f)).to_json(), "cameras": cameras_json(parsed)}
+
+
+def cameras_json(parsed: ParsedCapture) -> list[dict]:
+    """Every frame's camera in the capture's own frame: camera-to-world (OpenCV axes) and K."""
+    geo, cap = parsed.geometry, parsed.capture
+    c2w = np.array(geo.cam_to_world, float)
+    c2w[:, :3, 3] /= geo.capture_scale
+    stamps = cap.timestamps if cap.timestamps is not None else [None] * cap.n_frames
+    return [
+        {
+            "frame": name,
+            "index": i,
+            "timestamp": None if t is None or not np.isfinite(t) else round(float(t), 6),
+            "cam_to_world": np.round(c2w[i], 8).tolist(),
+            "intrinsics": np.round(geo.intrinsics[i], 6).tolist(),
+        }
+        for i, (name, t) in enumerate(zip(cap.frame_names, stamps))
+    ]
 
 
 def cloud_in_capture_frame(parsed: ParsedCapture) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """The geometry model backends (method.md §1) by name: their specs, the start-up check, the
 adapter around a network and the released network, loaded once per process (torch and the model
-packages only then, inside :func:`prose.models.vggt.load_network` /
-:func:`prose.models.mapanything.load_network`)."""
+packages only then, inside the adapters' ``load_network``: :mod:`prose.models.vggt`,
+:mod:`prose.models.mapanything`, :mod:`prose.models.da3`)."""
 
 from __future__ import annotations
 
@@ -9,14 +9,15 @@ import importlib.util
 from functools import lru_cache
 
 from prose.config import ConfigError, GeometryConfig, GeometryModelConfig
-from prose.models import mapanything, vggt
+from prose.models import da3, mapanything, vggt
 from prose.models.base import ModelSpec, torch_device
+from prose.models.da3 import DA3, DA3Adapter
 from prose.models.mapanything import MAPANYTHING, MapAnythingAdapter
 from prose.models.reconstruction import window_size
 from prose.models.vggt import VGGT_1B, VGGT_OMEGA, VGGTAdapter
 from prose.models.weights import check_weights
 
-SPECS: dict[str, ModelSpec] = {s.backend: s for s in (VGGT_1B, VGGT_OMEGA, MAPANYTHING)}
+SPECS: dict[str, ModelSpec] = {s.backend: s for s in (VGGT_1B, VGGT_OMEGA, MAPANYTHING, DA3)}
 
 
 def spec_for(backend: str) -> ModelSpec:
@@ -53,6 +54,8 @@ def make_adapter(backend: str, network, mconf: GeometryModelConfig):
     spec = spec_for(backend)
     if spec is MAPANYTHING:
         return MapAnythingAdapter(network, mconf.resize_mode, mconf.input_size)
+    if spec is DA3:
+        return DA3Adapter(network, mconf.resize_mode, mconf.input_size)
     return VGGTAdapter(network, spec, mconf.resize_mode, mconf.input_size)
 
 
@@ -69,4 +72,6 @@ def _cached_network(backend: str, weights: str, device: str, precision: str, all
     ref = check_weights(weights, allow_download)
     if backend == "mapanything":
         return mapanything.load_network(ref, device, precision, allow_download)
+    if backend == "da3":
+        return da3.load_network(ref, device, precision, allow_download)
     return vggt.load_network(spec_for(backend), ref, device, precision, allow_download)

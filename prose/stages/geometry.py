@@ -196,6 +196,8 @@ def _run_model(conf: GeometryConfig, capture: Capture, network) -> Geometry:
         )  # metre limits mean nothing here
     info["weights"] = geometry_backends.weights_for(conf)
     info["licence"] = spec.licence
+    # Which world frame the points and cameras are in: the capture's own (its poses) or the model's.
+    info["frame"] = "capture" if in_capture_frame else "model"
     geo = from_depth(
         capture,
         pred.depth,
