@@ -60,7 +60,7 @@ def test_foundation_preset_is_refused_at_start_on_a_machine_without_gpu_or_weigh
 
     conf = build_config(preset="foundation")
     assert (conf.geometry.backend, conf.listing.backend, conf.segmentation.backend, conf.matcher.backend) == (
-        "vggt",
+        "da3",
         "vlm",
         "sam3",
         "vlm",
@@ -111,14 +111,21 @@ def test_method_registration_preset_is_method_md_section_6():
 def test_paper_preset_is_the_foundation_chain_with_method_registration():
     paper, foundation = build_config(preset="paper"), build_config(preset="foundation")
     assert paper.registration == build_config(preset="method-registration").registration
-    assert paper.model_dump(exclude={"registration"}) == foundation.model_dump(exclude={"registration"})
+    assert paper.model_dump(exclude={"registration", "geometry"}) == foundation.model_dump(
+        exclude={"registration", "geometry"}
+    )
+    assert foundation.geometry.backend == "da3"  # the project's choice (prose/config/pipeline.py says why)
     assert (paper.geometry.backend, paper.listing.backend, paper.segmentation.backend, paper.matcher.backend) == (
         "vggt",
         "vlm",
         "sam3",
         "vlm",
     )
-    assert PRESETS["paper"] == {**PRESETS["foundation"], **PRESETS["method-registration"]}  # disjoint sections
+    assert PRESETS["paper"] == {
+        **PRESETS["foundation"],
+        "geometry": {"backend": "vggt"},
+        **PRESETS["method-registration"],
+    }
 
 
 def test_min_margin_accepts_none_but_not_below_one():

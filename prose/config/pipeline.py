@@ -9,8 +9,8 @@ and thresholds, RANSAC iterations, inlier distance and seed, ...), but they are 
 throughout: the backends default to the CPU stand-ins (the paper's models are the
 ``foundation`` preset), and registration departs from method.md §6 in several settings, each
 marked "project choice" in its field's description (README, "Registration": default vs §6 vs
-why). The ``method-registration`` preset is §6 as written; ``paper`` is the foundation chain
-with it.
+why). The ``method-registration`` preset is §6 as written; ``paper`` is the paper's chain (VGGT-1B
+geometry) with it; ``foundation`` is the project's foundation-model chain (DA3 geometry).
 """
 
 from __future__ import annotations
@@ -41,15 +41,22 @@ class PipelineConfig(ConfigModel):
     listing: ListingConfig = ListingConfig()
 
 
-#: The foundation-model chain of method.md on a GPU worker with a VLM server: VGGT geometry
-#: (skipped for captures that carry depth), VLM object listing, SAM 3 prompted by the listed
-#: names, VLM correspondence (bins, Set-of-Marks, verification).
-_FOUNDATION: dict[str, Any] = {
-    "geometry": {"backend": "vggt"},
+#: The foundation-model stages of method.md after geometry, on a GPU worker with a VLM server: VLM
+#: object listing, SAM 3 prompted by the listed names, VLM correspondence (bins, Set-of-Marks,
+#: verification).
+_FOUNDATION_STAGES: dict[str, Any] = {
     "listing": {"backend": "vlm"},
     "segmentation": {"backend": "sam3"},
     "matcher": {"backend": "vlm"},
 }
+
+#: The project's foundation chain: geometry by Depth Anything 3 (DA3-Base), a VGGT-family
+#: multi-view model (method.md §1 names VGGT, VGGT-Omega and MapAnything) chosen for deployment:
+#: its weights are Apache-2.0 where VGGT-1B's are non-commercial, and it installs from PyPI where
+#: VGGT installs from git. Its authors report better multi-view depth and pose than VGGT (not
+#: measured here: no weights can be downloaded on the development machines). Skipped for
+#: captures that carry depth.
+_FOUNDATION: dict[str, Any] = deep_merge(_FOUNDATION_STAGES, {"geometry": {"backend": "da3"}})
 
 
 #: Registration as method.md §6 writes it: FPFH pair hypotheses (mutual NN, RANSAC with 10 000
@@ -86,9 +93,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # bundles with masks/): measures the stage without a GPU.
     "simulated-vlm": {"matcher": {"backend": "simulated"}},
     "method-registration": _METHOD_REGISTRATION,
-    # The paper's configuration where it differs from the defaults: the foundation chain with
-    # registration as method.md §6 writes it. The descriptor stays FPFH (the only one here).
-    "paper": deep_merge(_FOUNDATION, _METHOD_REGISTRATION),
+    # The paper's configuration where it differs from the defaults: VGGT-1B geometry, the
+    # foundation stages, and registration as method.md §6 writes it. The descriptor stays FPFH
+    # (the only one here).
+    "paper": deep_merge(deep_merge(_FOUNDATION_STAGES, {"geometry": {"backend": "vggt"}}), _METHOD_REGISTRATION),
 }
 
 
