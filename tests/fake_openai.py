@@ -22,7 +22,9 @@ A script returns one of:
 - a ``str``: HTTP 200 with a chat-completion body whose message content is that text;
 - a ``dict``: HTTP 200 with that JSON body, verbatim;
 - a :class:`Reply`: full control (status, text or JSON or raw bytes, headers, delay before the
-  answer, a body cut short on the wire).
+  answer, a body cut short on the wire), and the shapes real servers answer with: a
+  ``finish_reason`` such as ``"length"``, a ``refusal``, ``reasoning`` text beside a null content
+  (as ``reasoning_content``, vLLM / SGLang, or ``reasoning``: ``reasoning_field``).
 
 ``script`` may also be a list: the i-th request gets the i-th entry (the last entry repeats).
 A script that raises answers HTTP 500 with the exception text (and the test sees it in
@@ -63,6 +65,8 @@ class Reply:
     malformed body), ``json`` (any JSON-able value, sent verbatim), ``text`` (wrapped into a
     chat-completion body with ``usage`` and ``finish_reason``); with none set, a 200 answers an
     empty message and an error status answers an OpenAI-style error object naming ``error``.
+    ``refusal``: the message's refusal text (content null unless ``text`` is set);
+    ``reasoning``: reasoning text under ``reasoning_field`` (content null unless ``text`` is set).
     ``headers``: extra response headers (e.g. ``{"Retry-After": "1"}``). ``delay_s``: answer this
     long after the request arrived (its headers were read), so reading the body and running the
     script count within it (ends early when the server stops). ``truncate``: announce the full
@@ -79,6 +83,20 @@ class Reply:
     error: str = "fake error"
     usage: dict | None = None
     finish_reason: str = "stop"
+    refusal: str | None = None
+    reasoning: str | None = None
+    reasoning_field: str = "reasoning_content"
+
+    def message(self) -> dict:
+        """The assistant message of a 200 answer built from ``text`` / ``refusal`` / ``reasoning``."""
+        spoken = self.refusal is not None or self.reasoning is not None
+        content = self.text if self.text is not None else (None if spoken else "")
+        message: dict = {"role": "assistant", "content": content}
+        if self.refusal is not None:
+            message["refusal"] = self.refusal
+        if self.reasoning is not None:
+            message[self.reasoning_field] = self.reasoning
+        return message
 
 
 @dataclass
@@ -101,16 +119,21 @@ class Received:
 Script = Callable[[Received], str | dict | Reply] | list
 
 
-def completion(text: str, model: str = "fake-model", usage: dict | None = None, finish_reason: str = "stop") -> dict:
-    """A chat-completion response body whose single choice has ``text`` as message content."""
-    usage = usage if usage is not None else {"prompt_tokens": 11, "completion_tokens": max(1, len(text) // 4)}
+def completion(
+    text: str | dict, model: str = "fake-model", usage: dict | None = None, finish_reason: str = "stop"
+) -> dict:
+    """A chat-completion response body whose single choice has ``text`` as message content (or,
+    a dict: that assistant message)."""
+    message = text if isinstance(text, dict) else {"role": "assistant", "content": text}
+    said = "".join(str(message.get(k) or "") for k in ("content", "refusal", "reasoning_content", "reasoning"))
+    usage = usage if usage is not None else {"prompt_tokens": 11, "completion_tokens": max(1, len(said) // 4)}
     usage = {**usage, "total_tokens": usage.get("prompt_tokens", 0) + usage.get("completion_tokens", 0)}
     return {
         "id": "chatcmpl-fake",
         "object": "chat.completion",
         "created": int(time.time()),
         "model": model,
-        "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": finish_reason}],
+        "choices": [{"index": 0, "message": message, "finish_reason": finish_reason}],
         "usage": usage,
     }
 
@@ -267,7 +290,7 @@ class FakeOpenAI:
             return json.dumps(reply.json).encode()
         if reply.text is not None or reply.status < 400:
             model = (req.json or {}).get("model", self.model) if isinstance(req.json, dict) else self.model
-            return json.dumps(completion(reply.text or "", model, reply.usage, reply.finish_reason)).encode()
+            return json.dumps(completion(reply.message(), model, reply.usage, reply.finish_reason)).encode()
         return json.dumps({"error": {"message": reply.error, "type": "fake_error", "code": reply.status}}).encode()
 
 

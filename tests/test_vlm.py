@@ -11,7 +11,8 @@ from PIL import Image as PILImage
 from prose.config import VLMConfig
 from prose.models.vlm import POOL_SHARD_CONNECTIONS, OpenAICompatibleVLM, make_vlm, retry_after_s
 from prose.models.vlm_parse import parse_json_answer, schema_error, strip_think
-from prose.models.vlm_types import Image, Query, VLMError
+from prose.models.vlm_types import FAILURES, Image, Query, VLMError
+from prose.models.vlm_types import Reply as VLMReply
 from tests.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 
 LIST_SCHEMA = {"type": "array", "items": {"type": "string"}}
@@ -71,7 +72,7 @@ def test_request_shape_and_reply(monkeypatch):
     assert req.headers["authorization"] == "Bearer sk-secret-123"
     assert body["model"] == "test-model"
     assert body["temperature"] == 0.0
-    assert body["chat_template_kwargs"] == {"enable_thinking": False}
+    assert "chat_template_kwargs" not in body  # not configured: hosted APIs answer 400 to it
     assert body["response_format"] == {
         "type": "json_schema",
         "json_schema": {"name": "prose_listing", "schema": LIST_SCHEMA},
@@ -88,6 +89,7 @@ def test_request_shape_and_reply(monkeypatch):
     assert np.abs(left - (200, 30, 30)).max() < 25  # the pixels survived, in order
     assert reply.value == ["chair", "table"] and reply.parse_error is None
     assert reply.model == "test-model" and reply.attempts == 1 and reply.finish_reason == "stop"
+    assert reply.failure is None and reply.record()["failure"] is None
     assert reply.usage == {"prompt_tokens": 321, "completion_tokens": 7}
     assert 0 < reply.latency_s < 5
     assert "sk-secret" not in repr(reply.record()) and "sk-secret" not in repr(make_vlm(conf))
@@ -96,7 +98,7 @@ def test_request_shape_and_reply(monkeypatch):
 def test_switches_off_no_key_no_thinking_flag(monkeypatch):
     monkeypatch.delenv("PROSE_VLM_API_KEY", raising=False)
     with FakeOpenAI() as server:
-        conf = conf_for(server.base_url, disable_thinking=False, structured_output="off", temperature=0.7)
+        conf = conf_for(server.base_url, structured_output="off", temperature=0.7)
         (reply,) = ask(conf, listing_query())
     body = server.received[0].json
     assert "authorization" not in server.received[0].headers
@@ -293,13 +295,107 @@ def test_structured_output_auto_falls_back_once():
 
 
 def test_unparseable_answer_is_a_reply_with_parse_error():
-    with FakeOpenAI(lambda req: Reply(text='["chair", "lamp", "ta', finish_reason="length")) as server:
-        (truncated, garbage) = ask(conf_for(server.base_url), listing_query(), listing_query())
-    assert truncated.value == ["chair", "lamp"] and truncated.finish_reason == "length"
     with FakeOpenAI(lambda req: "I cannot help with that.") as server:
         (garbage,) = ask(conf_for(server.base_url), listing_query())
     assert garbage.value is None and garbage.parse_error.startswith("no JSON value found")
-    assert garbage.record()["parse_error"] == garbage.parse_error
+    assert garbage.failure == "unparseable" and len(server.received) == 1
+    assert garbage.record()["parse_error"] == garbage.parse_error and garbage.record()["failure"] == "unparseable"
+
+
+def test_chat_template_kwargs_only_when_configured():
+    sent = {}
+    for setting in (None, True, False):
+        with FakeOpenAI() as server:
+            (reply,) = ask(conf_for(server.base_url, disable_thinking=setting))
+        assert reply.value == []
+        sent[setting] = server.received[0].json.get("chat_template_kwargs", "absent")
+    assert sent == {None: "absent", True: {"enable_thinking": False}, False: {"enable_thinking": True}}
+
+
+def test_length_is_asked_again_with_four_times_the_budget_then_fails():
+    def script(req):  # cut off unless the budget is large enough for the whole list
+        if req.json["max_tokens"] < 400:
+            return Reply(text='["chair", "lamp", "ta', finish_reason="length", usage={"completion_tokens": 100})
+        return Reply(text='["chair", "lamp", "table"]', usage={"prompt_tokens": 50, "completion_tokens": 9})
+
+    with FakeOpenAI(script) as server:
+        (reply,) = ask(conf_for(server.base_url), listing_query(max_tokens=100))
+    assert [r.json["max_tokens"] for r in server.received] == [100, 400]
+    assert reply.value == ["chair", "lamp", "table"] and reply.failure is None and reply.attempts == 2
+    assert reply.usage == {"prompt_tokens": 50, "completion_tokens": 109}  # both answers were paid for
+    with FakeOpenAI(script) as server:  # cut off twice: a failure, not the salvaged ["chair", "lamp"]
+        (reply,) = ask(conf_for(server.base_url, length_retry_max_tokens=300), listing_query(max_tokens=100))
+    assert [r.json["max_tokens"] for r in server.received] == [100, 300]  # 4x, capped
+    assert reply.value is None and reply.failure == "length" and reply.finish_reason == "length"
+    assert reply.parse_error == (
+        "the answer was cut off at max_tokens=300 (finish_reason 'length') (before: the answer was cut off at "
+        "max_tokens=100 (finish_reason 'length'); asked again with max_tokens=300)"
+    )
+    with FakeOpenAI(script) as server:  # already at the cap: no larger budget to ask with
+        (reply,) = ask(conf_for(server.base_url, length_retry_max_tokens=300), listing_query(max_tokens=300))
+    assert len(server.received) == 1 and reply.failure == "length"
+
+
+def test_refusal_is_a_failed_reply_with_its_text():
+    with FakeOpenAI(lambda req: Reply(refusal="I can't help with identifying these objects.")) as server:
+        (reply,) = ask(conf_for(server.base_url), listing_query())
+    assert len(server.received) == 1 and server.received[0].json["max_tokens"] == 1024
+    assert reply.value is None and reply.failure == "refusal"
+    assert reply.refusal == "I can't help with identifying these objects."
+    assert reply.parse_error == "the model refused: I can't help with identifying these objects."
+    assert reply.record()["refusal"] == reply.refusal
+    with FakeOpenAI(lambda req: Reply(text='["sofa"]', refusal="No.")) as server:  # a refusal wins over content
+        (reply,) = ask(conf_for(server.base_url), listing_query())
+    assert reply.failure == "refusal" and reply.value is None
+
+
+@pytest.mark.parametrize("field", ["reasoning_content", "reasoning"])
+def test_reasoning_only_is_asked_again_with_thinking_off(field):
+    def script(req):
+        if req.json.get("chat_template_kwargs") == {"enable_thinking": False}:
+            return '{"same": true}'
+        return Reply(
+            reasoning="The left crop shows a red chair, the right one " * 5,
+            reasoning_field=field,
+            finish_reason="length",
+        )
+
+    schema = {"type": "object", "required": ["same"]}
+    with FakeOpenAI(script) as server:
+        (reply,) = ask(conf_for(server.base_url), listing_query(schema=schema, max_tokens=32))
+    assert [r.json.get("chat_template_kwargs") for r in server.received] == [None, {"enable_thinking": False}]
+    assert [r.json["max_tokens"] for r in server.received] == [32, 32]  # the budget goes to the answer now
+    assert reply.value == {"same": True} and reply.failure is None and reply.attempts == 2
+    with FakeOpenAI(lambda req: Reply(reasoning="hmm", reasoning_field=field)) as server:  # thinks anyway
+        (reply,) = ask(conf_for(server.base_url), listing_query(schema=schema))
+    assert len(server.received) == 2 and reply.value is None and reply.failure == "reasoning_only"
+    assert reply.parse_error.startswith("the answer is all reasoning (3 characters) and no content")
+    assert reply.parse_error.endswith("asked again with thinking off)")
+
+
+def test_reasoning_in_think_tags_and_configured_thinking_off():
+    with FakeOpenAI(lambda req: "<think>first the room type: a kitchen, then") as server:
+        (reply,) = ask(conf_for(server.base_url), listing_query())
+    assert reply.failure == "reasoning_only" and len(server.received) == 2
+    assert server.received[1].json["chat_template_kwargs"] == {"enable_thinking": False}
+    with FakeOpenAI(lambda req: Reply(reasoning="hmm")) as server:  # thinking was off already: no re-ask
+        (reply,) = ask(conf_for(server.base_url, disable_thinking=True), listing_query())
+    assert reply.failure == "reasoning_only" and len(server.received) == 1
+
+
+def test_reply_failures_are_named():
+    assert VLMReply("", None, "m", 0.0).failure == "unparseable" and VLMReply("", [], "m", 0.0).failure is None
+    with pytest.raises(ValueError, match="unknown failure 'timeout'"):
+        VLMReply("", None, "m", 0.0, failure="timeout")
+    with pytest.raises(ValueError, match=r"a failed reply \(refusal\) carries no value"):
+        VLMReply("", ["x"], "m", 0.0, failure="refusal")
+    assert VLMError("down").failure == "transport" and set(FAILURES) == {
+        "length",
+        "refusal",
+        "reasoning_only",
+        "unparseable",
+        "transport",
+    }
 
 
 def test_client_survives_a_second_event_loop():

@@ -52,10 +52,18 @@ class VLMConfig(ConfigModel):
         description="'json_schema' sends response_format with the query's schema; 'auto' does so and falls back to the "
         "plain-text path once the server rejects it; 'off' never sends it.",
     )
-    disable_thinking: bool = Field(
-        True,
-        description="Send chat_template_kwargs {enable_thinking: false} (Qwen3-style servers; method.md: non-thinking "
-        "mode).",
+    disable_thinking: bool | None = Field(
+        None,
+        description="Thinking mode through chat_template_kwargs (Qwen3-style templates on vLLM / SGLang): True sends "
+        "{enable_thinking: false} (method.md §5: non-thinking mode), False sends {enable_thinking: true}, None "
+        "(default) sends no chat_template_kwargs, which hosted APIs reject. Whatever the setting, an answer that is "
+        "all reasoning and no content is asked once more with {enable_thinking: false}.",
+    )
+    length_retry_max_tokens: int = Field(
+        4096,
+        ge=16,
+        description="An answer cut off at its token budget (finish_reason 'length') is asked once more with 4 times "
+        "the budget, at most this many tokens; cut off again, the query fails (never parsed as complete).",
     )
     temperature: float = Field(0.0, ge=0, description="Sampling temperature (0: deterministic answers).")
 

@@ -8,10 +8,10 @@ The stages build :class:`Query` objects and send them through anything that impl
 - the simulated VLM of the correspondence stage, which answers the *same* queries from ground
   truth (it reads :attr:`Query.context`, which is never sent to a server).
 
-Answers are read by :func:`prose.models.vlm_parse.parse_json_answer`.
-
-Every answer is a :class:`Reply`; :meth:`Reply.record` is what a stage writes into its artifact
-(model, latency, token usage, attempts — never the API key).
+Answers are read by :func:`prose.models.vlm_parse.read_completion`. Every answer is a :class:`Reply`:
+its value, or its failure (``length``, ``refusal``, ``reasoning_only``, ``unparseable``;
+``transport`` is a :class:`VLMError`); :meth:`Reply.record` is what a stage writes into its
+artifact (model, latency, token usage, attempts, failure — never the API key).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from datetime import UTC
 from typing import TYPE_CHECKING, Any
 
 from prose.config import VLMConfig
-from prose.models.vlm_parse import parse_json_answer
+from prose.models.vlm_parse import completion_text, read_completion
 from prose.models.vlm_types import Query, Reply, VLMError
 
 if TYPE_CHECKING:
@@ -61,6 +61,10 @@ def retry_after_s(value: str | None, now: float | None = None) -> float | None:
         when = when.replace(tzinfo=UTC)
     return max(0.0, when.timestamp() - (time.time() if now is None else now))
 
+
+#: An answer cut off at its token budget is asked once more with this many times the budget
+#: (at most ``vlm.length_retry_max_tokens``).
+LENGTH_RETRY_FACTOR = 4
 
 #: Most connections of one httpx pool of :class:`OpenAICompatibleVLM` (see ``OpenAICompatibleVLM._shard``).
 POOL_SHARD_CONNECTIONS = 8
@@ -103,8 +107,12 @@ class OpenAICompatibleVLM:
     once. ``structured_output='auto'`` sends ``response_format`` until the server rejects it with
     a 400 that names it, then uses the plain-text path for the rest of this client's life.
     The API key comes from ``os.environ[conf.api_key_env]`` and appears in no message or record.
+    ``chat_template_kwargs`` is sent only as ``conf.disable_thinking`` asks (:meth:`template_kwargs`).
+    An answer that arrives is judged by :func:`~prose.models.vlm_parse.read_completion`; one cut
+    off at its token budget is asked once more with :data:`LENGTH_RETRY_FACTOR` times the budget,
+    one that is all reasoning once more with thinking off (:meth:`ask`).
     A reply's ``latency_s`` is the duration of its successful attempt; ``attempts`` counts every
-    HTTP attempt (retries and the structured-output fallback included).
+    HTTP attempt (retries, the structured-output fallback and those re-asks included).
     """
 
     def __init__(
@@ -189,8 +197,19 @@ class OpenAICompatibleVLM:
         self._load.append(0)
         return len(self._clients) - 1
 
-    def request_body(self, query: Query) -> dict:
-        """The JSON body of ``query`` (images capped, structured output as currently enabled)."""
+    def template_kwargs(self, thinking_off: bool = False) -> dict | None:
+        """The ``chat_template_kwargs`` of a request: none unless ``conf.disable_thinking`` is set
+        (hosted APIs answer 400 to the field), or ``thinking_off`` (the re-ask of an answer that
+        was all reasoning)."""
+        if thinking_off or self.conf.disable_thinking:
+            return {"enable_thinking": False}
+        if self.conf.disable_thinking is False:
+            return {"enable_thinking": True}
+        return None
+
+    def request_body(self, query: Query, max_tokens: int | None = None, thinking_off: bool = False) -> dict:
+        """The JSON body of ``query`` (images capped, structured output as currently enabled);
+        ``max_tokens`` replaces the query's budget, ``thinking_off`` asks for no thinking."""
         conf = self.conf
         if len(query.images) > conf.max_images_per_request:
             raise ValueError(
@@ -207,10 +226,11 @@ class OpenAICompatibleVLM:
             "model": conf.model,
             "messages": messages,
             "temperature": conf.temperature,
-            "max_tokens": query.max_tokens,
+            "max_tokens": max_tokens or query.max_tokens,
         }
-        if conf.disable_thinking:
-            body["chat_template_kwargs"] = {"enable_thinking": False}
+        kwargs = self.template_kwargs(thinking_off)
+        if kwargs:
+            body["chat_template_kwargs"] = kwargs
         if self.structured and query.schema is not None:
             body["response_format"] = {
                 "type": "json_schema",
@@ -218,14 +238,15 @@ class OpenAICompatibleVLM:
             }
         return body
 
-    def encoded_body(self, query: Query) -> bytes:
+    def encoded_body(self, query: Query, max_tokens: int | None = None, thinking_off: bool = False) -> bytes:
         """The request body of ``query`` as sent: :meth:`request_body` as UTF-8 JSON, encoded once
         per client setting and kept on the query. A stage may call it before a round (the
         correspondence stage does, while rendering) so that the round only sends."""
-        key = (self.conf, self.structured)
+        key = (self.conf, self.structured, max_tokens or query.max_tokens, thinking_off)
         raw = query._encoded.get(key)
         if raw is None:
-            raw = json.dumps(self.request_body(query), ensure_ascii=False, separators=(",", ":")).encode()
+            body = self.request_body(query, max_tokens, thinking_off)
+            raw = json.dumps(body, ensure_ascii=False, separators=(",", ":")).encode()
             query._encoded[key] = raw
         return raw
 
@@ -239,15 +260,47 @@ class OpenAICompatibleVLM:
         return text.replace(self._api_key, "***") if self._api_key else text
 
     async def ask(self, query: Query) -> Reply:
-        """Send ``query``; the :class:`Reply` of the first successful attempt (VLMError otherwise)."""
+        """Send ``query``; its :class:`Reply` (VLMError when no attempt gets an HTTP answer).
+
+        An answer cut off at the token budget (``length``) is asked once more with
+        :data:`LENGTH_RETRY_FACTOR` times the budget, at most ``conf.length_retry_max_tokens``; an
+        answer that is all reasoning (``reasoning_only``) once more with ``enable_thinking: false``,
+        whatever ``conf.disable_thinking`` says. When that does not help, the reply carries the
+        failure, with what was tried in its ``parse_error``."""
         self._bind_loop()
-        attempts = retries = 0
+        budget, thinking_off, attempts = query.max_tokens, False, 0
+        longer = min(query.max_tokens * LENGTH_RETRY_FACTOR, self.conf.length_retry_max_tokens)
+        tried: list[str] = []
+        spent: dict[str, int] = {}  # token usage of every answer, re-asks included
+        while True:
+            outcome, attempts = await self._send(query, budget, thinking_off, attempts)
+            reply = self._reply(query, outcome, attempts, budget)
+            for k, n in reply.usage.items():
+                spent[k] = spent.get(k, 0) + n
+            # (with thinking off already, the same request would get the same answer)
+            if reply.failure == "reasoning_only" and not thinking_off and self.conf.disable_thinking is not True:
+                thinking_off, again = True, "with thinking off"
+            elif reply.failure == "length" and budget < longer:
+                budget, again = longer, f"with max_tokens={longer}"
+            else:
+                if reply.failure is not None and tried:
+                    reply.parse_error = f"{reply.parse_error} (before: {'; '.join(tried)})"
+                reply.usage = spent
+                return reply
+            tried.append(f"{reply.parse_error}; asked again {again}")
+            log.warning("VLM %s: %s", self.url, tried[-1])
+
+    async def _send(self, query: Query, budget: int, thinking_off: bool, attempts: int) -> tuple[_Outcome, int]:
+        """HTTP attempts until one gets a chat-completion body: (its outcome, attempts so far,
+        ``attempts`` before included); VLMError when the retries run out or the error is final."""
+        retries = 0
         while True:
             attempts += 1
             with_format = self.structured and query.schema is not None
-            outcome = await self._attempt(self.encoded_body(query), with_format, query)
+            body = self.encoded_body(query, budget, thinking_off)
+            outcome = await self._attempt(body, with_format, query)
             if outcome.payload is not None:
-                return self._reply(query, outcome, attempts)
+                return outcome, attempts
             if outcome.fallback:
                 self.structured = False
                 log.warning("%s rejected response_format; using the plain-text path from now on", self.url)
@@ -309,7 +362,7 @@ class OpenAICompatibleVLM:
         if status == 200:
             try:
                 payload = resp.json()
-                _completion_text(payload)
+                completion_text(payload)
             except (ValueError, KeyError, IndexError, TypeError) as exc:
                 return _Outcome(
                     error=f"unreadable response body ({type(exc).__name__}): {snippet[:120]!r}", retryable=True
@@ -327,37 +380,26 @@ class OpenAICompatibleVLM:
             return _Outcome(error=error, fallback=True)
         return _Outcome(error=error)
 
-    def _reply(self, query: Query, outcome: _Outcome, attempts: int) -> Reply:
-        payload = outcome.payload
-        text = _completion_text(payload)
-        value, error = parse_json_answer(text, query.schema)
+    def _reply(self, query: Query, outcome: _Outcome, attempts: int, budget: int) -> Reply:
+        """The :class:`Reply` of a chat-completion body asked with ``budget`` tokens."""
+        payload = outcome.payload or {}
+        read = read_completion(payload, query.schema, budget)
         usage = payload.get("usage") or {}
         usage = {
             k: int(usage[k]) for k in ("prompt_tokens", "completion_tokens") if isinstance(usage.get(k), (int, float))
         }
         return Reply(
-            text=text,
-            value=value,
+            text=read.text,
+            value=read.value,
             model=str(payload.get("model") or self.conf.model),
             latency_s=outcome.latency_s,
             attempts=attempts,
             usage=usage,
-            parse_error=error,
-            finish_reason=payload["choices"][0].get("finish_reason"),
+            parse_error=read.why,
+            finish_reason=read.finish_reason,
+            failure=read.failure,
+            refusal=read.refusal,
         )
-
-
-def _completion_text(payload: dict) -> str:
-    """The assistant text of a chat-completion body (content parts joined); KeyError etc. when
-    the body is not one."""
-    content = payload["choices"][0]["message"].get("content")
-    if content is None:
-        return ""
-    if isinstance(content, list):
-        return "".join(p.get("text", "") for p in content if isinstance(p, dict))
-    if not isinstance(content, str):
-        raise TypeError(f"message content is {type(content).__name__}")
-    return content
 
 
 def make_vlm(conf: VLMConfig) -> OpenAICompatibleVLM:

@@ -1,7 +1,9 @@
-"""Reading a VLM's answer text (:func:`parse_json_answer`): the JSON value a stage asked for, out of
-what models wrap around it (reasoning blocks, Markdown fences, prose, Python-style literals, a
-truncated tail), checked against the query's schema (:func:`schema_error`). Used by the client
-in ``prose.models.vlm`` on every completion.
+"""Reading a VLM's answer: what a chat-completion body says (:func:`read_completion`: a refusal, an
+answer that is all reasoning, one cut off at its token budget, or text), and the JSON value a stage
+asked for out of that text (:func:`parse_json_answer`), out of what models wrap around it
+(reasoning blocks, Markdown fences, prose, Python-style literals, a truncated tail), checked
+against the query's schema (:func:`schema_error`). Used by the client in ``prose.models.vlm`` on
+every completion.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import json
 import logging
 import re
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 log = logging.getLogger("prose.models.vlm")
@@ -196,3 +199,77 @@ def parse_json_answer(text: str | None, schema: dict | None = None) -> tuple[Any
     if first_error:
         return None, first_error
     return None, f"no JSON value found in the answer ({body[:80]!r}{'...' if len(body) > 80 else ''})"
+
+
+# ---------------------------------------------------------------------------------------------
+# Chat-completion bodies
+# ---------------------------------------------------------------------------------------------
+
+
+def completion_text(payload: dict) -> str:
+    """The assistant text of a chat-completion body (content parts joined; "" for a null
+    content); KeyError, IndexError or TypeError when the body is not one."""
+    message = payload["choices"][0]["message"]
+    if not isinstance(message, dict):
+        raise TypeError(f"choices[0].message is {type(message).__name__}")
+    content = message.get("content")
+    if content is None:
+        return ""
+    if isinstance(content, list):
+        return "".join(p.get("text", "") for p in content if isinstance(p, dict))
+    if not isinstance(content, str):
+        raise TypeError(f"message content is {type(content).__name__}")
+    return content
+
+
+@dataclass(frozen=True)
+class Completion:
+    """What one chat-completion body answers: ``text`` (the content), ``value`` (the parsed
+    answer, None on a failure), ``failure`` (``prose.models.vlm_types.FAILURES`` minus
+    ``transport``, None when there is a value) and ``why`` in words, ``refusal`` (the refusal
+    text), ``finish_reason`` (as the server gave it)."""
+
+    text: str
+    value: Any
+    failure: str | None
+    why: str | None
+    refusal: str | None
+    finish_reason: str | None
+
+
+def _reasoning(message: dict) -> str:
+    """The reasoning a server returned beside the content (vLLM / SGLang ``reasoning_content``,
+    newer vLLM and OpenRouter ``reasoning``); "" when none."""
+    for key in ("reasoning_content", "reasoning"):
+        value = message.get(key)
+        if isinstance(value, str) and value.strip():
+            return value
+    return ""
+
+
+def read_completion(payload: dict, schema: dict | None, max_tokens: int) -> Completion:
+    """Judge one chat-completion body, in this order (each a failure, fail closed): a refusal
+    (``message.refusal``); an answer that is all reasoning (``reasoning_content`` / ``reasoning``
+    or a ``<think>`` block, and no content after it: a thinking model that spent its budget
+    thinking); an answer cut off at ``max_tokens`` (``finish_reason: "length"``: never parsed, a
+    truncated list would read as a complete one); else the value of the text
+    (:func:`parse_json_answer`; ``unparseable`` when there is none)."""
+    choice = payload["choices"][0]
+    message, finish = choice["message"], choice.get("finish_reason")
+    text = completion_text(payload)
+    refusal = message.get("refusal")
+    if isinstance(refusal, str) and refusal.strip():
+        said = refusal.strip()
+        return Completion(text, None, "refusal", f"the model refused: {said[:300]}", said, finish)
+    reasoning = _reasoning(message)
+    if not strip_think(text)[0] and (reasoning or text.strip()):
+        why = (
+            f"the answer is all reasoning ({len(reasoning) + len(text)} characters) and no content "
+            f"(finish_reason {finish!r})"
+        )
+        return Completion(text, None, "reasoning_only", why, None, finish)
+    if finish == "length":
+        why = f"the answer was cut off at max_tokens={max_tokens} (finish_reason 'length')"
+        return Completion(text, None, "length", why, None, finish)
+    value, error = parse_json_answer(text, schema)
+    return Completion(text, value, None if error is None else "unparseable", error, None, finish)

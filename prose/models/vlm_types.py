@@ -13,10 +13,20 @@ import numpy as np
 #: Query kinds; the simulated VLM dispatches on these.
 QUERY_KINDS = ("listing", "bin", "cross_bin", "verify_same", "verify_different")
 
+#: Why a query got no answer (:attr:`Reply.failure`, :attr:`VLMError.failure`):
+#: ``length`` the answer was cut off at the token budget (also after one retry with a larger one);
+#: ``refusal`` the model refused (the OpenAI ``message.refusal`` field);
+#: ``reasoning_only`` the model spent its answer thinking (reasoning, no content; also when asked
+#: again with thinking off); ``unparseable`` the text holds no value of the requested schema;
+#: ``transport`` no usable HTTP answer after the client's retries (a :class:`VLMError`).
+FAILURES = ("length", "refusal", "reasoning_only", "unparseable", "transport")
+
 
 class VLMError(RuntimeError):
     """A VLM request that failed for good (after the retries); the message names the server,
-    the model and the last error."""
+    the model and the last error. Its :data:`FAILURES` reason is ``transport``."""
+
+    failure = "transport"
 
 
 @dataclass(frozen=True)
@@ -102,9 +112,12 @@ class Query:
 class Reply:
     """The answer to one :class:`Query`.
 
-    ``text``: the raw completion text; ``value``: the parsed JSON answer, ``None`` when it could
-    not be parsed (callers fail closed on ``None``); ``parse_error``: why, when it could not;
-    ``usage``: ``{"prompt_tokens", "completion_tokens"}`` as the server reported them.
+    ``text``: the raw completion text; ``value``: the parsed JSON answer, ``None`` when there is
+    none (callers fail closed on ``None``); ``failure``: then why, one of :data:`FAILURES` (a reply
+    built with ``value=None`` and no reason is ``unparseable``); ``parse_error``: the same in
+    words (the parser's reason, the refusal, the token budget that cut the answer off...);
+    ``refusal``: the model's refusal text, when it refused; ``usage``: ``{"prompt_tokens",
+    "completion_tokens"}`` as the server reported them.
     """
 
     text: str
@@ -115,6 +128,17 @@ class Reply:
     usage: dict = field(default_factory=dict)
     parse_error: str | None = None
     finish_reason: str | None = None
+    failure: str | None = None
+    refusal: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.failure is None and self.value is None:
+            self.failure = "unparseable"
+        if self.failure is not None:
+            if self.failure not in FAILURES:
+                raise ValueError(f"unknown failure {self.failure!r}; known: {', '.join(FAILURES)}")
+            if self.value is not None:
+                raise ValueError(f"a failed reply ({self.failure}) carries no value, got {self.value!r}")
 
     def record(self) -> dict:
         """The JSON-able record a stage stores in its artifact."""
@@ -127,6 +151,8 @@ class Reply:
             "value": self.value,
             "parse_error": self.parse_error,
             "finish_reason": self.finish_reason,
+            "failure": self.failure,
+            "refusal": self.refusal,
         }
 
 
@@ -135,8 +161,9 @@ class VLM(Protocol):
     """What the listing and correspondence stages need from a VLM: ask one query, asynchronously.
 
     Implementations bound their own concurrency, so a stage may ``asyncio.gather`` every query
-    of a round at once. ``ask`` raises :class:`VLMError` when the query fails for good; an
-    answer that arrives but cannot be parsed is a :class:`Reply` with ``value=None``.
+    of a round at once. ``ask`` raises :class:`VLMError` when the query fails for good at the
+    transport; an answer that arrives but gives no value is a :class:`Reply` with ``value=None``
+    and its ``failure``.
     """
 
     name: str
