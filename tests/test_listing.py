@@ -109,12 +109,51 @@ def test_normalize_name(raw, name):
 def test_merge_orders_by_agreement_then_first_mention_and_removes_structure():
     batches = [
         ["Sofa", "lamp", "Walls", "sofas", "brick wall", "person"],
-        ["table", "lamp", "Hands", "ceiling light"],
+        ["table", "lamp", "Hands", "ceiling light", "robotic arms"],
         ["plant", "table", "lamp", "floor"],
     ]
-    names, dropped = merge_names(batches, 20, ListingConfig().excluded_classes)
-    assert names == ["lamp", "table", "sofa", "ceiling light", "plant"]
+    conf = ListingConfig()
+    names, dropped = merge_names(batches, 20, conf.excluded_classes, conf.excluded_body_parts)
+    assert names == ["lamp", "table", "sofa", "ceiling light", "robotic arm", "plant"]
     assert dropped == [{"name": n, "why": "structural"} for n in ("wall", "brick wall", "person", "hand", "floor")]
+
+
+@pytest.mark.parametrize(
+    "raw, excluded",
+    [
+        ("walls", True),
+        ("brick wall", True),
+        ("ceiling", True),
+        ("a person", True),
+        ("young woman", True),
+        ("black cat", True),
+        ("small dogs", True),
+        ("hands", True),
+        ("left hand", True),
+        ("human arm", True),
+        ("person's hand", True),
+        ("hand of a person", True),
+        ("feet", True),
+        ("robotic arm", False),
+        ("arm chair", False),
+        ("armchair", False),
+        ("chair legs", False),
+        ("table leg", False),
+        ("arm of a sofa", False),
+        ("hand dryer", False),
+        ("hand towel", False),
+        ("foot stool", False),
+        ("cat tree", False),
+        ("dog bed", False),
+        ("wall clock", False),
+        ("floor lamp", False),
+    ],
+)
+def test_only_structure_people_pets_and_a_persons_body_parts_are_excluded(raw, excluded):
+    conf = ListingConfig()
+    names, dropped = merge_names([[raw]], 20, conf.excluded_classes, conf.excluded_body_parts)
+    name = normalize_name(raw)
+    assert (names, dropped) == (([], [{"name": name, "why": "structural"}]) if excluded else ([name], []))
 
 
 def test_merge_caps_and_reports_the_rest():
@@ -198,12 +237,71 @@ def test_full_run_batches_retries_and_reports_failures(tmp_path):
         and "model crashed" in result.failures[0]["error"]
     )
     assert result.failures[1]["error"].startswith("unusable answer: no JSON value found")
+    assert [f["failure"] for f in result.failures] == ["transport", "unparseable"]
+    assert result.failed_queries == {"transport": 1, "unparseable": 3}  # batch 1's first call, batch 3's two
     assert {"name": "wall", "why": "structural"} in result.dropped
     assert result.server == server.base_url + "/chat/completions" and result.model == "lister"
     result.save(tmp_path)
     doc = json.loads((tmp_path / "listing.json").read_text())
     assert doc["schema_version"] == 1 and doc["names"] == result.names
+    assert doc["failed_queries"] == result.failed_queries
     assert Listing.load(tmp_path).to_json() == result.to_json()
+
+
+def test_failed_answers_are_named_counted_and_never_listed(tmp_path):
+    def script(req):  # one batch per frame
+        frame = first_frame(req)
+        if frame == 1:
+            return Reply(refusal="I can't describe this room.")
+        if frame == 2:  # cut off, also with the larger budget
+            return Reply(text='["chair", "lamp", "ta', finish_reason="length")
+        if frame == 3:  # a thinking model that thinks whatever it is told
+            return Reply(reasoning="Let me look at the frames one by one.", finish_reason="length")
+        return '["desk", "monitor"]'
+
+    with FakeOpenAI(script) as server:
+        result = listing.run(
+            ListingConfig(backend="vlm", frames=4, batch_size=1), vlm_conf(server.base_url), coded_capture(4)
+        )
+    assert result.names == ["desk", "monitor"]  # the cut-off list gave no "chair" or "lamp"
+    assert [(f["batch"], f["failure"]) for f in result.failures] == [
+        (1, "refusal"),
+        (2, "length"),
+        (3, "reasoning_only"),
+    ]
+    assert result.failures[0]["error"] == "unusable answer: the model refused: I can't describe this room."
+    assert result.failed_queries == {"length": 1, "reasoning_only": 1, "refusal": 1}
+    # the client asked the cut-off batch again with 4x the budget and the thinking one with thinking off;
+    # a refusal or a failure the client handled already is not re-asked by the stage
+    by_frame = {f: [r.json for r in server.received if first_frame(r) == f] for f in range(4)}
+    assert [len(by_frame[f]) for f in range(4)] == [1, 1, 2, 2]
+    assert [b["max_tokens"] for b in by_frame[2]] == [512, 2048]
+    assert [b.get("chat_template_kwargs") for b in by_frame[3]] == [None, {"enable_thinking": False}]
+    assert [c["failure"] for c in result.batches[2]["calls"]] == ["length"]
+    result.save(tmp_path)
+    assert json.loads((tmp_path / "listing.json").read_text())["failed_queries"] == result.failed_queries
+
+
+@pytest.mark.parametrize(
+    "wrap",
+    [
+        lambda text: f"```json\n{text}\n```",
+        lambda text: f"<think>The frames show an office; I will list what is visible.</think>\n\n{text}",
+    ],
+    ids=["fenced", "think"],
+)
+def test_fenced_and_think_prefixed_answers_list_what_plain_json_does(wrap):
+    answers = {0: ["Desks", "monitor"], 1: ["desk", "office chair", "wall"], 2: ["monitor", "lamp"], 3: ["desk"]}
+
+    def listed(shape):
+        with FakeOpenAI(lambda req: shape(json.dumps(answers[first_frame(req)]))) as server:
+            conf = ListingConfig(backend="vlm", frames=4, batch_size=1)
+            return listing.run(conf, vlm_conf(server.base_url), coded_capture(4))
+
+    plain, wrapped = listed(lambda text: text), listed(wrap)
+    assert plain.names == ["desk", "monitor", "office chair", "lamp"] and plain.failures == []
+    assert wrapped.names == plain.names and wrapped.dropped == plain.dropped and wrapped.failures == []
+    assert [b["names"] for b in wrapped.batches] == [b["names"] for b in plain.batches]
 
 
 def test_batch_size_is_bounded_by_the_config_and_one_batch_keeps_mention_order():

@@ -68,8 +68,8 @@ class VLMConfig(ConfigModel):
     temperature: float = Field(0.0, ge=0, description="Sampling temperature (0: deterministic answers).")
 
 
-#: What the listing never keeps (method.md §2: people, hands, pets and bare room structure);
-#: matched against the normalised name and its head noun ("brick wall" is a wall).
+#: What the listing never keeps (method.md §2: people, pets and bare room structure); matched
+#: against the normalised name and its head noun ("brick wall" is a wall, "black cat" a cat).
 STRUCTURAL_CLASSES = (
     "wall",
     "floor",
@@ -81,17 +81,17 @@ STRUCTURAL_CLASSES = (
     "man",
     "woman",
     "child",
-    "hand",
-    "arm",
-    "finger",
-    "leg",
-    "foot",
     "pet",
     "dog",
     "cat",
     "shadow",
     "reflection",
 )
+
+#: Body parts (method.md §2: "skip people, hands"): removed only when they are a person's, the
+#: bare part or the part with words that name nobody else ("left hand", "human arm", "hand of a
+#: person"); the head noun of an object's name keeps it ("robotic arm", "chair leg").
+BODY_PARTS = ("hand", "arm", "finger", "leg", "foot")
 
 
 class ListingConfig(ConfigModel):
@@ -134,12 +134,19 @@ class ListingConfig(ConfigModel):
     )
     excluded_classes: tuple[str, ...] = Field(
         STRUCTURAL_CLASSES,
-        description="Names removed from the list (singular, lower case), also as the head noun of a longer name.",
+        description="Names removed from the list (singular, lower case), also as the head noun of a longer name: room "
+        "structure, people and pets.",
+    )
+    excluded_body_parts: tuple[str, ...] = Field(
+        BODY_PARTS,
+        description="Body parts removed when they are a person's: the bare part, or with only words such as left, "
+        "human, person's ('left hand'); an object named after a part stays ('robotic arm', 'chair leg').",
     )
     reask_unusable: int = Field(
         1,
         ge=0,
-        description="Times a batch whose answer cannot be used (no parseable list) is asked again; transport errors "
-        "are the client's retries.",
+        description="Times a batch whose answer cannot be parsed (no list) is asked again; transport errors are the "
+        "client's retries, and the client asks again itself after an answer cut off at its token budget or all "
+        "reasoning.",
     )
     max_tokens: int = Field(512, ge=16, description="Answer length limit per request.")

@@ -7,8 +7,10 @@ each switchable in :class:`~prose.config.ListingConfig` (for the ablation). The 
 are normalised (case, whitespace, plural → singular), de-duplicated, stripped of structural
 classes and capped; names more batches agree on come first.
 
-A batch whose answer cannot be used is asked again; one that still fails is reported in the
-artifact (``failures``), never dropped silently. No usable list at all fails the stage with
+A batch whose answer cannot be parsed is asked again; one that still fails, or whose answer the
+client reports failed for another reason (cut off at the token budget, a refusal, reasoning only:
+``prose.models.vlm_types.FAILURES``), is reported in the artifact (``failures``, and
+``failed_queries`` by reason), never dropped silently. No usable list at all fails the stage with
 :class:`ListingError`, naming the server, the model and the last error.
 
 Artifact ``listing.json`` (:class:`Listing`).
@@ -19,8 +21,10 @@ from __future__ import annotations
 import asyncio
 import json
 import re
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -89,99 +93,28 @@ def split_batches(frames: list[int], batch_size: int) -> list[list[int]]:
 # ---------------------------------------------------------------------------------------------
 
 # Plural forms no suffix rule gets right, and words whose final s is not a plural.
-_IRREGULAR = {
-    "people": "person",
-    "men": "man",
-    "women": "woman",
-    "children": "child",
-    "feet": "foot",
-    "teeth": "tooth",
-    "mice": "mouse",
-    "geese": "goose",
-    "cacti": "cactus",
-    "shelves": "shelf",
-    "knives": "knife",
-    "leaves": "leaf",
-    "loaves": "loaf",
-    "halves": "half",
-    "scarves": "scarf",
-    "wolves": "wolf",
-    "wives": "wife",
-    "potatoes": "potato",
-    "tomatoes": "tomato",
-    "volcanoes": "volcano",
-    "heroes": "hero",
-    "echoes": "echo",
-    "movies": "movie",
-    "cookies": "cookie",
-    "pies": "pie",
-    "ties": "tie",
-    "buses": "bus",
-    "lenses": "lens",
-    "canvases": "canvas",
-    "gases": "gas",
-    "menus": "menu",
-    "quizzes": "quiz",
-    "indices": "index",
-    "matrices": "matrix",
-}
-_INVARIANT = {
-    "glasses",
-    "sunglasses",
-    "eyeglasses",
-    "scissors",
-    "headphones",
-    "earphones",
-    "pants",
-    "trousers",
-    "jeans",
-    "shorts",
-    "tongs",
-    "pliers",
-    "binoculars",
-    "goggles",
-    "tweezers",
-    "clothes",
-    "series",
-    "species",
-    "news",
-    "sheep",
-    "fish",
-    "deer",
-    "aircraft",
-    "lens",
-    "canvas",
-    "atlas",
-    "gas",
-    "bus",
-    "chaos",
-    "bias",
-    "stairs",
-    "electronics",
-}
-_COUNT_WORDS = {
-    "a",
-    "an",
-    "the",
-    "some",
-    "several",
-    "many",
-    "multiple",
-    "various",
-    "two",
-    "three",
-    "four",
-    "five",
-    "six",
-    "seven",
-    "eight",
-    "nine",
-    "ten",
-    "pair",
-    "pairs",
-    "set",
-    "sets",
-}
+_IRREGULAR = dict(
+    pair.split(":")
+    for pair in (
+        "people:person men:man women:woman children:child feet:foot teeth:tooth mice:mouse geese:goose cacti:cactus "
+        "shelves:shelf knives:knife leaves:leaf loaves:loaf halves:half scarves:scarf wolves:wolf wives:wife "
+        "potatoes:potato tomatoes:tomato volcanoes:volcano heroes:hero echoes:echo movies:movie cookies:cookie "
+        "pies:pie ties:tie buses:bus lenses:lens canvases:canvas gases:gas menus:menu quizzes:quiz indices:index "
+        "matrices:matrix"
+    ).split()
+)
+_INVARIANT = set(
+    (
+        "glasses sunglasses eyeglasses scissors headphones earphones pants trousers jeans shorts tongs pliers "
+        "binoculars goggles tweezers clothes series species news sheep fish deer aircraft lens canvas atlas gas bus "
+        "chaos bias stairs electronics"
+    ).split()
+)
+_COUNT_WORDS = set(
+    (
+        "a an the some several many multiple various two three four five six seven eight nine ten pair pairs set sets"
+    ).split()
+)
 
 
 def singular(word: str) -> str:
@@ -206,6 +139,11 @@ def singular(word: str) -> str:
     return word[:-1]
 
 
+def _head_index(words: list[str]) -> int:
+    """Index of the head noun of a name's words: the last word, or the one before "of"."""
+    return words.index("of") - 1 if "of" in words[1:] else len(words) - 1
+
+
 def normalize_name(name: str) -> str:
     """A listed name as the stage stores it: lower case, single spaces, no quotes, no
     parenthetical remark, no leading article or count, head noun singular ("2 Coffee  Tables"
@@ -218,7 +156,7 @@ def normalize_name(name: str) -> str:
         words = words[1:]
     if not words:
         return ""
-    head = words.index("of") - 1 if "of" in words[1:] else len(words) - 1
+    head = _head_index(words)
     words[head] = singular(words[head])
     return " ".join(words)
 
@@ -226,19 +164,44 @@ def normalize_name(name: str) -> str:
 def head_noun(name: str) -> str:
     """The word a normalised name is about: the last word, or the one before "of"."""
     words = name.split()
-    return words[words.index("of") - 1] if "of" in words[1:] else words[-1]
+    return words[_head_index(words)]
+
+
+#: Words beside a body part that make it a person's ("left hand", "a person's arm", "hand of a man").
+_PERSON_WORDS = (
+    set(
+        (
+            "human person person's people's man man's woman woman's child child's someone's my his her their left "
+            "right bare of"
+        ).split()
+    )
+    | _COUNT_WORDS
+)
+
+
+def is_excluded(name: str, structural: set[str], body_parts: set[str]) -> bool:
+    """Whether a normalised name is not an object to list: structure, people or pets (the name
+    or its head noun is in ``structural``), or a person's body part (the head noun is in
+    ``body_parts`` and every other word names a person or a side: "hand", "left hand", "hand of
+    a person"; not "robotic arm", "chair leg"; "hand dryer" is a dryer)."""
+    words = name.split()
+    i = _head_index(words)
+    if name in structural or words[i] in structural:
+        return True
+    return words[i] in body_parts and all(w in _PERSON_WORDS for w in words[:i] + words[i + 1 :])
 
 
 def merge_names(
-    batches: list[list[str]], max_objects: int, excluded: tuple[str, ...] = ()
+    batches: list[list[str]], max_objects: int, excluded: tuple[str, ...] = (), body_parts: tuple[str, ...] = ()
 ) -> tuple[list[str], list[dict]]:
     """Merge the raw name lists of several batches into one list, and say what was dropped.
 
-    Names are normalised and de-duplicated; a name whose normalised form or head noun is in
-    ``excluded`` goes. The rest is ordered by the number of batches naming it (most first),
-    then by first mention (batch order, then position), and capped at ``max_objects``.
+    Names are normalised and de-duplicated; a name :func:`is_excluded` by ``excluded`` (structure,
+    people, pets) and ``body_parts`` goes. The rest is ordered by the number of batches naming it
+    (most first), then by first mention (batch order, then position), and capped at ``max_objects``.
     Returns (names, dropped: [{name, why}] with why "structural", "empty" or "over the cap")."""
     excluded_set = {normalize_name(e) for e in excluded}
+    parts_set = {normalize_name(e) for e in body_parts}
     count: dict[str, int] = {}
     first: dict[str, tuple[int, int]] = {}
     dropped: list[dict] = []
@@ -249,7 +212,7 @@ def merge_names(
             if not name:
                 dropped.append({"name": str(raw), "why": "empty"})
                 continue
-            if name in excluded_set or head_noun(name) in excluded_set:
+            if is_excluded(name, excluded_set, parts_set):
                 if name not in {d["name"] for d in dropped}:
                     dropped.append({"name": name, "why": "structural"})
                 continue
@@ -335,8 +298,9 @@ class Listing:
     names:    the object names, normalised, at most ``max_objects``, most agreed-on first.
     frames:   capture frame indices sent to the VLM, increasing.
     batches:  per request batch: ``{frames, names (raw answer), usable, calls: [Reply.record()
-              or {"error"}], error}``.
-    failures: the batches that gave no usable answer: ``{batch, frames, error}``.
+              or {"error", "failure": "transport"}], error, failure}``.
+    failures: the batches that gave no usable answer: ``{batch, frames, error, failure}``
+              (``failure``: the reason of its last call, ``prose.models.vlm_types.FAILURES``).
     dropped:  names removed while merging: ``{name, why}``.
     server / model: where the answers came from; prompt: the text of the first batch's request.
     """
@@ -351,6 +315,11 @@ class Listing:
     prompt: str = ""
     backend: str = "vlm"
 
+    @property
+    def failed_queries(self) -> dict[str, int]:
+        """The calls without a usable answer, by reason (every call of every batch, re-asks included)."""
+        return dict(sorted(Counter(c["failure"] for b in self.batches for c in b["calls"] if c.get("failure")).items()))
+
     def to_json(self) -> dict:
         return {
             "schema_version": SCHEMA_VERSION,
@@ -362,6 +331,7 @@ class Listing:
             "prompt": self.prompt,
             "batches": self.batches,
             "failures": self.failures,
+            "failed_queries": self.failed_queries,
             "dropped": self.dropped,
         }
 
@@ -408,19 +378,28 @@ async def _ask_batch(conf: ListingConfig, vlm: VLM, capture: Capture, frames: li
         max_tokens=conf.max_tokens,
         context={"capture": capture.name, "frames": list(frames)},
     )
-    record = {"frames": list(frames), "names": None, "usable": False, "calls": [], "error": None}
+    record: dict[str, Any] = {
+        "frames": list(frames),
+        "names": None,
+        "usable": False,
+        "calls": [],
+        "error": None,
+        "failure": None,
+    }
     for _ in range(1 + conf.reask_unusable):
         try:
             reply = await vlm.ask(query)
         except VLMError as exc:  # the client has retried already; asking again would repeat that
-            record["calls"].append({"error": str(exc)})
-            record["error"] = str(exc)
+            record["calls"].append({"error": str(exc), "failure": exc.failure})
+            record.update(error=str(exc), failure=exc.failure)
             break
         record["calls"].append(reply.record())
         if reply.value is not None:
-            record.update(names=list(reply.value), usable=True, error=None)
+            record.update(names=list(reply.value), usable=True, error=None, failure=None)
             break
-        record["error"] = f"unusable answer: {reply.parse_error}"
+        record.update(error=f"unusable answer: {reply.parse_error}", failure=reply.failure)
+        if reply.failure != "unparseable":  # the client has asked again where that can help
+            break
     return record
 
 
@@ -442,7 +421,9 @@ async def run_async(conf: ListingConfig, vlm: VLM, capture: Capture, vlm_conf: V
     batches = split_batches(frames, min(conf.batch_size, vconf.max_images_per_request))
     records = await asyncio.gather(*(_ask_batch(conf, vlm, capture, b, vconf) for b in batches))
     failures = [
-        {"batch": i, "frames": r["frames"], "error": r["error"]} for i, r in enumerate(records) if not r["usable"]
+        {"batch": i, "frames": r["frames"], "error": r["error"], "failure": r["failure"]}
+        for i, r in enumerate(records)
+        if not r["usable"]
     ]
     server, model = _server_of(vlm)
     where = f"listing of capture {capture.name!r}: the VLM at {server} (model {model})"
@@ -450,7 +431,8 @@ async def run_async(conf: ListingConfig, vlm: VLM, capture: Capture, vlm_conf: V
         raise ListingError(
             f"{where} gave no usable object list in {len(records)} batch(es); last error: {failures[-1]['error']}"
         )
-    names, dropped = merge_names([r["names"] for r in records if r["usable"]], conf.max_objects, conf.excluded_classes)
+    usable = [r["names"] for r in records if r["usable"]]
+    names, dropped = merge_names(usable, conf.max_objects, conf.excluded_classes, conf.excluded_body_parts)
     if not names:
         raise ListingError(
             f"{where} listed no objects besides structure (dropped: {', '.join(d['name'] for d in dropped) or 'none'})"
