@@ -58,8 +58,7 @@ def build_script(conf, parsed, truth):
     for b in stage.bins():
         if b.queried:
             answer(stage.group_ask(f"bin-{b.index}", "bin", ref_ids[b.reference].tolist(), src_ids[b.source].tolist()))
-    cross = stage.cross_bin_ask(ref_ids, src_ids, {p: None for p in found})
-    if cross is not None:
+    for cross in stage.cross_bin_asks(ref_ids, src_ids, {p: None for p in found}):
         answer(cross)
     for r, s in found:
         image = stage.verify_ask(Candidate(r, s), "verify_same").query.images[0].data

@@ -8,10 +8,13 @@ import json
 import pytest
 
 from prose.config import MatcherConfig, VLMConfig
+from prose.models.vlm import OpenAICompatibleVLM
 from prose.models.vlm_types import Reply, VLMError
 from prose.stages import correspondence
 from prose.stages.correspondence.candidates import Candidate, resolve_one_to_one
 from prose.stages.correspondence.prompts import markers_for, read_pairs, read_verdict
+from tests import fake_openai
+from tests.fake_openai import FakeOpenAI
 from tests.helpers import marked_scene
 
 RED, GREEN, BLUE, GREY, YELLOW = (200, 30, 30), (30, 180, 40), (40, 60, 200), (120, 120, 120), (230, 220, 40)
@@ -58,8 +61,13 @@ class ScriptedVLM:
             raise VLMError("server down")
         if query.kind in self.broken:
             return Reply("no idea", None, self.name, 0.01, parse_error="no JSON")
-        if query.kind in ("bin", "cross_bin"):
-            m = {int(k): tuple(v) for k, v in query.context["markers"].items()}
+        value = self.answer(query.kind, query.context)
+        return Reply(json.dumps(value), value, self.name, 0.01)
+
+    def answer(self, kind, context):
+        """The JSON value this VLM answers to a query of ``kind`` with ``context``."""
+        if kind in ("bin", "cross_bin"):
+            m = {int(k): tuple(v) for k, v in context["markers"].items()}
             back = {v: k for k, v in m.items()}
             pairs = [
                 p
@@ -68,12 +76,10 @@ class ScriptedVLM:
             ]
             value = [{"ref": back[("reference", r)], "src": back[("source", s)]} for r, s in pairs]
             used = [x for d in value for x in d.values()]
-            value = [d for d in value if used.count(d["ref"]) == 1 and used.count(d["src"]) == 1]
-        else:
-            pair = (query.context["reference"], query.context["source"])
-            same = pair in self.truth or (query.kind == "verify_same" and pair == self.hallucinate)
-            value = {"same": same} if query.kind == "verify_same" else {"different": not same}
-        return Reply(json.dumps(value), value, self.name, 0.01)
+            return [d for d in value if used.count(d["ref"]) == 1 and used.count(d["src"]) == 1]
+        pair = (context["reference"], context["source"])
+        same = pair in self.truth or (kind == "verify_same" and pair == self.hallucinate)
+        return {"same": same} if kind == "verify_same" else {"different": not same}
 
 
 def captures():
@@ -179,9 +185,9 @@ def test_queries_pipeline_along_the_longest_chain():
     assert final(corr) == TRUTH
     q = {a["name"]: a for a in corr.info["queries"]}
     bins = [a for a in q.values() if a["kind"] == "bin"]
-    cross = q["cross-bin"]
+    cross = q["cross-bin-0"]
     assert cross["sent_s"] >= max(a["answered_s"] for a in bins)
-    from_bins = [c for c in corr.info["candidates"] if c["proposed_by"] != ["cross-bin"]]
+    from_bins = [c for c in corr.info["candidates"] if c["proposed_by"] != ["cross-bin-0"]]
     assert {(c["reference_node"], c["source_node"]) for c in from_bins} == TRUTH - {(3, 2)} | {(4, 4)}
     for c in from_bins:
         same = q[f"verify_same-r{c['reference_node']}-s{c['source_node']}"]
@@ -190,7 +196,7 @@ def test_queries_pipeline_along_the_longest_chain():
         assert same["answered_s"] <= different["sent_s"] < q["verify_same-r3-s2"]["answered_s"]
     assert q["verify_same-r3-s2"]["sent_s"] >= cross["answered_s"]
     assert cross["after"] == sorted(a["name"] for a in bins) and all(a["after"] == [] for a in bins)
-    assert q["verify_same-r3-s2"]["after"] == ["cross-bin"]
+    assert q["verify_same-r3-s2"]["after"] == ["cross-bin-0"]
     assert q["verify_different-r3-s2"]["after"] == ["verify_same-r3-s2"]
     assert all(len(q[f"verify_same-r{c['reference_node']}-s{c['source_node']}"]["after"]) == 1 for c in from_bins)
     assert q["verify_different-r3-s2"]["sent_s"] >= q["verify_same-r3-s2"]["answered_s"]
@@ -255,3 +261,158 @@ def test_stage_runs_inside_a_running_event_loop():
         return run(ScriptedVLM(TRUTH))
 
     assert final(asyncio.run(inside())) == TRUTH
+
+
+# -- the cross-bin pass covers every unmatched node ---------------------------------------------
+
+# Nine reference and seven source objects, all of different colours, at heights spread so that
+# the true pairs r8-s0 and r0-s6 (1.4 m apart) share no height bin: only the cross-bin pass shows them.
+MANY_REF = [(0.1 + 0.2 * i, (20 + 25 * i, 200 - 20 * i, 60), (10, 12)) for i in range(9)]
+MANY_SRC = [(0.1 + 0.25 * j, (60, 25 + 30 * j, 210 - 25 * j), (12, 10)) for j in range(7)]
+
+
+def run_many(vlm, **conf):
+    ref, src = marked_scene(MANY_REF, n_frames=3)[3], marked_scene(MANY_SRC, n_frames=3)[3]
+    return correspondence.run(
+        MatcherConfig(backend="vlm", **conf),
+        ref.fusion.graph,
+        src.fusion.graph,
+        captures=(ref, src),
+        vlm_conf=VLMConfig(),
+        vlm=vlm,
+    )
+
+
+def cross_queries(vlm):
+    return [q for q in vlm.queries if q.kind == "cross_bin"]
+
+
+def test_cross_bin_batches_cover_every_unmatched_node_within_the_image_limit():
+    vlm = ScriptedVLM({(8, 0), (0, 6)})
+    corr = run_many(vlm, cross_bin_max_nodes=4)
+    assert final(corr) == {(8, 0), (0, 6)}
+    cross = cross_queries(vlm)
+    assert len(cross) == 3 * 2  # nine reference nodes in batches of 3, seven source nodes in 4 + 3
+    shown = []
+    for q in cross:
+        markers = {int(k): tuple(v) for k, v in q.context["markers"].items()}
+        refs = [n for r, n in markers.values() if r == "reference"]
+        srcs = [n for r, n in markers.values() if r == "source"]
+        assert sorted(markers) == list(range(1, len(markers) + 1))  # unique, REF 1..N then SRC N+1..N+M
+        assert [markers[m][0] for m in sorted(markers)] == ["reference"] * len(refs) + ["source"] * len(srcs)
+        assert len(refs) <= 4 and len(srcs) <= 4 and len(q.images) == 3 <= VLMConfig().max_images_per_request
+        assert all(i.width * i.height <= MatcherConfig().image_pixels for i in q.images)
+        shown += [(r, s) for r in refs for s in srcs]
+    assert sorted(shown) == [(r, s) for r in range(9) for s in range(7)]  # every unmatched pair, once
+    names = [q["name"] for q in corr.info["queries"] if q["kind"] == "cross_bin"]
+    assert names == [f"cross-bin-{k}" for k in range(6)]
+    assert corr.info["rounds"][1] == {**corr.info["rounds"][1], "name": "cross_bin", "queries": 6, "failed": 0}
+
+
+def test_cross_bin_batches_shrink_to_what_a_crop_grid_holds():
+    # 10 000 pixels hold a grid of two readable crops, not three (set_of_marks.grid_capacity)
+    vlm = ScriptedVLM(set())
+    run_many(vlm, image_pixels=10_000)
+    cross = cross_queries(vlm)
+    sides = [sorted(r for r, _ in q.context["markers"].values()) for q in cross]
+    assert len(cross) == 5 * 4 and all(s.count("reference") <= 2 and s.count("source") <= 2 for s in sides)
+    # the nodes a bin query matched are left out: r4-s3 share a bin
+    vlm = ScriptedVLM({(4, 3)})
+    run_many(vlm, cross_bin_max_nodes=12)
+    (cross,) = cross_queries(vlm)
+    assert {("reference", 4), ("source", 3)}.isdisjoint(map(tuple, cross.context["markers"].values()))
+    assert len(cross.context["markers"]) == 8 + 6
+
+
+# -- through the real client and the fake server on loopback ------------------------------------
+
+
+class ContextClient(OpenAICompatibleVLM):
+    """The real client, which also sends each query's kind and context (never sent to a real
+    server) so that the fake server can answer as ScriptedVLM does."""
+
+    def request_body(self, query, max_tokens=None, thinking_off=False):
+        body = super().request_body(query, max_tokens, thinking_off)
+        body["x_query"] = {"kind": query.kind, "context": query.context}
+        return body
+
+
+def run_http(script, **conf):
+    with FakeOpenAI(script) as server:
+        vconf = VLMConfig(base_url=server.base_url, backoff_s=0.001, max_retries=0)
+        client = ContextClient(vconf)
+        corr = run(client, **conf)
+        asyncio.run(client.close())
+    return corr, server
+
+
+def scripted_answer(vlm, shape=lambda text, kind: text):
+    """A fake-server script answering as ``vlm`` (a ScriptedVLM), the JSON text passed through ``shape``."""
+
+    def answer(req):
+        q = req.json["x_query"]
+        return shape(json.dumps(vlm.answer(q["kind"], q["context"])), q["kind"])
+
+    return answer
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [
+        lambda text, kind: f"```json\n{text}\n```",
+        lambda text, kind: f"<think>The crops show a {kind} question; comparing colour and shape.</think>\n{text}",
+    ],
+    ids=["fenced", "think"],
+)
+def test_fenced_and_think_prefixed_answers_match_what_plain_json_does(shape):
+    truth = ScriptedVLM(TRUTH, hallucinate=(4, 4))
+    plain, _ = run_http(scripted_answer(truth))
+    wrapped, server = run_http(scripted_answer(truth, shape))
+    assert server.errors == [] and final(plain) == TRUTH
+    assert final(wrapped) == final(plain) and wrapped.matches == plain.matches
+
+    def fates(corr):  # (proposers in the order their answers came in, which may differ between runs)
+        return [{**c, "proposed_by": sorted(c["proposed_by"])} for c in corr.info["candidates"]]
+
+    assert fates(wrapped) == fates(plain) and wrapped.info["final"] == plain.info["final"]
+    assert wrapped.info["failed_queries"] == plain.info["failed_queries"] == {}
+    assert all(q["reply"]["text"].startswith(("```json", "<think>")) for q in wrapped.info["queries"])
+
+
+def test_failed_queries_fail_closed_and_are_counted_by_reason():
+    truth = ScriptedVLM(TRUTH, hallucinate=(4, 4))
+    plain = scripted_answer(truth)
+
+    def script(req):
+        q = req.json["x_query"]
+        pair = (q["context"].get("reference"), q["context"].get("source"))
+        if q["kind"] == "cross_bin":  # cut off, also with the larger budget: r3-s2 is never proposed
+            return fake_openai.Reply(text='[{"ref": 4, "src": 9}, {"ref"', finish_reason="length")
+        if q["kind"] == "verify_same" and pair == (1, 0):
+            return fake_openai.Reply(reasoning="Both crops show a green box of the same ...", finish_reason="length")
+        if q["kind"] == "verify_different" and pair == (0, 1):
+            return fake_openai.Reply(refusal="I cannot compare these images.")
+        return plain(req)
+
+    corr, server = run_http(script)
+    assert final(corr) == {(2, 3)}  # r0-s1, r1-s0 lost their verification, r3-s2 the cross-bin answer
+    info = corr.info
+    assert info["failed_queries"] == {"length": 1, "reasoning_only": 1, "refusal": 1}
+    q = {a["name"]: a for a in info["queries"]}
+    cross = q["cross-bin-0"]
+    assert cross["failure"] == "length" and cross["candidates"] == [] and cross["reply"]["attempts"] == 2
+    assert cross["error"].startswith("the answer was cut off at max_tokens=2048 (finish_reason 'length')")
+    assert q["verify_same-r1-s0"]["failure"] == "reasoning_only" and q["verify_same-r1-s0"]["answer"] is None
+    assert q["verify_different-r0-s1"]["failure"] == "refusal"
+    assert q["verify_different-r0-s1"]["error"] == "the model refused: I cannot compare these images."
+    assert q["verify_different-r0-s1"]["reply"]["refusal"] == "I cannot compare these images."
+    why = {(c["reference_node"], c["source_node"]): c["why"] for c in info["candidates"]}
+    assert why[(1, 0)] == "'same?' gave no answer (reasoning_only): rejected"
+    assert why[(0, 1)] == "'different?' gave no answer (refusal): rejected"
+    assert {r["name"]: r["failed"] for r in info["rounds"]} == {
+        "bins": 0,
+        "cross_bin": 1,
+        "verify_same": 1,
+        "verify_different": 1,
+    }
+    assert len(server.received) == sum(r["queries"] for r in info["rounds"]) + 2  # two re-asked by the client

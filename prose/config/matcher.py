@@ -126,9 +126,15 @@ class MatcherConfig(ConfigModel):
         description="'both': 'same?' then the negated 'different?' (method.md); 'same': the 'same?' check only; "
         "'none': keep every candidate (ablations).",
     )
-    cross_bin: bool = Field(True, description="Ask one catch-all query for nodes unmatched by every bin query.")
+    cross_bin: bool = Field(
+        True, description="The catch-all pass over every node unmatched by all bin queries (method.md §5)."
+    )
     cross_bin_max_nodes: int = Field(
-        12, ge=1, description="Most nodes per capture in the cross-bin query, the largest (most fused points) first."
+        12,
+        ge=1,
+        description="Most nodes per capture in one cross-bin query: the unmatched nodes are split into batches of at "
+        "most this many (fewer when a crop grid of this many would outgrow image_pixels), one query per pair of "
+        "batches, so that every unmatched pair is asked about once.",
     )
     views: Literal["crops+context", "context"] = Field(
         "crops+context",

@@ -1,12 +1,10 @@
 """Candidate correspondences of the VLM matcher: what the queries proposed and what verification
-decided, and their resolution to one-to-one."""
+decided, their resolution to one-to-one, and the batches of the cross-bin queries."""
 
 from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-
-from prose.stages.scene_graph import SceneGraph
 
 
 @dataclass
@@ -68,8 +66,11 @@ def resolve_one_to_one(candidates: list[Candidate]) -> None:
             taken_src.add(c.source_node)
 
 
-def largest_first(graph: SceneGraph, node_ids, cap: int) -> list[int]:
-    """At most ``cap`` of ``node_ids``, most fused points first (ties: smaller id), returned by id."""
-    sizes = {n.id: n.n_points for n in graph.nodes}
-    chosen = sorted(node_ids, key=lambda i: (-sizes[i], i))[:cap]
-    return sorted(chosen)
+def batches(node_ids: list[int], size: int) -> list[list[int]]:
+    """``node_ids`` cut into ``ceil(n / size)`` consecutive batches of near-equal length (at most
+    ``size`` each, in the given order); [] for no ids."""
+    if size < 1:
+        raise ValueError(f"batch size must be >= 1, got {size}")
+    k = -(-len(node_ids) // size)
+    edges = [round(i * len(node_ids) / k) for i in range(k + 1)] if k else []
+    return [list(node_ids[a:b]) for a, b in zip(edges[:-1], edges[1:])]

@@ -89,20 +89,25 @@ def bin_prompt(markers: dict[int, tuple[str, int]], cross: bool, views: str) -> 
 
 
 def verify_prompt(kind: str) -> str:
-    """'Same?' (kind verify_same) or the negated 'different?' (verify_different) for one pair image."""
+    """'Same?' (kind verify_same: true only when confident) or the negated 'different?'
+    (verify_different: true when in doubt) for one pair image."""
     head = (
         "The left crop comes from the reference capture and the right crop from the source capture of the "
         "same room, taken at different times; each shows one object outlined in yellow. "
     )
+    # The two questions lean opposite ways (method.md §5): "same?" wants confidence before a yes,
+    # "different?" takes any doubt as a yes, so a pair survives only when both leanings agree.
     if kind == "verify_same":
         return head + (
             "Is the outlined object on the left the same physical object as the outlined object on the "
             "right (the very same item, possibly seen from another side or moved), not merely a similar "
-            'one? Answer with JSON only: {"same": true} or {"same": false}.'
+            "one? Say true only when you are confident that it is the very same item; when you are unsure, "
+            'say false. Answer with JSON only: {"same": true} or {"same": false}.'
         )
     return head + (
         "Are the two outlined objects different physical objects (two distinct items, even if they look "
-        'alike)? Answer with JSON only: {"different": true} or {"different": false}.'
+        "alike)? When you are in any doubt, say true. "
+        'Answer with JSON only: {"different": true} or {"different": false}.'
     )
 
 

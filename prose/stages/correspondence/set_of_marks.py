@@ -14,7 +14,8 @@ so a returned pair of numbers names a candidate correspondence. Verification sho
 crops of one candidate side by side (:meth:`Renderer.pair_image`).
 
 Grids adapt to the count (``ceil(sqrt(n))`` columns) and every image stays within the pixel
-budget and the long side the VLM client accepts, by shrinking cells, never by dropping nodes.
+budget and the long side the VLM client accepts, by shrinking cells, never by dropping nodes,
+down to a readable cell (:func:`grid_capacity` says how many crops that leaves room for).
 Crops are cut once per node and reused by every grid; all pixel work is numpy on whole arrays
 and PIL resizes; only the marker text is drawn per node.
 """
@@ -178,6 +179,20 @@ def grid_cell(rows: int, cols: int, cell_px: int, pixels: int, long_side: int) -
     while cell > MIN_CELL_PX and (size(cell)[0] * size(cell)[1] > pixels or max(size(cell)) > long_side):
         cell -= 1
     return cell
+
+
+def grid_capacity(pixels: int, long_side: int) -> int:
+    """Most crops one grid holds with cells of at least MIN_CELL_PX within the pixel budget and
+    the long side (0 when not even one fits): beyond it :func:`grid_cell` stops shrinking and the
+    grid outgrows its budget, so a caller with more nodes splits them over several queries."""
+    n = 0
+    while True:
+        rows, cols = grid_shape(n + 1)
+        w = cols * (MIN_CELL_PX + GUTTER_PX) + GUTTER_PX
+        h = rows * (MIN_CELL_PX + GUTTER_PX) + GUTTER_PX + HEADER_PX
+        if w * h > pixels or max(w, h) > long_side:
+            return n
+        n += 1
 
 
 class Renderer:

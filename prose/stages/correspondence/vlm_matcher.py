@@ -13,17 +13,21 @@ candidates (``VLMMatcher.match`` gives the order):
 1. **bins** — one query per queried height bin (``prose.stages.correspondence.height_bins``): a REF crop grid, a SRC
    crop grid and the context image (``prose.stages.correspondence.set_of_marks``), REF markers ``1..N`` and SRC
    markers ``N+1..N+M``; the answer is a JSON array of ``{"ref": id, "src": id}``;
-2. **cross_bin** — one catch-all query over the nodes no bin query returned (at most
-   ``cross_bin_max_nodes`` per capture, the largest by fused points first: big, well-observed
-   objects are the landmarks worth a second look, small fragments rarely are);
+2. **cross_bin** — the catch-all pass over every node no bin query returned: each unmatched
+   reference node is shown with each unmatched source node, in batches of at most
+   ``cross_bin_max_nodes`` nodes per capture (fewer when a crop grid would outgrow the image
+   budget, ``set_of_marks.grid_capacity``), one query per pair of batches, all sent at once;
 3. **verify_same** — per candidate, the two crops side by side: "the same physical object?";
 4. **verify_different** — for the pairs answered yes: "different objects?". A pair is kept only
    when the answers agree (yes, then no).
 
 Answers are read strictly (fail closed): an answer that is not the requested JSON rejects the
 whole query; an item with an unlisted id, an id of the wrong capture or an id used twice is
-dropped; a verification answer without the boolean rejects the pair. A query that fails for good
-(:class:`~prose.models.vlm.VLMError`) counts as no answer; when every bin query fails, the stage raises.
+dropped; a verification answer without the boolean rejects the pair. A query without a value
+counts as no answer, whatever the reason (``prose.models.vlm_types.FAILURES``: cut off at the
+token budget, refused, reasoning only, unparseable, or failed for good at the transport,
+:class:`~prose.models.vlm_types.VLMError`); each is recorded with its reason and counted in
+``info["failed_queries"]``. When every bin query fails at the transport, the stage raises.
 
 One-to-one: verified pairs are ranked by the share of the queries showing both nodes that
 proposed them; a node keeps its best-supported partner, and equally supported rivals for a node
@@ -38,6 +42,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,7 +51,7 @@ import numpy as np
 
 from prose.config import MatcherConfig, VLMConfig
 from prose.models.vlm_types import VLM, Image, Query, Reply, VLMError
-from prose.stages.correspondence.candidates import Candidate, largest_first, resolve_one_to_one
+from prose.stages.correspondence.candidates import Candidate, batches, resolve_one_to_one
 from prose.stages.correspondence.correspondences import IMAGE_DIR, Correspondences, Match, consistent_subset
 from prose.stages.correspondence.height_bins import HeightBin, height_bins, single_bin
 from prose.stages.correspondence.prompts import (
@@ -60,7 +65,7 @@ from prose.stages.correspondence.prompts import (
     read_verdict,
     verify_prompt,
 )
-from prose.stages.correspondence.set_of_marks import CaptureView, Renderer
+from prose.stages.correspondence.set_of_marks import CaptureView, Renderer, grid_capacity
 from prose.stages.correspondence.vlm_backends import make_backend_vlm
 
 ROUNDS = ("bins", "cross_bin", "verify_same", "verify_different")
@@ -76,7 +81,8 @@ class Ask:
     pair: tuple[int, int] | None = None
     files: list[str] = field(default_factory=list)
     reply: Reply | None = None
-    error: str | None = None
+    error: str | None = None  # why there is no value (the transport's error, or the reply's reason)
+    failure: str | None = None  # then its reason, one of prose.models.vlm_types.FAILURES
     parsed: dict = field(default_factory=dict)
     span: tuple[float, float] = (0.0, 0.0)  # sent, answered: seconds from the start of the queries
     after: list[str] = field(default_factory=list)  # the queries whose answers this one needed
@@ -98,6 +104,7 @@ class Ask:
             "answered_s": round(self.span[1], 4),
             "after": self.after,
             "reply": self.reply.record() if self.reply is not None else None,
+            "failure": self.failure,
             "error": self.error,
             **self.parsed,
         }
@@ -216,8 +223,10 @@ class VLMMatcher:
         t0 = time.perf_counter()
         try:
             ask.reply = await self.vlm.ask(ask.query)
+            if ask.reply.failure is not None:
+                ask.failure, ask.error = ask.reply.failure, ask.reply.parse_error
         except VLMError as exc:
-            ask.error = str(exc)
+            ask.failure, ask.error = exc.failure, str(exc)
         finally:
             ask.query.sent()  # whoever waits for it to go out waits no longer
         ask.span = (t0 - self.t0, time.perf_counter() - self.t0)
@@ -227,11 +236,11 @@ class VLMMatcher:
     async def match(self) -> Correspondences:
         """All queries; the candidates, their verification and the one-to-one result.
 
-        Every bin query goes out at once. When the last has answered, the cross-bin query goes
-        out first: it heads the longest chain of dependent requests (bins, cross_bin,
-        verify_same, verify_different). Once it is on the wire, the bin candidates' verification
-        starts (their pair images render while it is out), and each cross-bin candidate's when
-        that query answers. A candidate's "different?" follows its own "same?" at once, without
+        Every bin query goes out at once. When the last has answered, the cross-bin queries go
+        out first: they head the longest chain of dependent requests (bins, cross_bin,
+        verify_same, verify_different). Once they are on the wire, the bin candidates' verification
+        starts (their pair images render while they are out), and each cross-bin candidate's when
+        its query answers. A candidate's "different?" follows its own "same?" at once, without
         waiting for the other candidates'. Without the cross-bin pass, a bin's candidates are
         verified as soon as that bin answers."""
         self.t0 = time.perf_counter()
@@ -262,26 +271,24 @@ class VLMMatcher:
                         verify_all(new)
 
                 await asyncio.gather(*(group_query(a) for a in groups))
-                if groups and all(a.error is not None for a in groups):
+                if groups and all(a.failure == "transport" for a in groups):
                     raise VLMError(f"every bin query failed; the first: {groups[0].error}")
-                cross = self.cross_bin_ask(ref_ids, src_ids, cands) if self.conf.cross_bin else None
-                if cross is not None:
+                crosses = self.cross_bin_asks(ref_ids, src_ids, cands) if self.conf.cross_bin else []
+                on_wire = []
+                for cross in crosses:
                     cross.after = [a.name for a in groups]
-                    groups.append(cross)
-                    on_wire = asyncio.Event()
-                    cross.query.on_sent = on_wire.set
+                    on_wire.append(asyncio.Event())
+                    cross.query.on_sent = on_wire[-1].set
                     tg.create_task(group_query(cross))
-                    await on_wire.wait()
+                groups.extend(crosses)
+                await asyncio.gather(*(event.wait() for event in on_wire))
                 verify_all(held)
         except BaseExceptionGroup as group:  # a failure inside the stage: surface it as itself
             raise group.exceptions[0] from None
         candidates = [cands[k] for k in sorted(cands)]
+        shown = [set(a.markers.values()) for a in groups]
         for c in candidates:
-            c.shown = sum(
-                1
-                for a in groups
-                if {("reference", c.reference_node), ("source", c.source_node)} <= set(a.markers.values())
-            )
+            c.shown = sum({("reference", c.reference_node), ("source", c.source_node)} <= m for m in shown)
         resolve_one_to_one(candidates)
         return self.correspondences(bins, candidates, ref_ids, src_ids)
 
@@ -297,7 +304,7 @@ class VLMMatcher:
                     {
                         "name": name,
                         "queries": len(asks),
-                        "failed": sum(a.error is not None for a in asks),
+                        "failed": sum(a.failure is not None for a in asks),
                         "first_sent_s": round(first, 4),
                         "last_answered_s": round(last, 4),
                         "wall_s": round(last - first, 4),
@@ -305,16 +312,23 @@ class VLMMatcher:
                 )
         return out
 
-    def cross_bin_ask(self, ref_ids: np.ndarray, src_ids: np.ndarray, cands: dict) -> Ask | None:
-        """The catch-all query over nodes no bin query returned (largest first, capped per capture)."""
+    def cross_bin_asks(self, ref_ids: np.ndarray, src_ids: np.ndarray, cands: dict) -> list[Ask]:
+        """The catch-all queries over every node no bin query returned: the unmatched nodes of each
+        capture in batches of at most ``cross_bin_max_nodes`` (and what one crop grid holds), one
+        query per (reference batch, source batch), so every unmatched pair is shown once."""
         matched_ref = {r for r, _ in cands}
         matched_src = {s for _, s in cands}
-        cap = self.conf.cross_bin_max_nodes
-        rest_ref = largest_first(self.graphs["reference"], [int(i) for i in ref_ids if i not in matched_ref], cap)
-        rest_src = largest_first(self.graphs["source"], [int(i) for i in src_ids if i not in matched_src], cap)
-        if not rest_ref or not rest_src:
-            return None
-        return self.group_ask("cross-bin", "cross_bin", rest_ref, rest_src)
+        rest_ref = [int(i) for i in ref_ids if i not in matched_ref]
+        rest_src = [int(i) for i in src_ids if i not in matched_src]
+        renderer = self.renderer
+        size = max(1, min(self.conf.cross_bin_max_nodes, grid_capacity(renderer.pixels, renderer.long_side)))
+        asks = []
+        for ref_batch in batches(rest_ref, size):
+            for src_batch in batches(rest_src, size):
+                ask = self.group_ask(f"cross-bin-{len(asks)}", "cross_bin", ref_batch, src_batch)
+                if ask is not None:
+                    asks.append(ask)
+        return asks
 
     @staticmethod
     def collect(asks: list[Ask], cands: dict[tuple[int, int], Candidate]) -> list[Candidate]:
@@ -325,8 +339,9 @@ class VLMMatcher:
             if a.reply is None:
                 a.parsed = {"candidates": [], "rejected": [{"why": f"query failed: {a.error}"}]}
                 continue
+            pairs: list[tuple[int, int]]
             if a.reply.value is None:
-                pairs, rejected = [], [{"why": f"unparseable answer: {a.reply.parse_error}"}]
+                pairs, rejected = [], [{"why": f"no answer ({a.failure}): {a.error}"}]
             else:
                 pairs, rejected = read_pairs(a.reply.value, a.markers)
             a.parsed = {"candidates": [list(p) for p in pairs], "rejected": rejected}
@@ -347,7 +362,8 @@ class VLMMatcher:
         await self.ask(a)
         c.same = read_verdict(a.reply, "same")
         a.parsed = {"answer": c.same}
-        c.why = {None: "'same?' answer unreadable (rejected)", False: "answered not the same object"}.get(c.same)
+        unread = f"'same?' gave no answer ({a.failure or 'no boolean'}): rejected"
+        c.why = {None: unread, False: "answered not the same object"}.get(c.same)
         if c.same is not True or self.conf.verify == "same":
             c.verified = c.same is True
             return
@@ -357,7 +373,7 @@ class VLMMatcher:
         a.parsed = {"answer": c.different}
         c.verified = c.different is False
         c.why = {
-            None: "'different?' answer unreadable (rejected)",
+            None: f"'different?' gave no answer ({a.failure or 'no boolean'}): rejected",
             True: "answered different objects (disagrees with 'same?')",
         }.get(c.different)
 
@@ -383,8 +399,10 @@ class VLMMatcher:
         order = {name: i for i, name in enumerate(ROUNDS)}
         self.asks.sort(key=lambda a: (order[a.phase], a.pair or (), a.name))  # answers come in any order
         rounds = self.phases()
+        failed = Counter(a.failure for a in self.asks if a.failure is not None)
         info = {
             "vlm": getattr(self.vlm, "name", type(self.vlm).__name__),
+            "failed_queries": dict(sorted(failed.items())),
             "n_rounds": len(rounds),
             "rounds": rounds,
             "render_s": round(self.render_s, 4),
