@@ -15,7 +15,9 @@ x-prose-env: &prose-env
   PROSE_MAX_UPLOAD_BYTES: ${PROSE_MAX_UPLOAD_BYTES:-2147483648}
   PROSE_VLM_API_KEY: ${PROSE_VLM_API_KEY:-}
   # Merged under every submission's options (the API stores them with the job, so the workers use
-  # them): the compose VLM server, the model it serves and its image limit.
+  # them): the compose VLM server, the model it serves, its image limit, and non-thinking mode
+  # (disable_thinking: the client sends chat_template_kwargs only when it is set; vLLM's Qwen3
+  # templates read it, hosted APIs reject it).
   PROSE_DEFAULT_OPTIONS: '{"vlm": {"base_url": "http://vlm:8000/v1", "model": "${PROSE_VLM_MODEL:-Qwen/Qwen3-VL-8B-Instruct}", "max_images_per_request": ${PROSE_VLM_MAX_IMAGES:-8}, "disable_thinking": true}}'
 
 services:

@@ -11,6 +11,7 @@ from prose.stages.correspondence.set_of_marks import (
     Renderer,
     fill_speckles,
     fit_scale,
+    grid_capacity,
     grid_shape,
     label_anchors,
 )
@@ -65,6 +66,16 @@ def test_grid_stamps_markers_with_a_halo_and_keeps_the_budget():
     # marker of the first cell: white text and a black halo at its top-left corner
     corner = img[28 + 4 : 28 + 4 + cell // 4, 4 : 4 + cell // 4]
     assert (corner == 255).all(-1).sum() > 10 and (corner == 0).all(-1).sum() > 10
+
+
+def test_grid_capacity_is_the_most_crops_a_grid_holds_in_its_budget():
+    assert grid_capacity(1 << 20, 1024) == 361  # 19 x 19 cells of 48 px (52 with the gutter)
+    assert grid_capacity(10_000, 1024) == 2 and grid_capacity(4096, 1024) == 0
+    objs = [(0.1 * i, RED, (10, 12)) for i in range(4)]
+    r = renderer(objs, objs, cell_px=256, pixels=10_000, long_side=1024)
+    two = r.grid("reference", [(1, 0), (2, 1)], "REFERENCE objects")
+    three = r.grid("reference", [(1, 0), (2, 1), (3, 2)], "REFERENCE objects")
+    assert two.shape[0] * two.shape[1] <= 10_000 < three.shape[0] * three.shape[1]  # three outgrow it
 
 
 def test_context_puts_reference_on_top_and_labels_visible_nodes():
