@@ -322,7 +322,7 @@ class VLMMatcher:
         rest_src = [int(i) for i in src_ids if i not in matched_src]
         renderer = self.renderer
         size = max(1, min(self.conf.cross_bin_max_nodes, grid_capacity(renderer.pixels, renderer.long_side)))
-        asks = []
+        asks: list[Ask] = []
         for ref_batch in batches(rest_ref, size):
             for src_batch in batches(rest_src, size):
                 ask = self.group_ask(f"cross-bin-{len(asks)}", "cross_bin", ref_batch, src_batch)
