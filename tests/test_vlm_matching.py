@@ -12,7 +12,7 @@ from prose.models.vlm import OpenAICompatibleVLM
 from prose.models.vlm_types import Reply, VLMError
 from prose.stages import correspondence
 from prose.stages.correspondence.candidates import Candidate, resolve_one_to_one
-from prose.stages.correspondence.prompts import markers_for, read_pairs, read_verdict
+from prose.stages.correspondence.prompts import markers_for, read_pairs, read_verdict, verify_prompt
 from tests import fake_openai
 from tests.fake_openai import FakeOpenAI
 from tests.helpers import marked_scene
@@ -218,6 +218,20 @@ def test_bin_prompt_lists_ids_and_rules():
     assert f"Source objects: {n_ref + 1}" in q.prompt
     assert "same narrow band of height" in q.prompt and "each number at most once" in q.prompt
     assert len(q.images) == 3 and q.schema["type"] == "array"
+
+
+def test_verification_prompts_set_opposite_biases():
+    same, different = verify_prompt("verify_same"), verify_prompt("verify_different")
+    # "same?" leans to no (yes only when confident), "different?" leans to yes (yes when in doubt)
+    assert "Say true only when you are confident that it is the very same item; when you are unsure, say false." in same
+    assert "When you are in any doubt, say true." in different
+    assert "doubt" not in same and "confident" not in different
+    assert same.endswith('Answer with JSON only: {"same": true} or {"same": false}.')
+    assert different.endswith('Answer with JSON only: {"different": true} or {"different": false}.')
+    vlm = ScriptedVLM(TRUTH)
+    run(vlm)
+    asked = {q.kind: q.prompt for q in vlm.queries if q.kind.startswith("verify")}
+    assert asked == {"verify_same": same, "verify_different": different}
 
 
 def test_ablation_switches():
