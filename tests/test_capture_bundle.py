@@ -12,7 +12,7 @@ from PIL import Image
 
 from prose.config import CaptureConfig
 from prose.io.capture import load_capture, probe_capture
-from tests.capture_bundles import edit, fails, pose_gl, rgb, write_bundle, write_json
+from tests.capture_bundles import edit, fails, pose_gl, rgb, write_bundle, write_json, zip_dir
 
 pytestmark = pytest.mark.usefixtures("system_tmp")  # tempfile is left empty after every test
 
@@ -99,8 +99,13 @@ def test_malformed_transforms(bundle: Path, text: str, problem: str) -> None:
         (lambda d: d["frames"][0].update(timestamp="noon"), "timestamp must be a number"),
         (lambda d: d.update(depth_unit_scale_factor=0), "depth_unit_scale_factor must be positive"),
         (lambda d: d.update(metric="yes"), "metric must be true or false"),
-        (lambda d: d.update(camera_model="OPENCV_FISHEYE"), "camera_model 'OPENCV_FISHEYE' is not supported"),
-        (lambda d: d.update(camera_model="OPENCV", k1=0.1, p1=0.0), r"non-zero distortion \(k1\)"),
+        (lambda d: d.update(camera_model="EQUIRECTANGULAR"), "camera_model 'EQUIRECTANGULAR' is not supported"),
+        (lambda d: d.update(camera_model="OPENCV", k4=0.1), "camera_model OPENCV has no coefficient k4"),
+        (
+            lambda d: d.update(camera_model="OPENCV_FISHEYE", p1=0.01),
+            "camera_model OPENCV_FISHEYE has no coefficient p1",
+        ),
+        (lambda d: d.update(camera_model="PINHOLE", k1=0.1), "camera_model PINHOLE has no coefficient k1"),
         (lambda d: d["frames"][0].update(file_path="../outside.png"), "points outside the bundle"),
         (lambda d: d["frames"][0].update(file_path="/etc/passwd"), "points outside the bundle"),
     ],
@@ -114,8 +119,10 @@ def test_malformed_transforms(bundle: Path, text: str, problem: str) -> None:
         "timestamp-string",
         "scale-zero",
         "metric-string",
-        "fisheye",
-        "distortion",
+        "model-unknown",
+        "opencv-k4",
+        "fisheye-p1",
+        "pinhole-k1",
         "dotdot-path",
         "absolute-path",
     ],
@@ -164,10 +171,13 @@ def test_symlink_out_of_folder_bundle(bundle: Path, tmp_path: Path) -> None:
         probe_capture(bundle)
 
 
-def test_oversized_metadata(bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("prose.io.capture.archive._MAX_JSON_BYTES", 100)
-    with fails("room/transforms.json", "larger than the 100 accepted for metadata"):
-        probe_capture(bundle)
+@pytest.mark.parametrize("zipped", [False, True], ids=["folder", "zip"])
+def test_oversized_metadata_refused_before_reading(bundle: Path, tmp_path: Path, zipped: bool, monkeypatch) -> None:
+    upload = zip_dir(bundle, tmp_path / "room.zip") if zipped else bundle
+    monkeypatch.setattr("prose.io.capture.values.json.loads", lambda *a: pytest.fail("parsed an oversized document"))
+    size = (bundle / "transforms.json").stat().st_size
+    with fails("transforms.json", f"{size} bytes, more than capture.max_metadata_bytes = 100"):
+        probe_capture(upload, CaptureConfig(max_metadata_bytes=100))
 
 
 def test_bad_instances_json(tmp_path: Path) -> None:

@@ -79,6 +79,7 @@ def test_mask_size_mismatch(tmp_path: Path) -> None:
 
 
 def test_images_of_different_sizes_in_bundle(bundle: Path) -> None:
+    edit(bundle, lambda d: [d.pop("w"), d.pop("h")])  # no declared size: the first image's is the reference
     Image.fromarray(rgb(2, w=W * 2, h=H * 2)).save(bundle / "images/0002.png")
     with fails("room/images/0002.png", rf"image is {2 * W}x{2 * H} but .*images/0000.png is {W}x{H}"):
         load_capture(bundle)

@@ -15,17 +15,17 @@ import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, BinaryIO, cast
 
 from prose.config import CaptureConfig
 from prose.io.capture.model import CaptureError, _why
 
 _COPY_CHUNK = 1 << 20
-#: Largest transforms.json / instances.json read (about 500k frames); bounds memory when probing.
-_MAX_JSON_BYTES = 256 << 20
 #: Files that archivers and desktops add; never part of a capture.
 _JUNK_DIRS = ("__MACOSX",)
 _JUNK_FILES = (".DS_Store", "Thumbs.db")
+#: What reading a damaged archive member raises.
+_ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError)
 
 
 def _member_parts(name: str) -> tuple[str, ...] | None:
@@ -60,12 +60,17 @@ class _Source:
     def is_file(self, rel: str) -> bool:
         raise NotImplementedError
 
-    def read_bytes(self, rel: str) -> bytes:
-        """The whole file, at most ``_MAX_JSON_BYTES`` (only small metadata files are read so)."""
+    def read_bytes(self, rel: str, limit: int) -> bytes:
+        """The whole file, refused above ``limit`` bytes (``capture.max_metadata_bytes``: only small
+        metadata files are read so, and their size is checked before a byte is read)."""
         raise NotImplementedError
 
-    def _too_big(self, rel: str, size: int) -> CaptureError:
-        return CaptureError(f"{self.show(rel)}: {size} bytes, larger than the {_MAX_JSON_BYTES} accepted for metadata")
+    def open(self, rel: str) -> BinaryIO:
+        """The file, opened for reading (image and depth headers)."""
+        raise NotImplementedError
+
+    def _too_big(self, rel: str, size: int, limit: int) -> CaptureError:
+        return CaptureError(f"{self.show(rel)}: {size} bytes, more than capture.max_metadata_bytes = {limit}")
 
     def top_files(self) -> list[str]:
         raise NotImplementedError
@@ -87,12 +92,18 @@ class _DirSource(_Source):
     def is_file(self, rel: str) -> bool:
         return self.path(rel).is_file()
 
-    def read_bytes(self, rel: str) -> bytes:
+    def read_bytes(self, rel: str, limit: int) -> bytes:
         try:
             path = self.path(rel)
-            if (size := path.stat().st_size) > _MAX_JSON_BYTES:
-                raise self._too_big(rel, size)
+            if (size := path.stat().st_size) > limit:
+                raise self._too_big(rel, size, limit)
             return path.read_bytes()
+        except OSError as exc:
+            raise CaptureError(f"{self.show(rel)}: cannot read ({_why(exc)})") from None
+
+    def open(self, rel: str) -> BinaryIO:
+        try:
+            return open(self.path(rel), "rb")
         except OSError as exc:
             raise CaptureError(f"{self.show(rel)}: cannot read ({_why(exc)})") from None
 
@@ -110,13 +121,19 @@ class _ZipSource(_Source):
     def is_file(self, rel: str) -> bool:
         return self.prefix + rel in self.members
 
-    def read_bytes(self, rel: str) -> bytes:
+    def read_bytes(self, rel: str, limit: int) -> bytes:
         info = self.members[self.prefix + rel]
-        if info.file_size > _MAX_JSON_BYTES:  # zipfile never returns more than the declared size
-            raise self._too_big(rel, info.file_size)
+        if info.file_size > limit:  # zipfile never returns more than the declared size
+            raise self._too_big(rel, info.file_size, limit)
         try:
             return self.zf.read(info)
-        except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError) as exc:
+        except _ZIP_ERRORS as exc:
+            raise CaptureError(f"{self.show(rel)}: corrupt archive member ({_why(exc)})") from None
+
+    def open(self, rel: str) -> BinaryIO:
+        try:
+            return cast(BinaryIO, self.zf.open(self.members[self.prefix + rel]))
+        except _ZIP_ERRORS as exc:
             raise CaptureError(f"{self.show(rel)}: corrupt archive member ({_why(exc)})") from None
 
     def top_files(self) -> list[str]:
@@ -125,10 +142,11 @@ class _ZipSource(_Source):
 
 
 @contextmanager
-def _open_source(path: Path, conf: CaptureConfig, extract: bool) -> Iterator[_Source]:
+def _open_source(path: Path, conf: CaptureConfig, extract: bool, tmp_dir: Path | None = None) -> Iterator[_Source]:
     """The upload's root; an archive is checked whole first, then read in place or extracted.
 
-    Extraction goes to a temporary directory removed when the block exits, error or not.
+    Extraction goes to a temporary directory under ``tmp_dir`` (default: ``tempfile``'s) removed
+    when the block exits, error or not.
     """
     if path.is_dir():
         yield _DirSource(path, f"{path}/", str(path))
@@ -144,7 +162,7 @@ def _open_source(path: Path, conf: CaptureConfig, extract: bool) -> Iterator[_So
         if not extract:
             yield _ZipSource(zf, members, prefix, label)
             return
-        with tempfile.TemporaryDirectory(prefix="prose-capture-") as tmp:
+        with tempfile.TemporaryDirectory(prefix="prose-capture-", dir=tmp_dir) as tmp:
             _extract_members(zf, members, Path(tmp), conf.max_archive_bytes, label)
             yield _DirSource(Path(tmp) / prefix, f"{label}!{prefix}", f"{label}!{prefix}" if prefix else label)
 
@@ -212,7 +230,7 @@ def _extract_members(
             raise CaptureError(f"{label}!{name}: cannot extract ({_why(exc)})") from None
 
 
-def copy_capped(src: BinaryIO, dst: BinaryIO, budget: int, label: str) -> int:
+def copy_capped(src: IO[bytes], dst: IO[bytes], budget: int, label: str) -> int:
     """Copy ``src`` to ``dst``, raising :class:`CaptureError` once more than ``budget`` bytes came."""
     copied = 0
     while chunk := src.read(_COPY_CHUNK):

@@ -1,13 +1,13 @@
 """The plan of an upload, found without touching pixels: a capture bundle's ``transforms.json``
-(+ ``instances.json``) parsed and validated into frame specs (files, intrinsics, rigid poses,
-timestamps), or the list of a folder's images in natural order."""
+(+ ``instances.json``) parsed and validated into frame specs (files, cameras, rigid poses,
+timestamps), or the list of a folder's images in natural order. The sizes of the files come
+later, from their headers (``survey``)."""
 
 from __future__ import annotations
 
-import json
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -15,17 +15,23 @@ import numpy as np
 
 from prose.config import CaptureConfig
 from prose.io.capture.archive import _member_parts, _Source
+from prose.io.capture.camera import _Camera, _read_camera
 from prose.io.capture.model import IMAGE_SUFFIXES, SUPPORTED, CaptureError
 from prose.io.capture.sampling import _check_frame_count, sample_by_time
+from prose.io.capture.values import _flag, _is_number, _json_type, _number, _parse_json
 
 TRANSFORMS = "transforms.json"
 INSTANCES = "instances.json"
 
 #: Tolerance of the rigidity test on poses (|R^T R - I|, |det R - 1|, last row).
 RIGID_TOL = 1e-3
-_PINHOLE_KEYS = ("fl_x", "fl_y", "cx", "cy")
-_DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
-_PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "OPENCV")
+#: Per-frame files, by transforms.json key (the image is ``file_path``).
+_LAYERS = {"depth": "depth_file_path", "confidence": "confidence_file_path", "mask": "mask_path"}
+#: Bounds of numbers that are not camera intrinsics (those are in ``camera``).
+_MAX_POSE_ENTRY = 1e6  # metres: a translation beyond 1000 km is no room capture
+_MAX_TIMESTAMP = 1e11  # seconds
+_DEPTH_SCALE_RANGE = (1e-6, 1.0)  # metres per integer unit: micrometres to metres
+_MAX_INSTANCE_ID = 2**31 - 1  # masks are int32 inside prose/
 
 
 @dataclass(frozen=True)
@@ -35,11 +41,16 @@ class _FrameSpec:
     index: int  # position in transforms.json "frames" (named in messages)
     image: str
     depth: str | None
+    confidence: str | None  # ARKit confidence levels 0, 1, 2 at the depth map's size
     mask: str | None
     c2w_gl: np.ndarray  # (4, 4) camera-to-world, OpenGL camera axes, as in the file
     timestamp: float | None
-    pinhole: tuple[float, float, float, float]  # fx, fy, cx, cy in pixels
+    camera: _Camera  # of the image as stored (before its EXIF orientation)
     size: tuple[int, int] | None  # (w, h) declared in the json, if any
+    # From the headers (survey): stored (w, h) of the image and of the depth map, EXIF quarter turns.
+    stored: tuple[int, int] = (0, 0)
+    depth_size: tuple[int, int] | None = None
+    turns: int = 0
 
 
 @dataclass(frozen=True)
@@ -58,10 +69,15 @@ class _BundlePlan:
     def has_masks(self) -> bool:
         return self.frames[0].mask is not None
 
+    @property
+    def has_confidence(self) -> bool:
+        return self.frames[0].confidence is not None
+
 
 @dataclass(frozen=True)
 class _ImagesPlan:
     files: list[str]  # natural order
+    orientations: list[int] = field(default_factory=list)  # EXIF orientation per file (survey)
 
 
 def _plan(source: _Source, conf: CaptureConfig) -> _BundlePlan | _ImagesPlan:
@@ -88,47 +104,39 @@ def natural_key(name: str) -> list[Any]:
 
 
 def _plan_bundle(source: _Source, conf: CaptureConfig) -> _BundlePlan:
-    """Parse and validate transforms.json (+ instances.json) without touching pixels."""
+    """Parse and validate transforms.json (+ instances.json) without touching pixels.
+
+    The frame count is checked right after parsing, before any per-frame work (issue 13: a
+    300 000-frame document costs only its parse, and the document's size is bounded before that).
+    """
     where = source.show(TRANSFORMS)
-    doc = _read_json(source, TRANSFORMS)
-    frames = _frames_list(doc, where)
-    _check_pinhole(doc, where)
+    doc = _read_json(source, TRANSFORMS, conf)
+    frames = _frames_list(doc, where, conf)
     specs = [_parse_frame(frame, i, doc, source, where) for i, frame in enumerate(frames)]
-    _all_or_none(specs, "depth", "depth_file_path", where)
-    _all_or_none(specs, "mask", "mask_path", where)
+    for attr, key in _LAYERS.items():
+        _all_or_none(specs, attr, key, where)
+    if specs[0].confidence is not None and specs[0].depth is None:
+        raise CaptureError(f"{where}: confidence_file_path is given without depth_file_path; it grades depth")
+    _check_distinct(specs, where)
     _check_time_order(specs, where)
     kept = [specs[i] for i in sample_by_time([s.timestamp for s in specs], conf.sample_interval_s)]
     _check_frame_count(len(kept), len(specs), where, conf)
     scale = doc.get("depth_unit_scale_factor", conf.default_depth_unit_scale)
+    lo, hi = _DEPTH_SCALE_RANGE
     return _BundlePlan(
         frames=kept,
-        depth_scale=_number(scale, f"{where}: depth_unit_scale_factor", positive=True),
+        depth_scale=_number(scale, f"{where}: depth_unit_scale_factor", positive=True, low=lo, high=hi),
         gravity=_gravity(doc.get("gravity"), where),
         metric=_flag(doc, "metric", where, default=True),
-        instance_names=_instance_names(source),
+        instance_names=_instance_names(source, conf),
     )
 
 
-def _read_json(source: _Source, rel: str) -> Any:
-    where = source.show(rel)
-    raw = source.read_bytes(rel)
-    try:
-        return json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise CaptureError(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
-    except UnicodeDecodeError:
-        raise CaptureError(f"{where}: not valid JSON (not UTF-8 text)") from None
-    except RecursionError:
-        raise CaptureError(f"{where}: not valid JSON (nested too deeply)") from None
+def _read_json(source: _Source, rel: str, conf: CaptureConfig) -> Any:
+    return _parse_json(source.read_bytes(rel, conf.max_metadata_bytes), source.show(rel))
 
 
-def _json_type(value: Any) -> str:
-    """JSON's name for the type of a parsed value (for messages)."""
-    names = {dict: "object", list: "array", str: "string", bool: "boolean", type(None): "null"}
-    return names.get(type(value), "number" if isinstance(value, (int, float)) else type(value).__name__)
-
-
-def _frames_list(doc: Any, where: str) -> list[Any]:
+def _frames_list(doc: Any, where: str, conf: CaptureConfig) -> list[Any]:
     if not isinstance(doc, dict):
         raise CaptureError(f"{where}: top level must be a JSON object, not {_json_type(doc)}")
     if "frames" not in doc:
@@ -138,11 +146,15 @@ def _frames_list(doc: Any, where: str) -> list[Any]:
         raise CaptureError(f"{where}: 'frames' must be an array, not {_json_type(frames)}")
     if not frames:
         raise CaptureError(f"{where}: 'frames' is empty; a capture needs at least 2 frames")
+    if len(frames) > conf.max_listed_frames:
+        raise CaptureError(
+            f"{where}: {len(frames)} frames listed, more than capture.max_listed_frames = {conf.max_listed_frames}"
+        )
     return frames
 
 
 def _parse_frame(frame: Any, i: int, top: dict[str, Any], source: _Source, where: str) -> _FrameSpec:
-    """One entry of 'frames': referenced files exist, intrinsics complete, pose rigid."""
+    """One entry of 'frames': referenced files exist, camera complete and bounded, pose rigid."""
     at = f"{where}: frames[{i}]"
     if not isinstance(frame, dict):
         raise CaptureError(f"{at} must be an object, not {_json_type(frame)}")
@@ -150,21 +162,23 @@ def _parse_frame(frame: Any, i: int, top: dict[str, Any], source: _Source, where
         raise CaptureError(f"{at} has no file_path")
     image = _reference(frame["file_path"], where, f"frames[{i}].file_path", source)
     at = f"{at} ({image})"
-    _check_pinhole(frame, at)
-    pinhole, size = _frame_intrinsics(frame, top, at)
-    optional = {
-        key: None if frame.get(key) is None else _reference(frame[key], where, f"frames[{i}].{key}", source)
-        for key in ("depth_file_path", "mask_path")
+    camera, size = _read_camera(frame, top, at)
+    layers = {
+        attr: None if frame.get(key) is None else _reference(frame[key], where, f"frames[{i}].{key}", source)
+        for attr, key in _LAYERS.items()
     }
     timestamp = frame.get("timestamp")
     return _FrameSpec(
         index=i,
         image=image,
-        depth=optional["depth_file_path"],
-        mask=optional["mask_path"],
+        depth=layers["depth"],
+        confidence=layers["confidence"],
+        mask=layers["mask"],
         c2w_gl=_rigid_pose(frame.get("transform_matrix"), at),
-        timestamp=None if timestamp is None else _number(timestamp, f"{at}: timestamp"),
-        pinhole=pinhole,
+        timestamp=None
+        if timestamp is None
+        else _number(timestamp, f"{at}: timestamp", low=-_MAX_TIMESTAMP, high=_MAX_TIMESTAMP),
+        camera=camera,
         size=size,
     )
 
@@ -175,66 +189,26 @@ def _reference(value: Any, where: str, key: str, source: _Source) -> str:
         raise CaptureError(f"{where}: {key} must be a non-empty string, not {_json_type(value)}")
     parts = _member_parts(value)
     if parts is None or not parts:
-        raise CaptureError(f"{where}: {key} {value!r} points outside the bundle; paths are relative to its root")
+        raise CaptureError(f"{where}: {key} {value!r:.200} points outside the bundle; paths are relative to its root")
     rel = "/".join(parts)
     if not source.is_file(rel):
         raise CaptureError(f"{source.show(rel)}: file not found (referenced by {key} in {where})")
     return rel
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _number(value: Any, what: str, positive: bool = False) -> float:
-    if not _is_number(value):
-        raise CaptureError(f"{what} must be a number, not {_json_type(value)}")
-    if not math.isfinite(value):
-        raise CaptureError(f"{what} is not finite ({value})")
-    if positive and value <= 0:
-        raise CaptureError(f"{what} must be positive, got {value}")
-    return float(value)
-
-
-def _flag(doc: dict[str, Any], key: str, where: str, default: bool) -> bool:
-    value = doc.get(key, default)
-    if not isinstance(value, bool):
-        raise CaptureError(f"{where}: {key} must be true or false, not {_json_type(value)}")
-    return value
-
-
-def _check_pinhole(entry: dict[str, Any], at: str) -> None:
-    """Refuse camera models and distortion that a pinhole K cannot express (method.md §1)."""
-    model = entry.get("camera_model")
-    if model is not None and model not in _PINHOLE_MODELS:
-        raise CaptureError(f"{at}: camera_model {model!r} is not supported; frames must be rectified pinhole images")
-    distorted = [k for k in _DISTORTION_KEYS if entry.get(k) not in (None, 0)]
-    if distorted:
-        raise CaptureError(f"{at}: non-zero distortion ({', '.join(distorted)}); undistort the frames first")
-
-
-def _frame_intrinsics(
-    frame: dict[str, Any], top: dict[str, Any], at: str
-) -> tuple[tuple[float, float, float, float], tuple[int, int] | None]:
-    """(fx, fy, cx, cy) and the declared (w, h); each key per frame if present, else top level."""
-
-    def pick(key: str) -> Any:
-        return frame[key] if key in frame else top.get(key)
-
-    missing = [k for k in _PINHOLE_KEYS if pick(k) is None]
-    if missing:
-        raise CaptureError(f"{at}: missing intrinsics {', '.join(missing)} (neither in the frame nor at the top level)")
-    fx, fy = (_number(pick(k), f"{at}: {k}", positive=True) for k in ("fl_x", "fl_y"))
-    cx, cy = (_number(pick(k), f"{at}: {k}") for k in ("cx", "cy"))
-    w, h = pick("w"), pick("h")
-    if w is None and h is None:
-        return (fx, fy, cx, cy), None
-    sides = []
-    for key, value in (("w", w), ("h", h)):
-        if not _is_number(value) or not math.isfinite(value) or value <= 0 or value != int(value):
-            raise CaptureError(f"{at}: {key} must be a positive whole number of pixels, not {value!r}")
-        sides.append(int(value))
-    return (fx, fy, cx, cy), (sides[0], sides[1])
+def _check_distinct(specs: list[_FrameSpec], where: str) -> None:
+    """Every frame has its own files: 2 000 frames of one image would cost 2 000 decodes (issue 13)."""
+    for attr, key in {"image": "file_path", **_LAYERS}.items():
+        first: dict[str, int] = {}
+        for spec in specs:
+            rel = getattr(spec, attr)
+            if rel is None:
+                continue
+            if (seen := first.setdefault(rel, spec.index)) != spec.index:
+                raise CaptureError(
+                    f"{where}: frames[{spec.index}] and frames[{seen}] have the same {key} {rel!r}; "
+                    "every frame needs its own file"
+                )
 
 
 def _rigid_pose(value: Any, at: str) -> np.ndarray:
@@ -249,9 +223,11 @@ def _rigid_pose(value: Any, at: str) -> np.ndarray:
         and all(isinstance(row, list) and len(row) == 4 and all(map(_is_number, row)) for row in value)
     ):
         raise CaptureError(f"{at}: transform_matrix must be a 4x4 array of numbers, not {value!r:.80}")
-    m = np.array(value, dtype=np.float64)
-    if not np.isfinite(m).all():
+    if any(isinstance(x, float) and not math.isfinite(x) for row in value for x in row):
         raise CaptureError(f"{at}: transform_matrix has non-finite values")
+    if any(abs(x) > _MAX_POSE_ENTRY for row in value for x in row):  # before float(): a long integer overflows
+        raise CaptureError(f"{at}: transform_matrix has an entry beyond {_MAX_POSE_ENTRY:g} (metres, or a rotation)")
+    m = np.array(value, dtype=np.float64)
     if np.abs(m[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOL:
         raise CaptureError(f"{at}: transform_matrix is not rigid: last row is {m[3].tolist()}, not [0, 0, 0, 1]")
     rot = m[:3, :3]
@@ -280,16 +256,16 @@ def _all_or_none(specs: list[_FrameSpec], attr: str, key: str, where: str) -> No
 
 
 def _check_time_order(specs: list[_FrameSpec], where: str) -> None:
-    last: _FrameSpec | None = None
+    last: tuple[int, float] | None = None  # (index, timestamp) of the last timed frame
     for spec in specs:
         if spec.timestamp is None:
             continue
-        if last is not None and spec.timestamp < last.timestamp:
+        if last is not None and spec.timestamp < last[1]:
             raise CaptureError(
-                f"{where}: frames[{spec.index}] timestamp {spec.timestamp} is earlier than frames[{last.index}]'s "
-                f"{last.timestamp}; frames must be listed in time order"
+                f"{where}: frames[{spec.index}] timestamp {spec.timestamp} is earlier than frames[{last[0]}]'s "
+                f"{last[1]}; frames must be listed in time order"
             )
-        last = spec
+        last = (spec.index, spec.timestamp)
 
 
 def _gravity(value: Any, where: str) -> np.ndarray | None:
@@ -298,25 +274,30 @@ def _gravity(value: Any, where: str) -> np.ndarray | None:
         return None
     if not (isinstance(value, list) and len(value) == 3 and all(map(_is_number, value))):
         raise CaptureError(f"{where}: gravity must be an array of 3 numbers, not {value!r:.80}")
-    g = np.array(value, dtype=np.float64)
-    norm = float(np.linalg.norm(g)) if np.isfinite(g).all() else 0.0
+    if any(isinstance(x, float) and not math.isfinite(x) for x in value):
+        raise CaptureError(f"{where}: gravity {value} is not a direction (zero or non-finite)")
+    g = np.array([_number(x, f"{where}: gravity component") for x in value], dtype=np.float64)
+    norm = float(np.linalg.norm(g))
     if norm < 1e-9:
         raise CaptureError(f"{where}: gravity {value} is not a direction (zero or non-finite)")
     return g / norm
 
 
-def _instance_names(source: _Source) -> dict[int, str]:
-    """instances.json as {id: name}; ids are positive integers (0 is 'no instance' in masks)."""
+def _instance_names(source: _Source, conf: CaptureConfig) -> dict[int, str]:
+    """instances.json as {id: name}; ids are positive int32 integers (0 is 'no instance' in masks)."""
     if not source.is_file(INSTANCES):
         return {}
     where = source.show(INSTANCES)
-    doc = _read_json(source, INSTANCES)
+    doc = _read_json(source, INSTANCES, conf)
     if not isinstance(doc, dict):
         raise CaptureError(f'{where}: must be an object {{"<id>": "<name>"}}, not {_json_type(doc)}')
     names: dict[int, str] = {}
     for key, value in doc.items():
-        if not re.fullmatch(r"[0-9]+", key) or int(key) == 0:
-            raise CaptureError(f"{where}: key {key!r} is not a positive integer instance id")
+        # The length first: int() of a 5000-digit key raises ValueError (Python's digit limit).
+        if not re.fullmatch(r"[0-9]{1,10}", key) or not 0 < int(key) <= _MAX_INSTANCE_ID:
+            raise CaptureError(
+                f"{where}: key {key!r:.40} is not a positive integer instance id (at most {_MAX_INSTANCE_ID})"
+            )
         if not isinstance(value, str):
             raise CaptureError(f"{where}: name of instance {key} must be a string, not {_json_type(value)}")
         names[int(key)] = value

@@ -6,50 +6,62 @@ from __future__ import annotations
 from pathlib import Path
 
 from prose.config import CaptureConfig
-from prose.io.capture.archive import _open_source
-from prose.io.capture.bundle import _ImagesPlan, _plan
+from prose.io.capture.archive import _DirSource, _open_source, _Source
+from prose.io.capture.bundle import _BundlePlan, _ImagesPlan, _plan
+from prose.io.capture.decode import _decode_bundle, _decode_images
 from prose.io.capture.model import IMAGE_SUFFIXES, SUPPORTED, VIDEO_SUFFIXES, Capture, CaptureError, CaptureInfo
-from prose.io.capture.pixels import _decode_bundle, _read_rgb_stack
-from prose.io.capture.video import _check_video_header, _is_video, _load_video
+from prose.io.capture.survey import _survey_bundle, _survey_images
+from prose.io.capture.video import _is_video, _load_video, _probe_video
 
 
 def probe_capture(path: str | Path, conf: CaptureConfig | None = None) -> CaptureInfo:
     """Kind, depth presence and frame count of an upload; validates the container, decodes nothing.
 
     Checks everything that needs no pixels: archive safety and size, ``transforms.json``
-    structure, intrinsics, rigid poses, referenced files present, depth on all frames or none,
-    frame count after sampling. Raises :class:`CaptureError`.
+    structure and numbers, cameras, rigid poses, referenced files present and distinct, depth on
+    all frames or none, frame count after sampling, and from the file headers the image sizes
+    and the pixel limits (a video: its duration, frame size and the frames it will give).
+    Raises :class:`CaptureError`.
     """
     conf = conf or CaptureConfig()
     path = _upload_path(path)
     if _is_video(path):
-        _check_video_header(path)
-        return CaptureInfo(str(path), "video", has_depth=False, n_frames=None)
+        return _probe_video(path, conf)
     with _open_source(path, conf, extract=False) as source:
-        plan = _plan(source, conf)
+        plan = _surveyed_plan(source, conf)
     if isinstance(plan, _ImagesPlan):
         return CaptureInfo(str(path), "images", has_depth=False, n_frames=len(plan.files))
     return CaptureInfo(str(path), "bundle", plan.has_depth, len(plan.frames), plan.has_masks, plan.metric)
 
 
-def load_capture(path: str | Path, conf: CaptureConfig | None = None, name: str | None = None) -> Capture:
+def load_capture(
+    path: str | Path, conf: CaptureConfig | None = None, name: str | None = None, tmp_dir: Path | None = None
+) -> Capture:
     """Load and validate an upload into memory; raises :class:`CaptureError`.
 
     ``name`` defaults to the folder name or the file name without its suffix. A ``.zip`` is
-    extracted into a temporary directory that is removed before this returns (or raises).
+    extracted into a temporary directory under ``tmp_dir`` (default: ``tempfile``'s; the service
+    puts it under its store) that is removed before this returns (or raises).
     """
     conf = conf or CaptureConfig()
     path = _upload_path(path)
     name = name or (path.name if path.is_dir() else path.stem)
     if _is_video(path):
-        _check_video_header(path)
         return _load_video(path, conf, name)
-    with _open_source(path, conf, extract=True) as source:
-        plan = _plan(source, conf)
+    with _open_source(path, conf, extract=True, tmp_dir=tmp_dir) as source:
+        assert isinstance(source, _DirSource)  # extracted, or a folder
+        plan = _surveyed_plan(source, conf)
         if isinstance(plan, _ImagesPlan):
-            images = _read_rgb_stack(source, plan.files)
-            return Capture(name, str(path), "images", images, list(plan.files), metric=False)
+            return _decode_images(plan, source, name, str(path))
         return _decode_bundle(plan, source, conf, name, str(path))
+
+
+def _surveyed_plan(source: _Source, conf: CaptureConfig) -> _BundlePlan | _ImagesPlan:
+    """The upload's plan, its files' headers read and checked against the limits."""
+    plan = _plan(source, conf)
+    if isinstance(plan, _ImagesPlan):
+        return _survey_images(plan, source, conf)
+    return _survey_bundle(plan, source, conf)
 
 
 def _upload_path(path: str | Path) -> Path:
