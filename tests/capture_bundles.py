@@ -112,3 +112,19 @@ def edit(root: Path, change) -> Path:
     change(doc)
     write_json(root / "transforms.json", doc)
     return root
+
+
+def downsample_depth(bundle: Path, size: tuple[int, int]) -> int:
+    """Rewrite every depth PNG of ``bundle`` at ``size`` (w, h), as a LiDAR phone exports it: each
+    low-resolution pixel takes the depth at its centre (the full-resolution pixel containing it,
+    no averaging across edges). transforms.json keeps its paths and its RGB intrinsics: the loader
+    scales them for the depth map. Returns how many files were rewritten."""
+    doc = json.loads((bundle / "transforms.json").read_text())
+    w, h = size
+    for frame in doc["frames"]:
+        path = bundle / frame["depth_file_path"]
+        full = np.asarray(Image.open(path))
+        rows = np.floor((np.arange(h) + 0.5) * full.shape[0] / h).astype(int)
+        cols = np.floor((np.arange(w) + 0.5) * full.shape[1] / w).astype(int)
+        Image.fromarray(np.ascontiguousarray(full[np.ix_(rows, cols)])).save(path)
+    return len(doc["frames"])

@@ -7,6 +7,7 @@ expanded size (declared, then counted while decompressing, :func:`copy_capped`).
 
 from __future__ import annotations
 
+import os
 import re
 import stat
 import tempfile
@@ -81,16 +82,32 @@ class _DirSource(_Source):
         super().__init__(shown_prefix, root_label)
         self.root = root
         self._resolved = root.resolve()
+        self._plain: set[str] | None = None
+
+    def _plain_files(self) -> set[str]:
+        """Bundle-relative paths of the regular files reached through real folders only (no
+        symbolic link on the way): these need no resolving. One walk instead of a ``resolve()``
+        per referenced file (the probe of a 2 000-frame bundle opens 6 000 files)."""
+        if self._plain is None:
+            plain = set()
+            for folder, _, files in os.walk(self.root):
+                prefix = Path(folder).relative_to(self.root).as_posix()
+                for name in files:
+                    rel = name if prefix == "." else f"{prefix}/{name}"
+                    if not os.path.islink(os.path.join(folder, name)):
+                        plain.add(rel)
+            self._plain = plain
+        return self._plain
 
     def path(self, rel: str) -> Path:
         """The file of ``rel``; refuses symbolic links that lead out of the upload."""
         p = self.root / rel
-        if not p.resolve().is_relative_to(self._resolved):
+        if rel not in self._plain_files() and not p.resolve().is_relative_to(self._resolved):
             raise CaptureError(f"{self.show(rel)}: resolves outside the upload (symbolic link); refused")
         return p
 
     def is_file(self, rel: str) -> bool:
-        return self.path(rel).is_file()
+        return rel in self._plain_files() or self.path(rel).is_file()
 
     def read_bytes(self, rel: str, limit: int) -> bytes:
         try:

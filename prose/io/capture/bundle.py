@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -112,7 +112,7 @@ def _plan_bundle(source: _Source, conf: CaptureConfig) -> _BundlePlan:
     where = source.show(TRANSFORMS)
     doc = _read_json(source, TRANSFORMS, conf)
     frames = _frames_list(doc, where, conf)
-    specs = [_parse_frame(frame, i, doc, source, where) for i, frame in enumerate(frames)]
+    specs = _rigid_poses([_parse_frame(frame, i, doc, source, where) for i, frame in enumerate(frames)], where)
     for attr, key in _LAYERS.items():
         _all_or_none(specs, attr, key, where)
     if specs[0].confidence is not None and specs[0].depth is None:
@@ -174,7 +174,7 @@ def _parse_frame(frame: Any, i: int, top: dict[str, Any], source: _Source, where
         depth=layers["depth"],
         confidence=layers["confidence"],
         mask=layers["mask"],
-        c2w_gl=_rigid_pose(frame.get("transform_matrix"), at),
+        c2w_gl=_pose_matrix(frame.get("transform_matrix"), at),  # rigidity: _rigid_poses, for all frames at once
         timestamp=None
         if timestamp is None
         else _number(timestamp, f"{at}: timestamp", low=-_MAX_TIMESTAMP, high=_MAX_TIMESTAMP),
@@ -211,12 +211,8 @@ def _check_distinct(specs: list[_FrameSpec], where: str) -> None:
                 )
 
 
-def _rigid_pose(value: Any, at: str) -> np.ndarray:
-    """The (4, 4) camera-to-world matrix of a frame (OpenGL axes), checked to be rigid.
-
-    Accepted within RIGID_TOL, then the rotation is snapped to the nearest exact rotation so
-    that later back-projection does not inherit a tiny scale or shear.
-    """
+def _pose_matrix(value: Any, at: str) -> np.ndarray:
+    """The (4, 4) camera-to-world matrix of a frame (OpenGL axes) as written: numbers, bounded."""
     if not (
         isinstance(value, list)
         and len(value) == 4
@@ -227,21 +223,32 @@ def _rigid_pose(value: Any, at: str) -> np.ndarray:
         raise CaptureError(f"{at}: transform_matrix has non-finite values")
     if any(abs(x) > _MAX_POSE_ENTRY for row in value for x in row):  # before float(): a long integer overflows
         raise CaptureError(f"{at}: transform_matrix has an entry beyond {_MAX_POSE_ENTRY:g} (metres, or a rotation)")
-    m = np.array(value, dtype=np.float64)
-    if np.abs(m[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOL:
-        raise CaptureError(f"{at}: transform_matrix is not rigid: last row is {m[3].tolist()}, not [0, 0, 0, 1]")
-    rot = m[:3, :3]
-    off = np.abs(rot.T @ rot - np.eye(3)).max()
-    if off > RIGID_TOL:
-        raise CaptureError(
-            f"{at}: transform_matrix is not rigid: |R^T R - I| = {off:.3g} > {RIGID_TOL} (scale or shear)"
-        )
-    det = float(np.linalg.det(rot))
-    if abs(det - 1.0) > RIGID_TOL:
-        raise CaptureError(f"{at}: transform_matrix is not rigid: det(R) = {det:.3g}, not +1 (a reflection)")
+    return np.array(value, dtype=np.float64)
+
+
+def _rigid_poses(specs: list[_FrameSpec], where: str) -> list[_FrameSpec]:
+    """The frames with their poses checked to be rigid, all at once (one batched SVD).
+
+    Accepted within RIGID_TOL, then each rotation is snapped to the nearest exact rotation so
+    that later back-projection does not inherit a tiny scale or shear.
+    """
+    m = np.stack([s.c2w_gl for s in specs])
+    rot = m[:, :3, :3]
+    last_row = np.abs(m[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1)
+    off = np.abs(np.transpose(rot, (0, 2, 1)) @ rot - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(rot)
+    bad = (last_row > RIGID_TOL) | (off > RIGID_TOL) | (np.abs(det - 1.0) > RIGID_TOL)
+    if bad.any():
+        i = int(np.argmax(bad))
+        at = f"{where}: frames[{specs[i].index}] ({specs[i].image}): transform_matrix is not rigid"
+        if last_row[i] > RIGID_TOL:
+            raise CaptureError(f"{at}: last row is {m[i, 3].tolist()}, not [0, 0, 0, 1]")
+        if off[i] > RIGID_TOL:
+            raise CaptureError(f"{at}: |R^T R - I| = {off[i]:.3g} > {RIGID_TOL} (scale or shear)")
+        raise CaptureError(f"{at}: det(R) = {det[i]:.3g}, not +1 (a reflection)")
     u, _, vt = np.linalg.svd(rot)
-    m[:3, :3] = u @ vt
-    return m
+    m[:, :3, :3] = u @ vt
+    return [replace(s, c2w_gl=pose) for s, pose in zip(specs, m, strict=True)]
 
 
 def _all_or_none(specs: list[_FrameSpec], attr: str, key: str, where: str) -> None:
