@@ -2,16 +2,20 @@
 
 ``load_capture(path, conf)`` accepts a capture bundle (folder or ``.zip``, nerfstudio
 ``transforms.json``), a video, or a folder / ``.zip`` of images, validates everything, and
-returns a :class:`Capture`. ``probe_capture(path, conf)`` says what an upload is (kind, depth or
-not, frame count) without decoding any image or video, so a pipeline can refuse a pair before
-any stage runs. Every problem raises :class:`CaptureError` whose message starts with the file it
+returns a :class:`Capture` of rectified pinhole frames at image resolution, upright.
+``probe_capture(path, conf)`` says what an upload is (kind, depth or not, frame count) and
+checks what it will cost (frames, pixels, duration: ``capture.max_*``) from the document and the
+file headers without decoding any image or video, so a pipeline can refuse a pair before any
+stage runs. Every problem raises :class:`CaptureError` whose message starts with the file it
 is about (``room.zip!images/000003.png`` for a file inside an archive) followed by the problem;
 nothing is returned half-loaded.
 
-Layout: ``model`` (Capture, CaptureInfo, CaptureError, shared conventions), ``sampling`` (which
-frames are kept), ``archive`` (folders and ``.zip`` uploads, archive safety), ``bundle``
-(transforms.json plan), ``pixels`` (image, depth and mask readers), ``video``, ``loader`` (the
-entry points). This ``__init__`` is the package's documented public API: import from
+Layout: ``model`` (Capture, CaptureInfo, CaptureError, shared conventions), ``values`` (bounded
+JSON numbers), ``sampling`` (which frames are kept), ``archive`` (folders and ``.zip`` uploads,
+archive safety), ``camera`` (intrinsics, lens distortion, EXIF orientation), ``bundle``
+(transforms.json plan), ``survey`` (file headers: sizes and cost), ``pixels`` (image, depth,
+confidence and mask readers), ``resample`` (depth and undistortion onto the image grid),
+``decode`` (a plan into a Capture), ``video``, ``loader`` (the entry points). This ``__init__`` is the package's documented public API: import from
 ``prose.io.capture``; the modules import one another directly, never this package.
 """
 
