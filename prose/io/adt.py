@@ -151,7 +151,8 @@ def _write_bundle(
     """
     for sub in ("images", "depth", "masks"):
         (bundle / sub).mkdir(parents=True, exist_ok=True)
-    frames, seen = [], set()
+    frames: list[dict[str, Any]] = []
+    seen: set[int] = set()
     for i, t_ns in enumerate(int(t) for t in times_ns):
         fr = seq.frame(t_ns)
         if conf.upright:

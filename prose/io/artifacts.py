@@ -48,7 +48,8 @@ def write_npz(path: str | Path, compress: bool = False, **arrays: np.ndarray) ->
     tmp = _atomic_target(path)
     try:
         with open(tmp, "wb") as fh:
-            (np.savez_compressed if compress else np.savez)(fh, **arrays)
+            # numpy's stubs take **arrays as possibly naming savez's own allow_pickle (a bool) keyword
+            (np.savez_compressed if compress else np.savez)(fh, **arrays)  # type: ignore[arg-type]
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -15,7 +15,7 @@ import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, Literal, overload
 
 from prose.config import CaptureConfig
 from prose.io.capture.model import CaptureError, _why
@@ -124,6 +124,15 @@ class _ZipSource(_Source):
         return [tail for tail in tails if "/" not in tail]
 
 
+# Extracting always yields a folder (files with paths, for the pixel readers); probing may read a .zip in place.
+@overload
+@contextmanager
+def _open_source(path: Path, conf: CaptureConfig, extract: Literal[True]) -> Iterator[_DirSource]: ...
+@overload
+@contextmanager
+def _open_source(path: Path, conf: CaptureConfig, extract: Literal[False]) -> Iterator[_Source]: ...
+
+
 @contextmanager
 def _open_source(path: Path, conf: CaptureConfig, extract: bool) -> Iterator[_Source]:
     """The upload's root; an archive is checked whole first, then read in place or extracted.
@@ -212,7 +221,7 @@ def _extract_members(
             raise CaptureError(f"{label}!{name}: cannot extract ({_why(exc)})") from None
 
 
-def copy_capped(src: BinaryIO, dst: BinaryIO, budget: int, label: str) -> int:
+def copy_capped(src: IO[bytes], dst: IO[bytes], budget: int, label: str) -> int:
     """Copy ``src`` to ``dst``, raising :class:`CaptureError` once more than ``budget`` bytes came."""
     copied = 0
     while chunk := src.read(_COPY_CHUNK):

@@ -280,16 +280,16 @@ def _all_or_none(specs: list[_FrameSpec], attr: str, key: str, where: str) -> No
 
 
 def _check_time_order(specs: list[_FrameSpec], where: str) -> None:
-    last: _FrameSpec | None = None
+    last: tuple[int, float] | None = None  # (index, timestamp) of the last frame with a timestamp
     for spec in specs:
         if spec.timestamp is None:
             continue
-        if last is not None and spec.timestamp < last.timestamp:
+        if last is not None and spec.timestamp < last[1]:
             raise CaptureError(
-                f"{where}: frames[{spec.index}] timestamp {spec.timestamp} is earlier than frames[{last.index}]'s "
-                f"{last.timestamp}; frames must be listed in time order"
+                f"{where}: frames[{spec.index}] timestamp {spec.timestamp} is earlier than frames[{last[0]}]'s "
+                f"{last[1]}; frames must be listed in time order"
             )
-        last = spec
+        last = (spec.index, spec.timestamp)
 
 
 def _gravity(value: Any, where: str) -> np.ndarray | None:

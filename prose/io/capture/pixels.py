@@ -111,11 +111,11 @@ def _decode_bundle(plan: _BundlePlan, source: _DirSource, conf: CaptureConfig, n
                 f"says w={fr.size[0]}, h={fr.size[1]}"
             )
         if depths is not None:
-            _read_depth(
-                source.path(fr.depth), source.show(fr.depth), expect, plan.depth_scale, conf.max_depth_m, depths[i]
-            )
+            rel = _layer_file(fr.depth, fr, "depth")
+            _read_depth(source.path(rel), source.show(rel), expect, plan.depth_scale, conf.max_depth_m, depths[i])
         if masks is not None:
-            masks[i] = _read_pixels(source.path(fr.mask), source.show(fr.mask), "mask", expect, modes=_MASK_MODES)
+            rel = _layer_file(fr.mask, fr, "mask")
+            masks[i] = _read_pixels(source.path(rel), source.show(rel), "mask", expect, modes=_MASK_MODES)
     if masks is not None:
         masks[masks <= 0] = -1  # formats.md: 0 in the PNG is "no instance"; -1 inside prose/
     timestamps = [np.nan if f.timestamp is None else f.timestamp for f in frames]
@@ -134,6 +134,13 @@ def _decode_bundle(plan: _BundlePlan, source: _DirSource, conf: CaptureConfig, n
         instance_names=plan.instance_names,
         metric=plan.metric,
     )
+
+
+def _layer_file(rel: str | None, fr: _FrameSpec, what: str) -> str:
+    """The file of a layer the plan has on every frame (the planner refuses a layer on only some)."""
+    if rel is None:
+        raise CaptureError(f"frames[{fr.index}] ({fr.image}) has no {what} file although the bundle has {what}")
+    return rel
 
 
 def _k_matrices(frames: Sequence[_FrameSpec]) -> np.ndarray:
