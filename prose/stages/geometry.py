@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -99,7 +100,8 @@ class Geometry:
         meta = json.loads((directory / "geometry.json").read_text())
         meta.pop("schema_version", None)
         meta["image_size"] = tuple(meta["image_size"])
-        return cls(**read_npz(directory / "geometry.npz"), **meta)
+        arrays: dict[str, Any] = read_npz(directory / "geometry.npz")  # the array fields, by name
+        return cls(**arrays, **meta)
 
 
 def check(capture_kind: str, has_depth: bool, conf: GeometryConfig) -> None:
@@ -133,14 +135,15 @@ def _run_rgbd(conf: GeometryConfig, capture: Capture) -> Geometry:
     are first multiplied by the camera-height prior (:func:`depth_scale_prior`), so the metre
     thresholds of this and later stages mean metres; ``info["capture_scale"]`` keeps the factor
     (the result document maps back to the capture's own frame) and the capture stays non-metric."""
-    depths, cam_to_world, prior = capture.depths, capture.cam_to_world, None
+    depths, intrinsics, cam_to_world = _rgbd(capture)
+    prior = None
     if not capture.metric and conf.model.camera_height_m is not None:
         factor, prior = depth_scale_prior(capture, conf)
         depths = depths * np.float32(factor)
         cam_to_world = np.array(cam_to_world, np.float64)
         cam_to_world[:, :3, 3] *= factor
     geo = from_depth(
-        capture, depths, capture.intrinsics, cam_to_world, conf, confidence=None, metric=capture.metric, backend="rgbd"
+        capture, depths, intrinsics, cam_to_world, conf, confidence=None, metric=capture.metric, backend="rgbd"
     )
     if prior is not None:
         geo.info = {"scale_prior": prior, "capture_scale": float(prior["factor"])}
@@ -153,14 +156,16 @@ def depth_scale_prior(capture: Capture, conf: GeometryConfig) -> tuple[float, di
     of :func:`prose.models.reconstruction.camera_height_scale`. The bundle's gravity gives up
     when present (and ``conf.gravity`` is not 'estimate'); otherwise it is estimated
     (:func:`prose.gravity.up_axis`)."""
-    depths = capture.depths
+    if conf.model.camera_height_m is None:
+        raise ValueError("depth_scale_prior needs geometry.model.camera_height_m (it is null)")
+    depths, intrinsics, cam_to_world = _rgbd(capture)
     valid = (depths > 0) & np.isfinite(depths)
     pred = Prediction(
         depths,
         np.broadcast_to(np.float32(1.0), depths.shape),
         valid,
-        np.asarray(capture.cam_to_world, np.float64),
-        np.asarray(capture.intrinsics, np.float64),
+        np.asarray(cam_to_world, np.float64),
+        np.asarray(intrinsics, np.float64),
     )
     try:
         return camera_height_scale(
@@ -171,6 +176,13 @@ def depth_scale_prior(capture: Capture, conf: GeometryConfig) -> tuple[float, di
             f"{capture.path}: cannot apply the camera-height scale prior to this non-metric capture "
             f"({exc}); set geometry.model.camera_height_m = null to keep the bundle's units"
         ) from None
+
+
+def _rgbd(capture: Capture) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Depths, intrinsics and camera-to-world of a capture with depth (:func:`check` refuses others)."""
+    if capture.depths is None or capture.intrinsics is None or capture.cam_to_world is None:
+        raise CaptureError(f"{capture.path}: geometry backend 'rgbd' needs depth, intrinsics and poses")
+    return capture.depths, capture.intrinsics, capture.cam_to_world
 
 
 def _run_model(conf: GeometryConfig, capture: Capture, network) -> Geometry:

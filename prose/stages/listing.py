@@ -21,6 +21,7 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -408,7 +409,7 @@ async def _ask_batch(conf: ListingConfig, vlm: VLM, capture: Capture, frames: li
         max_tokens=conf.max_tokens,
         context={"capture": capture.name, "frames": list(frames)},
     )
-    record = {"frames": list(frames), "names": None, "usable": False, "calls": [], "error": None}
+    record: dict[str, Any] = {"frames": list(frames), "names": None, "usable": False, "calls": [], "error": None}
     for _ in range(1 + conf.reask_unusable):
         try:
             reply = await vlm.ask(query)

@@ -76,10 +76,7 @@ def check(path: str, has_masks: bool, conf: SegmentationConfig) -> None:
     """Refuse, before any stage runs, a capture the configured backend cannot segment, or a
     ``sam3`` set-up that cannot run (packages, weights, GPU: ConfigError naming the setting)."""
     if conf.backend == "provided" and not has_masks:
-        raise CaptureError(
-            f"{path}: segmentation.backend='provided' but the capture ships no masks/ "
-            "(frames[].mask_path and instances.json)"
-        )
+        raise _no_masks(path)
     if conf.backend == "sam3":
         sam3_model.check(conf.sam3)
 
@@ -90,13 +87,23 @@ def run(
     """Segment one capture with the configured backend; ``names`` (the listing stage's object
     names) are the text prompts of ``sam3`` and are ignored by the other backends."""
     if conf.backend == "provided":
-        check(capture.path, capture.masks is not None, conf)
+        if capture.masks is None:
+            raise _no_masks(capture.path)
         present = [int(i) for i in np.unique(capture.masks) if i >= 0]
-        names = {i: capture.instance_names.get(i, "object") for i in present}
-        return Segmentation(capture.masks.astype(np.int32), names, {i: 1.0 for i in names}, "provided")
+        shipped = {i: capture.instance_names.get(i, "object") for i in present}
+        return Segmentation(capture.masks.astype(np.int32), shipped, {i: 1.0 for i in shipped}, "provided")
     if conf.backend == "sam3":
         return sam3(conf.sam3, capture, names)
+    if geometry is None:
+        raise ValueError(f"segmentation.backend={conf.backend!r} segments the geometry stage's cloud; none was given")
     return geometric(conf, geometry)
+
+
+def _no_masks(path: str) -> CaptureError:
+    return CaptureError(
+        f"{path}: segmentation.backend='provided' but the capture ships no masks/ "
+        "(frames[].mask_path and instances.json)"
+    )
 
 
 # --------------------------------------------------------------------------- geometric backend

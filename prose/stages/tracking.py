@@ -145,7 +145,8 @@ def track_in_windows(
         shared = written - start  # frames the previous window already labelled
         head = list(islice(frames, shared))
         links = link_instances(carried, head, link_iou) if shared > 0 and len(head) == shared else {}
-        to_global, seen, count = dict(links), set(), 0
+        to_global, count = dict(links), 0
+        seen: set[int] = set()
         keep_from = (windows[k + 1][0] if k + 1 < len(windows) else end) - start
         carried = []
         for offset, fm in enumerate(chain(head, frames)):

@@ -10,8 +10,10 @@ matcher.
 from __future__ import annotations
 
 from prose.config import MatcherConfig, VLMConfig
+from prose.models.vlm_types import VLM
 from prose.stages.correspondence import appearance, vlm_backends, vlm_matcher
 from prose.stages.correspondence.correspondences import Correspondences
+from prose.stages.parsed import ParsedCapture
 from prose.stages.scene_graph import SceneGraph
 
 
@@ -24,9 +26,9 @@ def run(
     conf: MatcherConfig,
     reference: SceneGraph,
     source: SceneGraph,
-    captures=None,
-    vlm_conf=None,
-    vlm=None,
+    captures: tuple[ParsedCapture, ParsedCapture] | None = None,
+    vlm_conf: VLMConfig | None = None,
+    vlm: VLM | None = None,
     metric: tuple[bool, bool] = (True, True),
 ) -> Correspondences:
     """Correspondences between two scene graphs with the configured matcher.

@@ -24,6 +24,8 @@ distances, and the final matching runs at it. A metric pair runs at s = 1, exact
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -57,7 +59,7 @@ def match(
         for i, j, ok in zip(rows, cols, consistent)
     ]
     matches.sort(key=lambda m: -m.score)
-    info = {"assigned": int(rows.size), "consistent": int(consistent.sum())}
+    info: dict[str, Any] = {"assigned": int(rows.size), "consistent": int(consistent.sum())}
     if scale_info is not None:
         info["scale"] = scale_info
     return Correspondences(matches, "appearance", info)

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 
 @dataclass
@@ -78,7 +79,7 @@ def bin_edges(heights: np.ndarray, k: int, alpha: float) -> tuple[np.ndarray, np
 
 
 def height_bins(
-    reference_heights: np.ndarray, source_heights: np.ndarray, k: int = 5, alpha: float = 0.2
+    reference_heights: ArrayLike, source_heights: ArrayLike, k: int = 5, alpha: float = 0.2
 ) -> list[HeightBin]:
     """The ``k`` expanded bins over the pooled heights of both captures (module docstring).
 
@@ -103,7 +104,7 @@ def height_bins(
     return bins
 
 
-def single_bin(reference_heights: np.ndarray, source_heights: np.ndarray) -> list[HeightBin]:
+def single_bin(reference_heights: ArrayLike, source_heights: ArrayLike) -> list[HeightBin]:
     """Every node in one bin spanning all heights (the 'without bins' ablation)."""
     ref = np.asarray(reference_heights, float).reshape(-1)
     src = np.asarray(source_heights, float).reshape(-1)

@@ -44,7 +44,7 @@ MIN_CELL_PX = 48
 
 
 @lru_cache(maxsize=32)
-def font(size: int) -> ImageFont.ImageFont:
+def font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
     """The scalable font bundled with Pillow (no system font needed)."""
     return ImageFont.load_default(size=max(8, int(size)))
 
@@ -88,8 +88,8 @@ def marker_patch(text: str, size: int) -> PILImage.Image:
     """RGBA patch of ``text`` in white with a dark halo (stroke), rendered once per text and size."""
     stroke = max(2, size // 7)
     f = font(size)
-    left, top, right, bottom = f.getbbox(text, stroke_width=stroke)
-    patch = PILImage.new("RGBA", (right - left, bottom - top), (0, 0, 0, 0))
+    left, top, right, bottom = f.getbbox(text, stroke_width=stroke)  # whole pixels for an int stroke
+    patch = PILImage.new("RGBA", (int(right - left), int(bottom - top)), (0, 0, 0, 0))
     ImageDraw.Draw(patch).text((-left, -top), text, fill=TEXT, font=f, stroke_width=stroke, stroke_fill=HALO)
     return patch
 
@@ -171,7 +171,7 @@ def grid_cell(rows: int, cols: int, cell_px: int, pixels: int, long_side: int) -
     """Largest cell side ≤ ``cell_px`` whose grid (gutters and header included) fits the pixel
     budget and the long side; never below MIN_CELL_PX (a crop smaller than that is unreadable)."""
 
-    def size(c):
+    def size(c: int) -> tuple[int, int]:
         return cols * (c + GUTTER_PX) + GUTTER_PX, rows * (c + GUTTER_PX) + GUTTER_PX + HEADER_PX
 
     cell = max(MIN_CELL_PX, int(cell_px * fit_scale(*size(cell_px), pixels, long_side)))

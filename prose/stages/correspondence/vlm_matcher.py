@@ -38,9 +38,10 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections.abc import Coroutine
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -63,6 +64,7 @@ from prose.stages.correspondence.prompts import (
 from prose.stages.correspondence.set_of_marks import CaptureView, Renderer
 from prose.stages.correspondence.vlm_backends import make_backend_vlm
 
+_T = TypeVar("_T")
 ROUNDS = ("bins", "cross_bin", "verify_same", "verify_different")
 
 
@@ -238,12 +240,12 @@ class VLMMatcher:
         ref_ids = np.array([n.id for n in self.graphs["reference"].nodes], int)
         src_ids = np.array([n.id for n in self.graphs["source"].nodes], int)
         bins = self.bins()
-        groups = [
+        asked = (
             self.group_ask(f"bin-{b.index}", "bin", ref_ids[b.reference].tolist(), src_ids[b.source].tolist())
             for b in bins
             if b.queried
-        ]
-        groups = [a for a in groups if a is not None]
+        )
+        groups = [a for a in asked if a is not None]
         cands: dict[tuple[int, int], Candidate] = {}
         try:
             async with asyncio.TaskGroup() as tg:
@@ -325,6 +327,8 @@ class VLMMatcher:
             if a.reply is None:
                 a.parsed = {"candidates": [], "rejected": [{"why": f"query failed: {a.error}"}]}
                 continue
+            pairs: list[tuple[int, int]]
+            rejected: list[dict]
             if a.reply.value is None:
                 pairs, rejected = [], [{"why": f"unparseable answer: {a.reply.parse_error}"}]
             else:
@@ -401,7 +405,7 @@ class VLMMatcher:
         return Correspondences(matches, self.conf.backend, info)
 
 
-def run_coroutine(coro):
+def run_coroutine(coro: Coroutine[Any, Any, _T]) -> _T:
     """Run ``coro`` to completion from synchronous code, also when an event loop already runs in
     this thread (then on a private loop in a helper thread)."""
     try:

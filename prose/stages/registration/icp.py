@@ -87,7 +87,7 @@ class PointToPlaneICP:
         r = np.einsum("ij,ij->i", p - q, n)
         x = np.linalg.lstsq(J.T @ J, -J.T @ r, rcond=None)[0]
         step = np.eye(4)
-        angle = np.linalg.norm(x[:3])
+        angle = float(np.linalg.norm(x[:3]))
         step[:3, :3] = axis_rotation(x[:3] / angle, angle) if angle > 1e-12 else np.eye(3)
         step[:3, 3] = x[3:]
         return step

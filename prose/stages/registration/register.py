@@ -140,6 +140,8 @@ def _register_similarity(
             best = result
         if result.valid and info["strong"]:
             break  # the matched pairs agree on a scale and it registered: the clouds' cues are rougher
+    if best is None:
+        raise ValueError("scale_candidates returned no scale to register at")
     best.scale_info["candidates"] = tried
     return best
 
@@ -199,6 +201,8 @@ def _winner_result(
     """The registration of the winning pair hypothesis: refined (refit or whole-cloud ICP) and
     with the pairs that support the final transform."""
     hypotheses, winner = search.hypotheses, search.hypotheses[best]
+    if winner.reference_node is None or winner.source_node is None:
+        raise ValueError(f"hypothesis {best} ({winner.kind}) was made from no matched pair; it cannot win as one")
     T, score, refined = winner.transform, winner.score, False
     # ICP on the whole clouds supersedes the refit on pair correspondences, which (scored by a
     # 5 cm inlier ratio) can trade a centimetre-accurate winner for a slightly worse fit.
