@@ -73,7 +73,7 @@ class MapAnythingAdapter:
         for i, img in enumerate(imgs):
             view = {
                 "img": img[None],
-                "true_shape": np.int32([grid.model_hw]),
+                "true_shape": np.array([grid.model_hw], np.int32),
                 "idx": i,
                 "instance": str(i),
                 "data_norm_type": ["dinov2"],

@@ -173,6 +173,8 @@ def stitch(
         out.depth[dst], out.confidence[dst], out.valid[dst] = win.depth[new], win.confidence[new], win.valid[new]
         out.cam_to_world[dst], out.intrinsics[dst] = win.cam_to_world[new], win.intrinsics[new]
         filled[dst] = True
+    if out is None:
+        raise ValueError("stitch: no window prediction to merge")
     return out, reports
 
 
@@ -194,7 +196,7 @@ def camera_height_scale(
     depth when no floor is found.
     """
     width = pred.depth.shape[2]
-    pts = [
+    parts = [
         unproject(
             pred.depth[f],
             pred.intrinsics[f],
@@ -204,7 +206,7 @@ def camera_height_scale(
         )
         for f in range(len(pred.depth))
     ]
-    pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+    pts = np.concatenate(parts) if parts else np.zeros((0, 3))
     if len(pts) < 100:
         raise RuntimeError(
             "the geometry model left fewer than 100 confident points in this capture; "
@@ -234,17 +236,18 @@ def predict_capture(
     Returns the prediction, an info dict (windows, alignments, scale prior) and whether it is
     in the capture's own world frame (aligned to its poses).
     """
-    use_poses = mconf.use_capture_poses and capture.cam_to_world is not None
-    give_K = mconf.use_capture_intrinsics and spec.accepts_calibration and capture.intrinsics is not None
-    give_poses = use_poses and spec.accepts_poses
+    given_c2w = capture.cam_to_world if mconf.use_capture_poses else None  # the frame of the result
+    input_c2w = given_c2w if spec.accepts_poses else None
+    input_K = capture.intrinsics if mconf.use_capture_intrinsics and spec.accepts_calibration else None
+    use_poses, give_poses, give_K = given_c2w is not None, input_c2w is not None, input_K is not None
     window = window_size(spec, mconf)
     spans = plan_windows(capture.n_frames, window, mconf.window_overlap)
     preds = (
         confident(
             adapter.predict(
                 capture.images[start:stop],
-                intrinsics=capture.intrinsics[start:stop] if give_K else None,
-                cam_to_world=capture.cam_to_world[start:stop] if give_poses else None,
+                intrinsics=None if input_K is None else input_K[start:stop],
+                cam_to_world=None if input_c2w is None else input_c2w[start:stop],
                 metric_inputs=capture.metric,
             ),
             min_confidence,
@@ -252,7 +255,7 @@ def predict_capture(
         )
         for start, stop in spans
     )
-    merged, reports = stitch(preds, spans, capture.cam_to_world if use_poses else None)
+    merged, reports = stitch(preds, spans, given_c2w)
     info = {
         "model": spec.backend,
         "window_frames": window,

@@ -235,16 +235,20 @@ def load(conf: Sam3SegmentationConfig) -> Sam3Video:
     from transformers import Sam3VideoConfig, Sam3VideoModel, Sam3VideoProcessor
 
     source = resolve_weights(conf)
-    hub = {"cache_dir": conf.cache_dir, "local_files_only": offline()}
+    cache_dir, local_only = conf.cache_dir, offline()
     dtype = getattr(torch, conf.dtype)
     try:
-        config = Sam3VideoConfig.from_pretrained(source, **hub)
+        config = Sam3VideoConfig.from_pretrained(source, cache_dir=cache_dir, local_files_only=local_only)
         config.score_threshold_detection = conf.score_threshold
         config.new_det_thresh = conf.new_object_threshold
         if conf.max_objects is not None:
             config.max_num_objects = conf.max_objects
-        model = Sam3VideoModel.from_pretrained(source, config=config, dtype=dtype, **hub).to(conf.device).eval()
-        processor = Sam3VideoProcessor.from_pretrained(source, **hub)
+        model = Sam3VideoModel.from_pretrained(
+            source, config=config, dtype=dtype, cache_dir=cache_dir, local_files_only=local_only
+        )
+        # transformers types .to by functools.wraps(torch.nn.Module.to) (module first); unused without transformers
+        model = model.to(conf.device).eval()  # type: ignore[arg-type, unused-ignore]
+        processor = Sam3VideoProcessor.from_pretrained(source, cache_dir=cache_dir, local_files_only=local_only)
     except Exception as exc:  # any failure to load is a set-up problem, reported before the first frame
         raise ConfigError(
             f"{SETTING}.model={conf.model!r} could not be loaded ({type(exc).__name__}: {exc}); "

@@ -156,7 +156,7 @@ class OpenAICompatibleVLM:
             return
         self._loop = loop
         self._semaphore = asyncio.Semaphore(self.conf.max_concurrency)
-        self._clients = [] if self._owns_client else [self._client]
+        self._clients = [] if self._owns_client or self._client is None else [self._client]
         self._load = [0] * len(self._clients)
 
     def _shard(self) -> int:
@@ -201,7 +201,7 @@ class OpenAICompatibleVLM:
         for image in query.images:
             url = image.capped(conf.image_long_side, conf.jpeg_quality).data_url()
             content.append({"type": "image_url", "image_url": {"url": url}})
-        messages = [{"role": "system", "content": query.system}] if query.system else []
+        messages: list[dict[str, Any]] = [{"role": "system", "content": query.system}] if query.system else []
         messages.append({"role": "user", "content": content})
         body: dict[str, Any] = {
             "model": conf.model,
@@ -275,12 +275,14 @@ class OpenAICompatibleVLM:
         import httpx
 
         async def tracer(event: str, info: dict) -> None:
-            if event == "http11.send_request_body.complete":
+            if event == "http11.send_request_body.complete" and query is not None:
                 query.sent()
 
         # traced only when someone waits for the send: httpcore calls the hook on every event
         extensions = {"trace": tracer} if query is not None and query.on_sent is not None else {}
 
+        if self._semaphore is None:
+            raise RuntimeError("an HTTP attempt before _bind_loop: no request semaphore for this event loop")
         async with self._semaphore:
             shard = self._shard()
             self._load[shard] += 1
@@ -329,6 +331,8 @@ class OpenAICompatibleVLM:
 
     def _reply(self, query: Query, outcome: _Outcome, attempts: int) -> Reply:
         payload = outcome.payload
+        if payload is None:
+            raise ValueError(f"a reply needs the payload of a successful attempt; this one failed: {outcome.error}")
         text = _completion_text(payload)
         value, error = parse_json_answer(text, query.schema)
         usage = payload.get("usage") or {}

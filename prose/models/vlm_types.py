@@ -59,9 +59,11 @@ class Image:
     def data_url(self) -> str:
         """``data:image/jpeg;base64,...`` as the OpenAI ``image_url`` content part expects
         (encoded on the first call, then kept)."""
-        if self._url is None:
-            object.__setattr__(self, "_url", "data:image/jpeg;base64," + base64.b64encode(self.data).decode("ascii"))
-        return self._url
+        url = self._url
+        if url is None:
+            url = "data:image/jpeg;base64," + base64.b64encode(self.data).decode("ascii")
+            object.__setattr__(self, "_url", url)
+        return url
 
 
 @dataclass

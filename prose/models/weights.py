@@ -29,7 +29,13 @@ class WeightsRef:
     def __str__(self) -> str:
         if self.local is not None:
             return str(self.local)
-        return self.repo if self.filename is None else f"{self.repo}/{self.filename}"
+        return self.hub_repo() if self.filename is None else f"{self.repo}/{self.filename}"
+
+    def hub_repo(self) -> str:
+        """The hub repo (org/name) of a reference that is not a local path."""
+        if self.repo is None:
+            raise ValueError(f"{self!r} names neither a local path nor a hub repo")
+        return self.repo
 
 
 def resolve_weights(value: str) -> WeightsRef:
@@ -54,7 +60,7 @@ def hub_cache_dir() -> Path:
 
 def is_cached(ref: WeightsRef) -> bool:
     """Whether hub weights are in the local cache (the file, or any snapshot of the repo)."""
-    snapshots = hub_cache_dir() / f"models--{ref.repo.replace('/', '--')}" / "snapshots"
+    snapshots = hub_cache_dir() / f"models--{ref.hub_repo().replace('/', '--')}" / "snapshots"
     if not snapshots.is_dir():
         return False
     if ref.filename is None:
