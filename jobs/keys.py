@@ -6,6 +6,8 @@
 - ``prose:rate:<owner or ip:address>:<minute>``: submissions counted in one minute (expires
   after two);
 - ``prose:metrics:*``: the worker-side Prometheus series (:mod:`jobs.metrics`).
+
+:func:`reply_text` reads a reply of these (and RQ's) keys as text.
 """
 
 from __future__ import annotations
@@ -33,3 +35,14 @@ def idempotency_key(owner: str, kind: str, key_digest: str) -> str:
 
 def rate_key(who: str, minute: int) -> str:
     return f"{PREFIX}:rate:{who}:{minute}"
+
+
+def reply_text(reply: object) -> str:
+    """A Redis key or value reply as text. The service's connections answer bytes (no
+    ``decode_responses``), while redis-py types a reply as bytes or str (or, for commands with
+    options, more); anything but those two is a caller's mistake."""
+    if isinstance(reply, bytes):
+        return reply.decode()
+    if isinstance(reply, str):
+        return reply
+    raise TypeError(f"expected a bytes or str reply from Redis, got {type(reply).__name__}")

@@ -20,7 +20,7 @@ import redis
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 from rq import Queue, Worker
 
-from jobs.keys import STAGE_DURATION, STAGE_RUNS, VLM_DURATION, VLM_ERRORS
+from jobs.keys import STAGE_DURATION, STAGE_RUNS, VLM_DURATION, VLM_ERRORS, reply_text
 from jobs.queues import QUEUES
 
 log = logging.getLogger("prose.metrics")
@@ -55,16 +55,16 @@ def stage_runs(conn: redis.Redis, stage: str) -> dict[str, int]:
     raw = conn.hgetall(STAGE_RUNS)
     out = {"computed": 0, "cached": 0}
     for k, v in raw.items():
-        name, outcome = k.decode().split("|")
+        name, outcome = reply_text(k).split("|")
         if name == stage:
             out[outcome] = int(v)
     return out
 
 
-def _histograms(raw: dict[bytes, bytes]) -> dict[str, dict]:
+def _histograms(raw: dict[bytes | str, bytes | str]) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for k, v in raw.items():
-        label, field = k.decode().rsplit("|", 1)
+        label, field = reply_text(k).rsplit("|", 1)
         h = out.setdefault(label, {"buckets": {}, "count": 0, "sum": 0.0})
         if field == "count":
             h["count"] = int(v)
@@ -107,10 +107,10 @@ class RedisCollector:
             "prose_stage_runs", "Stage jobs done, computed or reused from the store.", labels=["stage", "outcome"]
         )
         for k, v in sorted(conn.hgetall(STAGE_RUNS).items()):
-            runs.add_metric(k.decode().split("|"), int(v))
+            runs.add_metric(reply_text(k).split("|"), int(v))
         errors = CounterMetricFamily("prose_vlm_errors", "Failed VLM requests by kind.", labels=["kind"])
         for k, v in sorted(conn.hgetall(VLM_ERRORS).items()):
-            errors.add_metric([k.decode()], int(v))
+            errors.add_metric([reply_text(k)], int(v))
         vlm = _histograms(conn.hgetall(VLM_DURATION))
         yield depth
         yield workers

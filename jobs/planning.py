@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from redis import Redis
-from rq import Retry
+from rq import Queue, Retry
 
 from jobs.queues import QUEUES, STAGE_FUNC, queue
 from jobs.records import PlanEntry, StageProgress
@@ -112,7 +112,7 @@ def build_plan(
 
 def enqueue_plan(conn: Redis, job_id: str, plan: list[PlanEntry], timeouts: dict[str, int], retries: int) -> None:
     """Enqueue every pending entry, dependencies first (the plan is in table order)."""
-    queues = {name: queue(conn, name) for name in QUEUES}
+    queues: dict[str, Queue] = {name: queue(conn, name) for name in QUEUES}  # PlanEntry.queue is a str
     for e in plan:
         if not e.enqueue:
             continue

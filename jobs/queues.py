@@ -8,7 +8,8 @@
 from __future__ import annotations
 
 from redis import Redis
-from rq import Queue
+from rq import Queue, get_current_job
+from rq.job import Job
 from rq.serializers import JSONSerializer
 
 from prose.chain import QUEUES
@@ -24,6 +25,14 @@ WEBHOOK_FUNC = "jobs.webhooks.deliver"
 
 def queue(conn: Redis, name: str) -> Queue:
     return Queue(name, connection=conn, serializer=JSONSerializer)
+
+
+def current_job() -> Job:
+    """The RQ job running this code; job functions read their Redis connection from it."""
+    job = get_current_job()
+    if job is None:
+        raise RuntimeError("not inside an RQ job: job functions take their Redis connection from the running job")
+    return job
 
 
 def parse_queues(text: str) -> list[str]:

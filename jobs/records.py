@@ -32,7 +32,7 @@ import redis
 import redis.asyncio as aredis
 from pydantic import BaseModel, Field
 
-from jobs.keys import job_key, progress_key
+from jobs.keys import job_key, progress_key, reply_text
 from prose.chain import Kind
 
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
@@ -207,8 +207,8 @@ def transition_args(new: str, allowed_from: tuple[str, ...], fields: dict[str, A
     return args
 
 
-def _decoded(reply: bytes | None) -> str | None:
-    return None if reply is None else reply.decode()
+def _decoded(reply: bytes | str | None) -> str | None:
+    return None if reply is None else reply_text(reply)
 
 
 def _read(pipe, job_id: str) -> None:
@@ -278,8 +278,9 @@ class AsyncJobRecords:
     async def create(self, rec: JobRecord) -> None:
         fields, progress = encode_record(rec)
         async with self.conn.pipeline() as pipe:
-            pipe.hset(job_key(rec.id), mapping=fields)
-            pipe.hset(progress_key(rec.id), mapping=progress)
+            # redis types mapping= with a union key type, and Mapping is invariant in it: dict[str, str] is refused
+            pipe.hset(job_key(rec.id), mapping=fields)  # type: ignore[arg-type]
+            pipe.hset(progress_key(rec.id), mapping=progress)  # type: ignore[arg-type]
             await pipe.execute()
 
     async def transition(self, job_id: str, new: str, allowed_from: tuple[str, ...], **fields: Any) -> str | None:

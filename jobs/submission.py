@@ -20,7 +20,7 @@ from redis import Redis
 from jobs.planning import build_plan, enqueue_plan
 from jobs.records import AsyncJobRecords, JobRecord, now_iso, timestamp
 from jobs.settings import Settings
-from prose.chain import CAPTURE_STAGES, capture_keys, check
+from prose.chain import CAPTURE_STAGES, Kind, capture_keys, check
 from prose.config import PipelineConfig
 
 
@@ -43,7 +43,7 @@ class Submission:
     """What a client asked for, parsed and checked for form (not yet against the store)."""
 
     job_id: str
-    kind: str  # registration | scan
+    kind: Kind
     owner: str
     conf: PipelineConfig
     options: dict  # the merged options the configuration was built from

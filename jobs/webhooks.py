@@ -25,9 +25,8 @@ from urllib.parse import urlsplit
 
 import httpx
 from redis import Redis
-from rq import get_current_job
 
-from jobs.queues import WEBHOOK_FUNC, queue
+from jobs.queues import WEBHOOK_FUNC, current_job, queue
 from jobs.records import JobRecord, JobRecords, WebhookDelivery, resource_links
 from jobs.settings import Settings, get_settings
 
@@ -98,7 +97,7 @@ def payload(rec: JobRecord) -> dict:
 def deliver(job_id: str) -> dict:
     """RQ job: POST the signed completion message, retrying with doubling delays."""
     settings = get_settings()
-    records = JobRecords(get_current_job().connection)
+    records = JobRecords(current_job().connection)
     rec = records.get(job_id)
     if rec is None or not rec.callback_url:
         return {"delivered": False, "why": "no job or no callback"}

@@ -21,10 +21,10 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 from prose.config import ConfigError, PipelineConfig
 from prose.io.artifacts import ArtifactCache
@@ -71,6 +71,15 @@ class StageInputs:
         return ParsedCapture(self.get("decode", role), self.get("geometry", role), self.get("fusion", role))
 
 
+class Artifact(Protocol):
+    """What a stage's output class has (docs/artifacts.md): saved to and loaded from a folder."""
+
+    def save(self, directory: str | Path) -> None: ...
+
+    @classmethod
+    def load(cls, directory: str | Path) -> Any: ...
+
+
 @dataclass(frozen=True)
 class Stage:
     name: str
@@ -78,7 +87,7 @@ class Stage:
     scope: Literal["capture", "pair"]
     needs: tuple[str, ...]
     config: tuple[str, ...]  # PipelineConfig sections whose fingerprint enters the key
-    output: type | None  # has save(dir) / load(dir); None: never read by a later stage
+    output: type[Artifact] | None  # None: never read by a later stage
     run: Callable[[StageInputs], Any]
     enabled: Callable[[PipelineConfig], bool] = lambda conf: True
     shared: bool = True  # False: the job's own outputs, never reused by another job
@@ -88,6 +97,8 @@ class Stage:
 
 
 def run_decode(i: StageInputs) -> Capture:
+    if i.upload is None:
+        raise ValueError(f"decode of {i.role}: no upload to decode")
     capture = load_capture(i.upload, i.conf.capture, name=i.role)
     geometry.check(capture.kind, capture.has_depth, i.conf.geometry)
     segmentation.check(str(i.upload), capture.masks is not None, i.conf.segmentation)
@@ -125,14 +136,14 @@ def run_fusion(i: StageInputs) -> Fusion:
 
 
 def run_correspondence(i: StageInputs) -> Correspondences:
-    parsed = [i.parsed(r) for r in ROLES]
+    ref, src = (i.parsed(r) for r in ROLES)
     corr = correspondence.run(
         i.conf.matcher,
-        parsed[0].graph,
-        parsed[1].graph,
-        captures=tuple(parsed),
+        ref.graph,
+        src.graph,
+        captures=(ref, src),
         vlm_conf=i.conf.vlm,
-        metric=(parsed[0].geometry.metric, parsed[1].geometry.metric),
+        metric=(ref.geometry.metric, src.geometry.metric),
     )
     i.info.update(n_matches=len(corr.matches))
     return corr
@@ -225,7 +236,7 @@ PAIR_STAGES = tuple(s for s in STAGES if s.scope == "pair")
 # --------------------------------------------------------------------------- admission and keys
 
 
-def check(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
+def check(conf: PipelineConfig, paths: Mapping[str, str | Path]) -> None:
     """Probe every upload and refuse, before any stage runs, one the configured backends cannot
     use (CaptureError), and a configuration whose stages do not fit together or cannot run here
     (ConfigError)."""
@@ -389,8 +400,10 @@ def register_pair(
     result: Result = local.run(finalize, None)
     if out is not None:
         result.save(out)
-    parsed = [ParsedCapture(local.load("decode", r), local.load("geometry", r), local.load("fusion", r)) for r in ROLES]
-    return PairResult(*parsed, result.correspondences, result.registration, local.timings, result.document)
+    ref, src = (
+        ParsedCapture(local.load("decode", r), local.load("geometry", r), local.load("fusion", r)) for r in ROLES
+    )
+    return PairResult(ref, src, result.correspondences, result.registration, local.timings, result.document)
 
 
 def parse_capture(conf: PipelineConfig, capture: Capture, role: str = "reference") -> ParsedCapture:

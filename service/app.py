@@ -50,5 +50,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.openapi_schema = patch_openapi(base_openapi())
         return app.openapi_schema
 
-    app.openapi = openapi
+    app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to extend the schema
     return app

@@ -14,9 +14,9 @@ from __future__ import annotations
 import hashlib
 import time
 from collections.abc import AsyncIterator, Callable
-from contextlib import asynccontextmanager
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 import redis
 import redis.asyncio as aredis
@@ -31,7 +31,10 @@ from jobs.store import LocalStore
 from service.problems import ProblemError
 
 ANONYMOUS = "anonymous"
-_CLIENT_OPTIONS = {"socket_connect_timeout": 2, "socket_timeout": 10, "health_check_interval": 10}
+#: Keyword arguments of both clients' ``from_url`` (passed on to their connection pools).
+_CLIENT_OPTIONS: dict[str, Any] = {"socket_connect_timeout": 2, "socket_timeout": 10, "health_check_interval": 10}
+#: The synchronous client class (inside :class:`Resources`, ``redis`` names its async client field).
+_SyncRedis = redis.Redis
 
 
 @dataclass(frozen=True)
@@ -40,16 +43,18 @@ class Resources:
     store: LocalStore
     metrics: CollectorRegistry
     redis: aredis.Redis  # records, rate limit, idempotency keys
-    queue_conn: redis.Redis  # RQ, synchronous: thread pool only
+    queue_conn: _SyncRedis  # RQ, synchronous: thread pool only
     records: AsyncJobRecords
 
 
-def lifespan(settings: Settings, metrics: CollectorRegistry) -> Callable[[FastAPI], AsyncIterator[dict]]:
+def lifespan(
+    settings: Settings, metrics: CollectorRegistry
+) -> Callable[[FastAPI], AbstractAsyncContextManager[dict[str, Any]]]:
     """The app's lifespan handler: opens the clients (they connect on first use) and registers the
     Redis-side metrics; refuses to start without ``PROSE_REDIS_URL``."""
 
     @asynccontextmanager
-    async def run(app: FastAPI) -> AsyncIterator[dict]:
+    async def run(app: FastAPI) -> AsyncIterator[dict[str, Any]]:
         if not settings.redis_url:
             raise RuntimeError("PROSE_REDIS_URL is not set: run `prose serve` (it starts an embedded Redis) or set it")
         async_conn = aredis.Redis.from_url(settings.redis_url, **_CLIENT_OPTIONS)

@@ -12,6 +12,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
+from starlette.types import Scope
 
 from jobs.submission import Conflict, NotFound
 from prose.io.capture import CaptureError
@@ -67,7 +68,7 @@ async def _invalid_request(request: Request, exc: RequestValidationError):
     return problem_response(422, "invalid-request", detail, request.url.path)
 
 
-def allowed_methods(app: FastAPI, scope: dict) -> list[str]:
+def allowed_methods(app: FastAPI, scope: Scope) -> list[str]:
     """Every method of every route matching the path: Starlette's 405 lists only the first route's
     (GET /jobs/{id} and DELETE /jobs/{id} are two routes)."""
     methods: set[str] = set()
@@ -98,4 +99,5 @@ def install(app: FastAPI, uploads: Path) -> None:
         (RequestValidationError, _invalid_request),
         (StarletteHTTPException, _http_error),
     ):
-        app.add_exception_handler(exc, handler)
+        # Starlette types a handler as taking any Exception; each of these takes the class it is registered for
+        app.add_exception_handler(exc, handler)  # type: ignore[arg-type]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from http import HTTPStatus
 
 from fastapi.responses import JSONResponse
@@ -27,7 +28,7 @@ class ProblemError(Exception):
 
 
 def problem_response(
-    status: int, slug: str, detail: str, instance: str | None = None, headers: dict[str, str] | None = None, **extra
+    status: int, slug: str, detail: str, instance: str | None = None, headers: Mapping[str, str] | None = None, **extra
 ) -> JSONResponse:
     body = {
         "type": f"urn:prose:problem:{slug}",

@@ -11,6 +11,7 @@ import hashlib
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, BinaryIO
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 
@@ -60,6 +61,23 @@ def boundary_of(content_type: str | None) -> bytes:
     return boundary
 
 
+@dataclass
+class _FileWrite:
+    """The file part being received: written to its path and hashed as it comes."""
+
+    part: FilePart
+    fh: BinaryIO
+    digest: Any  # a hashlib sha256 object
+
+
+@dataclass
+class _TextField:
+    """The text part being received, kept in memory (at most MAX_TEXT_FIELD bytes)."""
+
+    name: str
+    buf: bytearray
+
+
 class _Reader:
     def __init__(self, file_fields: tuple[str, ...], text_fields: tuple[str, ...], target: Callable[[str, str], Path]):
         self.file_fields, self.text_fields, self.target = file_fields, text_fields, target
@@ -67,7 +85,7 @@ class _Reader:
         self.headers: dict[bytes, bytes] = {}
         self._hname = b""
         self._hvalue = b""
-        self._current: tuple[str, object] | None = None
+        self._current: _FileWrite | _TextField | None = None
 
     # header callbacks
     def on_part_begin(self) -> None:
@@ -99,45 +117,46 @@ class _Reader:
                     f"{name}: {fname!r} is not a supported capture upload; send a {', '.join(UPLOAD_SUFFIXES)} file"
                 )
             part = FilePart(name, fname, self.target(name, suffix))
-            self._current = ("file", (part, open(part.path, "wb"), hashlib.sha256()))
+            self._current = _FileWrite(part, open(part.path, "wb"), hashlib.sha256())
             self.form.files[name] = part
         elif name in self.text_fields:
-            self._current = ("text", (name, bytearray()))
+            self._current = _TextField(name, bytearray())
         else:
             known = ", ".join(self.file_fields + self.text_fields)
             raise BadRequest(f"unknown form field {name!r}; this endpoint takes {known}")
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
-        kind, state = self._current
+        cur = self._part()
         chunk = data[start:end]
-        if kind == "file":
-            part, fh, digest = state
-            fh.write(chunk)
-            digest.update(chunk)
-            part.size += len(chunk)
+        if isinstance(cur, _FileWrite):
+            cur.fh.write(chunk)
+            cur.digest.update(chunk)
+            cur.part.size += len(chunk)
         else:
-            name, buf = state
-            buf += chunk
-            if len(buf) > MAX_TEXT_FIELD:
-                raise BadRequest(f"field {name!r} is longer than {MAX_TEXT_FIELD} bytes")
+            cur.buf += chunk
+            if len(cur.buf) > MAX_TEXT_FIELD:
+                raise BadRequest(f"field {cur.name!r} is longer than {MAX_TEXT_FIELD} bytes")
 
     def on_part_end(self) -> None:
-        kind, state = self._current
-        if kind == "file":
-            part, fh, digest = state
-            fh.close()
-            part.sha256 = digest.hexdigest()
+        cur = self._part()
+        if isinstance(cur, _FileWrite):
+            cur.fh.close()
+            cur.part.sha256 = cur.digest.hexdigest()
         else:
-            name, buf = state
             try:
-                self.form.fields[name] = bytes(buf).decode("utf-8")
+                self.form.fields[cur.name] = bytes(cur.buf).decode("utf-8")
             except UnicodeDecodeError:
-                raise BadRequest(f"field {name!r} is not UTF-8 text") from None
+                raise BadRequest(f"field {cur.name!r} is not UTF-8 text") from None
         self._current = None
 
+    def _part(self) -> _FileWrite | _TextField:
+        if self._current is None:
+            raise BadRequest("part data outside a part (before its headers)")
+        return self._current
+
     def close_open(self) -> None:
-        if self._current and self._current[0] == "file":
-            self._current[1][1].close()
+        if isinstance(self._current, _FileWrite):
+            self._current.fh.close()
 
 
 async def read_form(
@@ -151,19 +170,18 @@ async def read_form(
     """Parse the body; raises BadRequest / TooLarge / UnsupportedMedia (and removes partial files)."""
     boundary = boundary_of(content_type)
     reader = _Reader(file_fields, text_fields, target)
-    callbacks = {
-        k: getattr(reader, k)
-        for k in (
-            "on_part_begin",
-            "on_part_data",
-            "on_part_end",
-            "on_header_field",
-            "on_header_value",
-            "on_header_end",
-            "on_headers_finished",
-        )
-    }
-    parser = MultipartParser(boundary, callbacks)
+    parser = MultipartParser(
+        boundary,
+        {
+            "on_part_begin": reader.on_part_begin,
+            "on_part_data": reader.on_part_data,
+            "on_part_end": reader.on_part_end,
+            "on_header_field": reader.on_header_field,
+            "on_header_value": reader.on_header_value,
+            "on_header_end": reader.on_header_end,
+            "on_headers_finished": reader.on_headers_finished,
+        },
+    )
     received = 0
     try:
         async for chunk in stream:

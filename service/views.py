@@ -61,8 +61,9 @@ async def status_response(rec: JobRecord, store: LocalStore, poll_after_s: int) 
 
 def accepted_response(rec: JobRecord, replay: bool = False) -> JSONResponse:
     """202 of ``POST /register`` / ``POST /scans`` (``replay``: an Idempotency-Key seen before)."""
-    body = {"id": rec.id, "status": rec.status, "created_at": rec.created_at, "links": resource_links(rec.kind, rec.id)}
-    headers = {"Location": body["links"]["self"]}
+    links = resource_links(rec.kind, rec.id)
+    body = {"id": rec.id, "status": rec.status, "created_at": rec.created_at, "links": links}
+    headers = {"Location": links["self"]}
     if replay:
         headers["Idempotent-Replayed"] = "true"
     return JSONResponse(body, status_code=202, headers=headers)

@@ -31,6 +31,7 @@ from rq import Worker
 from rq.registry import StartedJobRegistry
 from rq.serializers import JSONSerializer
 
+from jobs.keys import reply_text
 from jobs.queues import QUEUES, parse_queues
 from workers.ready import sweep_stalled
 
@@ -48,7 +49,7 @@ def recover_dead_worker(conn: Redis, worker_name: str) -> list[str]:
         mine = []
         for job_id, execution_id in registry.get_job_and_execution_ids(cleanup=False):
             raw = conn.hget(f"rq:execution:{job_id}:{execution_id}", "worker_name")
-            if raw is not None and raw.decode() == worker_name:
+            if raw is not None and reply_text(raw) == worker_name:
                 mine.append(f"{job_id}:{execution_id}")
                 recovered.append(job_id)
         if mine:

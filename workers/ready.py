@@ -39,8 +39,10 @@ from redis.exceptions import TimeoutError as RedisTimeoutError
 from rq import Queue
 from rq.job import Job, JobStatus
 from rq.registry import DeferredJobRegistry, ReadyJobRegistry
-from rq.serializers import JSONSerializer
+from rq.serializers import JSONSerializer, Serializer
+from rq.timeouts import BaseDeathPenalty
 
+from jobs.keys import reply_text
 from jobs.queues import QUEUES
 from workers.stranded import StrandedTracker
 
@@ -96,13 +98,23 @@ class ProseQueue(Queue):
     dequeue that does not drop a job it has taken off the queue when Redis goes away."""
 
     @classmethod
-    def _fetch_dequeued_job(cls, connection: Redis, queue_key: str, job_id: str, **kwargs):
+    def _fetch_dequeued_job(
+        cls,
+        connection: Redis,
+        queue_key: str,
+        job_id: str,
+        job_class: type[Job] | None = None,
+        serializer: Serializer | str | None = None,
+        death_penalty_class: type[BaseDeathPenalty] | None = None,
+    ) -> tuple[Job, Queue] | None:
         """RQ's fetch of a job just moved off ``queue_key``, retried (0.1 s doubling to 1 s) while
         Redis is unreachable: the id is already off the queue list, so giving up strands it."""
         delay, failures = 0.1, 0
         while True:
             try:
-                found = super()._fetch_dequeued_job(connection, queue_key, job_id, **kwargs)
+                found = super()._fetch_dequeued_job(
+                    connection, queue_key, job_id, job_class, serializer, death_penalty_class
+                )
             except (RedisConnectionError, RedisTimeoutError) as exc:
                 if not failures:
                     log.warning(
@@ -137,7 +149,7 @@ class ProseQueue(Queue):
 
 def _sweep_ready(queue: ProseQueue, cutoff: float) -> list[str]:
     registry = queue.ready_job_registry
-    stale = [x.decode() for x in queue.connection.zrangebyscore(registry.key, 0, cutoff)]
+    stale = [reply_text(x) for x in queue.connection.zrangebyscore(registry.key, 0, cutoff)]
     if not stale:
         return []
     left = set(enqueue_ready(queue, stale, attempts=5))
@@ -157,7 +169,7 @@ def _sweep_deferred(queue: ProseQueue, cutoff: float) -> list[str]:
     """Deferred jobs of ``queue`` (deferred before ``cutoff``) whose dependencies all finished:
     RQ's own hand-off (``enqueue_dependents``) is replayed from their first dependency."""
     conn = queue.connection
-    ids = [x.decode() for x in conn.zrangebyscore(DeferredJobRegistry(queue=queue).key, 0, cutoff)]
+    ids = [reply_text(x) for x in conn.zrangebyscore(DeferredJobRegistry(queue=queue).key, 0, cutoff)]
     moved: list[str] = []
     for job in filter(None, Job.fetch_many(ids, connection=conn, serializer=queue.serializer)):
         deps = job.dependency_ids

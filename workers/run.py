@@ -14,11 +14,11 @@ import time
 import traceback
 from pathlib import Path
 
-from rq import get_current_job
 from rq.job import Job
 
 from jobs.cancel import cancel_stage_jobs
 from jobs.metrics import record_stage
+from jobs.queues import current_job
 from jobs.records import TERMINAL, JobRecord, JobRecords, PlanEntry, now_iso
 from jobs.settings import Settings, get_settings
 from jobs.store import LocalStore
@@ -47,7 +47,10 @@ def _loader(store: LocalStore, plan: list[PlanEntry]):
             path = store.stage_dir(stage, key)
             if not path.is_dir():
                 raise RuntimeError(f"the artifact of stage {stage!r} ({role or 'pair'}) is missing from the store")
-            loaded[(stage, role)] = BY_NAME[stage].output.load(path)
+            output = BY_NAME[stage].output
+            if output is None:
+                raise RuntimeError(f"stage {stage!r} has no artifact type; no later stage reads its output")
+            loaded[(stage, role)] = output.load(path)
         return loaded[(stage, role)]
 
     return load, keys
@@ -55,7 +58,7 @@ def _loader(store: LocalStore, plan: list[PlanEntry]):
 
 def run_stage(job_id: str, stage: str, role: str | None) -> dict:
     settings = get_settings()
-    rq_job = get_current_job()
+    rq_job = current_job()
     records = JobRecords(rq_job.connection, settings.job_ttl_s)
     rec = records.get(job_id)
     if rec is None:
@@ -98,7 +101,7 @@ def _execute(stage: Stage, rec: JobRecord, role: str | None, store: LocalStore) 
         with store.publish_stage(stage.name, key) as out:
             stage.run(inputs).save(out)
     else:
-        rec = JobRecords(get_current_job().connection).get(rec.id) or rec  # fresh timings
+        rec = JobRecords(current_job().connection).get(rec.id) or rec  # fresh timings
         inputs = StageInputs(conf, role, load, rec.kind, upload, timings(rec))
         stage.run(inputs).save(store.job_dir(rec.id, create=True))
     return inputs.info, False
@@ -120,8 +123,8 @@ def timings(rec: JobRecord) -> dict:
     return out
 
 
-def _upload_path(rec: JobRecord, role: str) -> str:
-    path = rec.uploads.get(role)
+def _upload_path(rec: JobRecord, role: str | None) -> str:
+    path = rec.uploads.get(role) if role is not None else None
     if not path:
         raise RuntimeError(f"job {rec.id} has no upload for {role}")
     return path

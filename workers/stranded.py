@@ -29,6 +29,7 @@ from rq.job import JobStatus
 from rq.utils import now as rq_now
 from rq.utils import utcformat
 
+from jobs.keys import reply_text
 from jobs.queues import QUEUES
 
 log = logging.getLogger("prose.worker")
@@ -61,8 +62,8 @@ def find_stranded(conn: Redis, queues: tuple[str, ...] = QUEUES) -> dict[str, tu
     intermediate: list[str] = []
     for name in queues:
         q = Queue(name, connection=conn)
-        on_list[name] = {x.decode() for x in conn.lrange(q.key, 0, -1)}
-        intermediate += [x.decode() for x in conn.lrange(q.intermediate_queue_key, 0, -1)]
+        on_list[name] = {reply_text(x) for x in conn.lrange(q.key, 0, -1)}
+        intermediate += [reply_text(x) for x in conn.lrange(q.intermediate_queue_key, 0, -1)]
     candidates = sorted(set(intermediate) | set(_scan_job_ids(conn)))
     return {
         job_id: (origin, enqueued)
@@ -82,7 +83,7 @@ def requeue_stranded(conn: Redis, job_id: str, queue: str, enqueued_at: bytes) -
             pipe.watch(job_key, q.key, q.intermediate_queue_key)
             status, enqueued = pipe.hmget(job_key, "status", "enqueued_at")
             if (
-                (status or b"").decode() != JobStatus.QUEUED
+                reply_text(status or b"") != JobStatus.QUEUED
                 or (enqueued or b"") != enqueued_at
                 or pipe.lpos(q.key, job_id) is not None
             ):

@@ -47,7 +47,7 @@ def _raise_stopped(signum, frame):
     raise StageStopped("stage stopped: the job was canceled")
 
 
-def make_worker(conn: Redis, queues: list[str], name: str | None = None) -> Worker:
+def make_worker(conn: Redis, queues: list[str], name: str | None = None) -> GpuWorker | Worker:
     cls = GpuWorker if set(queues) & set(IN_PROCESS_QUEUES) else Worker
     qs = [ProseQueue(q, connection=conn, serializer=JSONSerializer) for q in queues]
     return cls(

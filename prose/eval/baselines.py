@@ -53,7 +53,9 @@ def _prepare(points: np.ndarray, voxel: float):
     reg = o3d.pipelines.registration
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64))).voxel_down_sample(voxel)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-    feat = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+    # indices defaults to every point; open3d's generated stub drops that default
+    feat = reg.compute_fpfh_feature(pcd, search)  # type: ignore[call-arg]
     return pcd, feat
 
 

@@ -177,7 +177,7 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
     doc = result.document
     T_gt = np.asarray(pair["T_ref_src"], float)
     err = pair_error(np.asarray(doc["transform"]["matrix"]), T_gt, doc["valid"], doc["transform"]["scale"])
-    gt = gt_node_pairs(*(_capture_frame_graph(p) for p in (result.reference, result.source)), T_gt)
+    gt = gt_node_pairs(_capture_frame_graph(result.reference), _capture_frame_graph(result.source), T_gt)
     predicted = [(m["reference_node"], m["source_node"]) for m in doc["correspondences"]]
     selected = [(m["reference_node"], m["source_node"]) for m in doc["correspondences"] if m["selected"]]
     t = doc["timings_s"]

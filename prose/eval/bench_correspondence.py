@@ -17,6 +17,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -81,12 +82,17 @@ def run_pair(
     T_gt = np.asarray(gt["T_ref_src"])
     truth = gt_node_pairs(ref_graph, src_graph, T_gt)
     registered: dict[tuple, dict] = {}  # the same candidate list registers the same way: reuse
-    result = {"seed": seed, "nodes": [len(ref_graph.nodes), len(src_graph.nodes)], "truth": sorted(truth), "rows": {}}
+    result: dict[str, Any] = {
+        "seed": seed,
+        "nodes": [len(ref_graph.nodes), len(src_graph.nodes)],
+        "truth": sorted(truth),
+        "rows": {},
+    }
     overrides = rows if isinstance(rows, dict) else {name: ROWS[name] for name in rows}
     for name, row in overrides.items():
         mconf = row_config(conf.matcher, row)
         t0 = time.perf_counter()
-        corr = correspondence.run(mconf, ref_graph, src_graph, captures=tuple(parsed), vlm_conf=conf.vlm)
+        corr = correspondence.run(mconf, ref_graph, src_graph, captures=(parsed[0], parsed[1]), vlm_conf=conf.vlm)
         match_s = time.perf_counter() - t0
         pairs = corr.candidate_pairs
         key = tuple(pairs)

@@ -39,7 +39,7 @@ def adt_pairs(root: str | Path, out: Path) -> list[dict]:
     root = Path(root)
     if not root.is_dir():
         raise ConfigError(f"{root}: ADT dataset folder not found")
-    pairs = []
+    pairs: list[dict] = []
     for path in sorted(root.rglob("pair.json")):
         try:
             doc = json.loads(path.read_text())

@@ -27,6 +27,7 @@ from prose.eval.metrics import pair_error
 from prose.stages.fusion import pca_obb
 from prose.stages.geometry import voxel_centroids
 from prose.stages.registration.register import register
+from prose.stages.registration.result import Registration
 from prose.stages.scene_graph import Node, SceneGraph
 
 #: Furniture as unions of boxes (lo, hi) in the object frame, z up, resting on z = 0.
@@ -195,7 +196,7 @@ def build_case(
     return Case(reference, source, ref_cloud, src_cloud, pairs, np.linalg.inv(S), n_raw)
 
 
-def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], object]:
+def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], Registration]:
     """Register ``case`` ``repeat`` times; per-run phase timings (s) and the last result."""
     metric = (True, bool(np.isclose(np.linalg.det(case.T_gt[:3, :3]), 1.0)))
     runs, result = [], None
@@ -207,6 +208,8 @@ def time_registration(case: Case, conf, repeat: int) -> tuple[list[dict], object
         runs.append(
             {**result.timings_s, "total": time.perf_counter() - t0, "total CPU (all threads)": time.process_time() - c0}
         )
+    if result is None:
+        raise ValueError(f"repeat must be at least 1, got {repeat}")
     return runs, result
 
 

@@ -150,6 +150,7 @@ class SimulatedVLM:
                 self.conf.latency_s,
                 parse_error="no JSON value in the answer",
             )
+        value: list[dict] | dict
         if query.kind in ("bin", "cross_bin"):
             value = self.bin_answer(query, rng)
         elif query.kind in ("verify_same", "verify_different"):

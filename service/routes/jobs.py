@@ -88,4 +88,7 @@ async def delete(rec: OwnedJob, records: RecordsDep, queue_conn: QueueDep, store
         await run_in_threadpool(enqueue_delivery, queue_conn, rec, settings)
     if settings.retention == "delete":
         await run_in_threadpool(store.delete_job, rec.id)
-    return await status_response(await records.get(rec.id), store, settings.poll_after_s)
+    now = await records.get(rec.id)
+    if now is None:
+        raise ProblemError(404, "not-found", f"job {rec.id} expired while it was being canceled")
+    return await status_response(now, store, settings.poll_after_s)

@@ -5,12 +5,19 @@ from __future__ import annotations
 
 import colorsys
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
 
 _PLAIN, _STRIPES, _CHECKER, _NOISE, _WOOD = range(5)
+
+
+def _triple(values: Iterable[float]) -> tuple[float, float, float]:
+    """Three floats (an RGB colour, an axis) as the triple a :class:`_Material` holds."""
+    a, b, c = (float(v) for v in values)
+    return a, b, c
 
 
 @dataclass(frozen=True)
@@ -24,7 +31,7 @@ class _Material:
     axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
 
     def darker(self, factor: float = 0.55) -> _Material:
-        dark = tuple(float(c) * factor for c in self.albedo)
+        dark = _triple(float(c) * factor for c in self.albedo)
         return _Material(dark, dark)
 
 
@@ -127,7 +134,7 @@ class _Palette:
         second = colorsys.hsv_to_rgb(h2 % 1.0, min(1.0, s * rng.uniform(0.6, 1.2)), v * rng.uniform(0.45, 0.75))
         axis = np.eye(3)[rng.integers(3)] if rng.uniform() < 0.7 else _unit(rng.normal(size=3))
         kind = int(rng.choice(textures))
-        return _Material(base, second, kind, float(rng.uniform(4.0, 14.0)), tuple(float(a) for a in axis))
+        return _Material(base, second, kind, float(rng.uniform(4.0, 14.0)), _triple(axis))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -168,7 +175,7 @@ def _chair_factory(rng, pal: _Palette):
 def _sofa(rng, pal: _Palette) -> _Object:
     length, depth = rng.uniform(1.6, 2.3), rng.uniform(0.85, 0.95)
     fabric = pal.material((_NOISE, _PLAIN, _CHECKER), val=(0.3, 0.7))
-    cushion = replace(fabric, albedo=tuple(min(1.0, c * 1.15) for c in fabric.albedo))
+    cushion = replace(fabric, albedo=_triple(min(1.0, c * 1.15) for c in fabric.albedo))
     arm, n_seats = 0.16, int(rng.integers(2, 4))
     parts = [
         _box((length, depth, 0.3), (0, 0, 0.22), fabric),
@@ -202,7 +209,8 @@ def _bookcase(rng, pal: _Palette) -> _Object:
 
 def _books(rng, pal: _Palette, half_width: float, shelf: tuple[float, float], depth: float) -> list[_Part]:
     """Upright books side by side on one shelf (z from ``shelf[0]``, at most ``shelf[1]`` tall)."""
-    parts, x, fill = [], -half_width, rng.uniform(0.3, 0.9)
+    parts: list[_Part] = []
+    x, fill = -half_width, rng.uniform(0.3, 0.9)
     while True:
         w = rng.uniform(0.02, 0.05)
         if x + w > half_width:

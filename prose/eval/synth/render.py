@@ -48,7 +48,8 @@ def _build_scene(structure: list[_Part], objects: list[_Object]) -> _Scene:
         m = _pose_matrix(pose)
         for p in parts:
             vertices = (p.vertices @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
-            raycaster.add_triangles(vertices, p.triangles.astype(np.uint32))
+            # open3d converts numpy arrays to tensors implicitly; its stubs list only Tensor / mesh overloads
+            raycaster.add_triangles(vertices, p.triangles.astype(np.uint32))  # type: ignore[call-overload]
             rows.append((oid, p.material, pose))
     mats = [r[1] for r in rows]
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
@@ -96,11 +97,12 @@ def _cast(scene: _Scene, c2w: np.ndarray, dirs_cam: np.ndarray) -> _Hits:
     ``np.take`` gathers, sign multiplications instead of boolean indexing.
     """
     n, hw = len(c2w), len(dirs_cam)
-    rays = np.empty((n, hw, 6), np.float32)
+    rays: np.ndarray = np.empty((n, hw, 6), np.float32)  # flattened to (n * hw, 6) below
     rays[..., :3] = c2w[:, None, :3, 3]
     rays[..., 3:] = np.matmul(dirs_cam[None], c2w[:, :3, :3].transpose(0, 2, 1).astype(np.float32))
     rays = rays.reshape(-1, 6)
-    out = scene.raycaster.cast_rays(o3d.core.Tensor(rays))
+    # open3d's generated stubs drop the defaults of Tensor's dtype and device arguments
+    out = scene.raycaster.cast_rays(o3d.core.Tensor(rays))  # type: ignore[call-overload]
     t = out["t_hit"].numpy()
     depth = np.where(np.isfinite(t), t, np.float32(0))
     gid = out["geometry_ids"].numpy().view(np.int32)  # INVALID_ID (2^32 - 1) reads as -1

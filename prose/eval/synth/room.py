@@ -28,6 +28,7 @@ from prose.eval.synth.objects import (
     _plant,
     _sofa,
     _table,
+    _triple,
     _tv,
 )
 
@@ -46,7 +47,7 @@ def _structure(rng, pal: _Palette, size) -> list[_Part]:
         pal.material((_WOOD, _CHECKER), sat=(0.2, 0.5), val=(0.35, 0.7)), scale=float(rng.uniform(2.0, 4.0))
     )
     wall = pal.material((_PLAIN, _NOISE), sat=(0.03, 0.2), val=(0.75, 0.95))
-    wall = replace(wall, albedo2=tuple(c * 0.93 for c in wall.albedo), scale=1.5)  # subtle blotches only
+    wall = replace(wall, albedo2=_triple(c * 0.93 for c in wall.albedo), scale=1.5)  # subtle blotches only
     ceiling = _Material((0.92, 0.92, 0.9), (0.92, 0.92, 0.9))
     big_x, big_y = lx + 0.4, ly + 0.4
     return [
