@@ -16,7 +16,7 @@ import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO, BinaryIO, cast
+from typing import IO, BinaryIO, Literal, cast, overload
 
 from prose.config import CaptureConfig
 from prose.io.capture.model import CaptureError, _why
@@ -156,6 +156,19 @@ class _ZipSource(_Source):
     def top_files(self) -> list[str]:
         tails = (name[len(self.prefix) :] for name in self.members if name.startswith(self.prefix))
         return [tail for tail in tails if "/" not in tail]
+
+
+# Extracting always yields a folder (files with paths, for the pixel readers); probing may read a .zip in place.
+@overload
+@contextmanager
+def _open_source(
+    path: Path, conf: CaptureConfig, extract: Literal[True], tmp_dir: Path | None = None
+) -> Iterator[_DirSource]: ...
+@overload
+@contextmanager
+def _open_source(
+    path: Path, conf: CaptureConfig, extract: Literal[False], tmp_dir: Path | None = None
+) -> Iterator[_Source]: ...
 
 
 @contextmanager

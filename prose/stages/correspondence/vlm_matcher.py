@@ -43,9 +43,10 @@ import asyncio
 import threading
 import time
 from collections import Counter
+from collections.abc import Coroutine
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -68,6 +69,7 @@ from prose.stages.correspondence.prompts import (
 from prose.stages.correspondence.set_of_marks import CaptureView, Renderer, grid_capacity
 from prose.stages.correspondence.vlm_backends import make_backend_vlm
 
+_T = TypeVar("_T")
 ROUNDS = ("bins", "cross_bin", "verify_same", "verify_different")
 
 
@@ -247,12 +249,12 @@ class VLMMatcher:
         ref_ids = np.array([n.id for n in self.graphs["reference"].nodes], int)
         src_ids = np.array([n.id for n in self.graphs["source"].nodes], int)
         bins = self.bins()
-        groups = [
+        asked = (
             self.group_ask(f"bin-{b.index}", "bin", ref_ids[b.reference].tolist(), src_ids[b.source].tolist())
             for b in bins
             if b.queried
-        ]
-        groups = [a for a in groups if a is not None]
+        )
+        groups = [a for a in asked if a is not None]
         cands: dict[tuple[int, int], Candidate] = {}
         try:
             async with asyncio.TaskGroup() as tg:
@@ -340,6 +342,7 @@ class VLMMatcher:
                 a.parsed = {"candidates": [], "rejected": [{"why": f"query failed: {a.error}"}]}
                 continue
             pairs: list[tuple[int, int]]
+            rejected: list[dict]
             if a.reply.value is None:
                 pairs, rejected = [], [{"why": f"no answer ({a.failure}): {a.error}"}]
             else:
@@ -419,7 +422,7 @@ class VLMMatcher:
         return Correspondences(matches, self.conf.backend, info)
 
 
-def run_coroutine(coro):
+def run_coroutine(coro: Coroutine[Any, Any, _T]) -> _T:
     """Run ``coro`` to completion from synchronous code, also when an event loop already runs in
     this thread (then on a private loop in a helper thread)."""
     try:
