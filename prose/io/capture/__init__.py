@@ -16,7 +16,8 @@ archive safety), ``camera`` (intrinsics, lens distortion, EXIF orientation), ``b
 (transforms.json plan), ``survey`` (file headers: sizes and cost), ``pixels`` (image, depth,
 confidence and mask readers), ``resample`` (depth and undistortion onto the image grid),
 ``decode`` (a plan into a Capture), ``video``, ``loader`` (the entry points). This ``__init__`` is
-the package's documented public API: import from ``prose.io.capture``; the modules import one another directly, never this package.
+the package's documented public API: import from ``prose.io.capture``; the modules import one
+another directly, never this package.
 """
 
 from prose.io.capture.archive import copy_capped
