@@ -29,10 +29,11 @@ $(STAMP): pyproject.toml scripts/sysdeps.sh
 demo: $(STAMP)
 	$(BIN)/python scripts/service_demo.py
 
-# Lint and format check (ruff, configured in pyproject.toml), then the suite.
+# Lint, format and type check (ruff and mypy, configured in pyproject.toml), then the suite.
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/mypy
 
 test: lint
 	$(BIN)/python -m pytest

@@ -20,6 +20,7 @@ from jobs.settings import Settings
 from jobs.store import LocalStore
 from jobs.submission import Submission, Upload
 from jobs.webhooks import CallbackRefused, check_callback_url
+from prose.chain import Kind
 from prose.config import ConfigError, build_config, json_object
 from service.problems import ProblemError
 from service.uploads import BadRequest, Form, read_form
@@ -34,7 +35,7 @@ TEXT_FIELDS = {
 _ROLE_OF = {"capture": "reference"}
 
 
-async def read_submission_form(request: Request, kind: str, job_id: str, store: LocalStore, limit: int) -> Form:
+async def read_submission_form(request: Request, kind: Kind, job_id: str, store: LocalStore, limit: int) -> Form:
     return await read_form(
         request.stream(),
         request.headers.get("content-type"),
@@ -45,7 +46,7 @@ async def read_submission_form(request: Request, kind: str, job_id: str, store: 
     )
 
 
-def inputs(kind: str, form: Form) -> tuple[dict[str, Upload], dict[str, str]]:
+def inputs(kind: Kind, form: Form) -> tuple[dict[str, Upload], dict[str, str]]:
     """(role -> upload, role -> scan id) of the form; BadRequest when a role has neither or both."""
     if kind == "scan":
         if "capture" not in form.files:
@@ -72,7 +73,7 @@ def options_problem(exc: ConfigError) -> ProblemError:
     return ProblemError(400 if malformed else 422, "invalid-options", str(exc))
 
 
-async def submission(form: Form, kind: str, job_id: str, owner: str, settings: Settings) -> Submission:
+async def submission(form: Form, kind: Kind, job_id: str, owner: str, settings: Settings) -> Submission:
     uploads, scans = inputs(kind, form)
     try:
         options = settings.with_default_options(json_object(form.fields.get("options"), "options"))

@@ -6,6 +6,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
 from jobs.submission import create_job, new_id
+from prose.chain import Kind
 from prose.config import ConfigError
 from service import models
 from service.deps import Resources, ResourcesDep, Submitter
@@ -79,7 +80,7 @@ _MULTIPART_SCAN = {
 }
 
 
-async def _submit(request: Request, kind: str, owner: str, res: Resources) -> JSONResponse:
+async def _submit(request: Request, kind: Kind, owner: str, res: Resources) -> JSONResponse:
     job_id = new_id(kind)
     form = await read_submission_form(request, kind, job_id, res.store, res.settings.max_upload_bytes)
     try:
