@@ -1,5 +1,5 @@
 """Command line: ``prose register | demo | synth | bench | bench-correspondence | bench-registration |
-import-adt | submit``, and ``serve | worker`` from the ``prose.commands`` entry points of the service
+import-adt | tiny-models | submit``, and ``serve | worker`` from the ``prose.commands`` entry points of the service
 and the workers.
 
 Exit codes: 0 success (a registration that ran but is not valid still exits 0 and says so in
@@ -11,6 +11,7 @@ a listing with no usable names).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.metadata
 import json
 import os
@@ -25,7 +26,7 @@ import numpy as np
 from prose.chain import register_pair
 from prose.client import Client, ServiceError
 from prose.config import PRESETS, ConfigError, json_object, load_config
-from prose.eval import bench, bench_correspondence
+from prose.eval import bench, bench_correspondence, tiny_models
 from prose.eval.bench_registration import add_parser as add_bench_registration
 from prose.eval.metrics import pair_error
 from prose.eval.synth import main_synth, render_pair
@@ -123,6 +124,13 @@ def cmd_import_adt(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tiny_models(args: argparse.Namespace) -> int:
+    with contextlib.redirect_stdout(sys.stderr):  # the model packages print to stdout; it is the options' now
+        tiny_models.write_all(args.out, args.seed)
+    print(json.dumps(tiny_models.options(args.out, args.device), indent=1))
+    return 0
+
+
 def add_plugin_commands(sub: argparse._SubParsersAction, entry_points: Iterable[EntryPoint] | None = None) -> list[str]:
     """Add the subcommands of the installed ``prose.commands`` entry points (each names an
     ``add_parser(subparsers)``); ``prose`` itself never imports the packages that provide them.
@@ -169,6 +177,15 @@ def _add_data_commands(sub) -> None:
     p.add_argument("--options", help='JSON ADTImportConfig overrides, e.g. \'{"windows": 2, "interval_s": 0.5}\'')
     p.add_argument("--overwrite", action="store_true", help="replace an earlier import in OUT")
     p.set_defaults(func=cmd_import_adt)
+    p = sub.add_parser(
+        "tiny-models",
+        help="write tiny randomly initialised Depth Anything 3 and SAM 3 checkpoints into OUT and print the "
+        "options that point the foundation preset at them (smoke tests on CPU; needs the gpu extra)",
+    )
+    p.add_argument("out")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="torch device the printed options name (default cpu)")
+    p.set_defaults(func=cmd_tiny_models)
 
 
 def _add_bench_commands(sub) -> None:

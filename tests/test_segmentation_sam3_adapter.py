@@ -2,13 +2,16 @@
 model and on scripted outputs of the library's own types (torch + transformers, skipped without).
 The numpy-only parts (windows, linking, label maps, start-up checks) are in test_segmentation_sam3.py."""
 
+import importlib.util
 import json
 import types
 
 import numpy as np
 import pytest
 
-from prose.config import ConfigError, Sam3SegmentationConfig, SegmentationConfig
+from prose import cli
+from prose.config import ConfigError, Sam3SegmentationConfig, SegmentationConfig, build_config
+from prose.eval import tiny_models
 from prose.io.capture import Capture
 from prose.models import sam3 as sam3_model
 from prose.stages import segmentation
@@ -158,110 +161,9 @@ def test_adapter_mask_threshold_names_scores_on_library_outputs(sam3_lib):
     np.testing.assert_array_equal(strict[1].masks[0], np.arange(8)[None, :].repeat(8, 0) < 3)  # p > 0.8 only
 
 
-TINY_SIZE, TINY_HIDDEN = 56, 128
-TINY_SMALL = {"num_attention_heads": 2, "intermediate_size": 64}
-
-
-def _tiny_vision():
-    from transformers.models.sam3.configuration_sam3 import Sam3VisionConfig, Sam3ViTConfig
-
-    return Sam3VisionConfig(
-        fpn_hidden_size=TINY_HIDDEN,
-        backbone_config=Sam3ViTConfig(
-            hidden_size=32,
-            num_hidden_layers=2,
-            image_size=TINY_SIZE,
-            patch_size=14,
-            window_size=2,
-            global_attn_indexes=[1],
-            pretrain_image_size=TINY_SIZE,
-            **TINY_SMALL,
-        ),
-    )
-
-
-def _tiny_detector():
-    from transformers.models.sam3.configuration_sam3 import (
-        Sam3Config,
-        Sam3DETRDecoderConfig,
-        Sam3DETREncoderConfig,
-        Sam3GeometryEncoderConfig,
-        Sam3MaskDecoderConfig,
-    )
-
-    hidden, small = TINY_HIDDEN, TINY_SMALL
-    text = {
-        "vocab_size": 100,
-        "hidden_size": 32,
-        "projection_dim": 32,
-        "num_hidden_layers": 1,
-        "max_position_embeddings": 32,
-        "bos_token_id": 1,
-        "eos_token_id": 99,
-        "pad_token_id": 0,
-        **small,
-    }
-    return Sam3Config(
-        vision_config=_tiny_vision(),
-        text_config=text,
-        geometry_encoder_config=Sam3GeometryEncoderConfig(hidden_size=hidden, num_layers=1, **small),
-        detr_encoder_config=Sam3DETREncoderConfig(hidden_size=hidden, num_layers=1, **small),
-        detr_decoder_config=Sam3DETRDecoderConfig(hidden_size=hidden, num_layers=1, num_queries=2, **small),
-        mask_decoder_config=Sam3MaskDecoderConfig(hidden_size=hidden, num_upsampling_stages=2, num_attention_heads=2),
-    )
-
-
-def _tiny_tracker():
-    from transformers.models.sam3_tracker_video.configuration_sam3_tracker_video import (
-        Sam3TrackerVideoConfig,
-        Sam3TrackerVideoMaskDecoderConfig,
-        Sam3TrackerVideoPromptEncoderConfig,
-    )
-
-    hidden = TINY_HIDDEN
-    return Sam3TrackerVideoConfig(
-        vision_config=_tiny_vision(),
-        prompt_encoder_config=Sam3TrackerVideoPromptEncoderConfig(hidden_size=hidden),
-        mask_decoder_config=Sam3TrackerVideoMaskDecoderConfig(
-            hidden_size=hidden, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32
-        ),
-        memory_attention_hidden_size=hidden,
-        memory_attention_num_layers=1,
-        memory_attention_feed_forward_hidden_size=64,
-        memory_encoder_hidden_size=hidden,
-        memory_encoder_output_channels=64,
-        mask_downsampler_embed_dim=hidden,
-        memory_fuser_embed_dim=hidden,
-        memory_fuser_intermediate_dim=64,
-        memory_fuser_num_layers=1,
-    )
-
-
-def tiny_sam3_model(torch):
-    """A randomly initialised Sam3VideoModel a few MB in size (56 px input, 1-2 layers each).
-
-    Sizes the library needs: tracker hidden size a multiple of (and larger than) the memory
-    channels, which are 64 (the memory attention's key width is fixed at 64)."""
-    from transformers import Sam3VideoConfig, Sam3VideoModel
-
-    # Random weights score every query near 0.25: thresholds at 0 so that objects are found and tracked.
-    config = Sam3VideoConfig(
-        detector_config=_tiny_detector(),
-        tracker_config=_tiny_tracker(),
-        low_res_mask_size=16,
-        hotstart_delay=0,
-        score_threshold_detection=0.0,
-        new_det_thresh=0.0,
-        max_num_objects=3,
-    )
-    config.image_size = TINY_SIZE
-    torch.manual_seed(0)
-    return Sam3VideoModel(config).eval(), TINY_SIZE
-
-
 def test_adapter_end_to_end_on_a_tiny_random_sam3(sam3_lib, monkeypatch, tmp_path):
     torch = sam3_lib.torch
-    model, size = tiny_sam3_model(torch)
+    model, size = tiny_models.sam3_model(), tiny_models.TINY_SIZE
     adapter = sam3_model.Sam3Video(model, sam3_lib.Processor(size), "cpu", torch.float32)
     frames = np.random.default_rng(0).integers(0, 255, (3, 30, 40, 3), dtype=np.uint8)
     out = list(adapter.segment(frames, ["chair", "table"]))
@@ -294,7 +196,7 @@ def test_load_reads_a_saved_checkpoint_and_applies_the_settings(sam3_lib, monkey
     import transformers
 
     torch = sam3_lib.torch
-    model, size = tiny_sam3_model(torch)
+    model, size = tiny_models.sam3_model(), tiny_models.TINY_SIZE
     model.save_pretrained(tmp_path / "ckpt")
     monkeypatch.setattr(sam3_model, "check_packages", lambda: None)  # torchvision is missing here (see sam3_lib)
     monkeypatch.setattr(
@@ -345,3 +247,23 @@ def test_adapter_streams_frames_without_leaking_inference_mode(sam3_lib):
     first = next(frames)
     assert not torch.is_inference_mode_enabled()  # between frames the caller runs normally
     assert first.names == ["chair"] and len(list(frames)) == 2
+
+
+@pytest.mark.skipif(importlib.util.find_spec("torchvision") is None, reason="torchvision not installed (make test)")
+@pytest.mark.skipif(importlib.util.find_spec("depth_anything_3") is None, reason="depth-anything-3 not installed")
+def test_tiny_models_cli_writes_checkpoints_the_real_loaders_read(sam3_lib, tmp_path, capsys):
+    """``prose tiny-models``: a SAM 3 checkpoint with the real Sam3VideoProcessor (tokenizer,
+    image and video processors) that load() reads and runs, and options the foundation preset takes."""
+    assert cli.main(["tiny-models", str(tmp_path / "m")]) == 0
+    options = json.loads(capsys.readouterr().out)
+    conf = build_config(options, preset="foundation")
+    assert conf.segmentation.sam3.model == str((tmp_path / "m" / "sam3").resolve())
+    assert conf.geometry.model.weights == str((tmp_path / "m" / "da3").resolve())
+    sam3_model.load.cache_clear()
+    loaded = sam3_model.load(conf.segmentation.sam3)
+    assert type(loaded.processor).__name__ == "Sam3VideoProcessor"
+    assert loaded.processor.tokenizer("chair")["input_ids"][:2] == [0, 2 + ord("c") - ord("a")]  # bos, "c"
+    frames = np.random.default_rng(0).integers(0, 255, (2, 30, 40, 3), np.uint8)
+    out = list(loaded.segment(frames, ["chair", "table"]))
+    assert len(out) == 2 and out[0].masks.shape[1:] == (30, 40) and len(out[0].ids) > 0  # thresholds at 0
+    sam3_model.load.cache_clear()
