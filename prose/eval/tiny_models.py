@@ -28,7 +28,7 @@ from prose.models import da3
 
 #: The SAM 3 stand-in's input size (pixels, square) and hidden widths.
 TINY_SIZE, TINY_HIDDEN = 56, 128
-TINY_SMALL = {"num_attention_heads": 2, "intermediate_size": 64}
+TINY_SMALL: dict[str, Any] = {"num_attention_heads": 2, "intermediate_size": 64}
 #: DA3 preset whose architecture the random network has, and the input size it is run at.
 DA3_PRESET, DA3_INPUT = "da3-small", 70
 #: CLIP's special tokens (its tokenizer's defaults).
@@ -63,6 +63,7 @@ def sam3_detector_config() -> Any:
     )
 
     hidden, small = TINY_HIDDEN, TINY_SMALL
+    text: dict[str, Any]
     text = {
         "vocab_size": 100,
         "hidden_size": 32,

@@ -23,6 +23,8 @@ def bundle_to_mp4(bundle: str | Path, out: str | Path, fps: float = 2.0, codec: 
     h, w = first.shape[0] // 2 * 2, first.shape[1] // 2 * 2
     with av.open(str(out), "w") as container:
         stream = container.add_stream(codec, rate=int(round(fps)))
+        if not isinstance(stream, av.VideoStream):
+            raise ValueError(f"codec {codec!r} is not a video codec")
         stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
         for frame in frames:
             img = np.asarray(Image.open(bundle / frame["file_path"]).convert("RGB"))[:h, :w]
