@@ -28,8 +28,9 @@ from typing import Any, Literal
 
 from prose.config import ConfigError, PipelineConfig
 from prose.io.artifacts import ArtifactCache
-from prose.io.capture import Capture, load_capture, probe_capture
+from prose.io.capture import Capture, CaptureInfo, load_capture, probe_capture
 from prose.io.result import ROLES, Result, ScanResult
+from prose.models.availability import check_models
 from prose.stages import correspondence, fusion, geometry, listing, segmentation
 from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.fusion import Fusion
@@ -88,15 +89,19 @@ class Stage:
 
 
 def run_decode(i: StageInputs) -> Capture:
+    """The capture, checked against the configured backends (not their models: decode runs on a
+    CPU worker; each model is checked by the stage that loads it)."""
     capture = load_capture(i.upload, i.conf.capture, name=i.role)
-    geometry.check(capture.kind, capture.has_depth, i.conf.geometry)
-    segmentation.check(str(i.upload), capture.masks is not None, i.conf.segmentation)
+    geometry.check(capture.kind, capture.has_depth, i.conf.geometry, models=False)
+    segmentation.check(str(i.upload), capture.masks is not None, i.conf.segmentation, models=False)
     i.info.update(n_frames=capture.n_frames, kind=capture.kind)
     return capture
 
 
 def run_geometry(i: StageInputs) -> Geometry:
-    geo = geometry.run(i.conf.geometry, i.get("decode"))
+    capture = i.get("decode")
+    check_models(i.conf, capture.has_depth, "geometry")
+    geo = geometry.run(i.conf.geometry, capture)
     i.info.update(n_points=int(len(geo.down_points)))
     return geo
 
@@ -113,6 +118,7 @@ def run_listing(i: StageInputs) -> Listing:
 
 def run_segmentation(i: StageInputs) -> Segmentation:
     names = i.get("listing").names if listing_enabled(i.conf) else None
+    check_models(i.conf, i.get("decode").has_depth, "segmentation")
     seg = segmentation.run(i.conf.segmentation, i.get("decode"), i.get("geometry"), names=names)
     i.info.update(n_instances=len(seg.names))
     return seg
@@ -225,20 +231,26 @@ PAIR_STAGES = tuple(s for s in STAGES if s.scope == "pair")
 # --------------------------------------------------------------------------- admission and keys
 
 
-def check(conf: PipelineConfig, paths: dict[str, str | Path]) -> None:
+def check(conf: PipelineConfig, paths: dict[str, str | Path], models: bool = True) -> dict[str, CaptureInfo]:
     """Probe every upload and refuse, before any stage runs, one the configured backends cannot
-    use (CaptureError), and a configuration whose stages do not fit together or cannot run here
-    (ConfigError)."""
+    use (CaptureError), a configuration whose stages do not fit together (ConfigError), and
+    (``models``: ``prose register``, its own worker) a model that cannot run here (ConfigError).
+    The service's admission checks with ``models=False``: its workers check the models and
+    advertise them. Returns each role's probe."""
     if conf.segmentation.backend == "sam3" and not listing_enabled(conf):
         raise ConfigError(
             "segmentation.backend = 'sam3' prompts with the listed object names, but listing.backend "
             "is 'off'; set listing.backend to 'vlm' (and the vlm section to your server)"
         )
     correspondence.check(conf.matcher)
-    for path in paths.values():
-        info = probe_capture(path, conf.capture)
-        geometry.check(info.kind, info.has_depth, conf.geometry)
-        segmentation.check(str(path), info.has_masks, conf.segmentation)
+    infos = {}
+    for role, path in paths.items():
+        info = infos[role] = probe_capture(path, conf.capture)
+        geometry.check(info.kind, info.has_depth, conf.geometry, models=False)
+        segmentation.check(str(path), info.has_masks, conf.segmentation, models=False)
+        if models:
+            check_models(conf, info.has_depth)
+    return infos
 
 
 def stage_key(stage: Stage, conf: PipelineConfig, input_keys: list[str]) -> str:

@@ -4,7 +4,24 @@ import json
 
 import pytest
 
-from prose.config import PRESETS, ConfigError, PipelineConfig, RegistrationConfig, build_config, load_config
+from prose.config import (
+    CLIENT_PATHS,
+    DEPLOYMENT_PATHS,
+    PRESETS,
+    ConfigError,
+    MalformedDocument,
+    PipelineConfig,
+    RegistrationConfig,
+    build_config,
+    check_client_options,
+    compose_options,
+    field_paths,
+    json_object,
+    load_config,
+)
+from prose.config.access import deployment_paths
+from prose.config.base import json_depth
+from prose.io.capture import CaptureError
 
 
 def test_defaults_are_the_methods_numbers():
@@ -127,3 +144,139 @@ def test_min_margin_accepts_none_but_not_below_one():
         build_config({"registration": {"min_margin": 0.9}})
     with pytest.raises(ConfigError, match=r"registration\.descriptor: Extra inputs are not permitted"):
         build_config({"registration": {"descriptor": "fpfh"}})  # FPFH is the only descriptor: no option
+
+
+# --------------------------------------------------------------------------- the trust boundary
+
+
+def test_every_field_is_classified_as_client_or_deployment():
+    """prose/config/access.py classifies every field exactly once: a new field must be added there."""
+    paths = field_paths()
+    assert len(paths) == len(set(paths)) > 150
+    unclassified = sorted(set(paths) - CLIENT_PATHS - DEPLOYMENT_PATHS)
+    assert not unclassified, f"classify these in prose/config/access.py: {unclassified}"
+    assert not CLIENT_PATHS & DEPLOYMENT_PATHS
+    assert not (CLIENT_PATHS | DEPLOYMENT_PATHS) - set(paths), "prose/config/access.py names fields that do not exist"
+
+
+def test_endpoints_credentials_models_devices_and_limits_are_deployment_only():
+    for path in (
+        "vlm.base_url",
+        "vlm.api_key_env",
+        "vlm.model",
+        "vlm.max_concurrency",
+        "vlm.timeout_s",
+        "vlm.max_retries",
+        "capture.max_frames",
+        "capture.max_archive_bytes",
+        "capture.max_archive_entries",
+        "geometry.model.weights",
+        "geometry.model.allow_download",
+        "geometry.model.device",
+        "geometry.model.gpu_memory_gb",
+        "geometry.model.window_frames",
+        "segmentation.sam3.model",
+        "segmentation.sam3.cache_dir",
+        "segmentation.sam3.device",
+        "segmentation.sam3.window_frames",
+    ):
+        assert path in DEPLOYMENT_PATHS, path
+    assert {"vlm.endpoint", "geometry.backend", "segmentation.backend", "fusion.knn"} <= CLIENT_PATHS
+
+
+def test_presets_set_only_what_a_request_may_set():
+    for name, preset in PRESETS.items():
+        assert deployment_paths(preset) == [], name
+
+
+def test_request_options_setting_a_deployment_field_are_refused_naming_it():
+    leak = {"listing": {"backend": "vlm"}, "vlm": {"base_url": "http://127.0.0.1:9/v1", "api_key_env": "PROSE_X"}}
+    with pytest.raises(ConfigError, match=r"^options set vlm\.base_url, vlm\.api_key_env: chosen by the deployment"):
+        check_client_options(leak)
+    with pytest.raises(ConfigError, match=r"^options set capture\.max_archive_bytes: "):
+        check_client_options({"capture": {"max_archive_bytes": 1e12, "sample_interval_s": 1.0}})
+    with pytest.raises(ConfigError, match=r"geometry\.model\.weights, segmentation\.sam3\.device"):
+        check_client_options({"geometry": {"model": {"weights": "/x"}}, "segmentation": {"sam3": {"device": "cpu"}}})
+    # Stage parameters, a preset, an endpoint name, and shapes left to validation all pass.
+    check_client_options({"preset": "foundation", "fusion": {"knn": 3}, "vlm": {"endpoint": "fast"}, "geometry": 5})
+
+
+def test_compose_options_stacks_presets_and_the_deployment_under_the_request():
+    deployment = {"preset": "foundation", "vlm": {"base_url": "http://vlm/v1"}, "fusion": {"knn": 4}}
+    assert compose_options(deployment, {"fusion": {"knn": 3}}) == {
+        **PRESETS["foundation"],
+        "vlm": {"base_url": "http://vlm/v1"},
+        "fusion": {"knn": 3},
+    }
+    # A request's preset replaces the deployment's: 'cpu' means the defaults, under the deployment's options.
+    assert compose_options(deployment, {"preset": "cpu"}) == {
+        "vlm": {"base_url": "http://vlm/v1"},
+        "fusion": {"knn": 4},
+    }
+    assert compose_options({}, {"preset": "rgb-vggt", "geometry": {"down_voxel_m": 0.05}}) == {
+        "geometry": {"backend": "vggt", "down_voxel_m": 0.05}
+    }
+    with pytest.raises(ConfigError, match=r"unknown preset \['x'\]; known: cpu, foundation"):
+        compose_options({}, {"preset": ["x"]})
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('{"fusion": {"knn": ' + "9" * 5000 + "}}", "options: an integer of 5000 digits; at most 18"),
+        ('{"a": -' + "1" * 19 + "}", "options: an integer of 19 digits; at most 18"),
+        ("[" * 30_000 + "]" * 30_000, "options: nested deeper than 32 levels"),
+        ('{"a": ' * 33 + "1" + "}" * 33, "options: nested deeper than 32 levels"),
+        ('{"a": 1e400}', "options: the number 1e400 is out of range"),
+        ('{"a": -1' + "0" * 400 + ".5}", "options: the number -1000000000000000000... is out of range"),
+        ('{"a": NaN}', "options: NaN is not a number JSON allows"),
+        ('{"a": -Infinity}', "options: -Infinity is not a number JSON allows"),
+        ("{nope", "options: not valid JSON"),
+        ("[1]", "options: must be a JSON object"),
+    ],
+)
+def test_json_object_refuses_what_lies_beyond_its_bounds(text, message):
+    with pytest.raises(MalformedDocument) as caught:
+        json_object(text, "options")
+    assert str(caught.value).startswith(message)
+
+
+def test_json_object_takes_what_lies_within_its_bounds():
+    deep = '{"a": ' * 31 + "[1]" + "}" * 31
+    assert json_object(deep, "o")["a"]["a"]["a"] is not None
+    assert json_object('{"s": "[[[[{{{{\\"", "n": -' + "9" * 18 + ', "f": 1e18}', "o") == {
+        "s": '[[[[{{{{"',
+        "n": -int("9" * 18),
+        "f": 1e18,
+    }
+    assert json_depth('{"a": "]]]]"}') == 1
+
+
+def test_no_configuration_field_takes_nan_or_infinity():
+    for value in ("inf", "-inf", "nan", float("inf")):
+        with pytest.raises(ConfigError, match=r"capture\.sample_interval_s: Input should be a finite number"):
+            build_config({"capture": {"sample_interval_s": value}})
+
+
+def test_service_admission_checks_the_capture_only_and_names_the_models(tmp_path, monkeypatch):
+    """models=False (the service's admission) probes the capture and checks that the backends can
+    use it, but runs no model check (no torch): the needs go to the workers' advertisements."""
+    import types
+
+    from prose import chain
+    from prose.models.availability import ModelNeed, model_needs
+
+    conf = build_config(preset="foundation")
+    paths = {"reference": tmp_path / "ref", "source": tmp_path / "src"}
+    video = types.SimpleNamespace(kind="video", has_depth=False, has_masks=False)
+    monkeypatch.setattr(chain, "probe_capture", lambda path, c: video)
+    assert chain.check(conf, paths, models=False) == {"reference": video, "source": video}
+    assert model_needs(conf, has_depth=False) == [
+        ModelNeed("geometry", "vggt", "facebook/VGGT-1B"),
+        ModelNeed("segmentation", "sam3", "facebook/sam3"),
+    ]
+    assert model_needs(conf, has_depth=True) == [ModelNeed("segmentation", "sam3", "facebook/sam3")]
+    assert model_needs(build_config(), has_depth=False) == []
+    # An RGB-only capture with the rgbd backend stays a capture error at admission.
+    with pytest.raises(CaptureError, match="RGB-only"):
+        chain.check(build_config(), paths, models=False)

@@ -3,19 +3,31 @@
 Each stage has one pydantic model (one module per stage group here); :class:`PipelineConfig`
 nests them, :data:`PRESETS` names partial configurations, :func:`build_config` /
 :func:`load_config` build one (``prose.config.pipeline`` says how the defaults relate to
-method.md). Import from ``prose.config``; the modules of the package import each other directly.
+method.md); :mod:`prose.config.access` says who may set each field (a request or only the
+deployment). Import from ``prose.config``; the modules of the package import each other directly.
 """
 
-from prose.config.base import ConfigError, ConfigModel, deep_merge, json_object, validate
+from prose.config.access import CLIENT_PATHS, DEPLOYMENT_PATHS, check_client_options, field_paths
+from prose.config.base import ConfigError, ConfigModel, MalformedDocument, deep_merge, json_object, validate
 from prose.config.capture import CaptureConfig
 from prose.config.geometry import GeometryConfig, GeometryModelConfig
 from prose.config.matcher import MatcherConfig, SimulatorConfig
-from prose.config.pipeline import PRESETS, PipelineConfig, build_config, load_config, with_overrides
+from prose.config.pipeline import (
+    PRESETS,
+    PipelineConfig,
+    build_config,
+    compose_options,
+    load_config,
+    preset_options,
+    with_overrides,
+)
 from prose.config.registration import RegistrationConfig
 from prose.config.segmentation import FusionConfig, Sam3SegmentationConfig, SegmentationConfig
 from prose.config.vlm import STRUCTURAL_CLASSES, ListingConfig, VLMConfig
 
 __all__ = [
+    "CLIENT_PATHS",
+    "DEPLOYMENT_PATHS",
     "CaptureConfig",
     "ConfigError",
     "ConfigModel",
@@ -23,6 +35,7 @@ __all__ = [
     "GeometryConfig",
     "GeometryModelConfig",
     "ListingConfig",
+    "MalformedDocument",
     "MatcherConfig",
     "PRESETS",
     "PipelineConfig",
@@ -33,9 +46,13 @@ __all__ = [
     "SimulatorConfig",
     "VLMConfig",
     "build_config",
+    "check_client_options",
+    "compose_options",
     "deep_merge",
+    "field_paths",
     "json_object",
     "load_config",
+    "preset_options",
     "validate",
     "with_overrides",
 ]

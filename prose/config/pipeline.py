@@ -92,14 +92,29 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def preset_options(name: Any) -> dict[str, Any]:
+    """The partial configuration of preset ``name`` (None: {}); ConfigError for an unknown one."""
+    if name is None:
+        return {}
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]
+
+
+def compose_options(deployment: dict[str, Any], request: dict[str, Any]) -> dict[str, Any]:
+    """The options of a service job: the deployment's (``PROSE_DEFAULT_OPTIONS``), then the
+    request's, each on top of its own ``preset`` (a request's preset replaces the deployment's:
+    ``{"preset": "cpu"}`` means the defaults even where the deployment runs ``foundation``).
+    The result names no preset; ConfigError for an unknown one."""
+    deployment, request = dict(deployment), dict(request)
+    deployment_preset, request_preset = deployment.pop("preset", None), request.pop("preset", None)
+    base = preset_options(deployment_preset) if request_preset is None else {}
+    return deep_merge(deep_merge(base, deployment), deep_merge(preset_options(request_preset), request))
+
+
 def build_config(overrides: dict[str, Any] | None = None, preset: str | None = None) -> PipelineConfig:
     """Defaults, then ``preset``, then ``overrides``; raises :class:`ConfigError` with the bad field."""
-    data: dict[str, Any] = {}
-    if preset is not None:
-        if preset not in PRESETS:
-            raise ConfigError(f"unknown preset {preset!r}; known: {', '.join(sorted(PRESETS))}")
-        data = deep_merge(data, PRESETS[preset])
-    return validate(PipelineConfig, deep_merge(data, overrides or {}), "configuration")
+    return validate(PipelineConfig, deep_merge(preset_options(preset), overrides or {}), "configuration")
 
 
 def with_overrides(conf: PipelineConfig, overrides: dict[str, Any]) -> PipelineConfig:

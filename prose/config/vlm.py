@@ -14,6 +14,12 @@ class VLMConfig(ConfigModel):
     ``/v1/chat/completions`` endpoint. The API key is read from the environment variable named
     by ``api_key_env`` and never stored or logged."""
 
+    endpoint: str = Field(
+        "default",
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+        description="The service: name of the deployment's VLM endpoint to ask (PROSE_VLM_ENDPOINTS; the workers set "
+        "base_url, model and api_key_env from it). A request chooses a name, never a URL. Unused by prose register.",
+    )
     base_url: str = Field("http://127.0.0.1:8000/v1", description="Server base URL, up to and including /v1.")
     model: str = Field("Qwen/Qwen3-VL-8B-Instruct", description="Model name sent in every request.")
     api_key_env: str = Field(

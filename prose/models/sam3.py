@@ -41,9 +41,10 @@ def _looks_like_path(model: str) -> bool:
     )
 
 
-def resolve_weights(conf: Sam3SegmentationConfig) -> str:
+def resolve_weights(conf: Sam3SegmentationConfig, cached_only: bool = False) -> str:
     """The checkpoint to load: a local directory with config.json and weights, or a hub id (which,
-    offline, must be in the local Hugging Face cache). Raises ConfigError naming ``model``."""
+    offline or with ``cached_only``, must be in the local Hugging Face cache: what a service
+    worker advertises). Raises ConfigError naming ``model``."""
     model = conf.model
     path = Path(model).expanduser()
     what = f"{SETTING}.model={model!r}"
@@ -64,16 +65,17 @@ def resolve_weights(conf: Sam3SegmentationConfig) -> str:
             f"{what}: no such checkpoint directory; set {SETTING}.model to a SAM 3 checkpoint "
             "directory or a hub id such as 'facebook/sam3'"
         )
-    if offline():
+    if cached_only or offline():
         from huggingface_hub import constants, try_to_load_from_cache
 
         cache = conf.cache_dir or constants.HF_HUB_CACHE
         found = try_to_load_from_cache(model, "config.json", cache_dir=cache)
         snapshot = Path(found).parent if isinstance(found, str) else None
         if snapshot is None or not any(snapshot.glob("*.safetensors")):
+            why = " and HF_HUB_OFFLINE is set" if offline() else ""
             raise ConfigError(
-                f"{what}: the hub checkpoint is not in the local Hugging Face cache ({cache}) and "
-                f"HF_HUB_OFFLINE is set; download it first (`hf download {model}`, the repository is "
+                f"{what}: the hub checkpoint is not in the local Hugging Face cache ({cache}){why}; "
+                f"download it first (`hf download {model}`, the repository is "
                 f"gated: accept its licence and log in), set {SETTING}.cache_dir to the cache that "
                 f"holds it, or set {SETTING}.model to a local checkpoint directory"
             )

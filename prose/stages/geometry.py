@@ -102,9 +102,10 @@ class Geometry:
         return cls(**read_npz(directory / "geometry.npz"), **meta)
 
 
-def check(capture_kind: str, has_depth: bool, conf: GeometryConfig) -> None:
-    """Refuse, before any stage runs, a capture the configured backend cannot use, and a model
-    backend that cannot start (weights, GPU, package: ConfigError naming the setting)."""
+def check(capture_kind: str, has_depth: bool, conf: GeometryConfig, models: bool = True) -> None:
+    """Refuse, before any stage runs, a capture the configured backend cannot use, and (``models``)
+    a model backend that cannot start here (weights, GPU, package: ConfigError naming the setting;
+    the service checks those on the worker that loads the model)."""
     if conf.backend == "rgbd":
         if not has_depth:
             raise CaptureError(
@@ -112,7 +113,7 @@ def check(capture_kind: str, has_depth: bool, conf: GeometryConfig) -> None:
                 "'rgbd' needs them. Upload a capture bundle with depth, or run a model geometry backend "
                 "(geometry.backend = 'vggt', 'vggt_omega' or 'mapanything') on a GPU worker"
             )
-    elif not (has_depth and conf.model.skip_with_depth):
+    elif models and not (has_depth and conf.model.skip_with_depth):
         geometry_backends.check_backend(conf)
 
 

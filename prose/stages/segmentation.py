@@ -72,15 +72,16 @@ class Segmentation:
         )
 
 
-def check(path: str, has_masks: bool, conf: SegmentationConfig) -> None:
-    """Refuse, before any stage runs, a capture the configured backend cannot segment, or a
-    ``sam3`` set-up that cannot run (packages, weights, GPU: ConfigError naming the setting)."""
+def check(path: str, has_masks: bool, conf: SegmentationConfig, models: bool = True) -> None:
+    """Refuse, before any stage runs, a capture the configured backend cannot segment, and
+    (``models``) a ``sam3`` set-up that cannot run here (packages, weights, GPU: ConfigError
+    naming the setting; the service checks those on the worker that loads the model)."""
     if conf.backend == "provided" and not has_masks:
         raise CaptureError(
             f"{path}: segmentation.backend='provided' but the capture ships no masks/ "
             "(frames[].mask_path and instances.json)"
         )
-    if conf.backend == "sam3":
+    if models and conf.backend == "sam3":
         sam3_model.check(conf.sam3)
 
 

@@ -1,0 +1,238 @@
+"""Who may set each configuration field: the trust boundary of the service (README, "Security model").
+
+A request's ``options`` say *what* to compute: stage parameters (:data:`CLIENT`). Where the
+server connects, which credentials, weights and devices it uses, and how much one request may
+spend (:data:`DEPLOYMENT`) come only from the deployment (``PROSE_DEFAULT_OPTIONS``,
+``PROSE_VLM_ENDPOINTS``): a request that sets one is refused, naming the field
+(:func:`check_client_options`). ``prose register`` runs on the caller's own machine and may set
+everything.
+
+Every field of :class:`~prose.config.PipelineConfig` is in exactly one of the two tables
+(tests/test_config.py walks the model), so a new field must be classified here.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel
+
+from prose.config.base import ConfigError
+from prose.config.pipeline import PipelineConfig
+
+#: Section path -> the fields a request may set (stage parameters).
+CLIENT: dict[str, tuple[str, ...]] = {
+    "capture": ("sample_interval_s", "default_depth_unit_scale", "max_depth_m"),
+    "geometry": (
+        "backend",
+        "down_voxel_m",
+        "min_depth_m",
+        "max_depth_m",
+        "gravity",
+        "plane_distance_m",
+        "min_confidence",
+    ),
+    "geometry.model": (
+        "resize_mode",
+        "confidence_percentile",
+        "use_capture_poses",
+        "use_capture_intrinsics",
+        "camera_height_m",
+        "skip_with_depth",
+    ),
+    "segmentation": (
+        "backend",
+        "plane_distance_m",
+        "plane_iterations",
+        "max_planes",
+        "min_plane_area_m2",
+        "boundary_tolerance_m",
+        "boundary_outlier_frac",
+        "cluster_voxel_m",
+        "min_cell_points",
+        "min_instance_points",
+        "seed",
+    ),
+    "segmentation.sam3": ("score_threshold", "new_object_threshold", "mask_threshold", "window_overlap", "link_iou"),
+    "fusion": ("vote_voxel_m", "absorb_ratio", "containment", "chamfer_m", "min_node_points", "knn", "edge_radius_m"),
+    "matcher": (
+        "backend",
+        "bins",
+        "bin_alpha",
+        "use_bins",
+        "verify",
+        "cross_bin",
+        "cross_bin_max_nodes",
+        "views",
+        "crop_px",
+        "crop_padding",
+        "w_color",
+        "w_shape",
+        "w_height",
+        "height_scale_m",
+        "min_score",
+        "consistency_tol_m",
+        "consistency_rel",
+        "scale_range",
+        "scale_step",
+    ),
+    "matcher.simulator": (
+        "seed",
+        "hard_rate",
+        "miss_rate",
+        "hallucination_rate",
+        "similarity_colour",
+        "similarity_size",
+        "similarity_power",
+        "height_growth",
+        "height_scale_m",
+        "crowd_free",
+        "crowd_miss",
+        "crowd_hallucination",
+        "context_only_miss",
+        "same_yes_true",
+        "same_yes_false",
+        "same_yes_floor",
+        "different_no_true",
+        "different_no_false",
+        "unparseable_rate",
+        "min_overlap",
+    ),
+    "registration": (
+        "estimate_scale",
+        "ransac_confidence",
+        "score_max_points",
+        "descriptor_voxel_m",
+        "descriptor_max_points",
+        "ransac_iterations",
+        "inlier_threshold_m",
+        "seed",
+        "vote_on",
+        "score_voxel_m",
+        "score_distance_m",
+        "min_score",
+        "min_margin",
+        "min_instance_points",
+        "fallback_voxel_m",
+        "fallback_below_score",
+        "refine",
+        "gravity_hypotheses",
+        "gravity_candidates",
+        "early_exit_score",
+        "early_exit_support",
+        "icp",
+        "icp_candidates",
+        "icp_coarse_distances_m",
+        "icp_distances_m",
+        "icp_iterations",
+        "icp_max_points",
+        "icp_coarse_max_points",
+        "icp_voxel_m",
+        "support_distance_m",
+        "fallback_max_points",
+        "fallback_threshold_factor",
+    ),
+    "vlm": ("endpoint", "jpeg_quality", "temperature"),
+    "listing": (
+        "backend",
+        "frames",
+        "prefer_sharp",
+        "batch_size",
+        "landmark_salience",
+        "static_rigid",
+        "hallucination_guard",
+        "occlusion_recovery",
+        "scene_prior",
+        "max_objects",
+        "excluded_classes",
+        "reask_unusable",
+    ),
+}
+
+#: Section path -> the fields only the deployment sets: endpoints, credentials and the names of
+#: the variables holding them, model ids and caches, devices and dtypes, and every limit that
+#: bounds what one request costs (sizes, counts, memory budgets, timeouts, retries, tokens).
+DEPLOYMENT: dict[str, tuple[str, ...]] = {
+    "capture": ("max_frames", "max_archive_bytes", "max_archive_entries"),
+    "geometry.model": (
+        "weights",
+        "allow_download",
+        "device",
+        "precision",
+        "input_size",
+        "gpu_memory_gb",
+        "window_frames",
+        "window_overlap",
+    ),
+    "segmentation.sam3": ("model", "cache_dir", "device", "dtype", "max_objects", "window_frames"),
+    "matcher": ("image_pixels",),
+    "matcher.simulator": ("latency_s",),
+    "vlm": (
+        "base_url",
+        "model",
+        "api_key_env",
+        "connect_timeout_s",
+        "timeout_s",
+        "max_concurrency",
+        "max_retries",
+        "backoff_s",
+        "backoff_max_s",
+        "image_long_side",
+        "max_images_per_request",
+        "structured_output",
+        "disable_thinking",
+    ),
+    "listing": ("max_tokens",),
+}
+
+#: Top-level keys of ``options`` that are no configuration section (a named preset).
+META_KEYS = ("preset",)
+
+
+def _paths(table: dict[str, tuple[str, ...]]) -> frozenset[str]:
+    return frozenset(f"{section}.{name}" for section, names in table.items() for name in names)
+
+
+CLIENT_PATHS = _paths(CLIENT)
+DEPLOYMENT_PATHS = _paths(DEPLOYMENT)
+
+
+def _section(model: type[BaseModel], name: str) -> type[BaseModel] | None:
+    """The model of field ``name`` when it is a nested section, else None."""
+    annotation = model.model_fields[name].annotation
+    return annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+
+
+def field_paths(model: type[BaseModel] = PipelineConfig, prefix: str = "") -> list[str]:
+    """Dotted path of every field of ``model`` that is not itself a section, nested sections walked."""
+    out: list[str] = []
+    for name in model.model_fields:
+        sub = _section(model, name)
+        out += field_paths(sub, f"{prefix}{name}.") if sub is not None else [prefix + name]
+    return out
+
+
+def deployment_paths(options: dict[str, Any], model: type[BaseModel] = PipelineConfig, prefix: str = "") -> list[str]:
+    """The dotted paths ``options`` sets that only the deployment may set (unknown keys are left
+    to validation, which refuses them)."""
+    out: list[str] = []
+    for key, value in options.items():
+        if not isinstance(key, str) or key not in model.model_fields:
+            continue
+        path, sub = prefix + key, _section(model, key)
+        if path in DEPLOYMENT_PATHS:
+            out.append(path)
+        elif sub is not None and isinstance(value, dict):
+            out += deployment_paths(value, sub, path + ".")
+    return out
+
+
+def check_client_options(options: dict[str, Any]) -> None:
+    """Refuse request options that set a deployment-only field (ConfigError naming each)."""
+    found = deployment_paths({k: v for k, v in options.items() if k not in META_KEYS})
+    if found:
+        hint = " (choose a named endpoint with vlm.endpoint)" if any(p.startswith("vlm.") for p in found) else ""
+        raise ConfigError(
+            f"options set {', '.join(found)}: chosen by the deployment only (PROSE_DEFAULT_OPTIONS, "
+            f'PROSE_VLM_ENDPOINTS), never by a request{hint}; remove them (README, "Security model")'
+        )
