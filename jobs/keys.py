@@ -5,7 +5,9 @@
   job a key created and the digest of its payload (expires with the job record);
 - ``prose:rate:<owner or ip:address>:<minute>``: submissions counted in one minute (expires
   after two);
-- ``prose:metrics:*``: the worker-side Prometheus series (:mod:`jobs.metrics`).
+- ``prose:metrics:*``: the worker-side Prometheus series (:mod:`jobs.metrics`);
+- ``prose:workers``: hash, worker name -> JSON :class:`jobs.capabilities.Capabilities` (what the
+  worker can run, refreshed by its heartbeat).
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ STAGE_DURATION = f"{PREFIX}:metrics:stage_duration"
 STAGE_RUNS = f"{PREFIX}:metrics:stage_runs"
 VLM_DURATION = f"{PREFIX}:metrics:vlm_duration"
 VLM_ERRORS = f"{PREFIX}:metrics:vlm_errors"
+#: Hash of the workers' advertisements (name -> JSON, :mod:`jobs.capabilities`).
+WORKERS = f"{PREFIX}:workers"
 
 
 def job_key(job_id: str) -> str:

@@ -6,13 +6,22 @@ Every field is documented in README.md ("Service"). Nested dicts (``stage_timeou
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from jobs.queues import QUEUES
-from prose.config import deep_merge
+from prose.config import (
+    ConfigError,
+    PipelineConfig,
+    VLMConfig,
+    build_config,
+    check_client_options,
+    compose_options,
+    deep_merge,
+    validate,
+)
 
 #: Wall-clock limit of each stage job, seconds (RQ job_timeout); overridable per stage.
 DEFAULT_STAGE_TIMEOUTS_S = {
@@ -73,24 +82,94 @@ class Settings(BaseSettings):
     poll_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is not finished.")
     default_options: dict = Field(
         default_factory=dict,
-        description="JSON configuration merged under every submission's options (the deployment's VLM server: "
-        '{"vlm": {"base_url": ...}}); the client\'s options win.',
+        description="JSON configuration of the deployment, merged under every submission's options: the fields "
+        "only the deployment sets (limits, weights, devices, the VLM server) and defaults for the stage "
+        "parameters, which a submission's options override; may name a \"preset\" (a submission's preset "
+        "replaces it).",
+    )
+    vlm_endpoints: dict[str, dict[str, Any]] = Field(
+        default_factory=dict,
+        description='JSON, name -> partial vlm section ({"base_url": ..., "api_key_env": ..., "model": ...}): the VLM '
+        "endpoints a submission may choose by name (options.vlm.endpoint); 'default', when not listed, is the "
+        "vlm section of PROSE_DEFAULT_OPTIONS.",
+    )
+    metrics_keys: str = Field(
+        "",
+        description="Comma-separated SHA-256 hex digests of the keys GET /metrics accepts (X-API-Key or Authorization: "
+        "Bearer); empty: the API keys (none set: open).",
     )
     embedded_workers: str = Field(
         ",".join(QUEUES),
         description="`prose serve` without PROSE_REDIS_URL: queues of the one local worker it starts ('' = none).",
     )
 
+    @field_validator("vlm_endpoints")
+    @classmethod
+    def _endpoints_are_vlm_sections(cls, value: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        for name, entry in value.items():
+            if "endpoint" in entry:
+                raise ValueError(
+                    f"PROSE_VLM_ENDPOINTS[{name!r}]: an endpoint sets base_url, model, ...; not 'endpoint'"
+                )
+            try:
+                validate(VLMConfig, entry, f"PROSE_VLM_ENDPOINTS[{name!r}]")
+            except ConfigError as exc:
+                raise ValueError(str(exc)) from None
+        return value
+
+    @model_validator(mode="after")
+    def _default_options_build(self) -> Settings:
+        try:
+            build_config(self.job_options({}))
+        except ConfigError as exc:
+            raise ValueError(f"PROSE_DEFAULT_OPTIONS: {exc}") from None
+        return self
+
     @property
     def api_key_hashes(self) -> frozenset[str]:
-        return frozenset(h.strip().lower() for h in self.api_keys.split(",") if h.strip())
+        return _digests(self.api_keys)
 
-    def with_default_options(self, options: dict) -> dict:
-        """``options`` deep-merged onto ``default_options`` (the submission's values win)."""
-        return deep_merge(self.default_options, options)
+    @property
+    def metrics_key_hashes(self) -> frozenset[str]:
+        """The keys of GET /metrics: PROSE_METRICS_KEYS, else the API keys."""
+        return _digests(self.metrics_keys) or self.api_key_hashes
+
+    @property
+    def vlm_endpoint_names(self) -> list[str]:
+        return sorted({"default", *self.vlm_endpoints})
+
+    def resolve_endpoint(self, options: dict) -> dict:
+        """``options`` with the vlm settings of its ``vlm.endpoint`` (default: 'default') taken
+        from this deployment's PROSE_VLM_ENDPOINTS; ConfigError listing the known names."""
+        vlm = options.get("vlm", {})
+        if not isinstance(vlm, dict):
+            return options  # not a section: validation refuses it
+        name = vlm.get("endpoint", "default")
+        if not isinstance(name, str) or name not in self.vlm_endpoint_names:
+            raise ConfigError(
+                f"vlm.endpoint = {name!r} is not a VLM endpoint of this deployment; known: "
+                f"{', '.join(self.vlm_endpoint_names)}"
+            )
+        entry = self.vlm_endpoints.get(name)
+        return options if entry is None else deep_merge(options, {"vlm": entry})
+
+    def job_options(self, request: dict) -> dict:
+        """The options of a job from a request's: a deployment-only field refused, the presets
+        expanded, the deployment's options under the request's, the VLM endpoint resolved
+        (ConfigError naming the field)."""
+        check_client_options(request)
+        return self.resolve_endpoint(compose_options(self.default_options, request))
+
+    def deployment_config(self) -> PipelineConfig:
+        """The configuration of a request with no options (what workers check their models with)."""
+        return build_config(self.job_options({}))
 
     def stage_timeout(self, stage: str) -> int:
         return int({**DEFAULT_STAGE_TIMEOUTS_S, **self.stage_timeouts_s}.get(stage, 600))
+
+
+def _digests(text: str) -> frozenset[str]:
+    return frozenset(h.strip().lower() for h in text.split(",") if h.strip())
 
 
 def get_settings() -> Settings:

@@ -2,10 +2,11 @@
 
 A job is accepted only after everything checkable is checked: the options build a valid
 :class:`~prose.config.PipelineConfig`, every upload passes ``probe_capture`` and the configured
-backends' checks, a referenced scan exists, belongs to the caller, has succeeded and was parsed
-with the same per-capture configuration. Record reads and writes are async (the API's
-``redis.asyncio`` connection); probing the uploads and enqueueing (RQ is synchronous) run in
-worker threads.
+backends' capture checks, a live worker advertises every model the stages will load
+(:mod:`jobs.capabilities`; the API loads none and imports no torch), a referenced scan exists,
+belongs to the caller, has succeeded and was parsed with the same per-capture configuration.
+Record reads and writes are async (the API's ``redis.asyncio`` connection); probing the uploads
+and enqueueing (RQ is synchronous) run in worker threads.
 """
 
 from __future__ import annotations
@@ -17,11 +18,14 @@ from pathlib import Path
 
 from redis import Redis
 
+from jobs.capabilities import NoWorker, no_worker_detail, read_live, unmet
 from jobs.planning import build_plan, enqueue_plan
 from jobs.records import AsyncJobRecords, JobRecord, now_iso, timestamp
 from jobs.settings import Settings
 from prose.chain import CAPTURE_STAGES, capture_keys, check
 from prose.config import PipelineConfig
+from prose.io.capture import CaptureInfo
+from prose.models.availability import model_needs
 
 
 class Conflict(RuntimeError):
@@ -74,11 +78,24 @@ def usable_scan(rec: JobRecord | None, scan_id: str, owner: str, conf: PipelineC
     return digest, stored
 
 
+async def require_workers(records: AsyncJobRecords, conf: PipelineConfig, infos: dict[str, CaptureInfo]) -> None:
+    """NoWorker unless, for every model the stages will load for these uploads, a live worker of
+    its queue advertises it (a stored scan's captures need none: their stages are done)."""
+    needs = [need for info in infos.values() for need in model_needs(conf, info.has_depth)]
+    if not needs:
+        return
+    workers = await read_live(records.conn)
+    missing = unmet(needs, workers)
+    if missing:
+        raise NoWorker(no_worker_detail(missing, workers))
+
+
 async def create_job(records: AsyncJobRecords, queue_conn: Redis, settings: Settings, sub: Submission) -> JobRecord:
     """Check, record and enqueue one job; returns its record. Raises CaptureError / ConfigError
-    (an upload or configuration the stages cannot use), NotFound / Conflict (scans) or Redis
-    errors (queue unavailable)."""
-    await asyncio.to_thread(check, sub.conf, {role: u.path for role, u in sub.uploads.items()})
+    (an upload or configuration the stages cannot use), NoWorker (no live worker can run a model
+    it needs), NotFound / Conflict (scans) or Redis errors (queue unavailable)."""
+    infos = await asyncio.to_thread(check, sub.conf, {role: u.path for role, u in sub.uploads.items()}, False)
+    await require_workers(records, sub.conf, infos)
     digests = {role: u.digest for role, u in sub.uploads.items()}
     scan_keys = {}
     for role, scan_id in sub.scans.items():

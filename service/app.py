@@ -2,7 +2,8 @@
 
 Routes (``service.routes``): POST /register, POST /scans, GET|DELETE /jobs/{id},
 GET /jobs/{id}/result, GET /jobs/{id}/artifacts[/{name}], GET /scans/{id}, GET /healthz, /readyz,
-/metrics. Their dependencies (settings, Redis, records, the caller's key, ownership) are in
+/metrics, and the API's description (/openapi.json, /docs, /redoc: behind the key when keys are
+set). Their dependencies (settings, Redis, records, the caller's key, ownership) are in
 ``service.deps``; every error is a problem document (``service.handlers``).
 """
 
@@ -17,7 +18,7 @@ from jobs.store import LocalStore
 from service import deps, handlers
 from service.middleware import Instrument
 from service.problems import patch_openapi
-from service.routes import health, jobs, scans, submissions
+from service.routes import docs, health, jobs, scans, submissions
 
 _LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 
@@ -36,12 +37,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="PROSE",
         version=prose.__version__,
         lifespan=deps.lifespan(settings, metrics),
+        # Served by service.routes.docs instead, behind the API key.
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
         description="Registers two captures of the same indoor space: the rigid transform, the object "
         "correspondences and a scene graph per capture. Errors are application/problem+json.",
     )
-    handlers.install(app, LocalStore(settings.store_dir).root / "uploads")
+    handlers.install(app, LocalStore(settings.store_dir).root)
     app.add_middleware(Instrument, latency=latency, max_body_bytes=settings.max_upload_bytes)
-    for router in (submissions.router, jobs.router, scans.router, health.router):
+    for router in (submissions.router, jobs.router, scans.router, health.router, docs.router):
         app.include_router(router)
     base_openapi = app.openapi
 

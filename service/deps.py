@@ -109,20 +109,40 @@ QueueDep = Annotated[redis.Redis, Depends(queue_conn)]
 RecordsDep = Annotated[AsyncJobRecords, Depends(records)]
 
 
+def _key_digest(key: str | None, accepted: frozenset[str], header: str = "X-API-Key") -> str:
+    """SHA-256 hex of ``key`` when it is one of ``accepted``; 401 otherwise."""
+    if not key:
+        raise ProblemError(401, "unauthorized", f"missing {header} header", {"WWW-Authenticate": "ApiKey"})
+    digest = hashlib.sha256(key.encode()).hexdigest()
+    if digest not in accepted:
+        raise ProblemError(401, "unauthorized", "invalid API key", {"WWW-Authenticate": "ApiKey"})
+    return digest
+
+
 async def owner(request: Request, settings: SettingsDep) -> str:
     """The tenant of the request: the API key's hash prefix, or 'anonymous' when auth is off."""
     if not settings.api_key_hashes:
         return ANONYMOUS
-    key = request.headers.get("x-api-key")
-    if not key:
-        raise ProblemError(401, "unauthorized", "missing X-API-Key header", {"WWW-Authenticate": "ApiKey"})
-    digest = hashlib.sha256(key.encode()).hexdigest()
-    if digest not in settings.api_key_hashes:
-        raise ProblemError(401, "unauthorized", "invalid API key", {"WWW-Authenticate": "ApiKey"})
-    return "key_" + digest[:16]
+    return "key_" + _key_digest(request.headers.get("x-api-key"), settings.api_key_hashes)[:16]
 
 
 Owner = Annotated[str, Depends(owner)]
+
+
+async def metrics_reader(request: Request, settings: SettingsDep) -> None:
+    """A scraper of ``/metrics``: a key of PROSE_METRICS_KEYS (else an API key), sent as X-API-Key
+    or ``Authorization: Bearer`` (what Prometheus' ``authorization`` setting sends); open when no
+    key is configured."""
+    if not settings.metrics_key_hashes:
+        return
+    key = request.headers.get("x-api-key")
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    if not key and scheme.lower() == "bearer":
+        key = token.strip()
+    _key_digest(key, settings.metrics_key_hashes, "X-API-Key or Authorization: Bearer")
+
+
+MetricsReader = Annotated[None, Depends(metrics_reader)]
 
 
 async def submitter(request: Request, owner: Owner, settings: SettingsDep, conn: RedisDep) -> str:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import re
 from functools import partial
 from pathlib import Path
 
@@ -13,7 +12,10 @@ from fastapi.exceptions import RequestValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
+from jobs.capabilities import NoWorker
+from jobs.redact import strip_paths
 from jobs.submission import Conflict, NotFound
+from prose.config import ConfigError
 from prose.io.capture import CaptureError
 from service.problems import ProblemError, problem_response
 from service.uploads import BadRequest, TooLarge, UnsupportedMedia
@@ -37,10 +39,18 @@ async def _unsupported(request: Request, exc: UnsupportedMedia):
     return problem_response(415, "unsupported-media-type", str(exc), request.url.path)
 
 
-async def _invalid_capture(uploads: Path, request: Request, exc: CaptureError):
+async def _invalid_capture(store: Path, request: Request, exc: CaptureError):
     # The reader names the stored file; the client knows it by its part name only.
-    stored = re.escape(str(uploads)) + r"/[^/\s]+/"
-    return problem_response(422, "invalid-capture", re.sub(stored, "", str(exc)), request.url.path)
+    return problem_response(422, "invalid-capture", strip_paths(str(exc), [store]), request.url.path)
+
+
+async def _invalid_options(store: Path, request: Request, exc: ConfigError):
+    """A configuration error that no route turned into its own problem: still the client's (422)."""
+    return problem_response(422, "invalid-options", strip_paths(str(exc), [store]), request.url.path)
+
+
+async def _no_worker(request: Request, exc: NoWorker):
+    return problem_response(503, "no-worker", str(exc), request.url.path, {"Retry-After": str(exc.retry_after_s)})
 
 
 async def _not_found(request: Request, exc: NotFound):
@@ -84,14 +94,16 @@ async def _http_error(request: Request, exc: StarletteHTTPException):
     return problem_response(exc.status_code, "http-error", str(exc.detail), request.url.path, headers)
 
 
-def install(app: FastAPI, uploads: Path) -> None:
-    """Register the handlers; ``uploads``: the store's upload folder, kept out of error messages."""
+def install(app: FastAPI, store: Path) -> None:
+    """Register the handlers; ``store``: the store's root, kept out of error messages."""
     for exc, handler in (
         (ProblemError, _problem),
         (BadRequest, _bad_request),
         (TooLarge, _too_large),
         (UnsupportedMedia, _unsupported),
-        (CaptureError, partial(_invalid_capture, uploads)),
+        (CaptureError, partial(_invalid_capture, store)),
+        (ConfigError, partial(_invalid_options, store)),
+        (NoWorker, _no_worker),
         (NotFound, _not_found),
         (Conflict, _conflict),
         (redis.RedisError, _redis_down),

@@ -66,7 +66,36 @@ class Health(BaseModel):
     status: Literal["ok"]
 
 
+class WorkerModel(BaseModel):
+    stage: str
+    backend: str
+    model: str = Field(description="Weights id (hub id, or the file name of a local checkpoint).")
+
+
+class WorkerDevice(BaseModel):
+    kind: Literal["cuda", "cpu", "not probed"] = Field(
+        description="'not probed': the worker has no model weights, so it did not import torch."
+    )
+    name: str | None = None
+    memory_gb: float | None = None
+    torch: str | None = None
+
+
+class WorkerCapabilities(BaseModel):
+    """What one live worker advertises (jobs.capabilities)."""
+
+    name: str
+    queues: list[str]
+    backends: dict[str, list[str]] = Field(description="Stage -> the backends this worker can run.")
+    models: list[WorkerModel] = Field(description="The models whose checks passed on the worker.")
+    vlm_endpoints: list[str]
+    device: WorkerDevice
+    memory_gb: float | None
+    heartbeat_age_s: float
+
+
 class Ready(BaseModel):
     status: Literal["ready"]
     redis: Literal["ok"]
     workers: dict[str, int]
+    capabilities: list[WorkerCapabilities] = Field(description="What the live workers advertise they can run.")

@@ -2,7 +2,8 @@
 :class:`jobs.submission.Submission`, and the Idempotency-Key of a submission.
 
 The form streams to the store (:mod:`service.uploads`); then, before anything is recorded: the
-inputs (a file or a stored scan per role), the options (merged onto the deployment's defaults,
+inputs (a file or a stored scan per role), the options (parsed within bounds, refused when they
+set a deployment-only field, merged onto the deployment's options with the presets expanded,
 built into a configuration) and the callback URL are checked, each failure a problem document.
 """
 
@@ -16,11 +17,12 @@ from redis.asyncio import Redis
 from starlette.concurrency import run_in_threadpool
 
 from jobs.keys import idempotency_key
+from jobs.redact import strip_paths
 from jobs.settings import Settings
 from jobs.store import LocalStore
 from jobs.submission import Submission, Upload
 from jobs.webhooks import CallbackRefused, check_callback_url
-from prose.config import ConfigError, build_config, json_object
+from prose.config import ConfigError, MalformedDocument, build_config, json_object
 from service.problems import ProblemError
 from service.uploads import BadRequest, Form, read_form
 
@@ -66,19 +68,25 @@ def inputs(kind: str, form: Form) -> tuple[dict[str, Upload], dict[str, str]]:
     return uploads, scans
 
 
-def options_problem(exc: ConfigError) -> ProblemError:
-    """400 for options that are no JSON object, 422 for a configuration that does not validate."""
-    malformed = "not valid JSON" in str(exc) or "JSON object" in str(exc)
-    return ProblemError(400 if malformed else 422, "invalid-options", str(exc))
+def options_problem(exc: ConfigError, settings: Settings) -> ProblemError:
+    """400 for options that are no JSON object or lie beyond its bounds, 422 for a configuration
+    that does not validate or sets what only the deployment sets."""
+    detail = strip_paths(str(exc), [settings.store_dir])
+    return ProblemError(400 if isinstance(exc, MalformedDocument) else 422, "invalid-options", detail)
+
+
+def request_options(form: Form) -> dict:
+    """The request's own options (bounded parse; MalformedDocument)."""
+    return json_object(form.fields.get("options"), "options")
 
 
 async def submission(form: Form, kind: str, job_id: str, owner: str, settings: Settings) -> Submission:
     uploads, scans = inputs(kind, form)
     try:
-        options = settings.with_default_options(json_object(form.fields.get("options"), "options"))
+        options = settings.job_options(request_options(form))
         conf = build_config(options)
     except ConfigError as exc:
-        raise options_problem(exc) from None
+        raise options_problem(exc, settings) from None
     callback = (form.fields.get("callback_url") or "").strip() or None
     if callback:
         if not settings.webhook_secret:
@@ -97,7 +105,7 @@ async def submission(form: Form, kind: str, job_id: str, owner: str, settings: S
 def payload_digest(form: Form, scans: dict[str, str]) -> str:
     """What an Idempotency-Key stands for: the options, callback, uploaded bytes and scan ids."""
     doc = {
-        "options": json.loads(form.fields["options"]) if form.fields.get("options") else {},
+        "options": request_options(form),
         "callback_url": form.fields.get("callback_url"),
         "files": {n: f.sha256 for n, f in form.files.items()},
         "scans": scans,

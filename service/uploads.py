@@ -7,6 +7,7 @@ and an oversized body is refused as soon as the limit is crossed (not after read
 
 from __future__ import annotations
 
+import errno
 import hashlib
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
@@ -46,8 +47,17 @@ class Form:
     files: dict[str, FilePart] = field(default_factory=dict)
 
     def discard(self) -> None:
+        """Remove the streamed files, and their folder (``uploads/<job>/``) once empty."""
         for f in self.files.values():
             f.path.unlink(missing_ok=True)
+        for folder in {f.path.parent for f in self.files.values()}:
+            try:
+                folder.rmdir()
+            except FileNotFoundError:
+                pass
+            except OSError as exc:  # not empty: another file of the job is still there
+                if exc.errno != errno.ENOTEMPTY:
+                    raise
 
 
 def boundary_of(content_type: str | None) -> bytes:

@@ -20,6 +20,7 @@ from rq.job import Job
 from jobs.cancel import cancel_stage_jobs
 from jobs.metrics import record_stage
 from jobs.records import TERMINAL, JobRecord, JobRecords, PlanEntry, now_iso
+from jobs.redact import strip_paths
 from jobs.settings import Settings, get_settings
 from jobs.store import LocalStore
 from jobs.webhooks import enqueue_delivery
@@ -68,7 +69,7 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
     records.update_progress(job_id, role, stage, attempts=(entry.attempts or 0) + 1)
     start = time.perf_counter()
     try:
-        info, cached = _execute(BY_NAME[stage], rec, role, LocalStore(settings.store_dir))
+        info, cached = _execute(BY_NAME[stage], rec, role, LocalStore(settings.store_dir), settings)
     except Exception as exc:  # noqa: BLE001 - every stage error fails the job, with its message
         if records.status(job_id) == "canceled":
             rq_job.retries_left = 0
@@ -86,8 +87,11 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
     return {"stage": stage, "role": role, "cached": cached, "duration_s": duration}
 
 
-def _execute(stage: Stage, rec: JobRecord, role: str | None, store: LocalStore) -> tuple[dict, bool]:
-    conf = build_config(rec.options)
+def _execute(
+    stage: Stage, rec: JobRecord, role: str | None, store: LocalStore, settings: Settings
+) -> tuple[dict, bool]:
+    # The VLM endpoint the job names is this worker's deployment's (its URL, key variable, model).
+    conf = build_config(settings.resolve_endpoint(rec.options) if "vlm" in stage.config else rec.options)
     load, keys = _loader(store, rec.plan)
     key = keys[(stage.name, role)]
     if stage.shared and store.has_stage(stage.name, key):
@@ -133,9 +137,10 @@ def _fail(
     """Record the stage error, fail the job, cancel its other stage jobs; no retry of this error."""
     rq_job.retries_left = 0  # the stage's own error: retrying would fail the same way
     where = f"{stage}" + (f" ({role})" if role else "")
-    detail = f"stage {where} failed: {exc}"
-    log.error("job %s: %s\n%s", rec.id, detail, traceback.format_exc())
-    records.update_progress(rec.id, role, stage, state="failed", finished_at=now_iso(), error=str(exc))
+    message = strip_paths(str(exc), [settings.store_dir])  # what the client reads: no server paths
+    detail = f"stage {where} failed: {message}"
+    log.error("job %s: stage %s failed: %s\n%s", rec.id, where, exc, traceback.format_exc())
+    records.update_progress(rec.id, role, stage, state="failed", finished_at=now_iso(), error=message)
     problem = {
         "type": "https://prose.dev/problems/stage-failed",
         "title": "A stage failed",

@@ -4,6 +4,9 @@
   (an RQ ``SimpleWorker``: no fork after CUDA is initialised). A stop command (cancellation)
   interrupts the running stage with SIGUSR1.
 - ``cpu`` queues use RQ's forking ``Worker``: each job in a fresh work-horse.
+- Every worker advertises what it can run (:mod:`workers.advertise`: its queues, backends, the
+  models whose checks pass here, device, memory) in Redis with a heartbeat; the API refuses a
+  submission whose models no live worker advertises.
 - Dependents of a finished stage reach their queue through :class:`workers.ready.ProseQueue`
   (RQ's hand-off, retried when another worker touches the same queue at the same moment); every
   non-forking worker also runs :func:`workers.ready.sweep_stalled` as a safety net, as does the
@@ -26,6 +29,8 @@ from rq import SimpleWorker, Worker
 from rq.serializers import JSONSerializer
 
 from jobs.queues import IN_PROCESS_QUEUES, QUEUES, STAGE_FUNC, parse_queues
+from jobs.settings import Settings
+from workers.advertise import Heartbeat, capabilities
 from workers.ready import ProseQueue, sweep_stalled
 
 log = logging.getLogger("prose.worker")
@@ -104,9 +109,13 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGUSR1, _raise_stopped)
     preload_stages()
     worker = make_worker(Redis.from_url(url), queues, args.name)
+    heartbeat = Heartbeat(url, capabilities(worker.name, queues, Settings())).start()
     if isinstance(worker, GpuWorker):
         start_stall_sweep(url)
-    worker.work(burst=args.burst, with_scheduler=False)
+    try:
+        worker.work(burst=args.burst, with_scheduler=False)
+    finally:
+        heartbeat.stop()
     return 0
 
 

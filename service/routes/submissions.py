@@ -6,7 +6,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
 from jobs.submission import create_job, new_id
-from prose.config import ConfigError
+from prose.config import PRESETS, ConfigError
 from service import models
 from service.deps import Resources, ResourcesDep, Submitter
 from service.problems import ProblemError, responses
@@ -15,6 +15,15 @@ from service.views import accepted_response
 
 router = APIRouter()
 _ERRORS = responses(400, 401, 404, 409, 413, 415, 422, 429, 503)
+_OPTIONS = (
+    "JSON object: the stage parameters of the pipeline configuration (backends, thresholds, frame sampling) "
+    'and optionally a named preset, {"preset": "foundation", ...}: '
+    + ", ".join(sorted(PRESETS))
+    + " (the presets of `prose register --preset`; the request's values win over its preset). Endpoints, "
+    "credentials, model weights, devices and resource limits are the deployment's: setting one is a 422 "
+    '(README, "Security model"); the VLM server is chosen by name, vlm.endpoint. At most 64 KiB, 32 levels '
+    "deep, integers of at most 18 digits, finite numbers."
+)
 
 _MULTIPART_REGISTER = {
     "requestBody": {
@@ -39,11 +48,7 @@ _MULTIPART_REGISTER = {
                             "description": "Id of a stored scan used as the reference (instead of the file).",
                         },
                         "source_scan": {"type": "string", "description": "Id of a stored scan used as the source."},
-                        "options": {
-                            "type": "string",
-                            "description": "JSON object: any part of the pipeline configuration (backends, thresholds, "
-                            "frame sampling).",
-                        },
+                        "options": {"type": "string", "description": _OPTIONS},
                         "callback_url": {
                             "type": "string",
                             "format": "uri",
@@ -69,7 +74,7 @@ _MULTIPART_SCAN = {
                             "format": "binary",
                             "description": "The capture to parse into a scene graph.",
                         },
-                        "options": {"type": "string", "description": "JSON object: pipeline configuration."},
+                        "options": {"type": "string", "description": _OPTIONS},
                         "callback_url": {"type": "string", "format": "uri"},
                     },
                 }
@@ -97,8 +102,8 @@ async def _submit(request: Request, kind: str, owner: str, res: Resources) -> JS
         except BaseException as exc:
             if idem is not None:
                 await idem.release()
-            if isinstance(exc, ConfigError):  # the configured stages do not fit together or cannot run here
-                raise options_problem(exc) from None
+            if isinstance(exc, ConfigError):  # the configured stages do not fit together
+                raise options_problem(exc, res.settings) from None
             raise
     except BaseException:
         form.discard()

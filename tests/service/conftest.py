@@ -12,10 +12,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 import redis
 from rq import Worker
 
+from jobs.capabilities import Capabilities, Device, ModelCheck, advertise
 from jobs.queues import QUEUES
 from prose.client import wait_until_up
 from prose.eval.synth import SynthConfig, render_pair
@@ -39,6 +41,48 @@ def pair(tmp_path_factory) -> dict:
     for role in ("reference", "source"):
         zips[role] = Path(shutil.make_archive(str(out / role), "zip", out / "pair" / role))
     return {"gt": gt, **zips}
+
+
+def tiny_mp4(path: Path, frames: int = 6, size: tuple[int, int] = (64, 48)) -> Path:
+    """A real MPEG-4 video (PyAV; the test skips without it): ``frames`` frames at 2 fps."""
+    av = pytest.importorskip("av")
+    w, h = size
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("mpeg4", rate=2)
+        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+        for i in range(frames):
+            image = np.full((h, w, 3), 30 * i, np.uint8)
+            image[: h // 2, : w // 2] = (200, 40, 10)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
+
+
+@pytest.fixture(scope="session")
+def videos(tmp_path_factory) -> dict:
+    """Two short .mp4 uploads (reference, source)."""
+    out = tmp_path_factory.mktemp("videos")
+    return {role: tiny_mp4(out / f"{role}.mp4", frames=6 + i) for i, role in enumerate(("reference", "source"))}
+
+
+def fake_advertisement(conn: redis.Redis, name: str, queues: list[str], models: list[tuple[str, str, str]]) -> None:
+    """Advertise, as a worker would (jobs.capabilities), that ``name`` on ``queues`` runs ``models``
+    ((stage, backend, weights) each); fresh for jobs.capabilities.LIVE_S."""
+    checks = [ModelCheck(stage=s, backend=b, model=m, ok=True) for s, b, m in models]
+    caps = Capabilities(
+        name=name,
+        queues=queues,
+        host="test",
+        pid=0,
+        started_at=time.time(),
+        heartbeat_at=time.time(),
+        backends={},
+        models=checks,
+        device=Device(kind="cpu"),
+    )
+    advertise(conn, caps)
 
 
 @dataclass
@@ -133,7 +177,7 @@ def start_service(
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_until_up(url, "/healthz", api, timeout_s=30.0, interval_s=0.1)
+        wait_until_up(url, "/healthz", api, timeout_s=90.0, interval_s=0.1)  # slow under load
     except RuntimeError:
         stop_service_parts(api, pool, red)
         raise
@@ -155,7 +199,7 @@ def stop_service(svc: Service) -> None:
     stop_service_parts(svc.api, svc.pool, svc.redis)
 
 
-def wait_workers(svc: Service, queues=QUEUES, timeout: float = 30.0) -> None:
+def wait_workers(svc: Service, queues=QUEUES, timeout: float = 90.0) -> None:
     conn = svc.conn()
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -22,6 +22,8 @@ from rq.serializers import JSONSerializer
 
 from prose.eval.metrics import pair_error
 from service import models
+from tests.fake_openai import FakeOpenAI
+from tests.fake_openai import free_port as fake_free_port
 from tests.service.conftest import start_service, stop_service, wait_workers
 
 SECRET = "whsec_" + base64.b64encode(b"prose-test-webhook-secret-0123456").decode()
@@ -59,10 +61,27 @@ def receiver():
 
 
 @pytest.fixture(scope="module")
-def svc(tmp_path_factory):
+def vlm_server():
+    """The deployment's VLM server (a fake on loopback): PROSE_VLM_ENDPOINTS names it 'fake', and
+    'dead' a port with nothing listening."""
+    with FakeOpenAI(lambda req: "[]") as server:
+        yield server
+
+
+@pytest.fixture(scope="module")
+def svc(tmp_path_factory, vlm_server):
+    endpoints = {
+        "fake": {"base_url": vlm_server.base_url, "max_retries": 0},
+        "dead": {"base_url": f"http://127.0.0.1:{fake_free_port()}/v1", "max_retries": 0},
+    }
     s = start_service(
         tmp_path_factory.mktemp("svc"),
-        {"PROSE_WEBHOOK_SECRET": SECRET, "PROSE_ALLOW_PRIVATE_CALLBACKS": "true", "PROSE_MAX_UPLOAD_BYTES": str(LIMIT)},
+        {
+            "PROSE_WEBHOOK_SECRET": SECRET,
+            "PROSE_ALLOW_PRIVATE_CALLBACKS": "true",
+            "PROSE_MAX_UPLOAD_BYTES": str(LIMIT),
+            "PROSE_VLM_ENDPOINTS": json.dumps(endpoints),
+        },
         workers=[["gpu"], ["vlm"], ["cpu"]],
     )
     wait_workers(s)
@@ -356,6 +375,10 @@ def test_metrics_and_health(svc, done_job):
         ready = c.get("/readyz")
         assert ready.status_code == 200 and ready.json()["workers"] == {"gpu": 1, "vlm": 1, "cpu": 1}
         text = c.get("/metrics").text
+    advertised = {tuple(w["queues"]): w for w in models.Ready.model_validate(ready.json()).model_dump()["capabilities"]}
+    assert set(advertised) == {("gpu",), ("vlm",), ("cpu",)}
+    assert advertised[("vlm",)]["vlm_endpoints"] == ["dead", "default", "fake"]  # names, never URLs
+    assert advertised[("vlm",)]["backends"]["listing"] == ["off", "vlm"]
     for series in (
         "prose_http_request_duration_seconds_bucket",
         'prose_queue_depth{queue="gpu"}',
@@ -436,34 +459,33 @@ def test_cancel_running_stage_on_gpu_worker(svc, pair):
         assert svc.wait(c, f"/jobs/{follow}")["status"] == "succeeded"
 
 
-def test_listing_runs_on_the_vlm_queue_and_a_dead_vlm_fails_the_job(svc, pair):
-    """listing.backend 'vlm': the stage asks the (fake, loopback) VLM server once per capture and
-    its names reach segmentation; an unreachable server fails the job with the server named."""
-    from tests.fake_openai import FakeOpenAI, free_port
-
-    with FakeOpenAI(lambda req: '["sofa", "Chairs", "wall"]') as server:
-        options = {"listing": {"backend": "vlm", "frames": 2}, "vlm": {"base_url": server.base_url, "max_retries": 0}}
-        with svc.client() as c:
-            r = c.post("/register", files=files(pair, "listing"), data={"options": json.dumps(options)})
-            assert r.status_code == 202, r.text
-            final = svc.wait(c, r.headers["location"])
+def test_listing_runs_on_the_vlm_queue_and_a_dead_vlm_fails_the_job(svc, pair, vlm_server):
+    """listing.backend 'vlm': the stage asks the deployment's VLM server, chosen by endpoint name
+    (a fake on loopback), once per capture and its names reach segmentation; an unreachable
+    server fails the job with the server named."""
+    vlm_server.script = lambda req: '["sofa", "Chairs", "wall"]'
+    before = len(vlm_server.received)
+    options = {"listing": {"backend": "vlm", "frames": 2}, "vlm": {"endpoint": "fake"}}
+    with svc.client() as c:
+        r = c.post("/register", files=files(pair, "listing"), data={"options": json.dumps(options)})
+        assert r.status_code == 202, r.text
+        final = svc.wait(c, r.headers["location"])
     assert final["status"] == "succeeded", final["error"]
     states = {(p["role"], p["stage"]): p for p in final["progress"]}
     for role in ("reference", "source"):
         listed = states[(role, "listing")]
         assert listed["queue"] == "vlm" and listed["state"] == "done" and not listed["skipped"]
         assert listed["info"]["n_names"] == 2  # "sofa", "chair"; the wall is structure
-    assert len(server.received) == 2
+    assert len(vlm_server.received) - before == 2
 
-    dead = f"http://127.0.0.1:{free_port()}/v1"
-    options = {"listing": {"backend": "vlm", "frames": 2}, "vlm": {"base_url": dead, "max_retries": 0}}
+    options = {"listing": {"backend": "vlm", "frames": 2}, "vlm": {"endpoint": "dead"}}
     with svc.client() as c:
         r = c.post("/register", files=files(pair, "listing-dead"), data={"options": json.dumps(options)})
         assert r.status_code == 202, r.text
         final = svc.wait(c, r.headers["location"])
     assert final["status"] == "failed"
     assert final["error"]["stage"] == "listing" and final["error"]["error_type"] == "ListingError"
-    assert dead in final["error"]["detail"]
+    assert json.loads(svc.env["PROSE_VLM_ENDPOINTS"])["dead"]["base_url"] in final["error"]["detail"]
 
 
 def test_simulated_vlm_matcher_through_the_service(svc, pair):

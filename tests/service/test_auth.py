@@ -103,6 +103,28 @@ def test_rate_limit(svc):
         assert r.json()["detail"] == f"more than {RATE} submissions per minute; retry later"
 
 
+def test_metrics_and_the_api_description_need_a_key_when_keys_are_set(svc):
+    with svc.client() as c:
+        for path in ("/metrics", "/openapi.json", "/docs", "/redoc"):
+            r = c.get(path)
+            assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json", path
+            assert c.get(path, headers={"X-API-Key": KEY_A}).status_code == 200, path
+        assert c.get("/metrics", headers={"Authorization": f"Bearer {KEY_B}"}).status_code == 200  # Prometheus
+        assert c.get("/metrics", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert c.get("/openapi.json", headers={"X-API-Key": KEY_A}).json()["info"]["title"] == "PROSE"
+
+
+def test_metrics_on_their_own_key(tmp_path):
+    dead = f"redis://127.0.0.1:{free_port()}/0"
+    settings = Settings(redis_url=dead, store_dir=tmp_path, api_keys=digest(KEY_A), metrics_keys=digest("scraper"))
+    with TestClient(create_app(settings)) as c:
+        assert c.get("/metrics", headers={"X-API-Key": KEY_A}).status_code == 401  # an API key is not enough
+        assert c.get("/metrics", headers={"Authorization": "Bearer scraper"}).status_code == 200
+        assert c.get("/docs", headers={"X-API-Key": KEY_A}).status_code == 200
+    with TestClient(create_app(Settings(redis_url=dead, store_dir=tmp_path))) as c:
+        assert c.get("/metrics").status_code == c.get("/docs").status_code == 200  # no keys: open (loopback only)
+
+
 def test_readyz_without_workers(svc):
     with svc.client() as c:
         r = c.get("/readyz")
