@@ -22,7 +22,7 @@ from jobs.capabilities import NoWorker, no_worker_detail, read_live, unmet
 from jobs.planning import build_plan, enqueue_plan
 from jobs.records import AsyncJobRecords, JobRecord, now_iso, timestamp
 from jobs.settings import Settings
-from prose.chain import CAPTURE_STAGES, capture_keys, check
+from prose.chain import CAPTURE_STAGES, Kind, capture_keys, check
 from prose.config import PipelineConfig
 from prose.io.capture import CaptureInfo
 from prose.models.availability import model_needs
@@ -47,7 +47,7 @@ class Submission:
     """What a client asked for, parsed and checked for form (not yet against the store)."""
 
     job_id: str
-    kind: str  # registration | scan
+    kind: Kind
     owner: str
     conf: PipelineConfig
     options: dict  # the merged options the configuration was built from

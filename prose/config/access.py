@@ -22,7 +22,13 @@ from prose.config.pipeline import PipelineConfig
 
 #: Section path -> the fields a request may set (stage parameters).
 CLIENT: dict[str, tuple[str, ...]] = {
-    "capture": ("sample_interval_s", "default_depth_unit_scale", "max_depth_m"),
+    "capture": (
+        "sample_interval_s",
+        "default_depth_unit_scale",
+        "max_depth_m",
+        "depth_resample",
+        "min_depth_confidence",
+    ),
     "geometry": (
         "backend",
         "down_voxel_m",
@@ -146,6 +152,7 @@ CLIENT: dict[str, tuple[str, ...]] = {
         "max_objects",
         "excluded_classes",
         "reask_unusable",
+        "excluded_body_parts",
     ),
 }
 
@@ -153,7 +160,17 @@ CLIENT: dict[str, tuple[str, ...]] = {
 #: the variables holding them, model ids and caches, devices and dtypes, and every limit that
 #: bounds what one request costs (sizes, counts, memory budgets, timeouts, retries, tokens).
 DEPLOYMENT: dict[str, tuple[str, ...]] = {
-    "capture": ("max_frames", "max_archive_bytes", "max_archive_entries"),
+    "capture": (
+        "max_frames",
+        "max_archive_bytes",
+        "max_archive_entries",
+        "max_listed_frames",
+        "max_metadata_bytes",
+        "max_image_pixels",
+        "max_total_pixels",
+        "max_duration_s",
+        "video_long_side",
+    ),
     "geometry.model": (
         "weights",
         "allow_download",
@@ -181,6 +198,7 @@ DEPLOYMENT: dict[str, tuple[str, ...]] = {
         "max_images_per_request",
         "structured_output",
         "disable_thinking",
+        "length_retry_max_tokens",
     ),
     "listing": ("max_tokens",),
 }
