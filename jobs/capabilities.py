@@ -137,7 +137,8 @@ def _reasons(need: ModelNeed, workers: list[Capabilities]) -> list[str]:
 
 def no_worker_detail(missing: list[ModelNeed], workers: list[Capabilities]) -> str:
     """What is missing and what to start: each need, and why each live worker of its queue
-    cannot run it."""
+    cannot run it (a client reads it: server paths reduced to their last name; the worker logs
+    its checks in full)."""
     parts = []
     for need in missing:
         queue = BY_NAME[need.stage].queue
@@ -153,7 +154,7 @@ def no_worker_detail(missing: list[ModelNeed], workers: list[Capabilities]) -> s
             f'weights in its Hugging Face cache{where} or at that path (README, "Workers advertise what they '
             f'run"){seen}'
         )
-    return "; ".join(parts)
+    return strip_paths("; ".join(parts))
 
 
 def public_view(caps: Capabilities, now: float | None = None) -> dict:

@@ -19,7 +19,7 @@ from prose.config import (
     json_object,
     load_config,
 )
-from prose.config.access import deployment_paths
+from prose.config.access import CLIENT_MAX_ITEMS, CLIENT_RANGES, beyond_request_bounds, deployment_paths
 from prose.config.base import json_depth
 from prose.io.capture import CaptureError
 
@@ -206,6 +206,42 @@ def test_request_options_setting_a_deployment_field_are_refused_naming_it():
         check_client_options({"geometry": {"model": {"weights": "/x"}}, "segmentation": {"sam3": {"device": "cpu"}}})
     # Stage parameters, a preset, an endpoint name, and shapes left to validation all pass.
     check_client_options({"preset": "foundation", "fusion": {"knn": 3}, "vlm": {"endpoint": "fast"}, "geometry": 5})
+
+
+def _value(options: dict, path: str):
+    for key in path.split("."):
+        options = options.get(key, {}) if isinstance(options, dict) else {}
+    return options
+
+
+def test_request_bounds_are_on_client_fields_and_admit_the_defaults_and_every_preset():
+    assert set(CLIENT_RANGES) | set(CLIENT_MAX_ITEMS) <= CLIENT_PATHS
+    for name, preset in {"defaults": {}, **PRESETS}.items():
+        conf = build_config(preset=None if name == "defaults" else name).model_dump(mode="json")
+        assert beyond_request_bounds(conf) == [], name
+    for path, (low, high) in CLIENT_RANGES.items():  # each bound is within what the model takes
+        default = _value(PipelineConfig().model_dump(mode="json"), path)
+        assert low <= min(default if isinstance(default, list) else [default]) and high >= 2 * max(
+            default if isinstance(default, list) else [default]
+        ), path
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"registration": {"ransac_iterations": 10**12}}, "registration.ransac_iterations = 1000000000000 (a request "),
+        ({"matcher": {"scale_step": 1e-12}}, "matcher.scale_step = 1e-12 (a request may ask for 0.005 to 1)"),
+        ({"matcher": {"scale_range": [1e-9, 5.0]}}, "matcher.scale_range = 1e-09 (a request may ask for 0.01 to 100)"),
+        ({"listing": {"frames": 10_000}}, "listing.frames = 10000 (a request may ask for 1 to 64)"),
+        ({"registration": {"icp_distances_m": [0.05] * 100}}, "registration.icp_distances_m lists 100 items"),
+    ],
+)
+def test_request_options_asking_for_more_work_than_a_request_may_are_refused(options, message):
+    with pytest.raises(ConfigError, match=r"^options ask for ") as err:
+        check_client_options(options)
+    assert message in str(err.value)
+    # prose register (the caller's own machine) is not bound by the service's request bounds.
+    assert build_config(options) is not None
 
 
 def test_compose_options_stacks_presets_and_the_deployment_under_the_request():

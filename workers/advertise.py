@@ -139,6 +139,13 @@ class Heartbeat:
         self._thread = threading.Thread(target=self._loop, name="prose-heartbeat", daemon=True)
 
     def start(self) -> Heartbeat:
+        for check in self.caps.models:  # the operator's view of what the API's 503 summarises
+            if check.ok:
+                log.info("worker %s runs %s.backend=%s (%s)", self.caps.name, check.stage, check.backend, check.model)
+            else:
+                log.info(
+                    "worker %s cannot run %s.backend=%s: %s", self.caps.name, check.stage, check.backend, check.reason
+                )
         try:
             prune(self.conn)
             advertise(self.conn, self.caps)

@@ -4,7 +4,8 @@ A request's ``options`` say *what* to compute: stage parameters (:data:`CLIENT`)
 server connects, which credentials, weights and devices it uses, and how much one request may
 spend (:data:`DEPLOYMENT`) come only from the deployment (``PROSE_DEFAULT_OPTIONS``,
 ``PROSE_VLM_ENDPOINTS``): a request that sets one is refused, naming the field
-(:func:`check_client_options`). ``prose register`` runs on the caller's own machine and may set
+(:func:`check_client_options`), and so is one that asks a stage for more work than
+:data:`CLIENT_RANGES` allows. ``prose register`` runs on the caller's own machine and may set
 everything.
 
 Every field of :class:`~prose.config.PipelineConfig` is in exactly one of the two tables
@@ -203,6 +204,43 @@ DEPLOYMENT: dict[str, tuple[str, ...]] = {
     "listing": ("max_tokens",),
 }
 
+#: Dotted path -> the range a request may ask for, where a stage parameter multiplies what one
+#: request costs (iterations, points, frames, VLM questions, search steps): the model's own
+#: bounds are those of ``prose register`` on the caller's machine; a request to the service asks
+#: for at most about ten times the default. For a sequence, each item. The deployment is not
+#: bound by these (PROSE_DEFAULT_OPTIONS).
+CLIENT_RANGES: dict[str, tuple[float, float]] = {
+    "segmentation.plane_iterations": (1, 10_000),
+    "segmentation.max_planes": (0, 64),
+    "fusion.knn": (1, 64),
+    "matcher.bins": (1, 64),
+    "matcher.cross_bin_max_nodes": (1, 256),
+    "matcher.crop_px": (32, 1024),
+    "matcher.scale_range": (0.01, 100),
+    "matcher.scale_step": (0.005, 1),
+    "registration.ransac_iterations": (1, 200_000),
+    "registration.score_max_points": (100, 50_000),
+    "registration.descriptor_max_points": (3, 50_000),
+    "registration.gravity_candidates": (1, 16),
+    "registration.icp_candidates": (1, 32),
+    "registration.icp_iterations": (1, 200),
+    "registration.icp_max_points": (6, 50_000),
+    "registration.icp_coarse_max_points": (6, 50_000),
+    "registration.fallback_max_points": (3, 200_000),
+    "listing.frames": (1, 64),
+    "listing.batch_size": (1, 64),
+    "listing.max_objects": (1, 200),
+    "listing.reask_unusable": (0, 3),
+}
+
+#: Dotted path -> the most items a request may list in a sequence parameter.
+CLIENT_MAX_ITEMS: dict[str, int] = {
+    "registration.icp_distances_m": 8,
+    "registration.icp_coarse_distances_m": 8,
+    "listing.excluded_classes": 256,
+    "listing.excluded_body_parts": 64,
+}
+
 #: Top-level keys of ``options`` that are no configuration section (a named preset).
 META_KEYS = ("preset",)
 
@@ -245,8 +283,40 @@ def deployment_paths(options: dict[str, Any], model: type[BaseModel] = PipelineC
     return out
 
 
+def _lookup(options: dict[str, Any], path: str) -> Any:
+    """The value ``options`` gives at dotted ``path`` (None: not given, or not under sections)."""
+    value: Any = options
+    for key in path.split("."):
+        if not isinstance(value, dict):
+            return None
+        value = value.get(key)
+    return value
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def beyond_request_bounds(options: dict[str, Any]) -> list[str]:
+    """What ``options`` asks beyond :data:`CLIENT_RANGES` / :data:`CLIENT_MAX_ITEMS`, one phrase
+    each (values of the wrong type are left to validation, which refuses them)."""
+    out: list[str] = []
+    for path, (low, high) in CLIENT_RANGES.items():
+        value = _lookup(options, path)
+        items = value if isinstance(value, list) else [value]
+        bad = next((v for v in items if _is_number(v) and not low <= v <= high), None)
+        if bad is not None:
+            out.append(f"{path} = {bad!r} (a request may ask for {low:g} to {high:g})")
+    for path, most in CLIENT_MAX_ITEMS.items():
+        value = _lookup(options, path)
+        if isinstance(value, list) and len(value) > most:
+            out.append(f"{path} lists {len(value)} items (a request may list at most {most})")
+    return out
+
+
 def check_client_options(options: dict[str, Any]) -> None:
-    """Refuse request options that set a deployment-only field (ConfigError naming each)."""
+    """Refuse request options that set a deployment-only field, or ask for more work than a
+    request may (ConfigError naming each)."""
     found = deployment_paths({k: v for k, v in options.items() if k not in META_KEYS})
     if found:
         hint = " (choose a named endpoint with vlm.endpoint)" if any(p.startswith("vlm.") for p in found) else ""
@@ -254,3 +324,6 @@ def check_client_options(options: dict[str, Any]) -> None:
             f"options set {', '.join(found)}: chosen by the deployment only (PROSE_DEFAULT_OPTIONS, "
             f'PROSE_VLM_ENDPOINTS), never by a request{hint}; remove them (README, "Security model")'
         )
+    beyond = beyond_request_bounds(options)
+    if beyond:
+        raise ConfigError(f'options ask for {"; ".join(beyond)}: more than a request may (README, "Security model")')

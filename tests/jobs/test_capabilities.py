@@ -68,12 +68,14 @@ def test_advertise_parse_liveness_withdraw_and_prune(conn):
 
 
 def test_the_503_detail_names_the_model_what_to_start_and_why_each_worker_cannot():
-    gpu = worker("gpu-1", ["gpu"], check(VGGT, False, "geometry.model.weights = 'facebook/VGGT-1B': not cached"))
+    reason = "geometry.model.weights = 'facebook/VGGT-1B': not in the local hub cache (/srv/hf/hub)"
+    gpu = worker("gpu-1", ["gpu"], check(VGGT, False, reason), cache="/srv/hf/hub")
+    # The client reads it: the server's paths are reduced to their last name.
     assert no_worker_detail([VGGT], [gpu, worker("cpu-1", ["cpu"])]) == (
         "no worker on queue gpu can run geometry.backend=vggt with weights facebook/VGGT-1B: start one "
-        "(prose worker --queues gpu) with the weights in its Hugging Face cache (/hub) or at that path "
+        "(prose worker --queues gpu) with the weights in its Hugging Face cache (<server>/hub) or at that path "
         '(README, "Workers advertise what they run"); live workers on gpu: gpu-1: geometry.model.weights = '
-        "'facebook/VGGT-1B': not cached"
+        "'facebook/VGGT-1B': not in the local hub cache (<server>/hub)"
     )
     assert no_worker_detail([SAM3], []).endswith("; no worker on queue gpu has advertised in the last 15 s")
 

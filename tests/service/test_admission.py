@@ -65,11 +65,12 @@ def test_foundation_videos_without_a_worker_that_has_the_weights_are_503_naming_
     assert body["type"] == "urn:prose:problem:no-worker" and r.headers["retry-after"] == "30"
     detail = body["detail"]
     assert detail.startswith(
-        "no worker on queue gpu can run geometry.backend=vggt with weights facebook/VGGT-1B: start one "
-        "(prose worker --queues gpu) with the weights in its Hugging Face cache ("
+        "no worker on queue gpu can run geometry.backend=da3 with weights depth-anything/DA3-BASE: start one "
+        "(prose worker --queues gpu) with the weights in its Hugging Face cache (<server>/"
     )
-    # The gpu worker's own reason: the weights are not in its (empty) cache.
-    assert "geometry.model.weights = 'facebook/VGGT-1B': not in the local hub cache" in detail
+    # The gpu worker's own reason: the weights are not in its (empty) cache; no server path.
+    assert "geometry.model.weights = 'depth-anything/DA3-BASE': not in the local hub cache (<server>/" in detail
+    assert str(svc.tmp) not in detail
     assert "no worker on queue gpu can run segmentation.backend=sam3 with weights facebook/sam3" in detail
     assert upload_folders(svc) == before  # the refused request left nothing in the store
 
@@ -215,6 +216,11 @@ def test_presets_over_the_api(svc, pair):
         ('{"fusion": {"knn": [1]}}', 422, "invalid configuration: fusion.knn: Input should be a valid integer"),
         ('{"fusion": 3}', 422, "invalid configuration: fusion: Input should be a valid dictionary"),
         ('{"preset": {"a": 1}}', 422, "unknown preset {'a': 1}"),
+        (
+            '{"registration": {"ransac_iterations": 1000000000000}}',
+            422,
+            "options ask for registration.ransac_iterations = 1000000000000 (a request may ask for 1 to 200000)",
+        ),
         ('{"vlm": {"endpoint": ["x"]}}', 422, "vlm.endpoint = ['x'] is not a VLM endpoint"),
     ],
 )

@@ -34,6 +34,7 @@ def test_a_gpu_worker_without_weights_advertises_only_the_cpu_backends(tmp_path,
         ("geometry", "vggt", "facebook/VGGT-1B", False),
         ("geometry", "vggt_omega", "facebook/VGGT-Omega/vggt_omega_1b_512.pt", False),
         ("geometry", "mapanything", "facebook/map-anything-apache", False),
+        ("geometry", "da3", "depth-anything/DA3-BASE", False),
         ("segmentation", "sam3", "facebook/sam3", False),
     ]
     assert all("not in the local" in m.reason for m in caps.models)

@@ -142,11 +142,6 @@ def edited(doc: dict, edits: list[tuple[str, str, str]]) -> str:
     return text
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="number bounds of transforms.json are the capture helper's work (prose/io/capture): until it "
-    "lands, fl_x = 1e400 or a 5000-digit integer raises ValueError / OverflowError in the reader (500)",
-)
 @SETTINGS
 @given(
     edits=st.lists(
@@ -185,7 +180,7 @@ def test_foundation_videos_with_no_gpu_worker_running_are_503(client, videos):
     r = client.post("/register", files=files, data={"options": '{"preset": "foundation"}'})
     assert r.status_code == 503 and r.headers["retry-after"] == "30", r.text
     detail = r.json()["detail"]
-    assert detail.startswith("no worker on queue gpu can run geometry.backend=vggt with weights facebook/VGGT-1B")
+    assert detail.startswith("no worker on queue gpu can run geometry.backend=da3 with weights depth-anything/DA3-BASE")
     assert "no worker on queue gpu has advertised in the last 15 s" in detail
 
 

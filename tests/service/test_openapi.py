@@ -35,3 +35,17 @@ def test_spec_documents_every_route_and_error():
     assert register["responses"]["413"]["content"] == {
         "application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}
     }
+
+
+def test_spec_documents_the_presets_and_the_trust_boundary_of_options():
+    """Issue 12 item 2: ``{"preset": ...}`` in options, with every preset name of ``prose register
+    --preset``; and that deployment-only fields are refused."""
+    from prose.config import PRESETS
+
+    spec = json.loads(DEFAULT_PATH.read_text(encoding="utf-8"))
+    for path in ("/register", "/scans"):
+        schema = spec["paths"][path]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
+        text = schema["properties"]["options"]["description"]
+        assert '{"preset": "foundation", ...}' in text, path
+        assert ", ".join(sorted(PRESETS)) in text, path
+        assert "setting one is a 422" in text and "vlm.endpoint" in text, path
