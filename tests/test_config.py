@@ -216,8 +216,8 @@ def _value(options: dict, path: str):
 
 def test_request_bounds_are_on_client_fields_and_admit_the_defaults_and_every_preset():
     assert set(CLIENT_RANGES) | set(CLIENT_MAX_ITEMS) <= CLIENT_PATHS
-    for name, preset in {"defaults": {}, **PRESETS}.items():
-        conf = build_config(preset=None if name == "defaults" else name).model_dump(mode="json")
+    for name in (None, *PRESETS):
+        conf = build_config(preset=name).model_dump(mode="json")
         assert beyond_request_bounds(conf) == [], name
     for path, (low, high) in CLIENT_RANGES.items():  # each bound is within what the model takes
         default = _value(PipelineConfig().model_dump(mode="json"), path)

@@ -113,7 +113,7 @@ def check(capture_kind: str, has_depth: bool, conf: GeometryConfig, models: bool
             raise CaptureError(
                 f"this {capture_kind} capture is RGB-only (no depth, intrinsics and poses); geometry backend "
                 "'rgbd' needs them. Upload a capture bundle with depth, or run a model geometry backend "
-                "(geometry.backend = 'vggt', 'vggt_omega' or 'mapanything') on a GPU worker"
+                f"(geometry.backend = {' or '.join(repr(b) for b in geometry_backends.SPECS)}) on a GPU worker"
             )
     elif models and not (has_depth and conf.model.skip_with_depth):
         geometry_backends.check_backend(conf)

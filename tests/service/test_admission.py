@@ -238,3 +238,22 @@ def test_no_upload_folder_is_left_for_a_refused_request(svc, pair):
         truncated = {"reference": ("r.zip", b"PK\x03\x04 broken", "application/zip"), "source": uploads(pair)["source"]}
         assert c.post("/register", files=truncated).status_code == 422
     assert upload_folders(svc) == before
+
+
+def test_configuration_and_capture_errors_at_admission_are_422_naming_the_setting(svc, pair, videos):
+    """Issue 12 item 1: what was a 500 (a ConfigError / CaptureError escaping admission) is a 422
+    problem naming the setting, before anything is recorded or stored."""
+    before = upload_folders(svc)
+    sam3_unlisted = {"segmentation": {"backend": "sam3"}, "listing": {"backend": "off"}}
+    with svc.client() as c:
+        r = c.post("/register", files=uploads(pair), data={"options": json.dumps(sam3_unlisted)})
+        body = problem(r, 422)
+        assert body["type"] == "urn:prose:problem:invalid-options"
+        assert body["detail"].startswith("segmentation.backend = 'sam3' prompts with the listed object names")
+        r = c.post("/register", files=video_uploads(videos))  # RGB-only videos, the CPU rgbd geometry
+        body = problem(r, 422)
+        assert body["type"] == "urn:prose:problem:invalid-capture"
+        assert body["detail"].startswith("this video capture is RGB-only (no depth, intrinsics and poses)")
+        assert "(geometry.backend = 'vggt' or 'vggt_omega' or 'mapanything' or 'da3') on a GPU worker" in body["detail"]
+        assert str(svc.tmp) not in body["detail"]
+    assert upload_folders(svc) == before

@@ -62,28 +62,18 @@ def receiver():
 
 @pytest.fixture(scope="module")
 def vlm_server():
-    """The deployment's VLM server (a fake on loopback): PROSE_VLM_ENDPOINTS names it 'fake', and
-    'dead' a port with nothing listening."""
+    """The deployment's VLM server, a fake on loopback: endpoint 'fake' ('dead': nothing listens)."""
     with FakeOpenAI(lambda req: "[]") as server:
         yield server
 
 
 @pytest.fixture(scope="module")
 def svc(tmp_path_factory, vlm_server):
-    endpoints = {
-        "fake": {"base_url": vlm_server.base_url, "max_retries": 0},
-        "dead": {"base_url": f"http://127.0.0.1:{fake_free_port()}/v1", "max_retries": 0},
-    }
-    s = start_service(
-        tmp_path_factory.mktemp("svc"),
-        {
-            "PROSE_WEBHOOK_SECRET": SECRET,
-            "PROSE_ALLOW_PRIVATE_CALLBACKS": "true",
-            "PROSE_MAX_UPLOAD_BYTES": str(LIMIT),
-            "PROSE_VLM_ENDPOINTS": json.dumps(endpoints),
-        },
-        workers=[["gpu"], ["vlm"], ["cpu"]],
-    )
+    dead = f"http://127.0.0.1:{fake_free_port()}/v1"
+    endpoints = {n: {"base_url": u, "max_retries": 0} for n, u in (("fake", vlm_server.base_url), ("dead", dead))}
+    env = dict(PROSE_WEBHOOK_SECRET=SECRET, PROSE_ALLOW_PRIVATE_CALLBACKS="true", PROSE_MAX_UPLOAD_BYTES=str(LIMIT))
+    env["PROSE_VLM_ENDPOINTS"] = json.dumps(endpoints)
+    s = start_service(tmp_path_factory.mktemp("svc"), env, workers=[["gpu"], ["vlm"], ["cpu"]])
     wait_workers(s)
     yield s
     stop_service(s)
