@@ -18,6 +18,7 @@ from prose.config import (
     VLMConfig,
     build_config,
     check_client_options,
+    check_request_bounds,
     compose_options,
     deep_merge,
     validate,
@@ -155,10 +156,13 @@ class Settings(BaseSettings):
 
     def job_options(self, request: dict) -> dict:
         """The options of a job from a request's: a deployment-only field refused, the presets
-        expanded, the deployment's options under the request's, the VLM endpoint resolved
-        (ConfigError naming the field)."""
+        expanded, the deployment's options under the request's, the VLM endpoint resolved, the
+        result validated and the request's bounds checked (ConfigError naming the field)."""
         check_client_options(request)
-        return self.resolve_endpoint(compose_options(self.default_options, request))
+        options = self.resolve_endpoint(compose_options(self.default_options, request))
+        build_config(options)  # the model's own bounds first: its message names what is invalid
+        check_request_bounds(request)
+        return options
 
     def deployment_config(self) -> PipelineConfig:
         """The configuration of a request with no options (what workers check their models with)."""

@@ -224,6 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("source")
     p.add_argument("--url", default="http://127.0.0.1:8000")
     p.add_argument("--options", help="JSON object: a partial configuration, as --config takes")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="named configuration preset (sent as options.preset)")
     p.add_argument("-o", "--output", default="-", help="result JSON path ('-' = stdout)")
     p.set_defaults(func=cmd_submit)
     return parser
@@ -232,7 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_submit(args: argparse.Namespace) -> int:
     try:
         with Client(args.url, api_key=os.environ.get("PROSE_API_KEY")) as client:
-            job = client.submit(args.reference, args.source, options=json_object(args.options, "--options"))
+            options = json_object(args.options, "--options")
+            if args.preset:
+                options = {"preset": args.preset, **options}
+            job = client.submit(args.reference, args.source, options=options)
             print(f"submitted {job['id']}; waiting", file=sys.stderr)
             client.wait(job["id"])
             doc = client.result(job["id"])

@@ -14,6 +14,7 @@ from prose.config import (
     RegistrationConfig,
     build_config,
     check_client_options,
+    check_request_bounds,
     compose_options,
     field_paths,
     json_object,
@@ -237,8 +238,9 @@ def test_request_bounds_are_on_client_fields_and_admit_the_defaults_and_every_pr
     ],
 )
 def test_request_options_asking_for_more_work_than_a_request_may_are_refused(options, message):
+    check_client_options(options)  # no deployment field: the bounds are a check of their own
     with pytest.raises(ConfigError, match=r"^options ask for ") as err:
-        check_client_options(options)
+        check_request_bounds(options)
     assert message in str(err.value)
     # prose register (the caller's own machine) is not bound by the service's request bounds.
     assert build_config(options) is not None

@@ -7,7 +7,13 @@ method.md); :mod:`prose.config.access` says who may set each field (a request or
 deployment). Import from ``prose.config``; the modules of the package import each other directly.
 """
 
-from prose.config.access import CLIENT_PATHS, DEPLOYMENT_PATHS, check_client_options, field_paths
+from prose.config.access import (
+    CLIENT_PATHS,
+    DEPLOYMENT_PATHS,
+    check_client_options,
+    check_request_bounds,
+    field_paths,
+)
 from prose.config.base import ConfigError, ConfigModel, MalformedDocument, deep_merge, json_object, validate
 from prose.config.capture import CaptureConfig
 from prose.config.geometry import GeometryConfig, GeometryModelConfig
@@ -47,6 +53,7 @@ __all__ = [
     "VLMConfig",
     "build_config",
     "check_client_options",
+    "check_request_bounds",
     "compose_options",
     "deep_merge",
     "field_paths",

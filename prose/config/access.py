@@ -5,8 +5,8 @@ server connects, which credentials, weights and devices it uses, and how much on
 spend (:data:`DEPLOYMENT`) come only from the deployment (``PROSE_DEFAULT_OPTIONS``,
 ``PROSE_VLM_ENDPOINTS``): a request that sets one is refused, naming the field
 (:func:`check_client_options`), and so is one that asks a stage for more work than
-:data:`CLIENT_RANGES` allows. ``prose register`` runs on the caller's own machine and may set
-everything.
+:data:`CLIENT_RANGES` allows (:func:`check_request_bounds`). ``prose register`` runs on the
+caller's own machine and may set everything.
 
 Every field of :class:`~prose.config.PipelineConfig` is in exactly one of the two tables
 (tests/test_config.py walks the model), so a new field must be classified here.
@@ -315,8 +315,7 @@ def beyond_request_bounds(options: dict[str, Any]) -> list[str]:
 
 
 def check_client_options(options: dict[str, Any]) -> None:
-    """Refuse request options that set a deployment-only field, or ask for more work than a
-    request may (ConfigError naming each)."""
+    """Refuse request options that set a deployment-only field (ConfigError naming each)."""
     found = deployment_paths({k: v for k, v in options.items() if k not in META_KEYS})
     if found:
         hint = " (choose a named endpoint with vlm.endpoint)" if any(p.startswith("vlm.") for p in found) else ""
@@ -324,6 +323,11 @@ def check_client_options(options: dict[str, Any]) -> None:
             f"options set {', '.join(found)}: chosen by the deployment only (PROSE_DEFAULT_OPTIONS, "
             f'PROSE_VLM_ENDPOINTS), never by a request{hint}; remove them (README, "Security model")'
         )
+
+
+def check_request_bounds(options: dict[str, Any]) -> None:
+    """Refuse request options that ask a stage for more work than a request may (ConfigError
+    naming each); run after validation, so that a value the model itself refuses gets its message."""
     beyond = beyond_request_bounds(options)
     if beyond:
         raise ConfigError(f'options ask for {"; ".join(beyond)}: more than a request may (README, "Security model")')

@@ -257,3 +257,15 @@ def test_configuration_and_capture_errors_at_admission_are_422_naming_the_settin
         assert "(geometry.backend = 'vggt' or 'vggt_omega' or 'mapanything' or 'da3') on a GPU worker" in body["detail"]
         assert str(svc.tmp) not in body["detail"]
     assert upload_folders(svc) == before
+
+
+def test_prose_submit_sends_the_preset(svc, videos, capsys, monkeypatch):
+    """``prose submit --preset foundation``: options.preset reaches the API, which answers the 503
+    of a gpu worker without the weights (the client exits 1 with the problem's detail)."""
+    from prose import cli
+
+    monkeypatch.delenv("PROSE_API_KEY", raising=False)
+    argv = ["submit", str(videos["reference"]), str(videos["source"]), "--preset", "foundation", "--url", svc.url]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("prose: error: POST /register: 503 no worker on queue gpu can run geometry.backend=da3 ")
