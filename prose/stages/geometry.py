@@ -104,17 +104,18 @@ class Geometry:
         return cls(**arrays, **meta)
 
 
-def check(capture_kind: str, has_depth: bool, conf: GeometryConfig) -> None:
-    """Refuse, before any stage runs, a capture the configured backend cannot use, and a model
-    backend that cannot start (weights, GPU, package: ConfigError naming the setting)."""
+def check(capture_kind: str, has_depth: bool, conf: GeometryConfig, models: bool = True) -> None:
+    """Refuse, before any stage runs, a capture the configured backend cannot use, and (``models``)
+    a model backend that cannot start here (weights, GPU, package: ConfigError naming the setting;
+    the service checks those on the worker that loads the model)."""
     if conf.backend == "rgbd":
         if not has_depth:
             raise CaptureError(
                 f"this {capture_kind} capture is RGB-only (no depth, intrinsics and poses); geometry backend "
                 "'rgbd' needs them. Upload a capture bundle with depth, or run a model geometry backend "
-                "(geometry.backend = 'vggt', 'vggt_omega' or 'mapanything') on a GPU worker"
+                f"(geometry.backend = {' or '.join(repr(b) for b in geometry_backends.SPECS)}) on a GPU worker"
             )
-    elif not (has_depth and conf.model.skip_with_depth):
+    elif models and not (has_depth and conf.model.skip_with_depth):
         geometry_backends.check_backend(conf)
 
 
