@@ -1,11 +1,15 @@
 """Every Redis key the service writes besides RQ's own (``rq:*``), in one place.
 
 - ``prose:job:<id>``, ``prose:job:<id>:progress``: a job or scan record (:mod:`jobs.records`);
+- ``prose:job:<id>:runs``: ``"<role>/<stage>"`` -> when that stage of the job first completed (a
+  second completion is a repeated run, :func:`jobs.metrics.first_completion`);
 - ``prose:idem:<owner>:<kind>:<sha256 of the Idempotency-Key>``: JSON ``{digest, job_id}``, the
   job a key created and the digest of its payload (expires with the job record);
 - ``prose:rate:<owner or ip:address>:<minute>``: submissions counted in one minute (expires
   after two);
-- ``prose:metrics:*``: the worker-side Prometheus series (:mod:`jobs.metrics`).
+- ``prose:metrics:*``: the worker-side Prometheus series (:mod:`jobs.metrics`);
+- ``prose:artifact:<stage>/<key>:refs``, ``prose:job:<id>:artifacts``, ``prose:artifacts:holders``:
+  which jobs and scans use which stage artifacts (:mod:`jobs.retention`).
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ STAGE_DURATION = f"{PREFIX}:metrics:stage_duration"
 STAGE_RUNS = f"{PREFIX}:metrics:stage_runs"
 VLM_DURATION = f"{PREFIX}:metrics:vlm_duration"
 VLM_ERRORS = f"{PREFIX}:metrics:vlm_errors"
+#: The ids of the jobs and scans holding references to stage artifacts (:mod:`jobs.retention`).
+ARTIFACT_HOLDERS = f"{PREFIX}:artifacts:holders"
 
 
 def job_key(job_id: str) -> str:
@@ -25,6 +31,20 @@ def job_key(job_id: str) -> str:
 
 def progress_key(job_id: str) -> str:
     return f"{job_key(job_id)}:progress"
+
+
+def runs_key(job_id: str) -> str:
+    return f"{job_key(job_id)}:runs"
+
+
+def held_artifacts_key(job_id: str) -> str:
+    """The ``<stage>/<key>`` names of the artifacts a job or scan uses (outlives the record)."""
+    return f"{job_key(job_id)}:artifacts"
+
+
+def artifact_refs_key(name: str) -> str:
+    """The ids of the jobs and scans using the artifact ``name`` (``<stage>/<key>``)."""
+    return f"{PREFIX}:artifact:{name}:refs"
 
 
 def idempotency_key(owner: str, kind: str, key_digest: str) -> str:

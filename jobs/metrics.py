@@ -6,7 +6,7 @@ Series:
 - ``prose_http_request_duration_seconds{method,route,status}`` (histogram, API process);
 - ``prose_queue_depth{queue}`` (jobs waiting on each RQ queue), ``prose_workers{queue}``;
 - ``prose_stage_duration_seconds{stage}`` (histogram), ``prose_stage_runs_total{stage,outcome}``
-  (outcome computed | cached);
+  (outcome computed | cached | repeated; see :data:`OUTCOMES`);
 - ``prose_vlm_request_duration_seconds`` (histogram), ``prose_vlm_errors_total{kind}``, fed by
   :func:`record_vlm` (to be called by the VLM client of the listing / correspondence backends).
 """
@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import redis
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 from rq import Queue, Worker
 
-from jobs.keys import STAGE_DURATION, STAGE_RUNS, VLM_DURATION, VLM_ERRORS
+from jobs.keys import STAGE_DURATION, STAGE_RUNS, VLM_DURATION, VLM_ERRORS, runs_key
 from jobs.queues import QUEUES
 
 log = logging.getLogger("prose.metrics")
@@ -35,10 +36,31 @@ def _observe(pipe, key: str, label: str, seconds: float) -> None:
     pipe.hincrbyfloat(key, f"{label}|sum", seconds)
 
 
-def record_stage(conn: redis.Redis, stage: str, seconds: float, cached: bool) -> None:
+#: How a stage job ended: ``computed``, ``cached`` (its artifact existed for the same inputs and
+#: configuration) or ``repeated``: the same stage of the same job (and role) had already completed,
+#: so this was a second execution, which exactly-once delivery must never produce (the series is
+#: always exported, 0 while it holds).
+OUTCOMES = ("computed", "cached", "repeated")
+
+
+def first_completion(conn: redis.Redis, job_id: str, role: str | None, stage: str, ttl_s: int) -> bool:
+    """Mark ``stage`` (of ``role``) of ``job_id`` completed; False when it already was (atomic: of
+    two concurrent executions exactly one gets True). The mark expires ``ttl_s`` after the last."""
+    key = runs_key(job_id)
+    with conn.pipeline() as pipe:
+        pipe.hsetnx(key, f"{role or 'pair'}/{stage}", repr(time.time()))
+        pipe.expire(key, ttl_s)
+        first, _ = pipe.execute()
+    return bool(first)
+
+
+def record_stage(conn: redis.Redis, stage: str, seconds: float, outcome: str) -> None:
+    """One stage job done: its wall time and its outcome (one of :data:`OUTCOMES`)."""
+    if outcome not in OUTCOMES:
+        raise ValueError(f"unknown stage outcome {outcome!r}; use one of {OUTCOMES}")
     with conn.pipeline() as pipe:
         _observe(pipe, STAGE_DURATION, stage, seconds)
-        pipe.hincrby(STAGE_RUNS, f"{stage}|{'cached' if cached else 'computed'}", 1)
+        pipe.hincrby(STAGE_RUNS, f"{stage}|{outcome}", 1)
         pipe.execute()
 
 
@@ -52,12 +74,16 @@ def record_vlm(conn: redis.Redis, seconds: float, error_kind: str | None = None)
 
 
 def stage_runs(conn: redis.Redis, stage: str) -> dict[str, int]:
-    raw = conn.hgetall(STAGE_RUNS)
-    out = {"computed": 0, "cached": 0}
+    """``outcome -> count`` of ``stage``'s runs (every outcome of :data:`OUTCOMES`, 0 when none)."""
+    return {**dict.fromkeys(OUTCOMES, 0), **_stage_counts(conn.hgetall(STAGE_RUNS)).get(stage, {})}
+
+
+def _stage_counts(raw: dict) -> dict[str, dict[str, int]]:
+    """``stage -> outcome -> count`` from the stage-runs hash."""
+    out: dict[str, dict[str, int]] = {}
     for k, v in raw.items():
-        name, outcome = k.decode().split("|")
-        if name == stage:
-            out[outcome] = int(v)
+        stage, outcome = (k.decode() if isinstance(k, bytes) else k).split("|")
+        out.setdefault(stage, {})[outcome] = int(v)
     return out
 
 
@@ -104,10 +130,13 @@ class RedisCollector:
             depth.add_metric([name], Queue(name, connection=conn).count)
             workers.add_metric([name], sum(name in w.queue_names() for w in all_workers))
         runs = CounterMetricFamily(
-            "prose_stage_runs", "Stage jobs done, computed or reused from the store.", labels=["stage", "outcome"]
+            "prose_stage_runs",
+            "Stage jobs done: computed, reused from the store (cached), or a repeated execution (must stay 0).",
+            labels=["stage", "outcome"],
         )
-        for k, v in sorted(conn.hgetall(STAGE_RUNS).items()):
-            runs.add_metric(k.decode().split("|"), int(v))
+        for stage, counts in sorted(_stage_counts(conn.hgetall(STAGE_RUNS)).items()):
+            for outcome in OUTCOMES:
+                runs.add_metric([stage, outcome], counts.get(outcome, 0))
         errors = CounterMetricFamily("prose_vlm_errors", "Failed VLM requests by kind.", labels=["kind"])
         for k, v in sorted(conn.hgetall(VLM_ERRORS).items()):
             errors.add_metric([k.decode()], int(v))

@@ -19,6 +19,7 @@ from redis import Redis
 
 from jobs.planning import build_plan, enqueue_plan
 from jobs.records import AsyncJobRecords, JobRecord, now_iso, timestamp
+from jobs.retention import retain
 from jobs.settings import Settings
 from prose.chain import CAPTURE_STAGES, capture_keys, check
 from prose.config import PipelineConfig
@@ -103,6 +104,7 @@ async def create_job(records: AsyncJobRecords, queue_conn: Redis, settings: Sett
         progress=progress,
     )
     await records.create(rec)
+    await asyncio.to_thread(retain, queue_conn, rec)  # its artifacts live as long as a job uses them
     timeouts = {e.stage: settings.stage_timeout(e.stage) for e in plan}
     await asyncio.to_thread(enqueue_plan, queue_conn, rec.id, plan, timeouts, settings.stage_retries)
     return rec

@@ -1,8 +1,11 @@
 """Supervised worker processes, and the recovery of stages whose worker died.
 
-- :class:`WorkerPool`: starts worker subprocesses (``python -m workers.worker``), recovers and
-  restarts any that dies, reaps dead workers of this host that it did not start (pid gone), and
-  runs :func:`workers.ready.sweep_stalled` (the safety net of the dependents' hand-off).
+- :class:`WorkerPool`: starts worker subprocesses (``python -m workers.worker``), restarts any
+  that dies and recovers its stages, reaps dead workers of this host that it did not start (pid
+  gone), and runs :func:`workers.ready.sweep_stalled` (the safety net of the dependents' hand-off).
+  A worker is restarted at once whatever Redis is doing (a worker that keeps dying is restarted
+  after a growing delay, up to 30 s); the recovery of its stages needs Redis, so it is retried at
+  every check until Redis answers.
 - :func:`recover_dead_worker`: the stage jobs a dead worker held (state STARTED in its queues'
   StartedJobRegistry) are expired at once and handed to RQ's abandoned-job cleanup, which
   retries them while ``retries_left`` (``PROSE_STAGE_RETRIES``) and fails them otherwise.
@@ -103,6 +106,13 @@ class WorkerPool:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.restarts = 0
+        #: dead workers whose stages are still to be recovered (needs Redis: retried every check)
+        self.unrecovered: set[str] = set()
+        #: (not before, queues) of each worker to start again
+        self._pending: list[tuple[float, list[str]]] = []
+        #: consecutive deaths within 10 s of their start, per set of queues
+        self._quick_deaths: dict[tuple[str, ...], int] = {}
+        self._started: dict[str, float] = {}
 
     def _spawn(self, queues: list[str]) -> None:
         name = f"prose-{'-'.join(queues)}-{uuid.uuid4().hex[:8]}"
@@ -114,6 +124,7 @@ class WorkerPool:
             stderr=subprocess.STDOUT,
         )
         self.procs[name] = (proc, queues)
+        self._started[name] = time.monotonic()
 
     def start(self) -> WorkerPool:
         if self.log_dir:
@@ -131,19 +142,42 @@ class WorkerPool:
         conn = Redis.from_url(self.redis_url)
         while not self._stop.wait(self.check_s):
             try:
-                for name, (proc, queues) in list(self.procs.items()):
-                    if proc.poll() is not None and not self._stop.is_set():
-                        log.warning(
-                            "worker %s exited with %s; recovering its stages and restarting it", name, proc.returncode
-                        )
-                        del self.procs[name]
-                        recover_dead_worker(conn, name)
-                        self._spawn(queues)
-                        self.restarts += 1
+                self._restart_dead()
+            except OSError as exc:  # e.g. no log file, no process slot: the next check tries again
+                log.error("worker pool: could not restart a worker: %s", exc)
+            try:
+                self._recover(conn)
                 reap_local_workers(conn)
                 sweep_stalled(conn)
             except Exception as exc:  # noqa: BLE001 - Redis down: keep watching, retry next tick
                 log.warning("worker pool check failed: %s", exc)
+
+    def _restart_dead(self) -> None:
+        """Start again every worker that exited (no Redis needed): one that lived less than 10 s
+        after a delay doubling from 0.5 s to 30 s, so that a crash loop does not spin."""
+        now = time.monotonic()
+        for name, (proc, queues) in list(self.procs.items()):
+            if proc.poll() is None or self._stop.is_set():
+                continue
+            log.warning("worker %s exited with %s; restarting it and recovering its stages", name, proc.returncode)
+            del self.procs[name]
+            self.unrecovered.add(name)
+            group = tuple(queues)
+            quick = now - self._started.pop(name, now) < 10.0
+            deaths = self._quick_deaths[group] = self._quick_deaths.get(group, 0) + 1 if quick else 0
+            self._pending.append((now + (min(30.0, 0.5 * 2 ** (deaths - 1)) if deaths else 0.0), queues))
+        due = [queues for when, queues in self._pending if when <= now]
+        self._pending = [(when, queues) for when, queues in self._pending if when > now]
+        for queues in due:
+            if not self._stop.is_set():
+                self._spawn(queues)
+                self.restarts += 1
+
+    def _recover(self, conn: Redis) -> None:
+        """Hand the stages of every dead worker to retry; a worker stays listed until this worked."""
+        for name in sorted(self.unrecovered):
+            recover_dead_worker(conn, name)
+            self.unrecovered.discard(name)
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """Warm shutdown (SIGTERM: finish the current job), then a second SIGTERM (RQ's cold

@@ -31,15 +31,17 @@ from __future__ import annotations
 import logging
 import random
 import time
+from typing import cast
 
 from redis import Redis
 from redis.exceptions import ConnectionError as RedisConnectionError
-from redis.exceptions import RedisError
+from redis.exceptions import RedisError, WatchError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from rq import Queue
 from rq.job import Job, JobStatus
 from rq.registry import DeferredJobRegistry, ReadyJobRegistry
 from rq.serializers import JSONSerializer
+from rq.utils import as_text
 
 from jobs.queues import QUEUES
 from workers.stranded import StrandedTracker
@@ -153,20 +155,51 @@ def _all_finished(conn: Redis, job_ids: list[str]) -> bool:
     return bool(job_ids) and all(s is not None and s.decode() == JobStatus.FINISHED for s in statuses)
 
 
+def _move_deferred(queue: ProseQueue, job: Job) -> bool:
+    """Move ``job`` from deferred to ``queue``'s ready registry if it is still deferred and every
+    dependency has finished, in one transaction watching the job and its dependencies.
+
+    Not RQ's ``enqueue_dependents`` replayed from a dependency: a parent's dependents set still
+    names a child that another parent's hand-off has moved (RQ removes the child only from the set
+    of the parent whose hand-off moved it), and RQ moves whatever the set names without checking
+    that it is still deferred, so a replay enqueued stages that a worker had just started."""
+    conn = queue.connection
+    with conn.pipeline() as pipe:
+        try:
+            pipe.watch(job.key)
+            if as_text(pipe.hget(job.key, "status") or b"") != JobStatus.DEFERRED:
+                pipe.unwatch()
+                return False
+            deps = [Job.key_for(as_text(x)) for x in pipe.smembers(job.dependencies_key)]
+            if not deps:
+                pipe.unwatch()
+                return False
+            pipe.watch(*deps)
+            if any(as_text(pipe.hget(dep, "status") or b"") != JobStatus.FINISHED for dep in deps):
+                pipe.unwatch()
+                return False
+            pipe.multi()
+            queue.ready_job_registry.register_jobs([job], pipeline=pipe)
+            pipe.execute()
+            return True
+        except WatchError:  # a hand-off (or another sweep) moved it meanwhile: theirs stands
+            return False
+
+
 def _sweep_deferred(queue: ProseQueue, cutoff: float) -> list[str]:
     """Deferred jobs of ``queue`` (deferred before ``cutoff``) whose dependencies all finished:
-    RQ's own hand-off (``enqueue_dependents``) is replayed from their first dependency."""
+    each moved to the ready registry atomically (:func:`_move_deferred`), then enqueued from there
+    by the claim-checked hand-off."""
     conn = queue.connection
-    ids = [x.decode() for x in conn.zrangebyscore(DeferredJobRegistry(queue=queue).key, 0, cutoff)]
+    ids = [as_text(x) for x in cast("list[bytes]", conn.zrangebyscore(DeferredJobRegistry(queue=queue).key, 0, cutoff))]
     moved: list[str] = []
     for job in filter(None, Job.fetch_many(ids, connection=conn, serializer=queue.serializer)):
-        deps = job.dependency_ids
-        if job.get_status(refresh=False) != JobStatus.DEFERRED or not _all_finished(conn, deps):
+        if job.get_status(refresh=False) != JobStatus.DEFERRED or not _all_finished(conn, job.dependency_ids):
             continue
-        parent = Job.fetch(deps[0], connection=conn, serializer=queue.serializer)
-        by_queue = ProseQueue(parent.origin, connection=conn, serializer=queue.serializer).enqueue_dependents(parent)
-        moved += [x for group in by_queue.values() for x in group]
-    return moved
+        if _move_deferred(queue, job):
+            moved.append(job.id)
+    left = set(enqueue_ready(queue, moved, attempts=5)) if moved else set()
+    return [job_id for job_id in moved if job_id not in left]
 
 
 #: The stranded-job sightings of this process's sweeps.

@@ -5,6 +5,11 @@ and configuration (a retry, a repeated scan), otherwise runs the stage's runner 
 folder that is published atomically. Progress and timings go to the job record; a stage error
 fails the job with that error, cancels the job's other stage jobs and is not retried (only a
 worker that died mid-stage is, see ``workers.pool``).
+
+Each stage runs once per job: a stage job delivered again after its stage completed is not run,
+and a second completion of the same stage (two executions at once) is counted as outcome
+``repeated`` of ``prose_stage_runs_total`` (:func:`jobs.metrics.first_completion`), which stays 0
+while delivery is exactly once.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from rq import get_current_job
 from rq.job import Job
 
 from jobs.cancel import cancel_stage_jobs
-from jobs.metrics import record_stage
+from jobs.metrics import first_completion, record_stage
 from jobs.records import TERMINAL, JobRecord, JobRecords, PlanEntry, now_iso
 from jobs.settings import Settings, get_settings
 from jobs.store import LocalStore
@@ -62,6 +67,11 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
         raise JobGone(f"job {job_id} no longer exists")
     if rec.status in TERMINAL:
         return {"skipped": f"job is {rec.status}"}
+    if any(p.stage == stage and p.role == role and p.state == "done" for p in rec.progress):
+        # a second delivery of a stage that completed: counted, never run again
+        log.warning("job %s: stage %s (%s) delivered again after it completed; not run again", job_id, stage, role)
+        record_stage(records.conn, stage, 0.0, "repeated")
+        return {"skipped": "stage already done"}
     records.transition(job_id, "running", ("queued",))
     records.set_fields(job_id, stage=stage)
     entry = records.update_progress(job_id, role, stage, state="running", started_at=now_iso())
@@ -80,7 +90,8 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
     records.update_progress(
         job_id, role, stage, state="done", finished_at=now_iso(), duration_s=duration, cached=cached, info=info
     )
-    record_stage(records.conn, stage, duration, cached)
+    first = first_completion(records.conn, job_id, role, stage, settings.job_ttl_s)
+    record_stage(records.conn, stage, duration, ("cached" if cached else "computed") if first else "repeated")
     if stage == "finalize" and records.transition(job_id, "succeeded", ("queued", "running")) == "succeeded":
         enqueue_delivery(records.conn, rec, settings)
     return {"stage": stage, "role": role, "cached": cached, "duration_s": duration}

@@ -12,8 +12,9 @@ no list of its queue (found by a SCAN of the job hashes), and puts it back at th
 queue, with a warning. Only once the same enqueue (job id and ``enqueued_at``) has been found
 stranded at consecutive sweeps spanning ``min_age_s``: a live worker holds a job between its
 dequeue and its start for milliseconds (``workers.ready.ProseQueue`` holds one through a Redis
-outage, and starts it within a second of Redis answering again). The move is a transaction that
-watches the job hash and both lists, so a worker starting the job meanwhile wins.
+outage, and starts it within a second of Redis answering again: so sightings separated by a gap in
+the sweeps, as an outage makes, start over). The move is a transaction that watches the job hash
+and both lists, so a worker starting the job meanwhile wins.
 """
 
 from __future__ import annotations
@@ -103,13 +104,18 @@ class StrandedTracker:
     """Sightings of stranded jobs across sweeps (one tracker per sweeping process).
 
     ``min_age_s``: how long an enqueue must have been seen stranded before it is put back;
-    ``every_s``: the least time between two sweeps (the SCAN reads every job hash)."""
+    ``every_s``: the least time between two sweeps (the SCAN reads every job hash); ``max_gap_s``:
+    when two successful sweeps are further apart (Redis was down in between, or this process
+    stalled), the sightings before the gap are forgotten: a worker holding a job through an outage
+    had no chance to start it."""
 
-    def __init__(self, min_age_s: float = 10.0, every_s: float = 2.0):
+    def __init__(self, min_age_s: float = 10.0, every_s: float = 2.0, max_gap_s: float | None = None):
         self.min_age_s = min_age_s
         self.every_s = every_s
+        self.max_gap_s = max_gap_s if max_gap_s is not None else max(3 * every_s, 5.0)
         self._seen: dict[tuple[str, bytes], float] = {}
         self._last = float("-inf")
+        self._last_ok = float("-inf")
         self._lock = threading.Lock()
 
     def sweep(self, conn: Redis, queues: tuple[str, ...] = QUEUES) -> list[str]:
@@ -120,6 +126,9 @@ class StrandedTracker:
                 return []
             self._last = now
             stranded = find_stranded(conn, queues)
+            if now - self._last_ok > self.max_gap_s:
+                self._seen = {}
+            self._last_ok = now
             seen = {(job_id, enq): self._seen.get((job_id, enq), now) for job_id, (_, enq) in stranded.items()}
             self._seen = seen
             moved = [

@@ -3,7 +3,13 @@
 - :class:`GpuWorker` (``gpu`` / ``vlm`` queues): runs jobs in its own, already loaded process
   (an RQ ``SimpleWorker``: no fork after CUDA is initialised). A stop command (cancellation)
   interrupts the running stage with SIGUSR1.
-- ``cpu`` queues use RQ's forking ``Worker``: each job in a fresh work-horse.
+- ``cpu`` queues use RQ's forking ``Worker`` (:class:`CpuWorker`): each job in a fresh work-horse,
+  which dies with its worker (a SIGKILLed worker leaves no horse running a stage that the pool
+  then hands to another worker).
+- A worker started while Redis is down waits for it (:func:`wait_for_redis`) instead of exiting;
+  its temporary files go to its own folder under the store (:func:`use_store_tmp`), whose
+  leftovers the next start removes; its RQ maintenance also runs
+  :func:`jobs.retention.housekeeping` (at start, then every 10 minutes).
 - Dependents of a finished stage reach their queue through :class:`workers.ready.ProseQueue`
   (RQ's hand-off, retried when another worker touches the same queue at the same moment); every
   non-forking worker also runs :func:`workers.ready.sweep_stalled` as a safety net, as does the
@@ -13,19 +19,28 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import importlib
 import logging
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import threading
+import time
 import uuid
+from pathlib import Path
 
 from redis import Redis
+from redis.exceptions import RedisError
 from rq import SimpleWorker, Worker
 from rq.serializers import JSONSerializer
 
 from jobs.queues import IN_PROCESS_QUEUES, QUEUES, STAGE_FUNC, parse_queues
+from jobs.retention import housekeeping
+from jobs.settings import get_settings
+from jobs.store import LocalStore
 from workers.ready import ProseQueue, sweep_stalled
 
 log = logging.getLogger("prose.worker")
@@ -35,7 +50,23 @@ class StageStopped(RuntimeError):
     """The running stage was stopped (its job was canceled)."""
 
 
-class GpuWorker(SimpleWorker):
+class Housekeeping:
+    """RQ's maintenance (registry cleanup), then :func:`jobs.retention.housekeeping`.
+
+    ``tmp_dir``: this worker's temporary folder under the store (:func:`use_store_tmp`)."""
+
+    connection: Redis
+    tmp_dir: Path | None = None
+
+    def run_maintenance_tasks(self) -> None:
+        super().run_maintenance_tasks()  # type: ignore[misc]
+        try:
+            housekeeping(self.connection, get_settings())
+        except (RedisError, OSError) as exc:  # the next round retries
+            log.warning("housekeeping failed: %s", exc)
+
+
+class GpuWorker(Housekeeping, SimpleWorker):
     """Runs every job in this process (models stay loaded, no fork after CUDA init)."""
 
     def kill_horse(self, sig=None) -> None:
@@ -43,12 +74,47 @@ class GpuWorker(SimpleWorker):
         os.kill(os.getpid(), signal.SIGUSR1)
 
 
+class CpuWorker(Housekeeping, Worker):
+    """RQ's forking worker. Its work-horse dies with it, and its temporary folder is emptied after
+    each job (a horse killed mid-extraction, by a stop or the OOM killer, leaves files there)."""
+
+    def main_work_horse(self, job, queue) -> None:
+        die_with_parent(self.pid)
+        super().main_work_horse(job, queue)
+
+    def execute_job(self, job, queue) -> None:
+        try:
+            super().execute_job(job, queue)
+        finally:
+            if self.tmp_dir is not None:
+                empty_folder(self.tmp_dir)
+
+
+def die_with_parent(parent_pid: int | None) -> None:
+    """SIGKILL this process when its parent dies (Linux ``prctl(PR_SET_PDEATHSIG)``): a work-horse
+    left running by a killed worker would run its stage again beside the retry."""
+    if sys.platform != "linux":
+        return
+    if ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0) != 0:  # 1: PR_SET_PDEATHSIG
+        log.warning("work-horse %d: prctl(PR_SET_PDEATHSIG) failed (errno %d)", os.getpid(), ctypes.get_errno())
+    if parent_pid and os.getppid() != parent_pid:  # the parent died before the request took effect
+        os._exit(1)
+
+
+def empty_folder(path: Path) -> None:
+    for child in path.iterdir():
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child, ignore_errors=True)
+        else:
+            child.unlink(missing_ok=True)
+
+
 def _raise_stopped(signum, frame):
     raise StageStopped("stage stopped: the job was canceled")
 
 
-def make_worker(conn: Redis, queues: list[str], name: str | None = None) -> Worker:
-    cls = GpuWorker if set(queues) & set(IN_PROCESS_QUEUES) else Worker
+def make_worker(conn: Redis, queues: list[str], name: str | None = None) -> GpuWorker | CpuWorker:
+    cls = GpuWorker if set(queues) & set(IN_PROCESS_QUEUES) else CpuWorker
     qs = [ProseQueue(q, connection=conn, serializer=JSONSerializer) for q in queues]
     return cls(
         qs,
@@ -77,6 +143,37 @@ def start_stall_sweep(redis_url: str, every_s: float = 2.0) -> threading.Event:
     return stop
 
 
+def wait_for_redis(conn: Redis, cap_s: float = 5.0) -> None:
+    """Return once Redis answers, trying every 0.1 s doubling to ``cap_s``: a worker that the pool
+    restarts while Redis is down (or restarting) waits for it instead of exiting at once."""
+    delay, failures = 0.1, 0
+    while True:
+        try:
+            conn.ping()
+        except RedisError as exc:
+            if not failures:
+                log.warning("Redis does not answer (%s); waiting for it", exc)
+            failures += 1
+            time.sleep(delay)
+            delay = min(cap_s, 2 * delay)
+            continue
+        if failures:
+            log.info("Redis answers again after %d failed attempts", failures)
+        return
+
+
+def use_store_tmp(store: LocalStore) -> Path:
+    """Send this process's temporary files (``tempfile``: the extraction of uploaded archives, and
+    ``TMPDIR`` for its children) to its own folder under the store, first removing the folders of
+    this host's processes that no longer run: what a worker killed mid-extraction left there."""
+    store.clean_tmp()
+    path = store.process_tmp()
+    shutil.rmtree(path, ignore_errors=True)  # a previous process with the same pid
+    path.mkdir(parents=True)
+    tempfile.tempdir = os.environ["TMPDIR"] = str(path)
+    return path
+
+
 def preload_stages() -> None:
     """Import the stage code once, before the first job, so forked work-horses inherit it (no
     per-job import cost). RQ imports the job function by its name; this does the same, earlier.
@@ -102,8 +199,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     signal.signal(signal.SIGUSR1, _raise_stopped)
+    tmp = use_store_tmp(LocalStore(get_settings().store_dir))
     preload_stages()
-    worker = make_worker(Redis.from_url(url), queues, args.name)
+    conn = Redis.from_url(url)
+    wait_for_redis(conn)
+    worker = make_worker(conn, queues, args.name)
+    worker.tmp_dir = tmp
     if isinstance(worker, GpuWorker):
         start_stall_sweep(url)
     worker.work(burst=args.burst, with_scheduler=False)

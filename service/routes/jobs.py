@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from jobs.cancel import stop_stage_jobs
 from jobs.records import TERMINAL
+from jobs.retention import delete_job
 from jobs.webhooks import enqueue_delivery
 from service import models
 from service.deps import OwnedJob, QueueDep, RecordsDep, SettingsDep, StoreDep
@@ -87,5 +88,5 @@ async def delete(rec: OwnedJob, records: RecordsDep, queue_conn: QueueDep, store
             await records.update_progress(rec.id, e.role, e.stage, state="canceled")
         await run_in_threadpool(enqueue_delivery, queue_conn, rec, settings)
     if settings.retention == "delete":
-        await run_in_threadpool(store.delete_job, rec.id)
+        await run_in_threadpool(delete_job, queue_conn, store, rec.id)  # + the artifacts no other job uses
     return await status_response(await records.get(rec.id), store, settings.poll_after_s)

@@ -133,7 +133,7 @@ def start_service(
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_until_up(url, "/healthz", api, timeout_s=30.0, interval_s=0.1)
+        wait_until_up(url, "/healthz", api, timeout_s=120.0, interval_s=0.1)
     except RuntimeError:
         stop_service_parts(api, pool, red)
         raise

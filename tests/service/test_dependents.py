@@ -210,3 +210,36 @@ def test_worker_pool_sweeps_stalled_jobs(conn, redis_url, concurrent_handoff, tm
         pool.stop()
     assert _status(conn, child.id) == JobStatus.QUEUED
     assert _queue(conn, "gpu").get_job_ids() == ["parent", child.id]
+
+
+def test_sweep_never_enqueues_a_deferred_job_handed_off_meanwhile(conn, redis_url, monkeypatch):
+    """Issue 13's double runs: D waits for A and B. A finished earlier, and its dependents set still
+    names D (RQ takes D out of a parent's set only when that parent's hand-off moves D). The sweep
+    sees D deferred, then, as it checks the dependencies, B finishes, B's hand-off enqueues D and a
+    worker starts it. The sweep must not enqueue D a second time."""
+    cpu = _queue(conn, "cpu")
+    a = cpu.enqueue(NOOP, args=(0,), job_id="fusion-reference")
+    b = cpu.enqueue(NOOP, args=(0,), job_id="fusion-source")
+    d = cpu.enqueue(NOOP, args=(0,), job_id="correspondence", depends_on=[a.id, b.id])
+    conn.delete(cpu.key)  # both taken by workers
+    a.set_status(JobStatus.FINISHED)  # its hand-off found D still waiting for B: D stays in its set
+    assert conn.sismember(a.dependents_key, d.id) and _status(conn, d.id) == JobStatus.DEFERRED
+    other = redis.Redis.from_url(redis_url)
+    fired = []
+    original = redis.client.Pipeline.hget
+
+    def hget(self, name, key, *args, **kwargs):
+        if name == b.key and key == "status" and not fired:  # the sweep checks B: B finishes now
+            fired.append(True)
+            parent = Job.fetch(b.id, connection=other, serializer=JSONSerializer)
+            parent.set_status(JobStatus.FINISHED)
+            assert _queue(other, "cpu").enqueue_dependents(parent) == {"cpu": [d.id]}
+            assert other.lpop(cpu.key) == d.id.encode()  # a worker dequeues D and starts it
+            Job.fetch(d.id, connection=other, serializer=JSONSerializer).set_status(JobStatus.STARTED)
+        return original(self, name, key, *args, **kwargs)
+
+    monkeypatch.setattr(redis.client.Pipeline, "hget", hget)
+    assert sweep_stalled(conn, min_age_s=0, stranded=None) == []
+    assert fired
+    assert _status(conn, d.id) == JobStatus.STARTED  # still the worker's: not enqueued again
+    assert cpu.count == 0 and conn.zcard(ReadyJobRegistry("cpu", connection=conn).key) == 0

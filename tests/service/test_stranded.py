@@ -138,6 +138,19 @@ def test_sweep_requeues_a_job_left_in_the_intermediate_list(conn, caplog):
     assert q.get_job_ids() == [a.id, b.id]
 
 
+def test_sweep_forgets_sightings_across_a_gap(conn):
+    """Sweeps that stopped for a while (Redis was down) start their sightings over: a worker that
+    held its dequeued job through the outage starts it within a second of Redis answering, before
+    a second sighting can put the job back on its queue (which would run it twice)."""
+    a, _ = _strand_in_intermediate(conn)
+    tracker = StrandedTracker(min_age_s=0.2, every_s=0, max_gap_s=0.5)
+    assert tracker.sweep(conn) == []
+    time.sleep(0.6)  # no sweep for longer than max_gap_s
+    assert tracker.sweep(conn) == []  # seen "long ago", but across the gap: a first sighting again
+    time.sleep(0.25)
+    assert tracker.sweep(conn) == [a.id]
+
+
 def test_sweep_requeues_a_queued_job_in_no_list(conn):
     """A worker on several queues dequeues with BLPOP (no intermediate copy): the job is in no list."""
     gpu = _queue(conn, "gpu")
