@@ -21,7 +21,7 @@ import redis
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 from rq import Queue, Worker
 
-from jobs.keys import STAGE_DURATION, STAGE_RUNS, VLM_DURATION, VLM_ERRORS, runs_key
+from jobs.keys import STAGE_DURATION, STAGE_RUNS, VLM_DURATION, VLM_ERRORS, reply_text, runs_key
 from jobs.queues import QUEUES
 
 log = logging.getLogger("prose.metrics")
@@ -82,15 +82,15 @@ def _stage_counts(raw: dict) -> dict[str, dict[str, int]]:
     """``stage -> outcome -> count`` from the stage-runs hash."""
     out: dict[str, dict[str, int]] = {}
     for k, v in raw.items():
-        stage, outcome = (k.decode() if isinstance(k, bytes) else k).split("|")
+        stage, outcome = reply_text(k).split("|")
         out.setdefault(stage, {})[outcome] = int(v)
     return out
 
 
-def _histograms(raw: dict[bytes, bytes]) -> dict[str, dict]:
+def _histograms(raw: dict[bytes | str, bytes | str]) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for k, v in raw.items():
-        label, field = k.decode().rsplit("|", 1)
+        label, field = reply_text(k).rsplit("|", 1)
         h = out.setdefault(label, {"buckets": {}, "count": 0, "sum": 0.0})
         if field == "count":
             h["count"] = int(v)
@@ -139,7 +139,7 @@ class RedisCollector:
                 runs.add_metric([stage, outcome], counts.get(outcome, 0))
         errors = CounterMetricFamily("prose_vlm_errors", "Failed VLM requests by kind.", labels=["kind"])
         for k, v in sorted(conn.hgetall(VLM_ERRORS).items()):
-            errors.add_metric([k.decode()], int(v))
+            errors.add_metric([reply_text(k)], int(v))
         vlm = _histograms(conn.hgetall(VLM_DURATION))
         yield depth
         yield workers

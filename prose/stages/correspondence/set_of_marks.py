@@ -14,7 +14,8 @@ so a returned pair of numbers names a candidate correspondence. Verification sho
 crops of one candidate side by side (:meth:`Renderer.pair_image`).
 
 Grids adapt to the count (``ceil(sqrt(n))`` columns) and every image stays within the pixel
-budget and the long side the VLM client accepts, by shrinking cells, never by dropping nodes.
+budget and the long side the VLM client accepts, by shrinking cells, never by dropping nodes,
+down to a readable cell (:func:`grid_capacity` says how many crops that leaves room for).
 Crops are cut once per node and reused by every grid; all pixel work is numpy on whole arrays
 and PIL resizes; only the marker text is drawn per node.
 """
@@ -44,7 +45,7 @@ MIN_CELL_PX = 48
 
 
 @lru_cache(maxsize=32)
-def font(size: int) -> ImageFont.ImageFont:
+def font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
     """The scalable font bundled with Pillow (no system font needed)."""
     return ImageFont.load_default(size=max(8, int(size)))
 
@@ -88,8 +89,8 @@ def marker_patch(text: str, size: int) -> PILImage.Image:
     """RGBA patch of ``text`` in white with a dark halo (stroke), rendered once per text and size."""
     stroke = max(2, size // 7)
     f = font(size)
-    left, top, right, bottom = f.getbbox(text, stroke_width=stroke)
-    patch = PILImage.new("RGBA", (right - left, bottom - top), (0, 0, 0, 0))
+    left, top, right, bottom = f.getbbox(text, stroke_width=stroke)  # whole pixels for an int stroke
+    patch = PILImage.new("RGBA", (int(right - left), int(bottom - top)), (0, 0, 0, 0))
     ImageDraw.Draw(patch).text((-left, -top), text, fill=TEXT, font=f, stroke_width=stroke, stroke_fill=HALO)
     return patch
 
@@ -171,13 +172,27 @@ def grid_cell(rows: int, cols: int, cell_px: int, pixels: int, long_side: int) -
     """Largest cell side ≤ ``cell_px`` whose grid (gutters and header included) fits the pixel
     budget and the long side; never below MIN_CELL_PX (a crop smaller than that is unreadable)."""
 
-    def size(c):
+    def size(c: int) -> tuple[int, int]:
         return cols * (c + GUTTER_PX) + GUTTER_PX, rows * (c + GUTTER_PX) + GUTTER_PX + HEADER_PX
 
     cell = max(MIN_CELL_PX, int(cell_px * fit_scale(*size(cell_px), pixels, long_side)))
     while cell > MIN_CELL_PX and (size(cell)[0] * size(cell)[1] > pixels or max(size(cell)) > long_side):
         cell -= 1
     return cell
+
+
+def grid_capacity(pixels: int, long_side: int) -> int:
+    """Most crops one grid holds with cells of at least MIN_CELL_PX within the pixel budget and
+    the long side (0 when not even one fits): beyond it :func:`grid_cell` stops shrinking and the
+    grid outgrows its budget, so a caller with more nodes splits them over several queries."""
+    n = 0
+    while True:
+        rows, cols = grid_shape(n + 1)
+        w = cols * (MIN_CELL_PX + GUTTER_PX) + GUTTER_PX
+        h = rows * (MIN_CELL_PX + GUTTER_PX) + GUTTER_PX + HEADER_PX
+        if w * h > pixels or max(w, h) > long_side:
+            return n
+        n += 1
 
 
 class Renderer:
