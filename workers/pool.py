@@ -141,6 +141,7 @@ class WorkerPool:
 
     def _watch(self) -> None:
         conn = Redis.from_url(self.redis_url)
+        failing = 0  # consecutive failed checks: logged at the first, and when they end
         while not self._stop.wait(self.check_s):
             try:
                 self._restart_dead()
@@ -151,7 +152,13 @@ class WorkerPool:
                 reap_local_workers(conn)
                 sweep_stalled(conn)
             except Exception as exc:  # noqa: BLE001 - Redis down: keep watching, retry next tick
-                log.warning("worker pool check failed: %s", exc)
+                if not failing:
+                    log.warning("worker pool check failed (retried every %.1f s): %s", self.check_s, exc)
+                failing += 1
+                continue
+            if failing:
+                log.info("worker pool checks work again after %d failures", failing)
+            failing = 0
 
     def _restart_dead(self) -> None:
         """Start again every worker that exited (no Redis needed): one that lived less than 10 s

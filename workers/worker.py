@@ -50,13 +50,17 @@ class StageStopped(RuntimeError):
     """The running stage was stopped (its job was canceled)."""
 
 
-class Housekeeping:
-    """RQ's maintenance (registry cleanup), then :func:`jobs.retention.housekeeping`.
+class ProseWorker:
+    """What both worker classes add to RQ's: RQ's maintenance (registry cleanup), then
+    :func:`jobs.retention.housekeeping`; and a wait of at most 5 s between two dequeue attempts
+    while Redis is down (RQ doubles it up to 60 s, so a worker idle through a 30 s outage would
+    pick work up again only half a minute after Redis is back).
 
     ``tmp_dir``: this worker's temporary folder under the store (:func:`use_store_tmp`)."""
 
     connection: Redis
     tmp_dir: Path | None = None
+    max_connection_wait_time = 5.0
 
     def run_maintenance_tasks(self) -> None:
         super().run_maintenance_tasks()  # type: ignore[misc]
@@ -66,7 +70,7 @@ class Housekeeping:
             log.warning("housekeeping failed: %s", exc)
 
 
-class GpuWorker(Housekeeping, SimpleWorker):
+class GpuWorker(ProseWorker, SimpleWorker):
     """Runs every job in this process (models stay loaded, no fork after CUDA init)."""
 
     def kill_horse(self, sig=None) -> None:
@@ -74,7 +78,7 @@ class GpuWorker(Housekeeping, SimpleWorker):
         os.kill(os.getpid(), signal.SIGUSR1)
 
 
-class CpuWorker(Housekeeping, Worker):
+class CpuWorker(ProseWorker, Worker):
     """RQ's forking worker. Its work-horse dies with it, and its temporary folder is emptied after
     each job (a horse killed mid-extraction, by a stop or the OOM killer, leaves files there)."""
 
