@@ -52,8 +52,9 @@ def no_repeated_runs(svc: Service) -> dict[str, int]:
 def test_workers_restarted_through_a_redis_outage(svc, pair):
     """kill -9 of redis-server while geometry runs: the gpu worker dies when it reports the stage,
     the pool restarts it while Redis is still down (once: the new worker waits for Redis instead
-    of dying again; so does any other worker that Redis' absence killed), and once Redis is back (same port, same AOF) the job ends succeeded, the lost
-    stage taken from the store (it had been published before Redis went away)."""
+    of dying again; so does any other worker that Redis' absence killed), and once Redis is back
+    (same port, same AOF) the job ends succeeded, the lost stage taken from the store (it had been
+    published before Redis went away)."""
     arm = svc.arm("geometry")
     gpu = svc.pool.pids("gpu")
     with svc.client() as c:
