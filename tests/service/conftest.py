@@ -164,3 +164,22 @@ def wait_workers(svc: Service, queues=QUEUES, timeout: float = 30.0) -> None:
             return
         time.sleep(0.1)
     raise RuntimeError(f"workers for {queues} did not register")
+
+
+def variant(pair: dict, tag: str) -> dict:
+    """The pair's archives with ``tag`` as their zip comment: new uploads, so no stage is cached."""
+    out = {}
+    for role in ("reference", "source"):
+        raw = pair[role].read_bytes()
+        assert raw[-2:] == b"\x00\x00"  # no comment yet: the end of the archive is its length
+        out[role] = (f"{role}.zip", raw[:-2] + len(tag).to_bytes(2, "little") + tag.encode(), "application/zip")
+    return out
+
+
+def wait_for(what: str, check, timeout: float = 60.0, interval: float = 0.1):
+    deadline = time.monotonic() + timeout
+    while not (value := check()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout} s")
+        time.sleep(interval)
+    return value

@@ -13,7 +13,7 @@ import pytest
 
 from jobs.metrics import stage_runs
 from prose.chain import STAGES
-from tests.service.conftest import Service, start_service, stop_service, wait_workers
+from tests.service.conftest import Service, start_service, stop_service, variant, wait_for, wait_workers
 
 
 @pytest.fixture(scope="module")
@@ -24,25 +24,6 @@ def svc(tmp_path_factory):
     wait_workers(s)
     yield s
     stop_service(s)
-
-
-def variant(pair: dict, tag: str) -> dict:
-    """The pair's archives with ``tag`` as their zip comment: new uploads, so no stage is cached."""
-    out = {}
-    for role in ("reference", "source"):
-        raw = pair[role].read_bytes()
-        assert raw[-2:] == b"\x00\x00"  # no comment yet: the end of the archive is its length
-        out[role] = (f"{role}.zip", raw[:-2] + len(tag).to_bytes(2, "little") + tag.encode(), "application/zip")
-    return out
-
-
-def wait_for(what: str, check, timeout: float = 60.0, interval: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while not (value := check()):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout} s")
-        time.sleep(interval)
-    return value
 
 
 def no_repeated_runs(svc: Service) -> dict[str, int]:
