@@ -1,5 +1,6 @@
-"""Exactly once per stage under load: 20 registrations at once, two workers on every queue (each
-running its own stall sweep, as does the pool), and every stage of every job runs once."""
+"""Exactly once per stage under load (issue 13): 20 registrations at once (four different pairs,
+five jobs each, so stages are both computed and reused), two workers on every queue (each running
+its own stall sweep, as does the pool), and every stage of every job runs once."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from jobs.metrics import OUTCOMES
 from jobs.queues import QUEUES
-from tests.service.conftest import start_service, stop_service, wait_workers
+from tests.service.conftest import start_service, stop_service, variant, wait_workers
 
 JOBS = 20
 
@@ -33,11 +34,12 @@ def stage_runs(metrics_text: str) -> dict[tuple[str, str], float]:
 
 
 def test_twenty_concurrent_jobs_run_each_stage_once(svc, pair):
-    files = {r: (f"{r}.zip", pair[r].read_bytes(), "application/zip") for r in ("reference", "source")}
+    inputs = [variant(pair, f"pair-{i}") for i in range(4)]
     with svc.client() as c:
-        ids = [c.post("/register", files=files).json()["id"] for _ in range(JOBS)]
+        ids = [c.post("/register", files=inputs[i % 4]).json()["id"] for i in range(JOBS)]
         jobs = [svc.wait(c, f"/jobs/{jid}", timeout=900) for jid in ids]
         runs = stage_runs(c.get("/metrics").text)
+    print("prose_stage_runs_total:", {f"{s}|{o}": int(n) for (s, o), n in sorted(runs.items())})
     assert [j["status"] for j in jobs] == ["succeeded"] * JOBS, [j["error"] for j in jobs if j["error"]]
     ran = [p for j in jobs for p in j["progress"] if not p.get("skipped")]
     assert {p["attempts"] for p in ran} == {1}  # no stage job started twice
@@ -49,3 +51,4 @@ def test_twenty_concurrent_jobs_run_each_stage_once(svc, pair):
         assert runs[(stage, "repeated")] == 0, (stage, runs)
         assert runs[(stage, "computed")] + runs[(stage, "cached")] == count, (stage, runs)
     assert {o for _, o in runs} == set(OUTCOMES)
+    assert runs[("decode", "computed")] >= 4 and runs[("decode", "cached")] >= 1  # both kinds of run happened

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from jobs.metrics import stage_runs
+from prose.chain import STAGES
 from prose.eval.metrics import pair_error
 from tests.service.conftest import start_service, stop_service, wait_workers
 
@@ -43,16 +44,26 @@ def test_gpu_worker_killed_mid_stage(svc, pair):
         )
         os.kill(victim[0], signal.SIGKILL)
         start = time.monotonic()
-        job = svc.wait(c, f"/jobs/{jid}", timeout=90)
+        svc.wait(c, f"/jobs/{jid}", until=lambda b: geometry_attempts(b) == [1, 2], timeout=90)
+        retried_after = time.monotonic() - start
+        job = svc.wait(c, f"/jobs/{jid}", timeout=180)
     assert job["status"] == "succeeded", job["error"]
-    assert time.monotonic() - start < 30  # recovered at once, not after the 30 s hold or RQ's heartbeat expiry
-    attempts = sorted(p["attempts"] for p in job["progress"] if p["stage"] == "geometry")
-    assert attempts == [1, 2]  # the killed one ran twice, the other once
+    assert retried_after < 30  # recovered at once, not after the 30 s hold or RQ's heartbeat expiry
+    assert geometry_attempts(job) == [1, 2]  # the killed one ran twice, the other once
+    ran = [p for p in job["progress"] if not p["skipped"]]
+    assert {(p["stage"], p["role"]): p["attempts"] for p in ran if p["attempts"] != 1} == {
+        ("geometry", "reference"): 2
+    }  # only the stage that was lost is run again
     assert svc.pool.restarts == 1 and svc.pool.pids("gpu") and svc.pool.pids("gpu") != victim
     doc = job["result"]
     err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(pair["gt"]["T_ref_src"]), doc["valid"], 1.0)
     assert doc["valid"] and err.rre_deg < 1.0 and err.rte_m < 0.05
-    assert stage_runs(svc.conn(), "finalize") == {"computed": 1, "cached": 0}  # one result, no duplicate
+    assert stage_runs(svc.conn(), "finalize") == {"computed": 1, "cached": 0, "repeated": 0}  # one result
+    assert {s.name: stage_runs(svc.conn(), s.name)["repeated"] for s in STAGES} == {s.name: 0 for s in STAGES}
+
+
+def geometry_attempts(job: dict) -> list[int]:
+    return sorted(p["attempts"] or 0 for p in job["progress"] if p["stage"] == "geometry")
 
 
 def test_redis_restarted_while_jobs_are_queued(svc, pair):
