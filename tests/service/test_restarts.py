@@ -109,3 +109,26 @@ def alive(pid: int) -> bool:
             return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def artifact_dirs(svc: Service) -> set[str]:
+    root = svc.store / "artifacts"
+    return {f"{p.parent.name}/{p.name}" for p in root.glob("*/*") if not p.name.startswith(".")}
+
+
+def test_artifacts_removed_with_the_last_job_using_them(svc, pair):
+    """Two jobs on the same inputs share every stage artifact (the second reuses them all):
+    DELETE of the first keeps them, DELETE of the second removes them (PROSE_RETENTION=delete)."""
+    before = artifact_dirs(svc)
+    with svc.client() as c:
+        first = svc.wait(c, f"/jobs/{c.post('/register', files=variant(pair, 'shared')).json()['id']}", timeout=180)
+        second = svc.wait(c, f"/jobs/{c.post('/register', files=variant(pair, 'shared')).json()['id']}", timeout=180)
+        assert [first["status"], second["status"]] == ["succeeded", "succeeded"]
+        assert all(p.get("cached") or p.get("skipped") or p["stage"] == "finalize" for p in second["progress"])
+        theirs = artifact_dirs(svc) - before
+        assert {name.split("/")[0] for name in theirs} >= {"decode", "geometry", "segmentation", "registration"}
+        assert c.delete(f"/jobs/{first['id']}").status_code == 200
+        assert artifact_dirs(svc) - before == theirs  # the second job still uses every one of them
+        assert c.delete(f"/jobs/{second['id']}").status_code == 200
+    assert artifact_dirs(svc) & theirs == set()
+    assert artifact_dirs(svc) >= before  # those of the other jobs stay
