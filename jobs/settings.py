@@ -66,8 +66,8 @@ class Settings(BaseSettings):
     )
     retention: Literal["delete", "keep"] = Field(
         "delete",
-        description="DELETE /jobs/{id}: 'delete' removes the job's uploads and files (shared stage artifacts stay), "
-        "'keep' keeps them.",
+        description="'delete': DELETE /jobs/{id} and the expiry of a record remove the job's uploads and files and "
+        "the stage artifacts no other job or scan uses (jobs.retention); 'keep' keeps everything.",
     )
     job_ttl_s: int = Field(7 * 24 * 3600, gt=0, description="How long finished job records stay in Redis.")
     poll_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is not finished.")

@@ -7,9 +7,10 @@ Started when no ``PROSE_REDIS_URL`` is configured: loopback only, a free port, A
   earlier ``prose serve`` killed without the chance to stop it, or a second one) is refused,
   naming that pid: two servers on one AOF would each run the same jobs.
 - :meth:`EmbeddedRedis.supervise` restarts it whenever it exits (``kill -9``, out of memory) on
-  the same port and data directory, so the queue comes back from the AOF (every acknowledged write
-  reaches the file before the reply, so a killed Redis loses nothing acknowledged) and clients
-  reconnect to the address they know.
+  the same port and data directory, so the queue comes back from the AOF and clients reconnect to
+  the address they know. Redis writes the AOF before it replies (the file is fsynced every second),
+  so a killed redis-server loses nothing it acknowledged; a crash of the machine can lose the last
+  second.
 """
 
 from __future__ import annotations
