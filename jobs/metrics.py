@@ -6,7 +6,7 @@ Series:
 - ``prose_http_request_duration_seconds{method,route,status}`` (histogram, API process);
 - ``prose_queue_depth{queue}`` (jobs waiting on each RQ queue), ``prose_workers{queue}``;
 - ``prose_stage_duration_seconds{stage}`` (histogram), ``prose_stage_runs_total{stage,outcome}``
-  (outcome computed | cached | repeated; see :data:`OUTCOMES`);
+  (outcome computed | cached | repeated | redelivered; see :data:`OUTCOMES`);
 - ``prose_vlm_request_duration_seconds`` (histogram), ``prose_vlm_errors_total{kind}``, fed by
   :func:`record_vlm` (to be called by the VLM client of the listing / correspondence backends).
 """
@@ -37,10 +37,11 @@ def _observe(pipe, key: str, label: str, seconds: float) -> None:
 
 
 #: How a stage job ended: ``computed``, ``cached`` (its artifact existed for the same inputs and
-#: configuration) or ``repeated``: the same stage of the same job (and role) had already completed,
+#: configuration), ``repeated``: the same stage of the same job (and role) had already completed,
 #: so this was a second execution, which exactly-once delivery must never produce (the series is
-#: always exported, 0 while it holds).
-OUTCOMES = ("computed", "cached", "repeated")
+#: always exported, 0 while it holds), or ``redelivered``: the stage job came again after its stage
+#: had completed (Redis lost the job's completion, not the stage's), and was not run.
+OUTCOMES = ("computed", "cached", "repeated", "redelivered")
 
 
 def first_completion(conn: redis.Redis, job_id: str, role: str | None, stage: str, ttl_s: int) -> bool:
@@ -131,7 +132,8 @@ class RedisCollector:
             workers.add_metric([name], sum(name in w.queue_names() for w in all_workers))
         runs = CounterMetricFamily(
             "prose_stage_runs",
-            "Stage jobs done: computed, reused from the store (cached), or a repeated execution (must stay 0).",
+            "Stage jobs done: computed, reused from the store (cached), a repeated execution (must stay 0), "
+            "or a delivery after the stage completed, not run (redelivered).",
             labels=["stage", "outcome"],
         )
         for stage, counts in sorted(_stage_counts(conn.hgetall(STAGE_RUNS)).items()):

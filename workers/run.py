@@ -6,8 +6,8 @@ folder that is published atomically. Progress and timings go to the job record; 
 fails the job with that error, cancels the job's other stage jobs and is not retried (only a
 worker that died mid-stage is, see ``workers.pool``).
 
-Each stage runs once per job: a stage job delivered again after its stage completed is not run,
-and a second completion of the same stage (two executions at once) is counted as outcome
+Each stage runs once per job: a stage job delivered again after its stage completed is not run
+(outcome ``redelivered``), and a second completion of the same stage (two executions at once) is counted as outcome
 ``repeated`` of ``prose_stage_runs_total`` (:func:`jobs.metrics.first_completion`), which stays 0
 while delivery is exactly once.
 """
@@ -73,7 +73,7 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
     if any(p.stage == stage and p.role == role and p.state == "done" for p in rec.progress):
         # a second delivery of a stage that completed: counted, never run again
         log.warning("job %s: stage %s (%s) delivered again after it completed; not run again", job_id, stage, role)
-        record_stage(records.conn, stage, 0.0, "repeated")
+        record_stage(records.conn, stage, 0.0, "redelivered")
         return {"skipped": "stage already done"}
     records.transition(job_id, "running", ("queued",))
     records.set_fields(job_id, stage=stage)

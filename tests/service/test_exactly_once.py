@@ -48,7 +48,7 @@ def test_twenty_concurrent_jobs_run_each_stage_once(svc, pair):
         per_stage[p["stage"]] = per_stage.get(p["stage"], 0) + 1
     assert {s for s, _ in runs} == set(per_stage)
     for stage, count in per_stage.items():
-        assert runs[(stage, "repeated")] == 0, (stage, runs)
+        assert runs[(stage, "repeated")] == runs[(stage, "redelivered")] == 0, (stage, runs)
         assert runs[(stage, "computed")] + runs[(stage, "cached")] == count, (stage, runs)
     assert {o for _, o in runs} == set(OUTCOMES)
     assert runs[("decode", "computed")] >= 4 and runs[("decode", "cached")] >= 1  # both kinds of run happened

@@ -58,7 +58,7 @@ def test_gpu_worker_killed_mid_stage(svc, pair):
     doc = job["result"]
     err = pair_error(np.asarray(doc["transform"]["matrix"]), np.asarray(pair["gt"]["T_ref_src"]), doc["valid"], 1.0)
     assert doc["valid"] and err.rre_deg < 1.0 and err.rte_m < 0.05
-    assert stage_runs(svc.conn(), "finalize") == {"computed": 1, "cached": 0, "repeated": 0}  # one result
+    assert stage_runs(svc.conn(), "finalize") == {"computed": 1, "cached": 0, "repeated": 0, "redelivered": 0}
     assert {s.name: stage_runs(svc.conn(), s.name)["repeated"] for s in STAGES} == {s.name: 0 for s in STAGES}
 
 
