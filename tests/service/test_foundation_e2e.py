@@ -5,9 +5,12 @@ with tiny randomly initialised networks written the way released checkpoints are
 (:mod:`prose.eval.tiny_models`); listing and correspondence talk HTTP to the fake OpenAI server;
 decode, fusion, registration and finalize run on the ``cpu`` worker.
 
-Random networks give random depth and masks, so there is nothing true to register: the job must
-still *succeed* with a complete, schema-valid result whose registration is refused (``valid``
-false, with the registration's reason), never a made-up transform."""
+Random networks give depth and masks of no meaning, but the same network on two renderings of
+one room gives two point clouds with a common structure, so the chain has something to work on:
+the job must *succeed* (not fail in a stage) with a complete result document, cameras included.
+Whether its registration is valid is the registration's own verdict on those clouds (measured
+here: valid, from the one pair the fake VLM confirms); either way the document must say how it
+got there."""
 
 from __future__ import annotations
 
@@ -101,8 +104,30 @@ def test_two_videos_with_the_foundation_preset_run_every_stage(tmp_path, videos,
         cams = doc["scene_graphs"][role]["cameras"]
         assert [c["index"] for c in cams] == list(range(CLIP.n_frames))
         assert all(len(c["cam_to_world"]) == 4 and len(c["intrinsics"]) == 3 for c in cams)
-    assert doc["config"]["geometry"]["backend"] == "da3" and doc["config"]["segmentation"]["backend"] == "sam3"
-    if doc["valid"]:  # a random network that happened to give a consistent pair: a full transform
-        assert len(doc["transform"]["matrix"]) == 4
+    assert doc["backends"]["geometry"] == "da3" and doc["backends"]["segmentation"] == "sam3"
+    if doc["valid"]:
+        assert doc["reason"] is None and doc["registration"]["method"] in ("pairs", "fallback")
+        assert any(c["selected"] for c in doc["correspondences"]) or doc["registration"]["method"] == "fallback"
+        assert len(doc["transform"]["matrix"]) == 4 and doc["transform"]["scale_estimated"] is True  # model frames
     else:
         assert doc["reason"], "a refused registration names its reason"
+
+
+@needs_models
+def test_the_same_submission_without_a_gpu_worker_is_503_naming_the_model(tmp_path, videos, deployment):
+    """The vlm and cpu workers are up, the gpu worker is not: refused at once (nothing queued to
+    wait for a worker that may never come), naming the stage, the backend and its weights."""
+    svc = start_service(tmp_path / "svc", deployment, workers=[["vlm"], ["cpu"]])
+    try:
+        wait_workers(svc, queues=("vlm", "cpu"))
+        files = {r: (f"{r}.mp4", videos[r].read_bytes(), "video/mp4") for r in videos}
+        with svc.client() as c:
+            r = c.post("/register", files=files, data={"options": json.dumps({"preset": "foundation"})})
+        jobs = svc.conn().keys("prose:job:*")
+    finally:
+        stop_service(svc)
+    assert r.status_code == 503 and r.headers["retry-after"] == "30", r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    assert r.json()["detail"].startswith("no worker on queue gpu can run geometry.backend=da3 with weights ")
+    assert str(tmp_path) not in r.text  # the weights' server path is not shown to the client
+    assert jobs == []  # no job was created
