@@ -86,7 +86,7 @@ def _dup_inputs(offset_z):
     """Two instances on two parallel patches offset_z apart inside the same 5 cm voxel layer."""
     p0, p1 = patch(z=0.501), patch(z=0.501 + offset_z)
     pts = np.concatenate([p0, p1])
-    from prose.stages.geometry import voxel_keys
+    from prose.stages.voxels import voxel_keys
 
     vox = np.unique(voxel_keys(pts, 0.05), return_inverse=True)[1]
     label = np.repeat([0, 1], len(p0))
@@ -100,7 +100,7 @@ def test_near_duplicates_chamfer_gate():
 
 def test_near_duplicates_containment_gate():
     pts = patch()
-    from prose.stages.geometry import voxel_keys
+    from prose.stages.voxels import voxel_keys
 
     vox = np.unique(voxel_keys(pts, 0.05), return_inverse=True)[1]
     x = pts[:, 0]

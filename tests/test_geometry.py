@@ -8,7 +8,8 @@ from prose.config import GeometryConfig
 from prose.gravity import camera_down, estimate_up
 from prose.io.capture import Capture, CaptureError
 from prose.stages import geometry
-from prose.stages.geometry import backproject, voxel_downsample
+from prose.stages.geometry import backproject
+from prose.stages.voxels import voxel_downsample
 from tests.helpers import box_surface
 
 H, W = 24, 32

@@ -25,10 +25,10 @@ from scipy.spatial.transform import Rotation
 from prose.config import load_config
 from prose.eval.metrics import pair_error
 from prose.stages.fusion import pca_obb
-from prose.stages.geometry import voxel_centroids
 from prose.stages.registration.register import register
 from prose.stages.registration.result import Registration
 from prose.stages.scene_graph import Node, SceneGraph
+from prose.stages.voxels import voxel_centroids
 
 #: Furniture as unions of boxes (lo, hi) in the object frame, z up, resting on z = 0.
 SHAPES = {

@@ -32,9 +32,10 @@ from scipy.spatial import cKDTree
 
 from prose.config import FusionConfig
 from prose.io.artifacts import read_npz, write_json, write_npz
-from prose.stages.geometry import Geometry, voxel_keys
+from prose.stages.geometry import Geometry
 from prose.stages.scene_graph import OBB, Edge, Node, SceneGraph
 from prose.stages.segmentation import Segmentation
+from prose.stages.voxels import voxel_keys
 
 SCHEMA_VERSION = 1
 

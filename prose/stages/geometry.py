@@ -24,6 +24,7 @@ from prose.io.capture import Capture, CaptureError
 from prose.models import geometry_backends
 from prose.models.base import Prediction
 from prose.models.reconstruction import camera_height_scale, predict_capture
+from prose.stages.voxels import voxel_downsample
 
 SCHEMA_VERSION = 1
 
@@ -238,30 +239,36 @@ def from_depth(
 
     depths: (F, H, W) metres (0 = none); intrinsics: (F, 3, 3); cam_to_world: (F, 4, 4) OpenCV;
     confidence: optional (F, H, W), pixels below ``conf.min_confidence`` are dropped.
+    Frame by frame, into preallocated arrays: a frame's temporaries stay in cache, and no
+    whole-capture temporary (flat ids, per-point frame and pixel copies) is made.
     """
     n_frames, height, width = depths.shape
-    valid = (depths > conf.min_depth_m) & (depths <= conf.max_depth_m) & np.isfinite(depths)
-    if confidence is not None:
-        valid &= confidence >= conf.min_confidence
-    flat = np.flatnonzero(valid.reshape(-1))  # frame-major flat pixel ids
-    if flat.size == 0:
+    kept = [_kept_pixels(depths[f], None if confidence is None else confidence[f], conf) for f in range(n_frames)]
+    sizes = np.array([k.size for k in kept], np.int64)
+    if sizes.sum() == 0:
         raise CaptureError(f"{capture.path}: no pixel has a usable depth (all depths 0 or beyond range)")
-    frame = (flat // (height * width)).astype(np.int32)
-    pixel = (flat % (height * width)).astype(np.int32)
-    points = backproject(depths.reshape(-1)[flat], pixel % width, pixel // width, frame, intrinsics, cam_to_world)
+    n, ends = int(sizes.sum()), np.cumsum(sizes)
+    points = np.empty((n, 3), np.float32)
+    colors = np.empty((n, 3), np.uint8)
+    conf_values = np.ones(n, np.float32)
+    pixel = np.empty(n, np.int32)
     pixel_to_point = np.full(n_frames * height * width, -1, np.int32)
-    pixel_to_point[flat] = np.arange(flat.size, dtype=np.int32)
-    colors = capture.images.reshape(-1, 3)[flat]
-    conf_values = (
-        np.ones(flat.size, np.float32) if confidence is None else confidence.reshape(-1)[flat].astype(np.float32)
-    )
+    for f, idx in enumerate(kept):
+        s = slice(int(ends[f] - sizes[f]), int(ends[f]))
+        pixel[s] = idx
+        pixel_to_point[f * height * width + idx.astype(np.int64)] = np.arange(s.start, s.stop, dtype=np.int32)
+        u, v = idx % width, idx // width
+        points[s] = _frame_points(depths[f].reshape(-1)[idx], u, v, intrinsics[f], cam_to_world[f])
+        colors[s] = capture.images[f].reshape(-1, 3)[idx]
+        if confidence is not None:
+            conf_values[s] = confidence[f].reshape(-1)[idx]
     point_to_down, down_points, down_colors, down_counts = voxel_downsample(points, colors, conf.down_voxel_m)
     up, up_source = up_axis(capture.gravity, down_points, cam_to_world, conf.gravity, str(capture.path))
     return Geometry(
         points=points,
         colors=colors,
         confidence=conf_values,
-        point_frame=frame,
+        point_frame=np.repeat(np.arange(n_frames, dtype=np.int32), sizes),
         point_pixel=pixel,
         pixel_to_point=pixel_to_point,
         point_to_down=point_to_down,
@@ -281,6 +288,14 @@ def from_depth(
     )
 
 
+def _kept_pixels(depth: np.ndarray, confidence: np.ndarray | None, conf: GeometryConfig) -> np.ndarray:
+    """(n,) int32 flat pixel ids of one frame whose depth (and confidence) is usable."""
+    valid = (depth > conf.min_depth_m) & (depth <= conf.max_depth_m) & np.isfinite(depth)
+    if confidence is not None:
+        valid &= confidence >= conf.min_confidence
+    return np.flatnonzero(valid.reshape(-1)).astype(np.int32)
+
+
 def backproject(
     depth: np.ndarray, u: np.ndarray, v: np.ndarray, frame: np.ndarray, intrinsics: np.ndarray, cam_to_world: np.ndarray
 ) -> np.ndarray:
@@ -296,16 +311,11 @@ def backproject(
     out = np.empty((len(depth), 3), np.float32)
     cuts = np.flatnonzero(np.diff(frame)) + 1
     for start, stop in zip(np.r_[0, cuts], np.r_[cuts, len(depth)]):
-        if start == stop:
-            continue
-        f = int(frame[start])
-        K, T = intrinsics[f], cam_to_world[f]
-        d = depth[start:stop].astype(np.float32)
-        cam = np.empty((stop - start, 3), np.float32)
-        cam[:, 0] = (u[start:stop] + 0.5 - K[0, 2]) / K[0, 0] * d
-        cam[:, 1] = (v[start:stop] + 0.5 - K[1, 2]) / K[1, 1] * d
-        cam[:, 2] = d
-        out[start:stop] = cam @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+        if start < stop:
+            f = int(frame[start])
+            out[start:stop] = _frame_points(
+                depth[start:stop], u[start:stop], v[start:stop], intrinsics[f], cam_to_world[f]
+            )
     if order is not None:
         restored = np.empty_like(out)
         restored[order] = out
@@ -313,41 +323,24 @@ def backproject(
     return out
 
 
-def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
-    """(N,) int64 key of each point's voxel on the fixed grid ``floor(x / voxel)``.
+_MATMUL_ROWS = 16384  # BLAS runs a product this small on one thread (see _frame_points)
 
-    Keys do not depend on which points are passed, so subsets of one cloud share voxels.
+
+def _frame_points(depth: np.ndarray, u: np.ndarray, v: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """World points (n, 3) float32 of pixels (u, v) of one frame with intrinsics K and pose T.
+
+    The rotation is a BLAS product in blocks of rows: one (n, 3) x (3, 3) product on all points
+    lets OpenBLAS spread it over threads whose spin-waiting costs 7x its CPU time on a shared
+    machine; blocks run on one thread with the same kernel, so the bits are the same.
     """
-    grid = np.floor(points / voxel).astype(np.int64) + (1 << 20)
-    if len(grid) and (grid.min() < 0 or grid.max() >= 1 << 21):
-        raise ValueError(f"points lie beyond ±{(1 << 20) * voxel:.0f} m of the origin at voxel {voxel} m")
-    return (grid[:, 0] << 42) | (grid[:, 1] << 21) | grid[:, 2]
-
-
-def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float):
-    """Voxel-grid downsampling that keeps the index.
-
-    Returns point_to_down (N,) int32, down_points (Q, 3) float32 centroids, down_colors (Q, 3)
-    uint8 mean colours, down_counts (Q,) int32.
-    """
-    _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
-    inverse = inverse.astype(np.int32)
-    down = _cell_means(points, inverse, counts).astype(np.float32)
-    down_colors = np.clip(np.round(_cell_means(colors, inverse, counts)), 0, 255).astype(np.uint8)
-    return inverse, down, down_colors, counts.astype(np.int32)
-
-
-def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
-    """(M, 3) float64 centroids of the occupied ``voxel`` cells of ``points`` (sorted by cell)."""
-    points = np.asarray(points, np.float64).reshape(-1, 3)
-    if len(points) == 0:
-        return points
-    _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
-    return _cell_means(points, inverse.ravel(), counts)
-
-
-def _cell_means(values: np.ndarray, inverse: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """(Q, 3) float64 mean of ``values`` (N, 3) per cell ``inverse`` (N,)."""
-    q = counts.size
-    sums = np.stack([np.bincount(inverse, weights=values[:, i], minlength=q) for i in range(3)], axis=1)
-    return sums / counts[:, None]
+    d = depth.astype(np.float32)
+    cam = np.empty((len(d), 3), np.float32)
+    cam[:, 0] = (u + 0.5 - K[0, 2]) / K[0, 0] * d
+    cam[:, 1] = (v + 0.5 - K[1, 2]) / K[1, 1] * d
+    cam[:, 2] = d
+    rotation = np.ascontiguousarray(T[:3, :3].T, np.float32)
+    out = np.empty_like(cam)
+    for start in range(0, len(d), _MATMUL_ROWS):
+        np.matmul(cam[start : start + _MATMUL_ROWS], rotation, out=out[start : start + _MATMUL_ROWS])
+    out += T[:3, 3].astype(np.float32)
+    return out

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from prose.stages.geometry import voxel_keys
+from prose.stages.voxels import voxel_keys
 
 #: The descriptor registration uses (reported as the result's ``backends.descriptor``).
 DESCRIPTOR = "fpfh"

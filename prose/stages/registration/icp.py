@@ -13,9 +13,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from prose.config import RegistrationConfig
-from prose.stages.geometry import voxel_centroids
 from prose.stages.registration.result import Hypothesis
 from prose.stages.registration.scoring import VoteScorer, subsample
+from prose.stages.voxels import voxel_centroids
 from prose.transforms import axis_rotation, is_proper_rigid, transform_points
 
 #: Neighbours of a reference point whose covariance gives its normal (Open3D's usual 30).

@@ -19,11 +19,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from prose.config import RegistrationConfig
-from prose.stages.geometry import voxel_centroids
 from prose.stages.registration.ransac import kabsch
 from prose.stages.registration.result import Registration
 from prose.stages.registration.scoring import VoteScorer, inlier_ratio, node_centroids, subsample
 from prose.stages.scene_graph import SceneGraph
+from prose.stages.voxels import voxel_centroids
 from prose.transforms import similarity_scale, transform_points
 
 #: Half-width, in log scale, of the window whose most populated position is the scale estimate

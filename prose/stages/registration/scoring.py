@@ -15,10 +15,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from prose.config import RegistrationConfig
-from prose.stages.geometry import voxel_centroids
 from prose.stages.registration.phases import PhaseClock
 from prose.stages.registration.result import Hypothesis
 from prose.stages.scene_graph import SceneGraph
+from prose.stages.voxels import voxel_centroids
 from prose.transforms import as_points, transform_points
 
 

@@ -1,0 +1,103 @@
+"""Voxel grids of point clouds: cell keys, the voxel of every point, and means per voxel.
+
+Every grid here is the fixed grid ``floor(x / voxel)``: keys do not depend on which points are
+passed, so subsets of one cloud share voxels. Voxels always come out sorted by key (x, then y,
+then z), the order ``np.unique`` of the keys gives, and sums run over the points in their
+order, so :func:`voxel_index` returns exactly what ``np.unique`` would, several times faster.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_OFFSET = 1 << 20  # keys hold x, y, z as 21-bit fields: +-2^20 voxels around the origin
+_PACK_BITS = 62  # a point's cell in the bounding box and its index share one int64 sort key
+_BLOCK = 1 << 18  # points per block of key computation (its temporaries stay in cache)
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,) int64 key of each point's voxel on the fixed grid ``floor(x / voxel)``."""
+    return _keys_of_cells(_cells(points, voxel), voxel)
+
+
+def _cells(points: np.ndarray, voxel: float) -> np.ndarray:
+    return np.floor(points / voxel).astype(np.int64)
+
+
+def _keys_of_cells(cells: np.ndarray, voxel: float) -> np.ndarray:
+    grid = cells + _OFFSET
+    if len(grid) and (grid.min() < 0 or grid.max() >= 1 << 21):
+        raise ValueError(f"points lie beyond ±{_OFFSET * voxel:.0f} m of the origin at voxel {voxel} m")
+    return (grid[:, 0] << 42) | (grid[:, 1] << 21) | grid[:, 2]
+
+
+def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float):
+    """Voxel-grid downsampling that keeps the index.
+
+    Returns point_to_down (N,) int32, down_points (Q, 3) float32 centroids, down_colors (Q, 3)
+    uint8 mean colours, down_counts (Q,) int32.
+    """
+    inverse, counts = voxel_index(points, voxel)
+    down = cell_means(points, inverse, counts).astype(np.float32)
+    down_colors = np.clip(np.round(cell_means(colors, inverse, counts)), 0, 255).astype(np.uint8)
+    return inverse, down, down_colors, counts.astype(np.int32)
+
+
+def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(M, 3) float64 centroids of the occupied ``voxel`` cells of ``points`` (sorted by cell)."""
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return points
+    inverse, counts = voxel_index(points, voxel)
+    return cell_means(points, inverse, counts)
+
+
+def cell_means(values: np.ndarray, inverse: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(Q, 3) float64 mean of ``values`` (N, 3) per cell ``inverse`` (N,)."""
+    q = counts.size
+    sums = np.stack([np.bincount(inverse, weights=values[:, i], minlength=q) for i in range(3)], axis=1)
+    return sums / counts[:, None]
+
+
+def voxel_index(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """inverse (N,) int32 voxel of each point, counts (Q,) int64 points per voxel: exactly
+    ``np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)[1:]``.
+
+    Why not that: its index sort (argsort) of millions of keys runs out of cache. Here each
+    point's cell within the cloud's bounding box and its index are packed into one int64, so a
+    value sort (several times faster) gives the same order; keys are built in blocks so no
+    (N, 3) integer copy is made. A box too large to pack falls back to ``np.unique``.
+    """
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int64)
+    lo, hi = _cell_bounds(points, voxel)
+    shape = hi - lo + 1
+    index_bits = max(int(n - 1).bit_length(), 1)
+    if int(np.prod(shape, dtype=np.float64) - 1).bit_length() + index_bits > _PACK_BITS:
+        _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
+        return inverse.astype(np.int32).ravel(), counts
+    packed = np.empty(n, np.int64)
+    for start in range(0, n, _BLOCK):
+        cells = _cells(points[start : start + _BLOCK], voxel) - lo
+        linear = (cells[:, 0] * shape[1] + cells[:, 1]) * shape[2] + cells[:, 2]
+        packed[start : start + len(cells)] = (linear << index_bits) | np.arange(start, start + len(cells))
+    packed.sort()
+    order = packed & ((1 << index_bits) - 1)
+    packed >>= index_bits  # now the sorted cells
+    first = np.empty(n, bool)
+    first[0] = True
+    np.not_equal(packed[1:], packed[:-1], out=first[1:])
+    inverse = np.empty(n, np.int32)
+    inverse[order] = np.cumsum(first, dtype=np.int32) - 1
+    return inverse, np.diff(np.append(np.flatnonzero(first), n))
+
+
+def _cell_bounds(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lowest and highest cell (3,) int64 of ``points``; refuses cells beyond the key range.
+    floor(x / voxel) is monotone in x, so the extreme cells are those of the extreme coordinates."""
+    lo = _cells(np.array([[points[:, i].min() for i in range(3)]], points.dtype), voxel)[0]
+    hi = _cells(np.array([[points[:, i].max() for i in range(3)]], points.dtype), voxel)[0]
+    if lo.min() < -_OFFSET or hi.max() >= _OFFSET:
+        raise ValueError(f"points lie beyond ±{_OFFSET * voxel:.0f} m of the origin at voxel {voxel} m")
+    return lo, hi
