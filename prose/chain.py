@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+from prose.blas import single_threaded
 from prose.config import ConfigError, PipelineConfig
 from prose.io.artifacts import ArtifactCache
 from prose.io.capture import Capture, load_capture, probe_capture
@@ -106,6 +107,7 @@ def run_decode(i: StageInputs) -> Capture:
     return capture
 
 
+@single_threaded
 def run_geometry(i: StageInputs) -> Geometry:
     geo = geometry.run(i.conf.geometry, i.get("decode"))
     i.info.update(n_points=int(len(geo.down_points)))
@@ -122,6 +124,7 @@ def run_listing(i: StageInputs) -> Listing:
     return listed
 
 
+@single_threaded
 def run_segmentation(i: StageInputs) -> Segmentation:
     names = i.get("listing").names if listing_enabled(i.conf) else None
     seg = segmentation.run(i.conf.segmentation, i.get("decode"), i.get("geometry"), names=names)
@@ -129,6 +132,7 @@ def run_segmentation(i: StageInputs) -> Segmentation:
     return seg
 
 
+@single_threaded
 def run_fusion(i: StageInputs) -> Fusion:
     fused = fusion.run(i.conf.fusion, i.get("geometry"), i.get("segmentation"))
     i.info.update(n_nodes=len(fused.graph.nodes))
@@ -149,6 +153,7 @@ def run_correspondence(i: StageInputs) -> Correspondences:
     return corr
 
 
+@single_threaded
 def run_registration(i: StageInputs) -> Registration:
     geos = [i.get("geometry", r) for r in ROLES]
     reg = registration.register(
