@@ -107,9 +107,7 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
         )
     pix = geometry.pixel_to_down()
     # Segmenter ids can be anything (ADT's are 64-bit); work on dense ids 0..n_raw-1.
-    flat = segmentation.label_maps.reshape(-1)
-    raw_ids = np.unique(flat[flat >= 0])
-    raw = np.where(flat >= 0, np.searchsorted(raw_ids, flat), -1)
+    raw_ids, raw = dense_ids(segmentation.label_maps.reshape(-1))
     n_raw = len(raw_ids)
     point, label, weight = lift_observations(pix, raw, n_raw)
     vox = np.unique(voxel_keys(geometry.down_points[point], conf.vote_voxel_m), return_inverse=True)[1]
@@ -148,6 +146,21 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
         "observations": int(point.size),
     }
     return Fusion(graph, label_maps, provenance, stats)
+
+
+def dense_ids(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct ids >= 0 of ``flat`` (sorted), and ``flat`` renumbered to 0..n-1 (-1 stays).
+
+    Small non-negative ids (every CPU backend's) are counted and renumbered with a table, one
+    pass each; others (ADT's 64-bit ids) by a sort and a binary search, with the same result."""
+    if flat.size and -1 <= int(flat.min()) and int(flat.max()) < 1 << 24:
+        present = np.bincount(flat + 1)[1:] > 0
+        raw_ids = np.flatnonzero(present).astype(flat.dtype)
+        table = np.full(present.size + 1, -1, np.int64)
+        table[raw_ids + 1] = np.arange(raw_ids.size)
+        return raw_ids, table[flat + 1]
+    raw_ids = np.unique(flat[flat >= 0])
+    return raw_ids, np.where(flat >= 0, np.searchsorted(raw_ids, flat), -1)
 
 
 def lift_observations(pixel_point: np.ndarray, pixel_label: np.ndarray, n_raw: int):
@@ -218,10 +231,17 @@ def near_duplicates(
     for a, b in zip(inter.row[cand], inter.col[cand]):
         ta, pa = _instance_tree(trees, int(a), label, point, down_points)
         tb, pb = _instance_tree(trees, int(b), label, point, down_points)
-        chamfer = min(tb.query(pa)[0].mean(), ta.query(pb)[0].mean())
-        if chamfer <= conf.chamfer_m:
+        if _chamfer_within(ta, pa, tb, pb, conf.chamfer_m):
             pairs.append((int(a), int(b)))
     return pairs
+
+
+def _chamfer_within(ta: cKDTree, pa: np.ndarray, tb: cKDTree, pb: np.ndarray, limit: float) -> bool:
+    """min(mean NN distance a->b, b->a) <= limit. The direction with fewer query points goes
+    first, and the other is computed only when the first is above the limit: the answer of
+    computing both, at a fraction of the queries when instances are near-duplicates."""
+    first, second = ((tb, pa), (ta, pb)) if len(pa) <= len(pb) else ((ta, pb), (tb, pa))
+    return bool(first[0].query(first[1])[0].mean() <= limit or second[0].query(second[1])[0].mean() <= limit)
 
 
 def _instance_tree(cache: dict, lab: int, label: np.ndarray, point: np.ndarray, down_points: np.ndarray):

@@ -82,10 +82,7 @@ class Geometry:
 
     def pixel_to_down(self) -> np.ndarray:
         """(F * H * W,) int32 downsampled point of each pixel, -1 where none."""
-        out = np.full(self.pixel_to_point.shape, -1, np.int32)
-        valid = self.pixel_to_point >= 0
-        out[valid] = self.point_to_down[self.pixel_to_point[valid]]
-        return out
+        return np.append(self.point_to_down, np.int32(-1))[self.pixel_to_point]  # -1 reads the -1 appended
 
     def save(self, directory: str | Path) -> None:
         directory = Path(directory)

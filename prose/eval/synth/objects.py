@@ -7,9 +7,12 @@ import colorsys
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 _PLAIN, _STRIPES, _CHECKER, _NOISE, _WOOD = range(5)
 
@@ -49,25 +52,33 @@ def _part(mesh: o3d.geometry.TriangleMesh, material: _Material, offset=(0.0, 0.0
     return _Part(vertices, np.asarray(mesh.triangles, np.int32), material)
 
 
+def _triangle_mesh() -> type[o3d.geometry.TriangleMesh]:
+    """open3d's mesh class, imported on first use: importing open3d takes seconds (its visualisation
+    stack), and every ``prose`` command imports this module while only rendering needs it."""
+    import open3d as o3d
+
+    return o3d.geometry.TriangleMesh
+
+
 def _box(size, centre, material: _Material) -> _Part:
     """Axis-aligned box of full side lengths ``size`` centred on ``centre``."""
     size = np.asarray(size, float)
-    return _part(o3d.geometry.TriangleMesh.create_box(*size), material, np.asarray(centre) - size / 2)
+    return _part(_triangle_mesh().create_box(*size), material, np.asarray(centre) - size / 2)
 
 
 def _cylinder(radius: float, height: float, base, material: _Material) -> _Part:
     """Vertical cylinder standing on ``base`` (create_cylinder is centred, hence the shift)."""
-    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius, height, resolution=24)
+    mesh = _triangle_mesh().create_cylinder(radius, height, resolution=24)
     return _part(mesh, material, np.asarray(base) + (0.0, 0.0, height / 2))
 
 
 def _sphere(radius: float, centre, material: _Material, squash: float = 1.0) -> _Part:
-    mesh = o3d.geometry.TriangleMesh.create_sphere(radius, resolution=12)
+    mesh = _triangle_mesh().create_sphere(radius, resolution=12)
     return _part(mesh, material, centre, (1.0, 1.0, squash))
 
 
 def _cone(radius: float, height: float, base, material: _Material) -> _Part:
-    return _part(o3d.geometry.TriangleMesh.create_cone(radius, height, resolution=24), material, base)
+    return _part(_triangle_mesh().create_cone(radius, height, resolution=24), material, base)
 
 
 @dataclass(eq=False)  # identity, not field-wise (fields hold arrays)

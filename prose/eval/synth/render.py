@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-import open3d as o3d
 
 from prose.eval.synth.config import SynthConfig
 from prose.eval.synth.objects import _CHECKER, _NOISE, _STRIPES, _WOOD, _Object, _Part, _pose_matrix
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 # Two fixed directions for the procedural noise texture (any non-degenerate pair works).
 _NOISE_DIRS = np.array([[0.8, 0.5, 0.33], [-0.3, 0.7, -0.65]], np.float32)
@@ -42,6 +44,8 @@ class _Scene:
 
 
 def _build_scene(structure: list[_Part], objects: list[_Object]) -> _Scene:
+    import open3d as o3d  # on first use: seconds to import, and only rendering needs it
+
     raycaster = o3d.t.geometry.RaycastingScene()
     rows = []
     for oid, pose, parts in [(0, (0.0, 0.0, 0.0, 0.0), structure)] + [(o.id, o.pose, o.parts) for o in objects]:
@@ -102,6 +106,8 @@ def _cast(scene: _Scene, c2w: np.ndarray, dirs_cam: np.ndarray) -> _Hits:
     rays[..., 3:] = np.matmul(dirs_cam[None], c2w[:, :3, :3].transpose(0, 2, 1).astype(np.float32))
     rays = rays.reshape(-1, 6)
     # open3d's generated stubs drop the defaults of Tensor's dtype and device arguments
+    import open3d as o3d  # imported by _build_scene already
+
     out = scene.raycaster.cast_rays(o3d.core.Tensor(rays))  # type: ignore[call-overload]
     t = out["t_hit"].numpy()
     depth = np.where(np.isfinite(t), t, np.float32(0))
