@@ -162,7 +162,7 @@ def run_registration(i: StageInputs) -> Registration:
         geos[0].down_points,
         geos[1].down_points,
         i.get("correspondence").candidate_pairs,
-        i.conf.registration,
+        registration.noise_scaled(i.conf.registration, max(g.noise_scale for g in geos)),
         metric=(geos[0].metric, geos[1].metric),
     )
     i.info.update(valid=bool(reg.valid), method=reg.method)
@@ -336,6 +336,7 @@ class PairResult:
     registration: Registration
     timings: dict
     document: dict
+    cpu_timings: dict = field(default_factory=dict)  # CPU seconds (user + system, all threads), as timings
 
 
 class LocalRun:
@@ -352,6 +353,7 @@ class LocalRun:
         self.conf, self.keys, self.uploads, self.cache = conf, keys, uploads, cache
         self.outputs: dict[tuple[str, str | None], Any] = {}
         self.timings: dict = {}
+        self.cpu_timings: dict = {}  # the same keys as timings, in process CPU seconds
         self.cached: list[tuple[str, str | None]] = []
 
     def load(self, stage: str, role: str | None) -> Any:
@@ -359,7 +361,7 @@ class LocalRun:
 
     def run(self, stage: Stage, role: str | None, kind: Kind = "registration") -> Any:
         key = self.keys["pair" if role is None else role].get(stage.name)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         if self.cache is not None and key is not None and stage.output is not None and self.cache.has(stage.name, key):
             out = stage.output.load(self.cache.path(stage.name, key))
             self.cached.append((stage.name, role))
@@ -370,11 +372,14 @@ class LocalRun:
                 with self.cache.publish(stage.name, key) as staging:
                     out.save(staging)
         self.outputs[(stage.name, role)] = out
-        seconds = round(time.perf_counter() - start, 4)
-        if stage.scope == "capture":
-            self.timings.setdefault(role, {})[stage.name] = seconds
-        elif stage.name != "finalize":
-            self.timings[stage.name] = seconds
+        for table, seconds in (
+            (self.timings, time.perf_counter() - start),
+            (self.cpu_timings, time.process_time() - cpu_start),
+        ):
+            if stage.scope == "capture":
+                table.setdefault(role, {})[stage.name] = round(seconds, 4)
+            elif stage.name != "finalize":
+                table[stage.name] = round(seconds, 4)
         return out
 
 
@@ -392,7 +397,7 @@ def register_pair(
     """Register ``source`` onto ``reference`` in this process. With ``artifacts``, every stage's
     output is kept in ``<artifacts>/<stage>/<key>/`` (and reused from there by a later run on the
     same inputs and configuration), and the result's files are written into ``artifacts``."""
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     uploads = {"reference": Path(reference), "source": Path(source)}
     check(conf, uploads)
     keys = plan_keys(conf, {role: upload_digest(p) for role, p in uploads.items()})
@@ -402,13 +407,16 @@ def register_pair(
     for stage, role in parsing:
         local.run(stage, role)
     local.timings["total"] = round(time.perf_counter() - start, 4)
+    local.cpu_timings["total"] = round(time.process_time() - cpu_start, 4)
     result: Result = local.run(finalize, None)
     if out is not None:
         result.save(out)
     ref, src = (
         ParsedCapture(local.load("decode", r), local.load("geometry", r), local.load("fusion", r)) for r in ROLES
     )
-    return PairResult(ref, src, result.correspondences, result.registration, local.timings, result.document)
+    return PairResult(
+        ref, src, result.correspondences, result.registration, local.timings, result.document, local.cpu_timings
+    )
 
 
 def parse_capture(conf: PipelineConfig, capture: Capture, role: str = "reference") -> ParsedCapture:

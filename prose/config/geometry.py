@@ -106,4 +106,23 @@ class GeometryConfig(ConfigModel):
         0.03, gt=0, description="Inlier distance of the support-plane search used to estimate gravity."
     )
     min_confidence: float = Field(0.0, ge=0, description="Model backends: drop points whose confidence is below this.")
+    noise_adaptive: bool = Field(
+        True,
+        description="rgbd: measure the capture's depth noise k (sigma = k d^2, prose.stages.depth_noise) and scale "
+        "the metre thresholds of plane fitting, segmentation and registration by k / noise_reference_k when k is "
+        "above noise_tolerance x noise_reference_k. Project choice (method.md has no noise model): noise-x4 "
+        "failed with a wrong valid result at fixed thresholds (README, Noisy depth).",
+    )
+    noise_reference_k: float = Field(
+        0.0025,
+        gt=0,
+        description="The depth noise the metre thresholds' defaults were measured at (the benchmark's default "
+        "rendering, sigma = 0.0025 d^2).",
+    )
+    noise_tolerance: float = Field(
+        1.5,
+        ge=1,
+        description="Below this multiple of noise_reference_k the thresholds stay exactly the defaults (the estimate "
+        "on default-noise captures scatters around the reference).",
+    )
     model: GeometryModelConfig = GeometryModelConfig()

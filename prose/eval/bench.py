@@ -134,6 +134,12 @@ def _peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _process_cpu() -> float:
+    """User + system CPU seconds of this process so far (a fresh process per step: imports included)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return round(r.ru_utime + r.ru_stime, 3)
+
+
 def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dict:
     """Render a synthetic pair (ADT pairs exist already), load both captures and compute their
     geometry once; the downsampled clouds go to ``DIR/clouds.npz`` for the baselines."""
@@ -183,6 +189,9 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
     t = doc["timings_s"]
     stages = {s: round(sum(t[r].get(s, 0.0) for r in ROLES), 3) for s in CAPTURE_STAGES}
     stages.update(correspondence=t["correspondence"], registration=t["registration"])
+    c = result.cpu_timings
+    cpu = {s: round(sum(c[r].get(s, 0.0) for r in ROLES), 3) for s in CAPTURE_STAGES}
+    cpu.update(correspondence=c["correspondence"], registration=c["registration"])
     return {
         **_errors(err),
         "reason": doc["reason"],
@@ -190,6 +199,9 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
         "nodes": [len(doc["scene_graphs"][r]["nodes"]) for r in ROLES],
         "timings_s": stages,
         "total_s": t["total"],
+        "cpu_s": cpu,
+        "total_cpu_s": c["total"],
+        "process_cpu_s": _process_cpu(),
         "peak_rss_mb": _peak_mb(),
         "correspondence": correspondence_counts(predicted, gt).to_json(),
         "correspondence_selected": correspondence_counts(selected, gt).to_json(),
@@ -368,6 +380,11 @@ def summarize_method(records: list[dict], method: str) -> dict:
     stages = list(dict.fromkeys(k for x in rows for k in x["timings_s"]))  # first-seen order: the stage order
     out["stage_s"] = {k: _nanmean([x["timings_s"].get(k, np.nan) for x in rows]) for k in stages}
     out["total_s"] = _nanmean([x["total_s"] for x in rows])
+    cpu_rows = [x for x in rows if "cpu_s" in x]
+    if cpu_rows:
+        out["stage_cpu_s"] = {k: _nanmean([x["cpu_s"].get(k, np.nan) for x in cpu_rows]) for k in stages}
+        out["total_cpu_s"] = _nanmean([x["total_cpu_s"] for x in cpu_rows])
+        out["process_cpu_s"] = _nanmean([x["process_cpu_s"] for x in cpu_rows])
     out["peak_rss_mb"] = (
         float(np.nanmax([x["peak_rss_mb"] for x in rows]))
         if rows and not all(np.isnan(x["peak_rss_mb"]) for x in rows)

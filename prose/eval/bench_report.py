@@ -29,6 +29,19 @@ def _cm(v: float | None) -> str:
     return _num(None if v is None else v * 100, ".1f")
 
 
+def _cpu_lines(summary_all: dict) -> list[str]:
+    """CPU seconds per stage: on a shared machine wall time follows the load, CPU time much less."""
+    out = ["", "### Mean CPU seconds per stage (user + system; PROSE; process: the whole step, imports included)", ""]
+    for m, s in summary_all.items():
+        if "stage_cpu_s" in s:
+            out.append(
+                f"- {m}: "
+                + ", ".join(f"{k} {_num(v)}" for k, v in s["stage_cpu_s"].items())
+                + f"; stages {_num(s['total_cpu_s'])}; process {_num(s['process_cpu_s'])}"
+            )
+    return out
+
+
 def format_report(report: dict) -> str:
     """Markdown: registration per level and method, correspondence for PROSE, stage times, and
     the pairs PROSE failed while a baseline succeeded."""
@@ -74,6 +87,7 @@ def format_report(report: dict) -> str:
         out.append(
             f"- {m}: " + ", ".join(f"{k} {_num(v)}" for k, v in s["stage_s"].items()) + f"; total {_num(s['total_s'])}"
         )
+    out += _cpu_lines(report["summary_all"])
     out += ["", "### Pairs PROSE did not register while a baseline did", ""]
     out += [
         f"- {e['pair']} ({e['method']}): "

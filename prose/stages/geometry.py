@@ -24,6 +24,7 @@ from prose.io.capture import Capture, CaptureError
 from prose.models import geometry_backends
 from prose.models.base import Prediction
 from prose.models.reconstruction import camera_height_scale, predict_capture
+from prose.stages import depth_noise
 from prose.stages.voxels import voxel_downsample
 
 SCHEMA_VERSION = 1
@@ -73,6 +74,12 @@ class Geometry:
     info: dict = field(default_factory=dict)  # model backends: windows, alignments, scale prior; rgbd: capture_scale
 
     _SCALARS = ("floor_height", "image_size", "n_frames", "down_voxel", "up_source", "metric", "backend", "info")
+
+    @property
+    def noise_scale(self) -> float:
+        """Factor on the metre thresholds for this capture's depth noise (:mod:`prose.stages.depth_noise`):
+        1 unless the rgbd backend measured noise well above the defaults' (``info["depth_noise"]``)."""
+        return float(self.info.get("depth_noise", {}).get("scale", 1.0))
 
     @property
     def capture_scale(self) -> float:
@@ -145,6 +152,10 @@ def _run_rgbd(conf: GeometryConfig, capture: Capture) -> Geometry:
     )
     if prior is not None:
         geo.info = {"scale_prior": prior, "capture_scale": float(prior["factor"])}
+    if conf.noise_adaptive:
+        noise = depth_noise.measure(depths, conf.min_depth_m, conf.max_depth_m)
+        noise["scale"] = depth_noise.noise_scale(noise["k"], conf.noise_reference_k, conf.noise_tolerance)
+        geo.info["depth_noise"] = noise
     return geo
 
 
@@ -254,8 +265,7 @@ def from_depth(
         s = slice(int(ends[f] - sizes[f]), int(ends[f]))
         pixel[s] = idx
         pixel_to_point[f * height * width + idx.astype(np.int64)] = np.arange(s.start, s.stop, dtype=np.int32)
-        u, v = idx % width, idx // width
-        points[s] = _frame_points(depths[f].reshape(-1)[idx], u, v, intrinsics[f], cam_to_world[f])
+        points[s] = _frame_points(depths[f].reshape(-1)[idx], idx % width, idx // width, intrinsics[f], cam_to_world[f])
         colors[s] = capture.images[f].reshape(-1, 3)[idx]
         if confidence is not None:
             conf_values[s] = confidence[f].reshape(-1)[idx]

@@ -112,6 +112,14 @@ def _no_masks(path: str) -> CaptureError:
 def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     """Class-agnostic segmentation of the downsampled cloud, projected to per-frame label maps."""
     pts = geometry.down_points
+    noise = geometry.noise_scale
+    if noise != 1.0:  # noisy depth: planes are slabs noise x as thick (prose.stages.depth_noise)
+        conf = conf.model_copy(
+            update={
+                "plane_distance_m": conf.plane_distance_m * noise,
+                "boundary_tolerance_m": conf.boundary_tolerance_m * noise,
+            }
+        )
     structural, planes = structural_mask(pts, geometry.down_voxel, conf)
     labels = np.full(len(pts), -1, np.int32)
     keep = np.flatnonzero(~structural)
@@ -129,7 +137,13 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     maps = np.append(labels, np.int32(-1))[pix].reshape(n_frames, height, width)  # pix -1 reads the -1 appended
     colors = mean_colors(labels, geometry.down_colors, order.size)
     names = {i: f"{color_name(colors[i])} object" for i in range(order.size)}
-    info = {"planes": planes, "structural_points": int(structural.sum()), "instances": int(order.size)}
+    info = {
+        "planes": planes,
+        "structural_points": int(structural.sum()),
+        "instances": int(order.size),
+        "noise_scale": noise,
+        "plane_distance_m": conf.plane_distance_m,
+    }
     return Segmentation(maps.astype(np.int32, copy=False), names, {i: 1.0 for i in names}, "geometric", info)
 
 

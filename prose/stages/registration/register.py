@@ -46,6 +46,21 @@ from prose.stages.registration.scoring import Support, VoteScorer, supporting_pa
 from prose.stages.scene_graph import SceneGraph
 from prose.transforms import as_points, is_proper_rigid
 
+#: The metre thresholds that the captures' depth noise scales (prose.stages.depth_noise): inlier
+#: distances of RANSAC, of the vote and of ICP. Voxels, caps and the support distance stay.
+NOISE_SCALED = ("inlier_threshold_m", "score_distance_m", "icp_coarse_distances_m", "icp_distances_m")
+
+
+def noise_scaled(conf: RegistrationConfig, scale: float) -> RegistrationConfig:
+    """``conf`` with the :data:`NOISE_SCALED` distances multiplied by ``scale`` (``conf`` itself at 1)."""
+    if scale == 1.0:
+        return conf
+    update = {}
+    for name in NOISE_SCALED:
+        value = getattr(conf, name)
+        update[name] = tuple(v * scale for v in value) if isinstance(value, tuple) else value * scale
+    return conf.model_copy(update=update)
+
 
 def register(
     reference: SceneGraph,
