@@ -1,4 +1,4 @@
-"""Command line: ``prose register | demo | synth | bench | bench-correspondence | bench-registration |
+"""Command line: ``prose register | demo | synth | bench | bench-correspondence | bench-registration | bench-scale |
 import-adt | submit``, and ``serve | worker`` from the ``prose.commands`` entry points of the service
 and the workers.
 
@@ -27,6 +27,7 @@ from prose.client import Client, ServiceError
 from prose.config import PRESETS, ConfigError, json_object, load_config
 from prose.eval import bench, bench_correspondence
 from prose.eval.bench_registration import add_parser as add_bench_registration
+from prose.eval.bench_scale import add_parser as add_bench_scale
 from prose.eval.metrics import pair_error
 from prose.eval.synth import main_synth, render_pair
 from prose.io.adt import main_import_adt
@@ -208,6 +209,7 @@ def _add_bench_commands(sub) -> None:
     _add_config_args(p)
     p.set_defaults(func=bench_correspondence.run_bench)
     _add_config_args(add_bench_registration(sub))
+    _add_config_args(add_bench_scale(sub))
 
 
 def build_parser() -> argparse.ArgumentParser:
