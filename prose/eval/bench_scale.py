@@ -71,11 +71,13 @@ def register_measured(pair_dir: str, config_path: str | None, preset: str | None
     check(conf, uploads)
     local = LocalRun(conf, plan_keys(conf, {r: upload_digest(p) for r, p in uploads.items()}), uploads)
     rows = []
-    with peak_rss(whole := {}):
+    whole: dict[str, float] = {}
+    with peak_rss(whole):
         for stage, role in steps(conf, "registration"):
             if stage.name == "finalize":  # the result document records the chain's total, as register_pair does
                 local.timings["total"] = round(time.perf_counter() - t0, 4)
-            w, c, mem = time.perf_counter(), time.process_time(), {}
+            w, c = time.perf_counter(), time.process_time()
+            mem: dict[str, float] = {}
             with peak_rss(mem):
                 out = local.run(stage, role)
             rows.append(

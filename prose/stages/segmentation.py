@@ -113,14 +113,7 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     """Class-agnostic segmentation of the downsampled cloud, projected to per-frame label maps."""
     pts = geometry.down_points
     noise = geometry.noise_scale
-    if noise != 1.0:  # noisy depth: planes are slabs noise x as thick (prose.stages.depth_noise)
-        conf = conf.model_copy(
-            update={
-                "plane_distance_m": conf.plane_distance_m * noise,
-                "boundary_tolerance_m": conf.boundary_tolerance_m * noise,
-            }
-        )
-    structural, planes = structural_mask(pts, geometry.down_voxel, conf)
+    structural, planes = structural_mask(pts, geometry.down_voxel, conf, noise)
     labels = np.full(len(pts), -1, np.int32)
     keep = np.flatnonzero(~structural)
     comp = connected_components(pts[keep], conf.cluster_voxel_m, conf.min_cell_points)
@@ -142,12 +135,13 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
         "structural_points": int(structural.sum()),
         "instances": int(order.size),
         "noise_scale": noise,
-        "plane_distance_m": conf.plane_distance_m,
     }
     return Segmentation(maps.astype(np.int32, copy=False), names, {i: 1.0 for i in names}, "geometric", info)
 
 
-def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) -> tuple[np.ndarray, list[dict]]:
+def structural_mask(
+    points: np.ndarray, voxel: float, conf: SegmentationConfig, noise: float = 1.0
+) -> tuple[np.ndarray, list[dict]]:
     """Points of the room's boundary (floor, walls, ceiling): (Q,) bool, and each plane found.
 
     Planes come out of a sequential RANSAC, largest first. A plane is structure when it is large
@@ -155,7 +149,15 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
     Structure is then everything behind it or less than ``boundary_tolerance_m`` in front of it.
     A table top, a shelf side or a wardrobe front has the room on both sides and stays an object
     (it still leaves the search pool, so smaller planes can be found).
+
+    ``noise`` (:attr:`Geometry.noise_scale`, 1 at the defaults' depth noise) widens what noise
+    widens: the plane's inlier slab and how far behind a wall noisy points scatter (the "beyond"
+    test). The structure band in front of a boundary is not scaled: at 4x noise it would reach
+    40 cm and take everything standing on the floor; it only never falls below the inlier slab.
     """
+    distance = conf.plane_distance_m * noise
+    beyond_tolerance = conf.boundary_tolerance_m * noise
+    band = max(conf.boundary_tolerance_m, distance) if noise != 1.0 else conf.boundary_tolerance_m
     rng = np.random.default_rng(conf.seed)
     structural = np.zeros(len(points), bool)
     pool = np.arange(len(points))
@@ -165,13 +167,13 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
         if pool.size < min_inliers:
             break
         candidates = points[pool]
-        normal, offset = fit_plane_ransac(candidates, conf.plane_distance_m, conf.plane_iterations, rng)
-        in_plane = np.abs(candidates @ normal - offset) <= conf.plane_distance_m
+        normal, offset = fit_plane_ransac(candidates, distance, conf.plane_iterations, rng)
+        in_plane = np.abs(candidates @ normal - offset) <= distance
         inl = pool[in_plane]
         if inl.size < min_inliers:
             break
         side = points @ normal - offset
-        below, above = (side < -conf.boundary_tolerance_m).mean(), (side > conf.boundary_tolerance_m).mean()
+        below, above = (side < -beyond_tolerance).mean(), (side > beyond_tolerance).mean()
         behind = min(below, above)
         kind = "boundary" if behind <= conf.boundary_outlier_frac else "object"
         planes.append(
@@ -187,7 +189,7 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
             # Everything beyond the plane and within the band in front of it is structure: noisy
             # far-range depth turns a wall into a slab several centimetres thick.
             inward = side if below <= above else -side
-            structural |= inward <= conf.boundary_tolerance_m
+            structural |= inward <= band
         pool = pool[~in_plane]  # pool stays sorted, as setdiff1d would leave it
     return structural, planes
 
