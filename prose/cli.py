@@ -1,6 +1,6 @@
 """Command line: ``prose register | demo | synth | bench | bench-correspondence | bench-registration |
-import-adt | tiny-models | submit``, and ``serve | worker`` from the ``prose.commands`` entry points of the service
-and the workers.
+bench-scale | import-adt | tiny-models | submit``, and ``serve | worker`` from the ``prose.commands`` entry points of
+the service and the workers.
 
 Exit codes: 0 success (a registration that ran but is not valid still exits 0 and says so in
 the result), 2 bad input or configuration (the message says which file and what is wrong),
@@ -28,6 +28,7 @@ from prose.client import Client, ServiceError
 from prose.config import PRESETS, ConfigError, json_object, load_config
 from prose.eval import bench, bench_correspondence, tiny_models
 from prose.eval.bench_registration import add_parser as add_bench_registration
+from prose.eval.bench_scale import add_parser as add_bench_scale
 from prose.eval.metrics import pair_error
 from prose.eval.synth import main_synth, render_pair
 from prose.io.adt import main_import_adt
@@ -225,6 +226,7 @@ def _add_bench_commands(sub) -> None:
     _add_config_args(p)
     p.set_defaults(func=bench_correspondence.run_bench)
     _add_config_args(add_bench_registration(sub))
+    _add_config_args(add_bench_scale(sub))
 
 
 def build_parser() -> argparse.ArgumentParser:

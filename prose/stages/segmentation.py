@@ -113,7 +113,8 @@ def _no_masks(path: str) -> CaptureError:
 def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     """Class-agnostic segmentation of the downsampled cloud, projected to per-frame label maps."""
     pts = geometry.down_points
-    structural, planes = structural_mask(pts, geometry.down_voxel, conf)
+    noise = geometry.noise_scale
+    structural, planes = structural_mask(pts, geometry.down_voxel, conf, noise)
     labels = np.full(len(pts), -1, np.int32)
     keep = np.flatnonzero(~structural)
     comp = connected_components(pts[keep], conf.cluster_voxel_m, conf.min_cell_points)
@@ -127,14 +128,21 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     labels[keep] = remap[comp]
     n_frames, (height, width) = geometry.n_frames, geometry.image_size
     pix = geometry.pixel_to_down()
-    maps = np.where(pix >= 0, labels[np.maximum(pix, 0)], -1).reshape(n_frames, height, width)
+    maps = np.append(labels, np.int32(-1))[pix].reshape(n_frames, height, width)  # pix -1 reads the -1 appended
     colors = mean_colors(labels, geometry.down_colors, order.size)
     names = {i: f"{color_name(colors[i])} object" for i in range(order.size)}
-    info = {"planes": planes, "structural_points": int(structural.sum()), "instances": int(order.size)}
-    return Segmentation(maps.astype(np.int32), names, {i: 1.0 for i in names}, "geometric", info)
+    info = {
+        "planes": planes,
+        "structural_points": int(structural.sum()),
+        "instances": int(order.size),
+        "noise_scale": noise,
+    }
+    return Segmentation(maps.astype(np.int32, copy=False), names, {i: 1.0 for i in names}, "geometric", info)
 
 
-def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) -> tuple[np.ndarray, list[dict]]:
+def structural_mask(
+    points: np.ndarray, voxel: float, conf: SegmentationConfig, noise: float = 1.0
+) -> tuple[np.ndarray, list[dict]]:
     """Points of the room's boundary (floor, walls, ceiling): (Q,) bool, and each plane found.
 
     Planes come out of a sequential RANSAC, largest first. A plane is structure when it is large
@@ -142,7 +150,15 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
     Structure is then everything behind it or less than ``boundary_tolerance_m`` in front of it.
     A table top, a shelf side or a wardrobe front has the room on both sides and stays an object
     (it still leaves the search pool, so smaller planes can be found).
+
+    ``noise`` (:attr:`Geometry.noise_scale`, 1 at the defaults' depth noise) widens what noise
+    widens: the plane's inlier slab and how far behind a wall noisy points scatter (the "beyond"
+    test). The structure band in front of a boundary is not scaled: at 4x noise it would reach
+    40 cm and take everything standing on the floor; it only never falls below the inlier slab.
     """
+    distance = conf.plane_distance_m * noise
+    beyond_tolerance = conf.boundary_tolerance_m * noise
+    band = max(conf.boundary_tolerance_m, distance) if noise != 1.0 else conf.boundary_tolerance_m
     rng = np.random.default_rng(conf.seed)
     structural = np.zeros(len(points), bool)
     pool = np.arange(len(points))
@@ -151,12 +167,14 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
     for _ in range(conf.max_planes):
         if pool.size < min_inliers:
             break
-        normal, offset = fit_plane_ransac(points[pool], conf.plane_distance_m, conf.plane_iterations, rng)
-        inl = pool[np.abs(points[pool] @ normal - offset) <= conf.plane_distance_m]
+        candidates = points[pool]
+        normal, offset = fit_plane_ransac(candidates, distance, conf.plane_iterations, rng)
+        in_plane = np.abs(candidates @ normal - offset) <= distance
+        inl = pool[in_plane]
         if inl.size < min_inliers:
             break
         side = points @ normal - offset
-        below, above = (side < -conf.boundary_tolerance_m).mean(), (side > conf.boundary_tolerance_m).mean()
+        below, above = (side < -beyond_tolerance).mean(), (side > beyond_tolerance).mean()
         behind = min(below, above)
         kind = "boundary" if behind <= conf.boundary_outlier_frac else "object"
         planes.append(
@@ -172,8 +190,8 @@ def structural_mask(points: np.ndarray, voxel: float, conf: SegmentationConfig) 
             # Everything beyond the plane and within the band in front of it is structure: noisy
             # far-range depth turns a wall into a slab several centimetres thick.
             inward = side if below <= above else -side
-            structural |= inward <= conf.boundary_tolerance_m
-        pool = np.setdiff1d(pool, inl, assume_unique=True)
+            structural |= inward <= band
+        pool = pool[~in_plane]  # pool stays sorted, as setdiff1d would leave it
     return structural, planes
 
 
@@ -191,11 +209,7 @@ def fit_plane_ransac(
     ok = norm > 1e-9
     normals, tri = normals[ok] / norm[ok, None], tri[ok]
     offsets = np.einsum("ij,ij->i", normals, tri[:, 0])
-    counts = np.zeros(len(normals), np.int64)
-    for start in range(0, len(normals), 64):  # chunks bound the (hypotheses x points) matrix
-        d = np.abs(sample @ normals[start : start + 64].T - offsets[start : start + 64])
-        counts[start : start + 64] = (d <= threshold).sum(axis=0)
-    best = int(np.argmax(counts))
+    best = int(np.argmax(_inlier_counts(normals, offsets, sample, threshold)))
     normal, offset = normals[best], offsets[best]
     inliers = points[np.abs(points @ normal - offset) <= threshold].astype(np.float64)
     if len(inliers) >= 3:
@@ -203,6 +217,28 @@ def fit_plane_ransac(
         normal = np.linalg.svd(inliers - centre, full_matrices=False)[2][-1]
         offset = float(normal @ centre)
     return normal, float(offset)
+
+
+def _inlier_counts(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray, threshold: float) -> np.ndarray:
+    """(H,) number of ``points`` within ``threshold`` of each plane (normals (H, 3), offsets (H,)).
+
+    Blocks of points bound the (hypotheses x points) matrix; the blocks run along the points so
+    the count is a contiguous row sum, and the buffers are reused (measured 1.5x faster than
+    blocks of hypotheses; the distances are the same products, so the counts are identical).
+    """
+    block = 2048
+    counts = np.zeros(len(normals), np.int64)
+    columns = np.ascontiguousarray(points.T, np.float64)
+    dist = np.empty((len(normals), block))
+    near = np.empty((len(normals), block), bool)
+    for start in range(0, columns.shape[1], block):
+        part = columns[:, start : start + block]
+        d = np.matmul(normals, part, out=dist[:, : part.shape[1]])
+        np.subtract(d, offsets[:, None], out=d)
+        np.abs(d, out=d)
+        hit = np.less_equal(d, threshold, out=near[:, : part.shape[1]])
+        counts += np.count_nonzero(hit, axis=1)
+    return counts
 
 
 def connected_components(points: np.ndarray, cell: float, min_cell_points: int = 1) -> np.ndarray:
