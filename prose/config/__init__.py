@@ -8,6 +8,7 @@ method.md). Import from ``prose.config``; the modules of the package import each
 
 from prose.config.base import ConfigError, ConfigModel, deep_merge, json_object, validate
 from prose.config.capture import CaptureConfig
+from prose.config.changes import ChangesConfig
 from prose.config.geometry import GeometryConfig, GeometryModelConfig
 from prose.config.matcher import MatcherConfig, SimulatorConfig
 from prose.config.pipeline import PRESETS, PipelineConfig, build_config, load_config, with_overrides
@@ -17,6 +18,7 @@ from prose.config.vlm import STRUCTURAL_CLASSES, ListingConfig, VLMConfig
 
 __all__ = [
     "CaptureConfig",
+    "ChangesConfig",
     "ConfigError",
     "ConfigModel",
     "FusionConfig",

@@ -21,6 +21,7 @@ from typing import Any
 
 from prose.config.base import ConfigError, ConfigModel, deep_merge, validate
 from prose.config.capture import CaptureConfig
+from prose.config.changes import ChangesConfig
 from prose.config.geometry import GeometryConfig
 from prose.config.matcher import MatcherConfig
 from prose.config.registration import RegistrationConfig
@@ -39,6 +40,7 @@ class PipelineConfig(ConfigModel):
     registration: RegistrationConfig = RegistrationConfig()
     vlm: VLMConfig = VLMConfig()
     listing: ListingConfig = ListingConfig()
+    changes: ChangesConfig = ChangesConfig()
 
 
 #: The foundation-model chain of method.md on a GPU worker with a VLM server: VGGT geometry

@@ -40,10 +40,15 @@ from prose.eval.bench_report import format_report, has_matplotlib, write_plots
 from prose.eval.metrics import (
     CorrespondenceCounts,
     PairError,
+    change_counts,
     correspondence_counts,
+    findable_changes,
     gt_node_pairs,
+    gt_object_points,
+    node_objects,
     pair_error,
     summarize,
+    summarize_changes,
     summarize_correspondence,
 )
 from prose.eval.synth import SynthConfig, render_pair
@@ -173,7 +178,8 @@ def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dic
 def run_prose(pair: dict, override: dict, config_path: str | None, preset: str | None) -> dict:
     """PROSE on one pair: errors, per-stage seconds, peak RSS, correspondence counts (every
     reported correspondence, and those supporting the returned transform)."""
-    result = register_pair(method_config(config_path, preset, override), pair["reference"], pair["source"])
+    conf = method_config(config_path, preset, override)
+    result = register_pair(conf, pair["reference"], pair["source"])
     doc = result.document
     T_gt = np.asarray(pair["T_ref_src"], float)
     err = pair_error(np.asarray(doc["transform"]["matrix"]), T_gt, doc["valid"], doc["transform"]["scale"])
@@ -183,7 +189,7 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
     t = doc["timings_s"]
     stages = {s: round(sum(t[r].get(s, 0.0) for r in ROLES), 3) for s in CAPTURE_STAGES}
     stages.update(correspondence=t["correspondence"], registration=t["registration"])
-    return {
+    out = {
         **_errors(err),
         "reason": doc["reason"],
         "registration_method": doc["registration"]["method"],
@@ -194,6 +200,22 @@ def run_prose(pair: dict, override: dict, config_path: str | None, preset: str |
         "correspondence": correspondence_counts(predicted, gt).to_json(),
         "correspondence_selected": correspondence_counts(selected, gt).to_json(),
     }
+    if "moved" in pair:  # a synthetic pair: its ground truth records the changes
+        out["changes"] = change_detection(result, T_gt, pair, conf.changes)
+    return out
+
+
+def change_detection(result, T_gt: np.ndarray, truth: dict, conf) -> dict:
+    """The change-detection counts of one registered pair (:func:`prose.eval.metrics.change_counts`):
+    nodes mapped to ground-truth objects through the captures' masks, as the correspondence metric
+    maps them; ``truth`` has gt.json's ``moved`` and ``removed``; ``conf``: the ChangesConfig."""
+    parsed = (result.reference, result.source)
+    objects = (gt_object_points(parsed[0]), gt_object_points(parsed[1]))
+    node_gt = (node_objects(parsed[0].graph, objects[0]), node_objects(parsed[1].graph, objects[1]))
+    f_ref, f_src = (p.geometry.capture_scale for p in parsed)
+    T_geo = np.diag([f_ref] * 3 + [1.0]) @ np.asarray(T_gt, float) @ np.diag([1.0 / f_src] * 3 + [1.0])
+    findable = findable_changes(truth, parsed, objects, node_gt, T_geo, conf)
+    return change_counts(result.document["changes"], node_gt, truth, findable)
 
 
 def _capture_frame_graph(parsed):
@@ -269,7 +291,10 @@ def run_pairs(
                 records.append(record)
                 print(f"{pair['id']}: could not be prepared: {exc}", flush=True)
                 continue
-            pair = {**pair, **{k: prepared[k] for k in ("reference", "source", "T_ref_src")}}
+            pair = {
+                **pair,
+                **{k: prepared[k] for k in ("reference", "source", "T_ref_src", "moved", "removed") if k in prepared},
+            }
             record["prepare"] = {k: v for k, v in prepared.items() if k not in ROLES}
             record["methods"] = {}
             for name in methods:
@@ -377,6 +402,7 @@ def summarize_method(records: list[dict], method: str) -> dict:
         for key in ("correspondence", "correspondence_selected"):
             counts = [CorrespondenceCounts(**x[key]) for x in rows if key in x]
             out[key] = summarize_correspondence(counts)
+        out["changes"] = summarize_changes([x["changes"] for x in rows if "changes" in x])
     return out
 
 

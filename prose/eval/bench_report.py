@@ -69,6 +69,7 @@ def format_report(report: dict) -> str:
                     + " | ".join(f"{_pct(c[k])} ({_pct(s[k])})" for k in ("NP", "NR", "F1", "CR"))
                     + " |"
                 )
+        out += _change_table(blocks, prose)
     out += ["", "### Mean seconds per stage (all pairs; PROSE: both captures added together)", ""]
     for m, s in report["summary_all"].items():
         out.append(
@@ -82,6 +83,33 @@ def format_report(report: dict) -> str:
         for e in report["explain"]
     ] or ["- none"]
     return "\n".join(out)
+
+
+def _change_table(blocks: list, prose: list[str]) -> list[str]:
+    """Change detection per level (synthetic pairs): moved and removed precision / recall, pooled
+    over the pairs (correct / reported, found / findable), and the added entries per pair."""
+    rows = []
+    for lv, per_method in blocks:
+        for m in prose:
+            c = per_method[m].get("changes")
+            if not c or not c["pairs"]:
+                continue
+            cells = [
+                f"{_pct(c[k]['P'])} ({c[k]['correct']}/{c[k]['predicted']}) | {_pct(c[k]['R'])} "
+                f"({c[k]['found']}/{c[k]['gt']})"
+                for k in ("moved", "removed")
+            ]
+            rows.append(f"| {lv} | {m} | {cells[0]} | {cells[1]} | {_num(c['added_per_pair'])} |")
+    if not rows:
+        return []
+    return [
+        "",
+        "### Change detection (pooled over pairs: correct / reported, found / findable)",
+        "",
+        "| difficulty | method | moved P | moved R | removed P | removed R | added / pair |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+    ]
 
 
 def _axis_values(report: dict, axis: str, key: str) -> list[tuple[float, str]]:

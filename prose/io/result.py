@@ -40,8 +40,10 @@ from scipy.spatial.transform import Rotation
 
 from prose import __version__
 from prose.config import PipelineConfig
+from prose.io import report
 from prose.io.artifacts import write_bytes, write_json
 from prose.io.ply import read_ply, write_ply
+from prose.stages import changes
 from prose.stages.correspondence.correspondences import ARTIFACT as CORRESPONDENCE_FILE
 from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.parsed import ParsedCapture
@@ -53,6 +55,8 @@ SCHEMA = "prose.result/1"
 ROLES = ("reference", "source")
 #: Name prefix of the VLM matcher's images in a job folder (their names inside the correspondence artifact follow it).
 IMAGE_PREFIX = "set_of_marks_"
+#: The HTML report in a job folder (:mod:`prose.io.report`).
+REPORT = "report.html"
 
 
 def transform_json(matrix: np.ndarray, scale: float = 1.0, scale_estimated: bool = False) -> dict:
@@ -130,6 +134,7 @@ def build_result(
         "reason": reg.reason,
         "registration": {k: reg_doc[k] for k in ("method", "score", "winner", "hypotheses") if k in reg_doc},
         "correspondences": [m.to_json() for m in corr.matches],
+        "changes": changes.detect(conf, reference, source, corr, reg),
         "scene_graphs": {"reference": graph_in_capture_frame(reference), "source": graph_in_capture_frame(source)},
         "inputs": {"reference": input_json(reference), "source": input_json(source)},
         "timings_s": timings,
@@ -152,6 +157,10 @@ class Result:
     correspondences: Correspondences
     registration: Registration
     images: dict[str, bytes] = field(default_factory=dict, repr=False)
+    #: role -> node id -> data URI of the node's crop (:func:`prose.io.report.thumbnails`).
+    thumbnails: dict[str, dict[int, str]] = field(default_factory=dict, repr=False)
+    #: ``report.html`` as loaded from a job folder (None: rendered on demand by :meth:`report_html`).
+    html: str | None = field(default=None, repr=False)
 
     @classmethod
     def build(
@@ -166,7 +175,16 @@ class Result:
         corr.mark_selected(reg.supporting_pairs if reg.valid else [])
         document = build_result(conf, parsed["reference"], parsed["source"], corr, reg, timings)
         images = {f"{IMAGE_PREFIX}{Path(name).name}": data for name, data in corr.images.items()}
-        return cls(document, {r: cloud_in_capture_frame(parsed[r]) for r in ROLES}, corr, reg, images)
+        thumbs = report.thumbnails(parsed, report.shown_nodes(document))
+        return cls(document, {r: cloud_in_capture_frame(parsed[r]) for r in ROLES}, corr, reg, images, thumbs)
+
+    def report_html(self) -> str:
+        """The HTML report of this registration (:mod:`prose.io.report`)."""
+        if self.html is None:
+            self.html = report.render(
+                self.document, self.clouds, self.correspondences.info, self.images, self.thumbnails
+            )
+        return self.html
 
     def save(self, directory: str | Path) -> None:
         directory = Path(directory)
@@ -177,6 +195,7 @@ class Result:
         self.registration.save(directory)
         for name, data in self.images.items():
             write_bytes(directory / name, data)
+        write_bytes(directory / REPORT, self.report_html().encode("utf-8"))
         write_json(directory / "result.json", self.document)
 
     @classmethod
@@ -184,12 +203,14 @@ class Result:
         directory = Path(directory)
         corr = Correspondences.from_json(json.loads((directory / CORRESPONDENCE_FILE).read_text()))
         images = {p.name: p.read_bytes() for p in sorted(directory.glob(f"{IMAGE_PREFIX}*.jpg"))}
+        page = directory / REPORT
         return cls(
             json.loads((directory / "result.json").read_text()),
             {r: read_ply(directory / f"{r}_cloud.ply") for r in ROLES},
             corr,
             Registration.load(directory),
             images,
+            html=page.read_text(encoding="utf-8") if page.is_file() else None,
         )
 
 

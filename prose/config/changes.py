@@ -1,0 +1,68 @@
+"""Change detection between the two captures (``prose.stages.changes``), run by the finalize stage."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from prose.config.base import ConfigModel
+
+
+class ChangesConfig(ConfigModel):
+    """What counts as moved, removed and added (``prose.stages.changes`` module docstring).
+
+    Lengths are in the geometry's units (metres for a metric capture).
+    """
+
+    enabled: bool = Field(True, description="Compute the result's changes block (moved / removed / added objects).")
+    depth_tol_m: float = Field(
+        0.08,
+        gt=0,
+        le=1.0,
+        description="A point's place counts as seen in place by a frame of the other capture when that frame's depth "
+        "at its pixel is within this of the point's own depth there; seen free (empty) when the frame saw farther.",
+    )
+    depth_tol_rel: float = Field(
+        0.02,
+        ge=0,
+        le=0.5,
+        description="Added to depth_tol_m per metre of depth (depth noise grows with distance).",
+    )
+    min_observed: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="Share of a node's points the other capture must have seen (in place or free) for the node to be "
+        "in the shared region; below it the node is 'unobserved', never removed or added.",
+    )
+    min_free: float = Field(
+        0.6,
+        ge=0,
+        le=1,
+        description="Share of a node's seen points that must have been seen free for its place to count as vacated "
+        "(removed, added, a moved object's old or new place).",
+    )
+    overlay_m: float = Field(
+        0.1, gt=0, le=1.0, description="Distance within which a matched pair's aligned points lie onto each other."
+    )
+    min_overlay: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="A matched pair is in place (not moved) when this share of either instance's points lies within "
+        "overlay_m of the other's after the returned transform.",
+    )
+    part_gap_m: float = Field(
+        0.1,
+        gt=0,
+        le=1.0,
+        description="A vacated node within this of a moved object's node in the same capture is a part of that object "
+        "(segmentation split it), folded into the move instead of reported removed or added.",
+    )
+    repair_leftovers: bool = Field(
+        True,
+        description="Pair removed and added nodes that look alike (the appearance score of the matcher section, above "
+        "its min_score) as objects that moved, when the matcher did not pair them.",
+    )
+    max_points: int = Field(
+        2000, ge=50, le=100_000, description="Points per node tested (evenly strided), to bound the work on big nodes."
+    )

@@ -1,0 +1,373 @@
+"""Change detection (a project addition to method.md): which objects moved, which were removed
+and which were added between the reference and the source capture, from the objects the chain
+matched and the depth both captures recorded. The finalize stage runs it (``changes`` in the
+result document, :mod:`prose.io.result`); configuration: ``ChangesConfig`` (``changes`` section).
+
+Evidence is about *places*. A node's place is tested against the other capture's frames: each of
+its points (registered into that capture's frame with the returned transform) is projected into
+every frame; where it lands inside the image, in front of the camera and on a pixel with depth
+``d``, the frame *votes*: ``|d - z| <= tol`` (z: the point's own depth; ``tol = depth_tol_m +
+depth_tol_rel * z``) says the surface is there (*in place*), ``d > z + tol`` says the camera saw
+past the point (*free*); ``d < z - tol`` is an occlusion and no vote, nor are pixels without
+depth. A point is *seen* when any frame voted, *free* when most of its votes say free. A place is
+*vacated* when at least ``min_observed`` of the node's points were seen and ``min_free`` of those
+were free, and *occupied* when as many were seen but fewer were free.
+
+- ``moved``: a matched pair whose instances the returned transform does not lay onto each other
+  (less than ``min_overlay`` of either's points within ``overlay_m`` of the other's), with at
+  least one of its two places vacated and neither occupied (a pair whose old place still holds the
+  object is a wrong match, not a move). Its motion is the object's own: the source instance,
+  registered, is aligned onto the reference instance by a yaw about gravity and a translation
+  (:func:`~prose.stages.registration.gravity.gravity_pair_hypotheses`); ``translation`` is where
+  the reference instance's centroid went and ``rotation_deg`` the yaw (counter-clockwise seen
+  from above), in the reference capture's frame. When that alignment fits less than
+  ``min_overlay`` of the points (the two captures saw different sides), the translation is the
+  centroids' difference and the rotation is null.
+- ``removed`` (``added``): a reference (source) node with no counterpart, neither in place nor
+  moved, whose place the other capture saw vacated. A node the other capture did not see enough
+  of is ``unobserved``: outside the shared region nothing can be said, so it is never removed.
+- ``in_place``: the matched pairs laid onto each other.
+
+Confidence, in [0, 1]: for ``moved``, the match's score times the mean free share of its seen
+places; for ``removed`` / ``added``, the free share times ``min(1, seen / (2 * min_observed))``
+(a node seen only in part counts less). Nothing is reported when the registration is invalid:
+without a transform no place of one capture can be found in the other.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from prose.config import ChangesConfig, MatcherConfig, PipelineConfig
+from prose.stages.correspondence.appearance import appearance_scores
+from prose.stages.correspondence.correspondences import Correspondences, Match
+from prose.stages.geometry import Geometry
+from prose.stages.parsed import ParsedCapture
+from prose.stages.registration.gravity import gravity_pair_hypotheses
+from prose.stages.registration.result import Registration
+from prose.stages.registration.scoring import subsample
+from prose.stages.scene_graph import SceneGraph
+from prose.transforms import transform_points
+
+NEAR_M = 0.05  # closer to the camera than this a point is behind it, for projection
+
+
+@dataclass(frozen=True)
+class Place:
+    """What the other capture saw of a node's place: ``observed``, the share of the node's
+    tested points some frame voted on; ``free``, the share of those seen free (module docstring)."""
+
+    observed: float
+    free: float
+
+    def vacated(self, conf: ChangesConfig) -> bool:
+        return self.observed >= conf.min_observed and self.free >= conf.min_free
+
+    def occupied(self, conf: ChangesConfig) -> bool:
+        return self.observed >= conf.min_observed and self.free < conf.min_free
+
+    def to_json(self) -> dict:
+        return {"observed": round(self.observed, 4), "free": round(self.free, 4)}
+
+
+def place_votes(
+    points: np.ndarray, geometry: Geometry, to_world: np.ndarray, conf: ChangesConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """(in place, free) vote counts (N,) int32 of ``geometry``'s frames for each of ``points``.
+
+    points: (N, 3) in any frame; to_world: (4, 4) maps them into ``geometry``'s world frame.
+    Pixel (u, v) is the ray through (u + 0.5, v + 0.5), so a point projecting to p lies in pixel
+    floor(p); the depth of a pixel is its point's z in that camera (OpenCV axes).
+    """
+    world = transform_points(to_world, np.asarray(points, np.float64))
+    height, width = geometry.image_size
+    in_place = np.zeros(len(world), np.int32)
+    free = np.zeros(len(world), np.int32)
+    for f in range(geometry.n_frames):
+        rot, origin = geometry.cam_to_world[f, :3, :3], geometry.cam_to_world[f, :3, 3]
+        cam = (world - origin) @ rot  # R^T (X - t), each row
+        z = cam[:, 2]
+        front = np.flatnonzero(z > NEAR_M)
+        K = geometry.intrinsics[f]
+        col = np.floor(K[0, 0] * cam[front, 0] / z[front] + K[0, 2])
+        row = np.floor(K[1, 1] * cam[front, 1] / z[front] + K[1, 2])
+        inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        idx = front[inside]
+        pixel = f * height * width + row[inside].astype(np.int64) * width + col[inside].astype(np.int64)
+        point = geometry.pixel_to_point[pixel]
+        idx, point = idx[point >= 0], point[point >= 0]
+        depth = (geometry.points[point].astype(np.float64) - origin) @ rot[:, 2]
+        tol = conf.depth_tol_m + conf.depth_tol_rel * z[idx]
+        in_place[idx[np.abs(depth - z[idx]) <= tol]] += 1
+        free[idx[depth > z[idx] + tol]] += 1
+    return in_place, free
+
+
+def place(points: np.ndarray, geometry: Geometry, to_world: np.ndarray, conf: ChangesConfig) -> Place:
+    """The :class:`Place` of a node's ``points`` (N, 3) in the frames of ``geometry``."""
+    if len(points) == 0:
+        return Place(0.0, 0.0)
+    in_place, free = place_votes(points, geometry, to_world, conf)
+    seen = (in_place + free) > 0
+    if not seen.any():
+        return Place(0.0, 0.0)
+    return Place(float(seen.mean()), float((free[seen] > in_place[seen]).mean()))
+
+
+def overlay(a: np.ndarray, b: np.ndarray, distance: float) -> float:
+    """The larger of the shares of ``a`` within ``distance`` of ``b`` and of ``b`` within it of ``a``."""
+    if len(a) == 0 or len(b) == 0:
+        return 0.0
+    ab = np.isfinite(cKDTree(b).query(a, distance_upper_bound=distance)[0]).mean()
+    ba = np.isfinite(cKDTree(a).query(b, distance_upper_bound=distance)[0]).mean()
+    return float(max(ab, ba))
+
+
+def yaw_deg(rotation: np.ndarray, up: np.ndarray) -> float:
+    """Signed angle (degrees, counter-clockwise seen from above) of a rotation about ``up``."""
+    e1 = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    v = rotation @ e1
+    return float(np.degrees(np.arctan2(np.cross(e1, v) @ up, e1 @ v)))
+
+
+def object_motion(ref_points: np.ndarray, src_points: np.ndarray, up: np.ndarray, conf: ChangesConfig) -> dict:
+    """How a matched object moved from its reference place to its source place, both point sets
+    in the reference frame (module docstring): translation (3,), yaw in degrees or None, fit."""
+    start = ref_points.mean(axis=0)
+    motion, fit = gravity_pair_hypotheses(ref_points, src_points, up, up, conf.overlay_m)[0]
+    if fit < conf.min_overlay:
+        return {"translation": src_points.mean(axis=0) - start, "rotation_deg": None, "fit": fit}
+    back = np.linalg.inv(motion)  # source place -> reference place, inverted: the object's motion
+    return {
+        "translation": back[:3, :3] @ start + back[:3, 3] - start,
+        "rotation_deg": yaw_deg(back[:3, :3], up),
+        "fit": fit,
+    }
+
+
+@dataclass
+class _Scene:
+    """Both captures' node points, registered into the reference geometry's frame, and their places."""
+
+    reference: SceneGraph
+    source: SceneGraph
+    ref_points: dict[int, np.ndarray]
+    src_points: dict[int, np.ndarray]
+    ref_places: dict[int, Place]
+    src_places: dict[int, Place]
+    unit: float  # reference geometry units per reference capture unit
+
+    @classmethod
+    def build(cls, conf: ChangesConfig, reference: ParsedCapture, source: ParsedCapture, T: np.ndarray) -> _Scene:
+        R, S = reference.graph, source.graph
+        ref_points = {n.id: subsample(R.node_points(n.id), conf.max_points).astype(np.float64) for n in R.nodes}
+        src_points = {
+            n.id: transform_points(T, subsample(S.node_points(n.id), conf.max_points).astype(np.float64))
+            for n in S.nodes
+        }
+        to_source = np.linalg.inv(T)
+        return cls(
+            R,
+            S,
+            ref_points,
+            src_points,
+            {i: place(p, source.geometry, to_source, conf) for i, p in ref_points.items()},
+            {i: place(p, reference.geometry, np.eye(4), conf) for i, p in src_points.items()},
+            reference.geometry.capture_scale,
+        )
+
+    def lengths(self, v: np.ndarray) -> list[float]:
+        return [round(float(x), 4) for x in np.asarray(v, float) / self.unit]
+
+
+@dataclass
+class _Move:
+    """A moved object: its match, who paired it ("matcher" or "changes": leftovers paired by
+    appearance) and the other nodes it covers in each capture (over-segmentation)."""
+
+    match: Match
+    matched_by: str = "matcher"
+    parts: dict[str, list[int]] = field(default_factory=lambda: {"reference": [], "source": []})
+
+
+def _touches(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
+    return bool(len(a) and len(b) and np.isfinite(cKDTree(b).query(a, distance_upper_bound=gap)[0]).any())
+
+
+def classify_matches(conf: ChangesConfig, scene: _Scene, matches: list[Match]) -> tuple[list[Match], list[_Move]]:
+    """The matches laid onto each other (in place), and those that moved (module docstring); the
+    rest are wrong matches whose nodes are treated as unmatched."""
+    in_place, moved = [], []
+    for m in matches:
+        if overlay(scene.ref_points[m.reference_node], scene.src_points[m.source_node], conf.overlay_m) >= (
+            conf.min_overlay
+        ):
+            in_place.append(m)
+            continue
+        places = (scene.ref_places[m.reference_node], scene.src_places[m.source_node])
+        if any(p.vacated(conf) for p in places) and not any(p.occupied(conf) for p in places):
+            moved.append(_Move(m))
+    return in_place, moved
+
+
+def fold_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: dict[str, list[int]]) -> list[_Move]:
+    """Over-segmentation splits one object into several nodes: a moved pair whose two nodes both
+    touch (``part_gap_m``) another moved pair's nodes is folded into the larger pair, and a vacated
+    node touching a moved pair's node in its capture is a part of that move. ``vacated``: role ->
+    unmatched vacated node ids, the folded ones removed from it in place."""
+    points = {"reference": scene.ref_points, "source": scene.src_points}
+    kept: list[_Move] = []
+    for mv in sorted(moves, key=lambda mv: -len(scene.ref_points[mv.match.reference_node])):
+        host = next(
+            (
+                k
+                for k in kept
+                if _touches(
+                    points["reference"][mv.match.reference_node],
+                    points["reference"][k.match.reference_node],
+                    conf.part_gap_m,
+                )
+                and _touches(
+                    points["source"][mv.match.source_node], points["source"][k.match.source_node], conf.part_gap_m
+                )
+            ),
+            None,
+        )
+        if host is None:
+            kept.append(mv)
+            continue
+        host.parts["reference"].append(mv.match.reference_node)
+        host.parts["source"].append(mv.match.source_node)
+    for role, key in (("reference", "reference_node"), ("source", "source_node")):
+        for node_id in list(vacated[role]):
+            host = next(
+                (
+                    k
+                    for k in kept
+                    if _touches(points[role][node_id], points[role][getattr(k.match, key)], conf.part_gap_m)
+                ),
+                None,
+            )
+            if host is not None:
+                host.parts[role].append(node_id)
+                vacated[role].remove(node_id)
+    return kept
+
+
+def pair_leftovers(matcher: MatcherConfig, scene: _Scene, vacated: dict[str, list[int]], scale: float) -> list[_Move]:
+    """Removed and added nodes that look alike, assigned one-to-one (Hungarian) on the appearance
+    matcher's score (:func:`~prose.stages.correspondence.appearance.appearance_scores`, source
+    lengths times the transform's ``scale``) above ``matcher.min_score``: an object the matcher did
+    not pair, seen gone from one place and new at another, moved. The pairs leave ``vacated``."""
+    ref_ids, src_ids = vacated["reference"], vacated["source"]
+    if not ref_ids or not src_ids:
+        return []
+    R, S = scene.reference, scene.source
+    rows = [i for i, n in enumerate(R.nodes) if n.id in ref_ids]
+    cols = [j for j, n in enumerate(S.nodes) if n.id in src_ids]
+    score = appearance_scores(matcher, R, S, scale)[np.ix_(rows, cols)]
+    out = []
+    for a, b in zip(*linear_sum_assignment(-score)):
+        if score[a, b] < matcher.min_score:
+            continue
+        r, s = R.nodes[rows[a]], S.nodes[cols[b]]
+        out.append(_Move(Match(r.id, s.id, r.label, s.label, float(score[a, b]), False), matched_by="changes"))
+        ref_ids.remove(r.id)
+        src_ids.remove(s.id)
+    return out
+
+
+def _moved_entry(conf: ChangesConfig, scene: _Scene, mv: _Move) -> dict:
+    m = mv.match
+    places = [scene.ref_places[m.reference_node], scene.src_places[m.source_node]]
+    seen = [p.free for p in places if p.observed >= conf.min_observed]
+    motion = object_motion(
+        scene.ref_points[m.reference_node], scene.src_points[m.source_node], scene.reference.up, conf
+    )
+    t = np.asarray(motion["translation"], float)
+    return {
+        "reference_node": int(m.reference_node),
+        "source_node": int(m.source_node),
+        "reference_label": m.reference_label,
+        "source_label": m.source_label,
+        "translation": scene.lengths(t),
+        "displacement_m": round(float(np.linalg.norm(t)) / scene.unit, 4),
+        "rotation_deg": None if motion["rotation_deg"] is None else round(motion["rotation_deg"], 2),
+        "fit": round(float(motion["fit"]), 4),
+        "confidence": round(float(np.clip(m.score * np.mean(seen), 0.0, 1.0)), 4),
+        "matched_by": mv.matched_by,
+        "parts": {role: sorted(int(i) for i in ids) for role, ids in mv.parts.items()},
+        "reference_place": places[0].to_json(),
+        "source_place": places[1].to_json(),
+    }
+
+
+def _unmatched_entry(conf: ChangesConfig, scene: _Scene, role: str, node_id: int) -> dict:
+    graph = scene.reference if role == "reference" else scene.source
+    p = (scene.ref_places if role == "reference" else scene.src_places)[node_id]
+    centroid = (scene.ref_points if role == "reference" else scene.src_points)[node_id].mean(axis=0)
+    coverage = min(1.0, p.observed / max(2 * conf.min_observed, 1e-9))
+    return {
+        f"{role}_node": int(node_id),
+        "label": graph.node(node_id).label,
+        "centroid": scene.lengths(centroid),
+        "confidence": round(p.free * coverage, 4),
+        "place": p.to_json(),
+    }
+
+
+def not_evaluated(reason: str) -> dict:
+    """The ``changes`` block when nothing can be said (an invalid registration, detection off)."""
+    return {
+        "evaluated": False,
+        "reason": reason,
+        "moved": [],
+        "removed": [],
+        "added": [],
+        "in_place": [],
+        "unobserved": {"reference": [], "source": []},
+    }
+
+
+def detect(
+    conf: PipelineConfig, reference: ParsedCapture, source: ParsedCapture, corr: Correspondences, reg: Registration
+) -> dict:
+    """The result's ``changes`` block (module docstring), positions in the reference capture's
+    frame; ``conf.changes`` configures it, ``conf.matcher`` scores leftovers' appearance."""
+    if not conf.changes.enabled:
+        return not_evaluated("change detection is off (changes.enabled = false)")
+    if not reg.valid:
+        return not_evaluated(
+            "the registration is invalid: without a transform no place of one capture can be found in the other"
+        )
+    cc = conf.changes
+    scene = _Scene.build(cc, reference, source, np.asarray(reg.transform, float))
+    in_place, moves = classify_matches(cc, scene, corr.matches)
+    kept = in_place + [mv.match for mv in moves]
+    taken = {"reference": {m.reference_node for m in kept}, "source": {m.source_node for m in kept}}
+    places = {"reference": scene.ref_places, "source": scene.src_places}
+    graphs = {"reference": scene.reference, "source": scene.source}
+    vacated = {
+        r: [n.id for n in graphs[r].nodes if n.id not in taken[r] and places[r][n.id].vacated(cc)] for r in places
+    }
+    moves = fold_parts(cc, scene, moves, vacated)
+    if cc.repair_leftovers:
+        moves += fold_parts(cc, scene, pair_leftovers(conf.matcher, scene, vacated, float(reg.scale)), vacated)
+    unobserved = {
+        r: [n.id for n in graphs[r].nodes if n.id not in taken[r] and places[r][n.id].observed < cc.min_observed]
+        for r in places
+    }
+    return {
+        "evaluated": True,
+        "reason": None,
+        "moved": [_moved_entry(cc, scene, mv) for mv in moves],
+        "removed": [_unmatched_entry(cc, scene, "reference", i) for i in vacated["reference"]],
+        "added": [_unmatched_entry(cc, scene, "source", i) for i in vacated["source"]],
+        "in_place": [[int(m.reference_node), int(m.source_node)] for m in in_place],
+        "unobserved": unobserved,
+    }
