@@ -331,11 +331,23 @@ class PairResult:
     registration: Registration
     timings: dict
     document: dict
+    result: Result | None = None  # the finalize output (its report: ``result.report_html()``)
+
+
+class StageHooks(Protocol):
+    """Told of each stage the in-process runner runs (``prose.progress.StageDisplay`` shows them)."""
+
+    def started(self, stage: str, role: str | None) -> None: ...
+
+    def finished(
+        self, stage: str, role: str | None, seconds: float | None, state: str, cached: bool, info: dict
+    ) -> None: ...
 
 
 class LocalRun:
     """Runs the table in this process. Outputs stay in memory; with ``cache`` each shared stage's
-    output is also saved under its key, and a key already there is loaded instead of computed."""
+    output is also saved under its key, and a key already there is loaded instead of computed;
+    ``hooks`` hear of each stage's start and end."""
 
     def __init__(
         self,
@@ -343,8 +355,9 @@ class LocalRun:
         keys: dict[str, dict[str, str | None]],
         uploads: dict[str, Path],
         cache: ArtifactCache | None = None,
+        hooks: StageHooks | None = None,
     ):
-        self.conf, self.keys, self.uploads, self.cache = conf, keys, uploads, cache
+        self.conf, self.keys, self.uploads, self.cache, self.hooks = conf, keys, uploads, cache, hooks
         self.outputs: dict[tuple[str, str | None], Any] = {}
         self.timings: dict = {}
         self.cached: list[tuple[str, str | None]] = []
@@ -355,11 +368,16 @@ class LocalRun:
     def run(self, stage: Stage, role: str | None, kind: Kind = "registration") -> Any:
         key = self.keys["pair" if role is None else role].get(stage.name)
         start = time.perf_counter()
-        if self.cache is not None and key is not None and stage.output is not None and self.cache.has(stage.name, key):
+        if self.hooks is not None:
+            self.hooks.started(stage.name, role)
+        inputs = StageInputs(self.conf, role, self.load, kind, self.uploads.get(role or ""), self.timings)
+        cached = (
+            self.cache is not None and key is not None and stage.output is not None and self.cache.has(stage.name, key)
+        )
+        if cached:
             out = stage.output.load(self.cache.path(stage.name, key))
             self.cached.append((stage.name, role))
         else:
-            inputs = StageInputs(self.conf, role, self.load, kind, self.uploads.get(role or ""), self.timings)
             out = stage.run(inputs)
             if self.cache is not None and key is not None and stage.shared:
                 with self.cache.publish(stage.name, key) as staging:
@@ -370,6 +388,8 @@ class LocalRun:
             self.timings.setdefault(role, {})[stage.name] = seconds
         elif stage.name != "finalize":
             self.timings[stage.name] = seconds
+        if self.hooks is not None:
+            self.hooks.finished(stage.name, role, seconds, "done", cached, inputs.info)
         return out
 
 
@@ -382,17 +402,22 @@ def plan_keys(conf: PipelineConfig, digests: dict[str, str]) -> dict[str, dict[s
 
 
 def register_pair(
-    conf: PipelineConfig, reference: str | Path, source: str | Path, artifacts: str | Path | None = None
+    conf: PipelineConfig,
+    reference: str | Path,
+    source: str | Path,
+    artifacts: str | Path | None = None,
+    hooks: StageHooks | None = None,
 ) -> PairResult:
     """Register ``source`` onto ``reference`` in this process. With ``artifacts``, every stage's
     output is kept in ``<artifacts>/<stage>/<key>/`` (and reused from there by a later run on the
-    same inputs and configuration), and the result's files are written into ``artifacts``."""
+    same inputs and configuration), and the result's files are written into ``artifacts``;
+    ``hooks`` hear of each of its ``len(steps(conf, "registration"))`` stages."""
     start = time.perf_counter()
     uploads = {"reference": Path(reference), "source": Path(source)}
     check(conf, uploads)
     keys = plan_keys(conf, {role: upload_digest(p) for role, p in uploads.items()})
     out = Path(artifacts) if artifacts is not None else None
-    local = LocalRun(conf, keys, uploads, ArtifactCache(out) if out is not None else None)
+    local = LocalRun(conf, keys, uploads, ArtifactCache(out) if out is not None else None, hooks)
     *parsing, (finalize, _) = steps(conf, "registration")
     for stage, role in parsing:
         local.run(stage, role)
@@ -403,7 +428,7 @@ def register_pair(
     ref, src = (
         ParsedCapture(local.load("decode", r), local.load("geometry", r), local.load("fusion", r)) for r in ROLES
     )
-    return PairResult(ref, src, result.correspondences, result.registration, local.timings, result.document)
+    return PairResult(ref, src, result.correspondences, result.registration, local.timings, result.document, result)
 
 
 def parse_capture(conf: PipelineConfig, capture: Capture, role: str = "reference") -> ParsedCapture:

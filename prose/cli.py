@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.chain import register_pair
+from prose.chain import register_pair, steps
 from prose.client import Client, ServiceError
 from prose.config import PRESETS, ConfigError, json_object, load_config
 from prose.eval import bench, bench_correspondence
@@ -32,6 +32,7 @@ from prose.eval.synth import main_synth, render_pair
 from prose.io.adt import main_import_adt
 from prose.io.capture import CaptureError
 from prose.models.vlm_types import VLMError
+from prose.progress import JobFollower, StageDisplay
 from prose.stages.tracking import SegmentationError
 
 #: Entry-point group of the subcommands other packages add (``serve``, ``worker``).
@@ -43,10 +44,26 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), help="named configuration preset")
 
 
+def _display(args: argparse.Namespace, total: int, title: str) -> StageDisplay:
+    return StageDisplay(total, sys.stderr, "quiet" if args.quiet else "auto", title)
+
+
+def _write_report(path: str | None, html: str) -> None:
+    if path:
+        Path(path).write_text(html, encoding="utf-8")
+        print(f"wrote the report {path}", file=sys.stderr)
+
+
 def cmd_register(args: argparse.Namespace) -> int:
     conf = load_config(args.config, args.preset)
-    result = register_pair(conf, args.reference, args.source, artifacts=args.artifacts)
+    display = _display(args, len(steps(conf, "registration")), "registering")
+    try:
+        result = register_pair(conf, args.reference, args.source, artifacts=args.artifacts, hooks=display)
+    finally:
+        display.close()
     doc = result.document
+    if args.report and result.result is not None:
+        _write_report(args.report, result.result.report_html())
     text = json.dumps(doc, indent=1)
     if args.output == "-":
         print(text)
@@ -142,6 +159,8 @@ def _add_pair_commands(sub) -> None:
     p.add_argument("source")
     p.add_argument("-o", "--output", default="-", help="result JSON path ('-' = stdout)")
     p.add_argument("--artifacts", help="also write every stage's artifacts into this folder")
+    p.add_argument("--report", help="also write the HTML report (one self-contained page) here")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     _add_config_args(p)
     p.set_defaults(func=cmd_register)
 
@@ -225,6 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--url", default="http://127.0.0.1:8000")
     p.add_argument("--options", help="JSON object: a partial configuration, as --config takes")
     p.add_argument("-o", "--output", default="-", help="result JSON path ('-' = stdout)")
+    p.add_argument("--report", help="also fetch the job's HTML report (GET /jobs/{id}/report) into this file")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_submit)
     return parser
 
@@ -233,9 +254,16 @@ def cmd_submit(args: argparse.Namespace) -> int:
     try:
         with Client(args.url, api_key=os.environ.get("PROSE_API_KEY")) as client:
             job = client.submit(args.reference, args.source, options=json_object(args.options, "--options"))
-            print(f"submitted {job['id']}; waiting", file=sys.stderr)
-            client.wait(job["id"])
+            if not args.quiet:
+                print(f"submitted {job['id']}; following its progress", file=sys.stderr)
+            display = _display(args, 0, f"job {job['id']}")
+            try:
+                client.wait(job["id"], on_status=JobFollower(display))
+            finally:
+                display.close()
             doc = client.result(job["id"])
+            if args.report:
+                _write_report(args.report, client.report(job["id"]))
     except ServiceError as exc:
         print(f"prose: error: {exc}", file=sys.stderr)
         return 1

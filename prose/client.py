@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import random
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -121,14 +122,24 @@ class Client:
     def status(self, job_id: str, kind: str = "jobs") -> dict:
         return self._check(self.http.get(f"/{kind}/{job_id}"))
 
-    def wait(self, job_id: str, timeout_s: float = 3600.0, kind: str = "jobs", max_delay_s: float = 10.0) -> dict:
+    def wait(
+        self,
+        job_id: str,
+        timeout_s: float = 3600.0,
+        kind: str = "jobs",
+        max_delay_s: float = 10.0,
+        on_status: Callable[[dict], None] | None = None,
+    ) -> dict:
         """Poll until the job ends, backing off (with jitter) from the server's Retry-After up to
-        ``max_delay_s``; raises ServiceError when it failed or was canceled, TimeoutError on timeout."""
+        ``max_delay_s``; raises ServiceError when it failed or was canceled, TimeoutError on timeout.
+        ``on_status`` sees every polled status body (``prose.progress.JobFollower`` shows it)."""
         deadline = time.monotonic() + timeout_s
         delay = 0.2
         while True:
             resp = self.http.get(f"/{kind}/{job_id}")
             body = self._check(resp)
+            if on_status is not None:
+                on_status(body)
             if body["status"] == "succeeded":
                 return body
             if body["status"] in ("failed", "canceled"):
@@ -142,6 +153,13 @@ class Client:
 
     def result(self, job_id: str) -> dict[str, Any]:
         return self._check(self.http.get(f"/jobs/{job_id}/result"))
+
+    def report(self, job_id: str) -> str:
+        """The job's HTML report (``GET /jobs/{id}/report``)."""
+        resp = self.http.get(f"/jobs/{job_id}/report")
+        if resp.status_code >= 400:
+            self._check(resp)
+        return resp.text
 
     def cancel(self, job_id: str) -> dict:
         return self._check(self.http.delete(f"/jobs/{job_id}"))

@@ -1,9 +1,10 @@
 """The HTTP API (FastAPI). ``create_app(settings)`` builds it; ``prose serve`` runs it.
 
 Routes (``service.routes``): POST /register, POST /scans, GET|DELETE /jobs/{id},
-GET /jobs/{id}/result, GET /jobs/{id}/artifacts[/{name}], GET /scans/{id}, GET /healthz, /readyz,
-/metrics. Their dependencies (settings, Redis, records, the caller's key, ownership) are in
-``service.deps``; every error is a problem document (``service.handlers``).
+GET /jobs/{id}/result, GET /jobs/{id}/report, GET /jobs/{id}/artifacts[/{name}], GET /scans/{id},
+GET /healthz, /readyz, /metrics; /docs and /redoc, their assets served by the API itself
+(``service.docs_ui``). Their dependencies (settings, Redis, records, the caller's key, ownership)
+are in ``service.deps``; every error is a problem document (``service.handlers``).
 """
 
 from __future__ import annotations
@@ -14,10 +15,10 @@ from prometheus_client import CollectorRegistry, Histogram
 import prose
 from jobs.settings import Settings
 from jobs.store import LocalStore
-from service import deps, handlers
+from service import deps, docs_ui, handlers
 from service.middleware import Instrument
 from service.problems import patch_openapi
-from service.routes import health, jobs, scans, submissions
+from service.routes import health, jobs, report, scans, submissions
 
 _LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 
@@ -36,13 +37,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="PROSE",
         version=prose.__version__,
         lifespan=deps.lifespan(settings, metrics),
+        docs_url=None,  # service.docs_ui serves them without a CDN
+        redoc_url=None,
         description="Registers two captures of the same indoor space: the rigid transform, the object "
         "correspondences and a scene graph per capture. Errors are application/problem+json.",
     )
     handlers.install(app, LocalStore(settings.store_dir).root / "uploads")
     app.add_middleware(Instrument, latency=latency, max_body_bytes=settings.max_upload_bytes)
-    for router in (submissions.router, jobs.router, scans.router, health.router):
+    for router in (submissions.router, jobs.router, report.router, scans.router, health.router):
         app.include_router(router)
+    docs_ui.install(app)
     base_openapi = app.openapi
 
     def openapi() -> dict:

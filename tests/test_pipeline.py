@@ -15,35 +15,9 @@ from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
 from prose.stages.segmentation import Segmentation
+from tests.report_pair import stage_dirs
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def pair(tmp_path_factory):
-    out = tmp_path_factory.mktemp("pair")
-    assert cli.main(["synth", str(out), "--seed", "7"]) == 0
-    return out
-
-
-@pytest.fixture(scope="module")
-def registered(pair):
-    result = pair / "result.json"
-    assert (
-        cli.main(
-            [
-                "register",
-                str(pair / "reference"),
-                str(pair / "source"),
-                "-o",
-                str(result),
-                "--artifacts",
-                str(pair / "artifacts"),
-            ]
-        )
-        == 0
-    )
-    return json.loads(result.read_text())
 
 
 def test_end_to_end_recovers_the_transform(pair, registered):
@@ -83,15 +57,6 @@ def test_result_document_schema(registered):
     assert len(sel) >= 2
     assert all(c["reference_node"] in ref_ids and c["source_node"] in src_ids for c in doc["correspondences"])
     assert len({c["reference_node"] for c in sel}) == len(sel)  # one-to-one
-
-
-def stage_dirs(pair) -> dict:
-    """Where `prose register --artifacts` keeps each stage's output: the service's keys."""
-    conf = build_config()
-    digests = {role: chain.upload_digest(pair / role) for role in chain.ROLES}
-    keys = chain.plan_keys(conf, digests)
-    art = pair / "artifacts"
-    return {(s, r): art / s / k for r, ks in keys.items() for s, k in ks.items() if k is not None}
 
 
 def test_artifacts_round_trip(pair, registered):

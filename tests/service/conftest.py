@@ -133,7 +133,8 @@ def start_service(
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_until_up(url, "/healthz", api, timeout_s=30.0, interval_s=0.1)
+        # 90 s: a cold start imports the whole stack, which takes tens of seconds on a loaded machine
+        wait_until_up(url, "/healthz", api, timeout_s=90.0, interval_s=0.1)
     except RuntimeError:
         stop_service_parts(api, pool, red)
         raise

@@ -61,7 +61,7 @@ def test_a_key_sees_only_its_own_jobs(svc, pair):
         assert r.status_code == 202, r.text
         jid = r.json()["id"]
         assert a.get(f"/jobs/{jid}").status_code == 200
-        for path in (f"/jobs/{jid}", f"/jobs/{jid}/result", f"/jobs/{jid}/artifacts"):
+        for path in (f"/jobs/{jid}", f"/jobs/{jid}/result", f"/jobs/{jid}/report", f"/jobs/{jid}/artifacts"):
             r = b.get(path)
             assert r.status_code == 404 and r.json()["detail"] == f"job {jid!r} not found"
         assert b.delete(f"/jobs/{jid}").status_code == 404
