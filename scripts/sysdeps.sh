@@ -10,6 +10,9 @@ ldconfig -p 2>/dev/null | grep -q 'libgomp.so.1' || need+=(libgomp1)          # 
 python3 -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null || need+=(python3)
 python3 -c 'import venv, ensurepip' 2>/dev/null || need+=(python3-venv)
 command -v redis-server >/dev/null 2>&1 || need+=(redis-server)              # the service and its tests
+# The page tests (HTML report, /docs) in headless Chromium, driven by selenium through chromedriver.
+command -v chromium >/dev/null 2>&1 || need+=(chromium)
+command -v chromedriver >/dev/null 2>&1 || need+=(chromium-driver)
 
 if [ ${#need[@]} -eq 0 ]; then
   exit 0

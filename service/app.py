@@ -2,7 +2,7 @@
 
 Routes (``service.routes``): POST /register, POST /scans, GET|DELETE /jobs/{id},
 GET /jobs/{id}/result, GET /jobs/{id}/report, GET /jobs/{id}/artifacts[/{name}], GET /scans/{id},
-GET /healthz, /readyz, /metrics; /docs and /redoc, their assets served by the API itself
+GET /healthz, /readyz, /metrics; /docs, its assets served by the API itself
 (``service.docs_ui``). Their dependencies (settings, Redis, records, the caller's key, ownership)
 are in ``service.deps``; every error is a problem document (``service.handlers``).
 """
@@ -37,7 +37,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="PROSE",
         version=prose.__version__,
         lifespan=deps.lifespan(settings, metrics),
-        docs_url=None,  # service.docs_ui serves them without a CDN
+        docs_url=None,  # service.docs_ui serves /docs without a CDN
         redoc_url=None,
         description="Registers two captures of the same indoor space: the rigid transform, the object "
         "correspondences and a scene graph per capture. Errors are application/problem+json.",

@@ -105,6 +105,4 @@ def test_docs_page_renders_offline_in_chromium(svc, tmp_path):
         )
         assert n >= 10 and "/register" in paths and "/jobs/{job_id}/report" in paths
         assert console_errors(driver) == []
-        driver.get(f"{svc.url}/redoc")
-        wait_for(lambda: driver.execute_script("return document.querySelectorAll('h2').length"), 60, "ReDoc")
-        assert console_errors(driver) == []
+    assert httpx.get(f"{svc.url}/redoc", timeout=30).status_code == 404  # its bundle would fetch from a CDN
