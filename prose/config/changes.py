@@ -41,6 +41,19 @@ class ChangesConfig(ConfigModel):
         description="Share of a node's seen points that must have been seen free for its place to count as vacated "
         "(removed, added, a moved object's old or new place).",
     )
+    veto_observed: float = Field(
+        0.1,
+        ge=0,
+        le=1,
+        description="A place of a matched pair seen by the other capture on at least this share of its points, mostly "
+        "in place (free share below min_free), says the object is still there: the pair is a wrong match, not a move.",
+    )
+    min_points: int = Field(
+        100,
+        ge=0,
+        description="Nodes with fewer points are segmentation fragments too small to judge: never reported moved, "
+        "removed or added (listed under 'small').",
+    )
     overlay_m: float = Field(
         0.1, gt=0, le=1.0, description="Distance within which a matched pair's aligned points lie onto each other."
     )
@@ -57,6 +70,12 @@ class ChangesConfig(ConfigModel):
         le=1.0,
         description="A vacated node within this of a moved object's node in the same capture is a part of that object "
         "(segmentation split it), folded into the move instead of reported removed or added.",
+    )
+    same_label: bool = Field(
+        True,
+        description="A matched pair that is not in place counts as moved only when its two nodes carry the same label "
+        "(else it is taken for a wrong match, its nodes unmatched); leftovers pair only within one label. A false "
+        "'moved' costs more than a missed one.",
     )
     repair_leftovers: bool = Field(
         True,

@@ -14,9 +14,10 @@ depth. A point is *seen* when any frame voted, *free* when most of its votes say
 were free, and *occupied* when as many were seen but fewer were free.
 
 - ``moved``: a matched pair whose instances the returned transform does not lay onto each other
-  (less than ``min_overlay`` of either's points within ``overlay_m`` of the other's), with at
-  least one of its two places vacated and neither occupied (a pair whose old place still holds the
-  object is a wrong match, not a move). Its motion is the object's own: the source instance,
+  (less than ``min_overlay`` of either's points within ``overlay_m`` of the other's), with one
+  label on both nodes (``same_label``), at least one of its two places vacated and neither seen
+  still holding the object (seen on ``veto_observed`` of its points, mostly in place: then the
+  pair is a wrong match, not a move). Its motion is the object's own: the source instance,
   registered, is aligned onto the reference instance by a yaw about gravity and a translation
   (:func:`~prose.stages.registration.gravity.gravity_pair_hypotheses`); ``translation`` is where
   the reference instance's centroid went and ``rotation_deg`` the yaw (counter-clockwise seen
@@ -27,6 +28,8 @@ were free, and *occupied* when as many were seen but fewer were free.
   moved, whose place the other capture saw vacated. A node the other capture did not see enough
   of is ``unobserved``: outside the shared region nothing can be said, so it is never removed.
 - ``in_place``: the matched pairs laid onto each other.
+- ``small``: unmatched nodes of fewer than ``min_points`` points (segmentation fragments), too
+  small to judge; a fragment touching a moved object is folded into it first.
 
 Confidence, in [0, 1]: for ``moved``, the match's score times the mean free share of its seen
 places; for ``removed`` / ``added``, the free share times ``min(1, seen / (2 * min_observed))``
@@ -67,8 +70,9 @@ class Place:
     def vacated(self, conf: ChangesConfig) -> bool:
         return self.observed >= conf.min_observed and self.free >= conf.min_free
 
-    def occupied(self, conf: ChangesConfig) -> bool:
-        return self.observed >= conf.min_observed and self.free < conf.min_free
+    def occupied(self, conf: ChangesConfig, observed: float | None = None) -> bool:
+        """Seen on at least ``observed`` (default ``min_observed``) of its points, mostly in place."""
+        return self.observed >= (conf.min_observed if observed is None else observed) and self.free < conf.min_free
 
     def to_json(self) -> dict:
         return {"observed": round(self.observed, 4), "free": round(self.free, 4)}
@@ -209,8 +213,12 @@ def classify_matches(conf: ChangesConfig, scene: _Scene, matches: list[Match]) -
         ):
             in_place.append(m)
             continue
+        if conf.same_label and m.reference_label != m.source_label:
+            continue
+        if min(len(scene.ref_points[m.reference_node]), len(scene.src_points[m.source_node])) < conf.min_points:
+            continue
         places = (scene.ref_places[m.reference_node], scene.src_places[m.source_node])
-        if any(p.vacated(conf) for p in places) and not any(p.occupied(conf) for p in places):
+        if any(p.vacated(conf) for p in places) and not any(p.occupied(conf, conf.veto_observed) for p in places):
             moved.append(_Move(m))
     return in_place, moved
 
@@ -259,7 +267,9 @@ def fold_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: 
     return kept
 
 
-def pair_leftovers(matcher: MatcherConfig, scene: _Scene, vacated: dict[str, list[int]], scale: float) -> list[_Move]:
+def pair_leftovers(
+    conf: ChangesConfig, matcher: MatcherConfig, scene: _Scene, vacated: dict[str, list[int]], scale: float
+) -> list[_Move]:
     """Removed and added nodes that look alike, assigned one-to-one (Hungarian) on the appearance
     matcher's score (:func:`~prose.stages.correspondence.appearance.appearance_scores`, source
     lengths times the transform's ``scale``) above ``matcher.min_score``: an object the matcher did
@@ -271,6 +281,9 @@ def pair_leftovers(matcher: MatcherConfig, scene: _Scene, vacated: dict[str, lis
     rows = [i for i, n in enumerate(R.nodes) if n.id in ref_ids]
     cols = [j for j, n in enumerate(S.nodes) if n.id in src_ids]
     score = appearance_scores(matcher, R, S, scale)[np.ix_(rows, cols)]
+    if conf.same_label:
+        labels = np.array([[R.nodes[i].label == S.nodes[j].label for j in cols] for i in rows], bool)
+        score = np.where(labels, score, -1.0)
     out = []
     for a, b in zip(*linear_sum_assignment(-score)):
         if score[a, b] < matcher.min_score:
@@ -331,6 +344,7 @@ def not_evaluated(reason: str) -> dict:
         "added": [],
         "in_place": [],
         "unobserved": {"reference": [], "source": []},
+        "small": {"reference": [], "source": []},
     }
 
 
@@ -355,11 +369,21 @@ def detect(
     vacated = {
         r: [n.id for n in graphs[r].nodes if n.id not in taken[r] and places[r][n.id].vacated(cc)] for r in places
     }
-    moves = fold_parts(cc, scene, moves, vacated)
+    moves = fold_parts(cc, scene, moves, vacated)  # fragments fold into moves first, whatever their size
+    points = {"reference": scene.ref_points, "source": scene.src_points}
+    small = {
+        r: [n.id for n in graphs[r].nodes if n.id not in taken[r] and len(points[r][n.id]) < cc.min_points]
+        for r in places
+    }
+    vacated = {r: [i for i in ids if i not in small[r]] for r, ids in vacated.items()}
     if cc.repair_leftovers:
-        moves += fold_parts(cc, scene, pair_leftovers(conf.matcher, scene, vacated, float(reg.scale)), vacated)
+        moves += fold_parts(cc, scene, pair_leftovers(cc, conf.matcher, scene, vacated, float(reg.scale)), vacated)
     unobserved = {
-        r: [n.id for n in graphs[r].nodes if n.id not in taken[r] and places[r][n.id].observed < cc.min_observed]
+        r: [
+            n.id
+            for n in graphs[r].nodes
+            if n.id not in taken[r] and n.id not in small[r] and places[r][n.id].observed < cc.min_observed
+        ]
         for r in places
     }
     return {
@@ -370,4 +394,5 @@ def detect(
         "added": [_unmatched_entry(cc, scene, "source", i) for i in vacated["source"]],
         "in_place": [[int(m.reference_node), int(m.source_node)] for m in in_place],
         "unobserved": unobserved,
+        "small": small,
     }
