@@ -371,11 +371,11 @@ class LocalRun:
         if self.hooks is not None:
             self.hooks.started(stage.name, role)
         inputs = StageInputs(self.conf, role, self.load, kind, self.uploads.get(role or ""), self.timings)
-        cached = (
-            self.cache is not None and key is not None and stage.output is not None and self.cache.has(stage.name, key)
-        )
-        if cached:
-            out = stage.output.load(self.cache.path(stage.name, key))
+        cache, output = self.cache, stage.output
+        cached = False
+        if cache is not None and key is not None and output is not None and cache.has(stage.name, key):
+            cached = True
+            out = output.load(cache.path(stage.name, key))
             self.cached.append((stage.name, role))
         else:
             out = stage.run(inputs)

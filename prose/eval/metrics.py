@@ -441,7 +441,7 @@ def change_counts(result_changes: dict, node_gt: tuple[dict, dict], truth: dict,
     entries are counted (``n_added``): the synthetic scenes add nothing, so each is a false alarm.
     """
     ref, src = node_gt
-    hits = {"moved": [], "removed": []}
+    hits: dict[str, list] = {"moved": [], "removed": []}
     for e in result_changes["moved"]:
         g = ref.get(e["reference_node"])
         if g in truth["moved"] and src.get(e["source_node"]) == g:

@@ -111,7 +111,7 @@ def counts(document: dict) -> dict[str, int]:
     }
 
 
-def _to_reference(document: dict, points: np.ndarray) -> np.ndarray:
+def _to_reference(document: dict, points: np.ndarray | list) -> np.ndarray:
     T = np.asarray(document["transform"]["matrix"], float)
     return np.asarray(points, float) @ T[:3, :3].T + T[:3, 3]
 

@@ -55,6 +55,35 @@ def _div(fig: Any, div_id: str, height: int) -> str:
     return fig.to_html(full_html=False, include_plotlyjs=False, div_id=div_id, config=_CONFIG)
 
 
+def _link_traces(links: list[dict], basis: np.ndarray) -> list:
+    """One line trace per status of the correspondences (solid: in place / moved, else dotted)."""
+    import plotly.graph_objects as go
+
+    out = []
+    for status in STATUS_COLOURS:
+        group = [lk for lk in links if lk["status"] == status]
+        if not group:
+            continue
+        xs, ys = [], []
+        for lk in group:
+            a, b = np.asarray(lk["a"]) @ basis.T, np.asarray(lk["b"]) @ basis.T
+            xs += [a[0], b[0], None]
+            ys += [a[1], b[1], None]
+        dash = "solid" if status in ("in place", "moved") else "dot"
+        out.append(
+            go.Scatter(
+                x=xs,
+                y=ys,
+                mode="lines",
+                line={"color": STATUS_COLOURS[status], "width": 2, "dash": dash},
+                hoverinfo="skip",
+                name=f"match: {status}",
+                legendgroup=status,
+            )
+        )
+    return out
+
+
 def topdown(nodes: list[dict], links: list[dict], cloud: np.ndarray, basis: np.ndarray) -> str:
     """Top-down view: the reference cloud in light grey, every node at its centroid (reference:
     circles, source: squares, coloured by status), a line per correspondence (coloured by the
@@ -75,27 +104,8 @@ def topdown(nodes: list[dict], links: list[dict], cloud: np.ndarray, basis: np.n
                 name="reference cloud",
             )
         )
-    for status in STATUS_COLOURS:
-        group = [lk for lk in links if lk["status"] == status]
-        if not group:
-            continue
-        xs, ys = [], []
-        for lk in group:
-            a, b = np.asarray(lk["a"]) @ basis.T, np.asarray(lk["b"]) @ basis.T
-            xs += [a[0], b[0], None]
-            ys += [a[1], b[1], None]
-        dash = "solid" if status in ("in place", "moved") else "dot"
-        fig.add_trace(
-            go.Scatter(
-                x=xs,
-                y=ys,
-                mode="lines",
-                line={"color": STATUS_COLOURS[status], "width": 2, "dash": dash},
-                hoverinfo="skip",
-                name=f"match: {status}",
-                legendgroup=status,
-            )
-        )
+    for trace in _link_traces(links, basis):
+        fig.add_trace(trace)
     for role, symbol in (("reference", "circle"), ("source", "square")):
         for status, colour in STATUS_COLOURS.items():
             group = [n for n in nodes if n["role"] == role and n["status"] == status]
