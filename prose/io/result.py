@@ -10,6 +10,16 @@
                   "hypotheses": [...]},
  "correspondences": [{"reference_node", "source_node", "reference_label", "source_label",
                       "score", "consistent", "selected"}],
+ "changes": {"evaluated": bool, "reason": str | null,
+             "moved": [{"reference_node", "source_node", "reference_label", "source_label",
+                        "translation": [x, y, z], "displacement_m", "rotation_deg": float | null,
+                        "fit", "confidence", "matched_by": "matcher" | "changes",
+                        "parts": {"reference": [id], "source": [id]},
+                        "reference_place": Place, "source_place": Place}],
+             "removed": [{"reference_node", "label", "centroid": [x, y, z], "confidence", "place": Place}],
+             "added": [{"source_node", "label", "centroid", "confidence", "place": Place}],
+             "in_place": [[ref, src]], "unobserved": {"reference": [id], "source": [id]},
+             "small": {"reference": [id], "source": [id]}},
  "scene_graphs": {"reference": SceneGraph + {"cameras": [Camera]}, "source": ...},
  "inputs": {"reference": {"kind", "n_frames", "image_size", "metric", "frame", "capture_scale",
                           "n_points", "n_points_downsampled", "fusion"}, "source": {...}},
@@ -27,6 +37,13 @@ geometry model's estimated poses. ``inputs.<role>.frame`` says which frame that 
 prior); ``inputs.<role>.metric`` whether its lengths are metres. ``transform`` maps the source's
 frame into the reference's, so with two ``"capture"`` frames it relates the devices' own world
 frames.
+``changes`` (:mod:`prose.stages.changes`, whose docstring defines every rule): which objects moved,
+were removed (reference only) or added (source only) between the captures, positions and
+translations in the reference capture's frame, confidences in [0, 1]. ``Place`` is ``{"observed":
+share of the node's points the other capture's depth saw, "free": share of those seen empty}``;
+a node the other capture did not see enough of is ``unobserved`` (never removed or added), one
+too small to judge is ``small``. With an invalid registration ``evaluated`` is false, ``reason``
+says why and every list is empty.
 The transform and the scene graphs are in the captures' own frames: where geometry rescaled a
 non-metric RGB-D bundle (``inputs.*.capture_scale`` != 1, the camera-height prior), they are
 mapped back (the registration artifact stays in the rescaled geometry frames).
@@ -35,7 +52,8 @@ The finalize stage's output is a :class:`Result` (a registration) or a :class:`S
 capture parsed for reuse); ``save`` writes the files a job folder (or ``prose register
 --artifacts``) holds: ``result.json``, ``<role>_scene_graph.json``, ``<role>_cloud.ply`` (the
 downsampled cloud in the capture's own frame), ``correspondence.json`` and ``registration.json``
-(with ``selected`` marks), and the VLM matcher's ``set_of_marks_*.jpg``; a scan writes
+(with ``selected`` marks), the VLM matcher's ``set_of_marks_*.jpg`` and ``report.html`` (the
+HTML report, :mod:`prose.io.report`); a scan writes
 ``scan.json``, ``reference_scene_graph.json`` and ``reference_cloud.ply``.
 """
 
