@@ -23,6 +23,7 @@ def test_spec_documents_every_route_and_error():
         ("/jobs/{job_id}", "get"),
         ("/jobs/{job_id}", "delete"),
         ("/jobs/{job_id}/result", "get"),
+        ("/jobs/{job_id}/report", "get"),
         ("/jobs/{job_id}/artifacts", "get"),
         ("/jobs/{job_id}/artifacts/{name}", "get"),
         ("/healthz", "get"),
