@@ -1,10 +1,11 @@
 """The HTTP API (FastAPI). ``create_app(settings)`` builds it; ``prose serve`` runs it.
 
 Routes (``service.routes``): POST /register, POST /scans, GET|DELETE /jobs/{id},
-GET /jobs/{id}/result, GET /jobs/{id}/artifacts[/{name}], GET /scans/{id}, GET /healthz, /readyz,
-/metrics, and the API's description (/openapi.json, /docs, /redoc: behind the key when keys are
-set). Their dependencies (settings, Redis, records, the caller's key, ownership) are in
-``service.deps``; every error is a problem document (``service.handlers``).
+GET /jobs/{id}/result, GET /jobs/{id}/report, GET /jobs/{id}/artifacts[/{name}], GET /scans/{id},
+GET /healthz, /readyz, /metrics, and the API's description (/openapi.json, /docs with its assets
+served by the API itself; behind the key when keys are set: ``service.routes.docs``). Their
+dependencies (settings, Redis, records, the caller's key, ownership) are in ``service.deps``;
+every error is a problem document (``service.handlers``).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from jobs.store import LocalStore
 from service import deps, handlers
 from service.middleware import Instrument
 from service.problems import patch_openapi
-from service.routes import docs, health, jobs, scans, submissions
+from service.routes import docs, health, jobs, report, scans, submissions
 
 _LATENCY_BUCKETS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 
@@ -37,7 +38,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="PROSE",
         version=prose.__version__,
         lifespan=deps.lifespan(settings, metrics),
-        # Served by service.routes.docs instead, behind the API key.
+        # Served by service.routes.docs instead: behind the API key, without a CDN.
         docs_url=None,
         redoc_url=None,
         openapi_url=None,
@@ -46,8 +47,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     handlers.install(app, LocalStore(settings.store_dir).root)
     app.add_middleware(Instrument, latency=latency, max_body_bytes=settings.max_upload_bytes)
-    for router in (submissions.router, jobs.router, scans.router, health.router, docs.router):
+    for router in (submissions.router, jobs.router, report.router, scans.router, health.router):
         app.include_router(router)
+    docs.install(app)
     base_openapi = app.openapi
 
     def openapi() -> dict:

@@ -16,6 +16,7 @@ from prose.config.access import (
 )
 from prose.config.base import ConfigError, ConfigModel, MalformedDocument, deep_merge, json_object, validate
 from prose.config.capture import CaptureConfig
+from prose.config.changes import ChangesConfig
 from prose.config.geometry import GeometryConfig, GeometryModelConfig
 from prose.config.matcher import MatcherConfig, SimulatorConfig
 from prose.config.pipeline import (
@@ -35,6 +36,7 @@ __all__ = [
     "CLIENT_PATHS",
     "DEPLOYMENT_PATHS",
     "CaptureConfig",
+    "ChangesConfig",
     "ConfigError",
     "ConfigModel",
     "FusionConfig",

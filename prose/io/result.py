@@ -10,6 +10,16 @@
                   "hypotheses": [...]},
  "correspondences": [{"reference_node", "source_node", "reference_label", "source_label",
                       "score", "consistent", "selected"}],
+ "changes": {"evaluated": bool, "reason": str | null,
+             "moved": [{"reference_node", "source_node", "reference_label", "source_label",
+                        "translation": [x, y, z], "displacement_m", "rotation_deg": float | null,
+                        "fit", "confidence", "matched_by": "matcher" | "changes",
+                        "parts": {"reference": [id], "source": [id]},
+                        "reference_place": Place, "source_place": Place}],
+             "removed": [{"reference_node", "label", "centroid": [x, y, z], "confidence", "place": Place}],
+             "added": [{"source_node", "label", "centroid", "confidence", "place": Place}],
+             "in_place": [[ref, src]], "unobserved": {"reference": [id], "source": [id]},
+             "small": {"reference": [id], "source": [id]}},
  "scene_graphs": {"reference": SceneGraph + {"cameras": [Camera]}, "source": ...},
  "inputs": {"reference": {"kind", "n_frames", "image_size", "metric", "frame", "capture_scale",
                           "n_points", "n_points_downsampled", "fusion"}, "source": {...}},
@@ -27,6 +37,13 @@ geometry model's estimated poses. ``inputs.<role>.frame`` says which frame that 
 prior); ``inputs.<role>.metric`` whether its lengths are metres. ``transform`` maps the source's
 frame into the reference's, so with two ``"capture"`` frames it relates the devices' own world
 frames.
+``changes`` (:mod:`prose.stages.changes`, whose docstring defines every rule): which objects moved,
+were removed (reference only) or added (source only) between the captures, positions and
+translations in the reference capture's frame, confidences in [0, 1]. ``Place`` is ``{"observed":
+share of the node's points the other capture's depth saw, "free": share of those seen empty}``;
+a node the other capture did not see enough of is ``unobserved`` (never removed or added), one
+too small to judge is ``small``. With an invalid registration ``evaluated`` is false, ``reason``
+says why and every list is empty.
 The transform and the scene graphs are in the captures' own frames: where geometry rescaled a
 non-metric RGB-D bundle (``inputs.*.capture_scale`` != 1, the camera-height prior), they are
 mapped back (the registration artifact stays in the rescaled geometry frames).
@@ -35,7 +52,8 @@ The finalize stage's output is a :class:`Result` (a registration) or a :class:`S
 capture parsed for reuse); ``save`` writes the files a job folder (or ``prose register
 --artifacts``) holds: ``result.json``, ``<role>_scene_graph.json``, ``<role>_cloud.ply`` (the
 downsampled cloud in the capture's own frame), ``correspondence.json`` and ``registration.json``
-(with ``selected`` marks), and the VLM matcher's ``set_of_marks_*.jpg``; a scan writes
+(with ``selected`` marks), the VLM matcher's ``set_of_marks_*.jpg`` and ``report.html`` (the
+HTML report, :mod:`prose.io.report`); a scan writes
 ``scan.json``, ``reference_scene_graph.json`` and ``reference_cloud.ply``.
 """
 
@@ -50,8 +68,10 @@ from scipy.spatial.transform import Rotation
 
 from prose import __version__
 from prose.config import PipelineConfig
+from prose.io import report
 from prose.io.artifacts import write_bytes, write_json
 from prose.io.ply import read_ply, write_ply
+from prose.stages import changes
 from prose.stages.correspondence.correspondences import ARTIFACT as CORRESPONDENCE_FILE
 from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.parsed import ParsedCapture
@@ -63,6 +83,8 @@ SCHEMA = "prose.result/1"
 ROLES = ("reference", "source")
 #: Name prefix of the VLM matcher's images in a job folder (their names inside the correspondence artifact follow it).
 IMAGE_PREFIX = "set_of_marks_"
+#: The HTML report in a job folder (:mod:`prose.io.report`).
+REPORT = "report.html"
 
 
 def transform_json(matrix: np.ndarray, scale: float = 1.0, scale_estimated: bool = False) -> dict:
@@ -160,6 +182,7 @@ def build_result(
         "reason": reg.reason,
         "registration": {k: reg_doc[k] for k in ("method", "score", "winner", "hypotheses") if k in reg_doc},
         "correspondences": [m.to_json() for m in corr.matches],
+        "changes": changes.detect(conf, reference, source, corr, reg),
         "scene_graphs": {"reference": graph_in_capture_frame(reference), "source": graph_in_capture_frame(source)},
         "inputs": {"reference": input_json(reference), "source": input_json(source)},
         "timings_s": timings,
@@ -182,6 +205,10 @@ class Result:
     correspondences: Correspondences
     registration: Registration
     images: dict[str, bytes] = field(default_factory=dict, repr=False)
+    #: role -> node id -> data URI of the node's crop (:func:`prose.io.report.thumbnails`).
+    thumbnails: dict[str, dict[int, str]] = field(default_factory=dict, repr=False)
+    #: ``report.html`` as loaded from a job folder (None: rendered on demand by :meth:`report_html`).
+    html: str | None = field(default=None, repr=False)
 
     @classmethod
     def build(
@@ -196,7 +223,16 @@ class Result:
         corr.mark_selected(reg.supporting_pairs if reg.valid else [])
         document = build_result(conf, parsed["reference"], parsed["source"], corr, reg, timings)
         images = {f"{IMAGE_PREFIX}{Path(name).name}": data for name, data in corr.images.items()}
-        return cls(document, {r: cloud_in_capture_frame(parsed[r]) for r in ROLES}, corr, reg, images)
+        thumbs = report.thumbnails(parsed, report.shown_nodes(document))
+        return cls(document, {r: cloud_in_capture_frame(parsed[r]) for r in ROLES}, corr, reg, images, thumbs)
+
+    def report_html(self) -> str:
+        """The HTML report of this registration (:mod:`prose.io.report`)."""
+        if self.html is None:
+            self.html = report.render(
+                self.document, self.clouds, self.correspondences.info, self.images, self.thumbnails
+            )
+        return self.html
 
     def save(self, directory: str | Path) -> None:
         directory = Path(directory)
@@ -207,6 +243,7 @@ class Result:
         self.registration.save(directory)
         for name, data in self.images.items():
             write_bytes(directory / name, data)
+        write_bytes(directory / REPORT, self.report_html().encode("utf-8"))
         write_json(directory / "result.json", self.document)
 
     @classmethod
@@ -214,12 +251,14 @@ class Result:
         directory = Path(directory)
         corr = Correspondences.from_json(json.loads((directory / CORRESPONDENCE_FILE).read_text()))
         images = {p.name: p.read_bytes() for p in sorted(directory.glob(f"{IMAGE_PREFIX}*.jpg"))}
+        page = directory / REPORT
         return cls(
             json.loads((directory / "result.json").read_text()),
             {r: read_ply(directory / f"{r}_cloud.ply") for r in ROLES},
             corr,
             Registration.load(directory),
             images,
+            html=page.read_text(encoding="utf-8") if page.is_file() else None,
         )
 
 

@@ -61,7 +61,7 @@ def test_a_key_sees_only_its_own_jobs(svc, pair):
         assert r.status_code == 202, r.text
         jid = r.json()["id"]
         assert a.get(f"/jobs/{jid}").status_code == 200
-        for path in (f"/jobs/{jid}", f"/jobs/{jid}/result", f"/jobs/{jid}/artifacts"):
+        for path in (f"/jobs/{jid}", f"/jobs/{jid}/result", f"/jobs/{jid}/report", f"/jobs/{jid}/artifacts"):
             r = b.get(path)
             assert r.status_code == 404 and r.json()["detail"] == f"job {jid!r} not found"
         assert b.delete(f"/jobs/{jid}").status_code == 404
@@ -105,13 +105,14 @@ def test_rate_limit(svc):
 
 def test_metrics_and_the_api_description_need_a_key_when_keys_are_set(svc):
     with svc.client() as c:
-        for path in ("/metrics", "/openapi.json", "/docs", "/redoc"):
+        for path in ("/metrics", "/openapi.json", "/docs"):
             r = c.get(path)
             assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json", path
             assert c.get(path, headers={"X-API-Key": KEY_A}).status_code == 200, path
         assert c.get("/metrics", headers={"Authorization": f"Bearer {KEY_B}"}).status_code == 200  # Prometheus
         assert c.get("/metrics", headers={"Authorization": "Bearer wrong"}).status_code == 401
         assert c.get("/openapi.json", headers={"X-API-Key": KEY_A}).json()["info"]["title"] == "PROSE"
+        assert c.get("/redoc", headers={"X-API-Key": KEY_A}).status_code == 404  # not served (its bundle needs a CDN)
 
 
 def test_metrics_on_their_own_key(tmp_path):
