@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint bench bench-vlm sysdeps clean serve openapi service-demo
+.PHONY: demo test lint bench bench-vlm sysdeps clean serve openapi service-demo deploy-test podman-setup
 
 sysdeps:
 	@bash scripts/sysdeps.sh
@@ -37,6 +37,15 @@ lint: $(STAMP)
 
 test: lint
 	$(BIN)/python -m pytest
+
+# The compose deployment built and run with podman (scripts/deploy_test.py; docker/README.md):
+# podman, its configuration and a local Debian base image first (scripts/podman_setup.sh, root).
+# KEEP=1 keeps the images.
+podman-setup:
+	@bash scripts/podman_setup.sh
+
+deploy-test: $(STAMP) podman-setup
+	PYTHONPATH=. $(BIN)/python scripts/deploy_test.py
 
 serve: $(STAMP)
 	$(BIN)/prose serve

@@ -6,7 +6,7 @@ usage: PYTHONPATH=. python scripts/bench_vlm_speed.py [--nodes 40] [--latency 1.
 
 The scene is synthetic (N coloured objects per capture over 640 x 480 frames; each object's best
 frame is one of the frames) so the node count is exactly N. The fake OpenAI-compatible server
-(tests/fake_openai.py) runs in its own process on loopback and answers every request L seconds
+(prose/eval/fake_openai.py) runs in its own process on loopback and answers every request L seconds
 after it arrived; it pairs the listed reference and source numbers in order (wrong pairs are fine
 here: they still go through both verification rounds) and confirms every pair. The client uses
 the default ``vlm`` settings (``--max-concurrency`` overrides the cap).
@@ -36,11 +36,11 @@ from types import SimpleNamespace
 import numpy as np
 
 from prose.config import MatcherConfig, VLMConfig
+from prose.eval.fake_openai import FakeOpenAI, Reply, message_text
 from prose.models.vlm import make_vlm
 from prose.models.vlm_types import Query
 from prose.stages.correspondence.vlm_matcher import run
 from prose.stages.scene_graph import OBB, Node, SceneGraph
-from tests.fake_openai import FakeOpenAI, Reply, message_text
 
 
 def synthetic_capture(n_nodes: int, n_frames: int, seed: int, size=(480, 640)):

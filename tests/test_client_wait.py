@@ -6,7 +6,7 @@ import sys
 import pytest
 
 from prose.client import ServiceUnavailable, wait_until_up
-from tests.fake_openai import FakeOpenAI, free_port
+from prose.eval.fake_openai import FakeOpenAI, free_port
 
 
 def test_returns_once_the_url_answers_200():

@@ -11,6 +11,7 @@ from PIL import Image as PILImage
 
 from prose import chain
 from prose.config import ConfigError, ListingConfig, VLMConfig, build_config
+from prose.eval.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 from prose.io.capture import Capture
 from prose.stages import listing
 from prose.stages.listing import (
@@ -24,7 +25,6 @@ from prose.stages.listing import (
     sharpness,
     split_batches,
 )
-from tests.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 
 
 def textured(rng, amplitude: float, shape=(48, 64)) -> np.ndarray:

@@ -9,11 +9,11 @@ import pytest
 from PIL import Image as PILImage
 
 from prose.config import VLMConfig
+from prose.eval.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 from prose.models.vlm import POOL_SHARD_CONNECTIONS, OpenAICompatibleVLM, make_vlm, retry_after_s
 from prose.models.vlm_parse import parse_json_answer, schema_error, strip_think
 from prose.models.vlm_types import FAILURES, Image, Query, VLMError
 from prose.models.vlm_types import Reply as VLMReply
-from tests.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 
 LIST_SCHEMA = {"type": "array", "items": {"type": "string"}}
 PAIRS_SCHEMA = {

@@ -8,13 +8,13 @@ import json
 import pytest
 
 from prose.config import MatcherConfig, VLMConfig
+from prose.eval import fake_openai
+from prose.eval.fake_openai import FakeOpenAI
 from prose.models.vlm import OpenAICompatibleVLM
 from prose.models.vlm_types import Reply, VLMError
 from prose.stages import correspondence
 from prose.stages.correspondence.candidates import Candidate, resolve_one_to_one
 from prose.stages.correspondence.prompts import markers_for, read_pairs, read_verdict, verify_prompt
-from tests import fake_openai
-from tests.fake_openai import FakeOpenAI
 from tests.helpers import marked_scene
 
 RED, GREEN, BLUE, GREY, YELLOW = (200, 30, 30), (30, 180, 40), (40, 60, 200), (120, 120, 120), (230, 220, 40)

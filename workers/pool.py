@@ -63,12 +63,20 @@ def recover_dead_worker(conn: Redis, worker_name: str) -> list[str]:
     return recovered
 
 
-def reap_local_workers(conn: Redis) -> list[str]:
-    """Recover workers registered from this host whose process no longer exists."""
+def reap_local_workers(conn: Redis, my_pid: int | None = None) -> list[str]:
+    """Recover workers registered from this host whose process no longer exists.
+
+    ``my_pid``: the caller's pid, given by a worker before it registers. A worker registered from
+    this host with that pid is then a previous life of the caller: a container restarted after
+    its worker was killed keeps its hostname and runs the worker as pid 1 again, so the pid check
+    alone would take the dead worker for alive and its stage would wait for RQ's heartbeat expiry."""
     host = socket.gethostname()
     recovered = []
     for w in Worker.all(connection=conn):
         if w.hostname != host or not w.pid:
+            continue
+        if my_pid is not None and int(w.pid) == my_pid:
+            recovered += recover_dead_worker(conn, w.name)
             continue
         try:
             os.kill(int(w.pid), 0)

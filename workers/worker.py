@@ -19,13 +19,17 @@ import os
 import signal
 import sys
 import threading
+import time
 import uuid
 
 from redis import Redis
+from redis.exceptions import BusyLoadingError
+from redis.exceptions import ConnectionError as RedisConnectionError
 from rq import SimpleWorker, Worker
 from rq.serializers import JSONSerializer
 
 from jobs.queues import IN_PROCESS_QUEUES, QUEUES, STAGE_FUNC, parse_queues
+from workers.pool import reap_local_workers
 from workers.ready import ProseQueue, sweep_stalled
 
 log = logging.getLogger("prose.worker")
@@ -85,6 +89,20 @@ def preload_stages() -> None:
     importlib.import_module(STAGE_FUNC.rpartition(".")[0])  # prose's stages, numpy / scipy / open3d
 
 
+def wait_for_redis(conn: Redis, timeout_s: float = 60.0) -> None:
+    """Wait until Redis answers: containers start together, and Redis may still be loading its AOF."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            conn.ping()
+            return
+        except (RedisConnectionError, BusyLoadingError) as exc:
+            if time.monotonic() > deadline:
+                raise
+            log.info("waiting for Redis: %s", exc)
+            time.sleep(1.0)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="prose worker", description="Run one PROSE stage worker.")
     p.add_argument("--queues", default=",".join(QUEUES), help=f"comma-separated queues ({', '.join(QUEUES)})")
@@ -103,7 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     signal.signal(signal.SIGUSR1, _raise_stopped)
     preload_stages()
-    worker = make_worker(Redis.from_url(url), queues, args.name)
+    conn = Redis.from_url(url)
+    wait_for_redis(conn)
+    # A restarted container (same hostname, pid 1 again): hand its dead worker's stages to retry
+    # now rather than when RQ's heartbeat expires.
+    reap_local_workers(conn, my_pid=os.getpid())
+    worker = make_worker(conn, queues, args.name)
     if isinstance(worker, GpuWorker):
         start_stall_sweep(url)
     worker.work(burst=args.burst, with_scheduler=False)

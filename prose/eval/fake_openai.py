@@ -1,11 +1,11 @@
-"""A scriptable fake OpenAI-compatible server for tests: a real HTTP server on loopback.
+"""A scriptable fake OpenAI-compatible server (tests, benchmarks, the deploy test's VLM container).
 
 It listens on ``127.0.0.1`` at a free port, in a background thread (``http.server``, one thread
 per connection, so concurrent requests really are concurrent; a listen backlog of 1024, so a
 burst of connections is not dropped and retried by the kernel a second later), and answers
 ``POST /v1/chat/completions`` with whatever a Python callable decides for each request::
 
-    from tests.fake_openai import FakeOpenAI, Reply
+    from prose.eval.fake_openai import FakeOpenAI, Reply
 
     def script(req):                       # req: a Received (headers, json, index, ...)
         if req.index == 0:
@@ -40,14 +40,21 @@ As a pytest fixture (the script can be replaced at any time; it is read per requ
     def test_x(server):
         server.script = lambda req: '["lamp"]'
 
+As a process (the deploy test's stand-in for vLLM, ``docker/`` and ``compose.yaml``), every
+request answered with the same text::
+
+    python -m prose.eval.fake_openai --host 0.0.0.0 --port 8000 --answer '["chair", "table"]'
+
 Helpers: :func:`message_text` and :func:`message_images` read back what a client sent;
 :func:`free_port` gives a port with nothing listening (for connect-error tests).
 """
 
 from __future__ import annotations
 
+import argparse
 import base64
 import json
+import signal
 import socket
 import threading
 import time
@@ -189,7 +196,8 @@ class FakeOpenAI:
 
     model = "fake-model"
 
-    def __init__(self, script: Script | None = None) -> None:
+    def __init__(self, script: Script | None = None, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.host, self.requested_port = host, port
         self.script: Script = script if script is not None else (lambda req: "[]")
         self.received: list[Received] = []
         self.errors: list[str] = []
@@ -210,11 +218,11 @@ class FakeOpenAI:
     @property
     def base_url(self) -> str:
         """``http://127.0.0.1:PORT/v1`` (what a client's base URL is set to)."""
-        return f"http://127.0.0.1:{self.port}/v1"
+        return f"http://{'127.0.0.1' if self.host == '0.0.0.0' else self.host}:{self.port}/v1"
 
     def start(self) -> FakeOpenAI:
         handler = type("Handler", (_Handler,), {"fake": self})
-        self._httpd = _Server(("127.0.0.1", 0), handler)
+        self._httpd = _Server((self.host, self.requested_port), handler)
         self._thread = threading.Thread(
             target=self._httpd.serve_forever,
             kwargs={"poll_interval": 0.05},
@@ -229,6 +237,7 @@ class FakeOpenAI:
         if self._httpd is not None:
             self._httpd.shutdown()
             self._httpd.server_close()
+        if self._thread is not None:
             self._thread.join(timeout=5)
 
     def __enter__(self) -> FakeOpenAI:
@@ -349,3 +358,27 @@ class _Handler(BaseHTTPRequestHandler):
         except (BrokenPipeError, ConnectionResetError):
             # The client gave up (its timeout): nothing to answer to.
             self.close_connection = True
+
+
+#: What the process answers by default: an object list, the shape the listing stage asks for.
+DEFAULT_ANSWER = '["sofa", "chair", "table", "lamp", "shelf"]'
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Serve until SIGTERM / SIGINT, answering every chat completion with ``--answer``."""
+    parser = argparse.ArgumentParser(prog="python -m prose.eval.fake_openai", description=main.__doc__)
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--answer", default=DEFAULT_ANSWER, help="the assistant message text of every reply")
+    args = parser.parse_args(argv)
+    server = FakeOpenAI(lambda req: args.answer, host=args.host, port=args.port).start()
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"fake OpenAI-compatible server on {args.host}:{server.port} (model {server.model!r})", flush=True)
+    stop.wait()
+    server.stop()
+
+
+if __name__ == "__main__":
+    main()

@@ -81,7 +81,7 @@ def check_weights(value: str, allow_download: bool, setting: str = "geometry.mod
     if not allow_download and not is_cached(ref):
         raise ConfigError(
             f"{setting} = {value!r}: not in the local hub cache ({hub_cache_dir()}); download it first "
-            f"(huggingface-cli download {ref.repo}{' ' + ref.filename if ref.filename else ''}), point "
+            f"(hf download {ref.repo}{' ' + ref.filename if ref.filename else ''}), point "
             "HF_HOME at a cache that has it, or set geometry.model.allow_download = true"
         )
     return ref

@@ -20,6 +20,7 @@ from rq.exceptions import NoSuchJobError
 from rq.job import Job
 from rq.serializers import JSONSerializer
 
+from prose.eval.fake_openai import FakeOpenAI, free_port
 from prose.eval.metrics import pair_error
 from service import models
 from tests.service.conftest import start_service, stop_service, wait_workers
@@ -439,8 +440,6 @@ def test_cancel_running_stage_on_gpu_worker(svc, pair):
 def test_listing_runs_on_the_vlm_queue_and_a_dead_vlm_fails_the_job(svc, pair):
     """listing.backend 'vlm': the stage asks the (fake, loopback) VLM server once per capture and
     its names reach segmentation; an unreachable server fails the job with the server named."""
-    from tests.fake_openai import FakeOpenAI, free_port
-
     with FakeOpenAI(lambda req: '["sofa", "Chairs", "wall"]') as server:
         options = {"listing": {"backend": "vlm", "frames": 2}, "vlm": {"base_url": server.base_url, "max_retries": 0}}
         with svc.client() as c:

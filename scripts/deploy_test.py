@@ -1,0 +1,337 @@
+"""`make deploy-test`: the compose deployment built and run with podman on this machine.
+
+Phases, each timed and printed:
+  wheels     a host-side wheelhouse of every pinned dependency (cached, keyed by the lists), so
+             the image builds install with `--no-index` and reach no index themselves;
+  build      the images on the local Debian base (scripts/podman_setup.sh makes it): cpu (also
+             runs Redis), gpu (CPU_SMOKE=1: CPU torch, no git-only model packages);
+  up         `podman-compose --profile cpu --profile fake-vlm up -d` on a loopback port, one cpu
+             and one vlm worker; every container's health check is run and must pass;
+  register   `prose submit` of a synthetic RGB-D pair with the VLM listing on (the fake VLM
+             answers); RRE < 5 deg and RTE < 0.2 m against the ground truth;
+  kill       a second pair; the cpu worker container is SIGKILLed while it runs a stage and
+             started again; the job still succeeds, within the same bounds;
+  redis      the cpu worker stopped, a third pair queued, the Redis container restarted (AOF on
+             its volume), the worker started: the job still completes;
+  down       containers, networks and the test's volumes removed; its images too unless KEEP=1.
+
+usage: python scripts/deploy_test.py [--keep] [--skip-build]   (run as root, after podman_setup.sh)
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from prose.client import Client, wait_until_up
+from prose.eval.metrics import pair_error
+from prose.eval.synth import SynthConfig, render_pair
+from service.redis_embedded import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+PROJECT = "prose-deploy-test"
+BASE_IMAGE = os.environ.get("PROSE_BASE_IMAGE", "localhost/debian-base:bookworm")
+IMAGES = {name: f"localhost/prose-{name}:deploy-test" for name in ("cpu", "gpu")}
+API_KEY = "deploy-test-key"
+MAX_RRE_DEG, MAX_RTE_M = 5.0, 0.2
+#: The listing through the fake VLM (its default answer is an object list): the vlm queue's
+#: worker container really calls the fake-vlm container.
+OPTIONS = {"listing": {"backend": "vlm", "frames": 2}}
+#: Not on the images' index: torch's CPU build of this machine (/opt/wheels), and the package
+#: markers the host's Python 3.11.7 would skip but bookworm's 3.11.2 needs (redis: async-timeout).
+GPU_SMOKE_EXTRA = ["torch==2.13.0+cpu", "depth-anything-3==0.1.1"]
+BOOKWORM_EXTRA = ["async-timeout>=4.0.3", "setuptools>=77", "wheel"]
+
+TIMES: list[tuple[str, float]] = []
+
+
+@contextmanager
+def phase(name: str) -> Iterator[None]:
+    start = time.monotonic()
+    print(f"== {name}", flush=True)
+    try:
+        yield
+    finally:
+        TIMES.append((name, time.monotonic() - start))
+        print(f"== {name}: {TIMES[-1][1]:.1f} s", flush=True)
+
+
+def sh(*cmd: str, env: dict | None = None, check: bool = True, quiet: bool = False) -> subprocess.CompletedProcess:
+    out = subprocess.run(cmd, env=env, text=True, capture_output=True)
+    if check and out.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {out.returncode}:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
+    if not quiet and out.stdout.strip():
+        print(out.stdout.strip()[-2000:], flush=True)
+    return out
+
+
+def requirement_lines() -> tuple[list[str], list[str]]:
+    """(runtime + bookworm lines, gpu-smoke lines), from pyproject.toml through docker/requirements.py."""
+
+    def group(name: str, without: str = "") -> list[str]:
+        cmd = [sys.executable, str(ROOT / "docker/requirements.py"), name, "--without", without]
+        return sh(*cmd, quiet=True).stdout.splitlines()
+
+    runtime = [*group("runtime"), *BOOKWORM_EXTRA]
+    gpu = [*group("gpu", "torch,torchvision"), *group("da3"), "torch==2.13.0+cpu"]
+    return runtime, gpu
+
+
+def wheelhouse() -> Path:
+    """Download (once per requirement set) every wheel the two images install."""
+    runtime, gpu = requirement_lines()
+    key = hashlib.sha256(json.dumps([runtime, gpu, GPU_SMOKE_EXTRA]).encode()).hexdigest()[:12]
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "prose-deploy" / f"wheels-{key}"
+    if (cache / ".complete").exists():
+        print(f"wheelhouse {cache} (cached)")
+        return cache
+    cache.mkdir(parents=True, exist_ok=True)
+    pip = [sys.executable, "-m", "pip", "download", "-q", "-d", str(cache)]
+    sh(*pip, *runtime, *gpu)
+    sh(*pip, "--no-deps", "depth-anything-3==0.1.1")
+    (cache / ".complete").touch()
+    print(f"wheelhouse {cache}: {sum(1 for _ in cache.glob('*.whl'))} wheels")
+    return cache
+
+
+def build(wheels: Path) -> None:
+    common = ["podman", "build", "--network", "host", "--build-arg", f"BASE_IMAGE={BASE_IMAGE}"]
+    pip = ["--build-arg", "PIP_OPTS=--no-index --find-links /wheels", "-v", f"{wheels}:/wheels:ro"]
+    targets = {
+        "cpu": ["-f", "docker/Dockerfile", "--target", "cpu", *pip],
+        "gpu": ["-f", "docker/Dockerfile", "--target", "gpu", "--build-arg", "CPU_SMOKE=1", *pip],
+    }
+    for name, args in targets.items():  # one at a time: the machine has two cores
+        start = time.monotonic()
+        sh(*common, *args, "-t", IMAGES[name], str(ROOT), quiet=True)
+        size = sh("podman", "image", "inspect", "--format", "{{.Size}}", IMAGES[name], quiet=True).stdout.strip()
+        print(f"built {IMAGES[name]} in {time.monotonic() - start:.0f} s ({int(size) / 1e9:.2f} GB)", flush=True)
+    sh("podman", "run", "--rm", IMAGES["gpu"], "--help", quiet=True)
+    probe = "import torch, transformers, depth_anything_3.cfg, workers.pool; print(torch.__version__)"
+    out = sh("podman", "run", "--rm", "--entrypoint", "python", IMAGES["gpu"], "-c", probe, quiet=True)
+    print(f"gpu image (cpu-smoke) imports torch {out.stdout.strip()}, transformers, depth_anything_3, workers")
+
+
+class Deployment:
+    """The compose project, driven through podman-compose with a generated env file."""
+
+    def __init__(self, tmp: Path, port: int):
+        self.port = port
+        self.url = f"http://127.0.0.1:{port}"
+        self.env_file = tmp / "deploy.env"
+        values = {
+            "PROSE_API_KEYS": hashlib.sha256(API_KEY.encode()).hexdigest(),
+            "PROSE_API_PORT": str(port),
+            "PROSE_API_BIND": "127.0.0.1",
+            "PROSE_REDIS_IMAGE": IMAGES["cpu"],  # it has redis-server; no registry to pull redis from
+            "PROSE_CPU_IMAGE": IMAGES["cpu"],
+            "PROSE_GPU_IMAGE": IMAGES["gpu"],
+            "PROSE_VLM_BASE_URL": "http://fake-vlm:8000/v1",
+            "PROSE_VLM_MODEL": "fake-model",
+            "PROSE_CPU_WORKERS": "1",
+            "PROSE_VLM_WORKERS": "1",
+        }
+        self.env_file.write_text("".join(f"{k}={v}\n" for k, v in values.items()))
+        self.env = {**os.environ, **values}
+
+    def compose(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+        cmd = [str(Path(sys.executable).parent / "podman-compose"), "--env-file", str(self.env_file)]
+        cmd += ["-p", PROJECT, "-f", str(ROOT / "compose.yaml"), "--profile", "cpu", "--profile", "fake-vlm", *args]
+        return sh(*cmd, env=self.env, check=check, quiet=True)
+
+    def container(self, service: str) -> str:
+        """The name of the (single) container of ``service``."""
+        labels = ["--filter", f"label=io.podman.compose.project={PROJECT}"]
+        labels += ["--filter", f"label=com.docker.compose.service={service}"]
+        names = sh("podman", "ps", "-a", *labels, "--format", "{{.Names}}", quiet=True).stdout.split()
+        if len(names) != 1:
+            raise RuntimeError(f"expected one container of {service}, found {names}")
+        return names[0]
+
+    def services(self) -> list[str]:
+        filt = ["--filter", f"label=io.podman.compose.project={PROJECT}"]
+        return sorted(sh("podman", "ps", *filt, "--format", "{{.Names}}", quiet=True).stdout.split())
+
+    def wait_healthy(self, timeout_s: float = 180.0) -> None:
+        """Run every container's health check until all pass (podman runs them on a systemd timer,
+        which this machine lacks, so they are run here)."""
+        deadline = time.monotonic() + timeout_s
+        pending = self.services()
+        while pending:
+            pending = [c for c in pending if sh("podman", "healthcheck", "run", c, check=False, quiet=True).returncode]
+            if pending and time.monotonic() > deadline:
+                raise RuntimeError(f"health checks still failing after {timeout_s:.0f} s: {pending}")
+            time.sleep(2.0 if pending else 0)
+        print(f"healthy: {', '.join(self.services())}")
+
+    def logs(self) -> str:
+        return "\n".join(
+            f"--- {c}\n" + sh("podman", "logs", "--tail", "25", c, check=False, quiet=True).stderr[-4000:]
+            for c in self.services()
+        )
+
+
+def make_pair(tmp: Path, seed: int) -> tuple[dict[str, str], np.ndarray]:
+    gt = render_pair(tmp / f"pair{seed}", seed, SynthConfig(width=320, height=240, n_frames=12))
+    zips = {
+        role: shutil.make_archive(str(tmp / f"{role}{seed}"), "zip", tmp / f"pair{seed}" / role)
+        for role in ("reference", "source")
+    }
+    return zips, np.asarray(gt["T_ref_src"])
+
+
+def check_error(doc: dict, truth: np.ndarray, what: str) -> None:
+    err = pair_error(np.asarray(doc["transform"]["matrix"]), truth, doc["valid"], 1.0)
+    print(f"{what}: valid={doc['valid']} RRE {err.rre_deg:.3f} deg, RTE {err.rte_m:.4f} m")
+    if not (doc["valid"] and err.rre_deg < MAX_RRE_DEG and err.rte_m < MAX_RTE_M):
+        raise RuntimeError(f"{what}: registration off: RRE {err.rre_deg:.2f} deg, RTE {err.rte_m:.3f} m")
+
+
+def register_with_cli(dep: Deployment, tmp: Path) -> None:
+    """`prose submit` (the command a user runs) of a synthetic RGB-D pair; checked against its truth,
+    and the listing must have run on the vlm queue (the fake VLM container answered)."""
+    zips, truth = make_pair(tmp, 0)
+    out = tmp / "result0.json"
+    cmd = [sys.executable, "-m", "prose.cli", "submit", zips["reference"], zips["source"], "--url", dep.url]
+    run = sh(*cmd, "--options", json.dumps(OPTIONS), "-o", str(out), env={**os.environ, "PROSE_API_KEY": API_KEY})
+    job_id = run.stderr.split("submitted ", 1)[1].split(";", 1)[0]
+    check_error(json.loads(out.read_text()), truth, "prose submit")
+    with Client(dep.url, API_KEY) as client:
+        progress = client.status(job_id)["progress"]
+    listed = [p for p in progress if p["stage"] == "listing" and p["state"] == "done" and not p.get("skipped")]
+    if len(listed) != 2:
+        raise RuntimeError(f"the listing did not run through the fake VLM for both captures: {progress}")
+    print(
+        "stages: " + ", ".join(f"{p['role'] or 'pair'}/{p['stage']} {p.get('duration_s') or 0:.2f}s" for p in progress)
+    )
+
+
+def poll_until(client: Client, job_id: str, done: Callable[[dict], bool], timeout_s: float = 300.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        body = client.status(job_id)
+        if done(body):
+            return body
+        if body["status"] in ("failed", "canceled"):
+            raise RuntimeError(f"job {job_id} {body['status']}: {body.get('error')}")
+        time.sleep(0.1)
+    raise TimeoutError(f"job {job_id}: condition not met in {timeout_s:.0f} s")
+
+
+def kill_worker_mid_stage(dep: Deployment, tmp: Path) -> None:
+    """SIGKILL the cpu worker's container while it runs a stage, start it again: the job succeeds."""
+    zips, truth = make_pair(tmp, 1)
+    worker = dep.container("worker-cpu")
+    with Client(dep.url, API_KEY) as client:
+        job = client.submit(zips["reference"], zips["source"], options=OPTIONS)
+
+        def cpu_stage_running(body: dict) -> bool:
+            return any(p["queue"] == "cpu" and p["state"] == "running" for p in body["progress"])
+
+        body = poll_until(client, job["id"], cpu_stage_running)
+        running = [f"{p['role'] or 'pair'}/{p['stage']}" for p in body["progress"] if p["state"] == "running"]
+        sh("podman", "kill", worker, quiet=True)
+        print(f"killed {worker} while running {running}")
+        time.sleep(1.0)
+        sh("podman", "start", worker, quiet=True)
+        client.wait(job["id"], timeout_s=600)
+        doc = client.result(job["id"])
+        retried = [
+            f"{p['role'] or 'pair'}/{p['stage']}" for p in client.status(job["id"])["progress"] if p["attempts"] > 1
+        ]
+    print(f"job {job['id']} succeeded after the kill; stages run more than once: {retried}")
+    check_error(doc, truth, "after the worker kill")
+
+
+def restart_redis_with_job_queued(dep: Deployment, tmp: Path) -> None:
+    """Stop the cpu worker, queue a job, restart Redis (AOF), start the worker: the job completes."""
+    zips, truth = make_pair(tmp, 2)
+    worker, redis = dep.container("worker-cpu"), dep.container("redis")
+    sh("podman", "stop", "-t", "10", worker, quiet=True)
+    with Client(dep.url, API_KEY) as client:
+        job = client.submit(zips["reference"], zips["source"], options=OPTIONS)
+        body = client.status(job["id"])
+        print(f"job {job['id']} {body['status']}; restarting {redis}")
+        sh("podman", "restart", redis, quiet=True)
+        sh("podman", "start", worker, quiet=True)
+        client.wait(job["id"], timeout_s=600)
+        doc = client.result(job["id"])
+    print(f"job {job['id']} completed after the Redis restart")
+    check_error(doc, truth, "after the Redis restart")
+
+
+def teardown(dep: Deployment | None, keep: bool) -> None:
+    if dep is not None:
+        dep.compose("down", "-t", "5", check=False)
+    label = f"label=io.podman.compose.project={PROJECT}"
+    for vol in sh("podman", "volume", "ls", "-q", "--filter", label, check=False, quiet=True).stdout.split():
+        sh("podman", "volume", "rm", "-f", vol, check=False, quiet=True)
+    if not keep:
+        sh("podman", "rmi", "-f", *IMAGES.values(), check=False, quiet=True)
+        print(f"removed {', '.join(IMAGES.values())}")
+
+
+def run(args: argparse.Namespace, tmp: Path) -> None:
+    if not args.skip_build:
+        with phase("wheels"):
+            wheels = wheelhouse()
+        with phase("build"):
+            build(wheels)
+    dep = None
+    try:
+        with phase("up"):
+            dep = Deployment(tmp, free_port())
+            dep.compose("up", "-d")
+            wait_until_up(dep.url, "/readyz", timeout_s=180.0, interval_s=1.0)
+            dep.wait_healthy()
+        with phase("register"):
+            register_with_cli(dep, tmp)
+        with phase("kill"):
+            kill_worker_mid_stage(dep, tmp)
+        with phase("redis"):
+            restart_redis_with_job_queued(dep, tmp)
+    except BaseException:
+        if dep is not None:
+            print(dep.logs(), file=sys.stderr)
+        raise
+    finally:
+        with phase("down"):
+            teardown(dep, args.keep)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--keep", action="store_true", default=os.environ.get("KEEP") == "1", help="keep the images")
+    parser.add_argument("--skip-build", action="store_true", help="use the images of an earlier --keep run")
+    args = parser.parse_args()
+    if shutil.which("podman") is None:
+        print("deploy test: error: podman is not installed (scripts/podman_setup.sh installs it)", file=sys.stderr)
+        return 2
+    start = time.monotonic()
+    tmp = Path(tempfile.mkdtemp(prefix="prose-deploy-test-"))
+    try:
+        run(args, tmp)
+    except Exception as exc:  # noqa: BLE001 - the phase that failed, said once, as the exit status
+        print(f"deploy test: FAILED: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        print("phase times: " + ", ".join(f"{name} {s:.0f} s" for name, s in TIMES), flush=True)
+    print(f"deploy test: passed in {time.monotonic() - start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
