@@ -18,9 +18,9 @@ import re
 import pytest
 
 from prose.eval import tiny_models
+from prose.eval.fake_openai import FakeOpenAI, message_text
 from prose.eval.synth import SynthConfig, render_pair
 from prose.eval.synth.video import bundle_to_mp4
-from tests.fake_openai import FakeOpenAI, message_text
 from tests.service.conftest import start_service, stop_service, wait_workers
 
 pytestmark = pytest.mark.slow
