@@ -5,6 +5,11 @@ and configuration (a retry, a repeated scan), otherwise runs the stage's runner 
 folder that is published atomically. Progress and timings go to the job record; a stage error
 fails the job with that error, cancels the job's other stage jobs and is not retried (only a
 worker that died mid-stage is, see ``workers.pool``).
+
+Each stage runs once per job: a stage job delivered again after its stage completed is not run
+(outcome ``redelivered``), and a second completion of the same stage (two executions at once) is counted as outcome
+``repeated`` of ``prose_stage_runs_total`` (:func:`jobs.metrics.first_completion`), which stays 0
+while delivery is exactly once.
 """
 
 from __future__ import annotations
@@ -17,9 +22,10 @@ from pathlib import Path
 from rq.job import Job
 
 from jobs.cancel import cancel_stage_jobs
-from jobs.metrics import record_stage
+from jobs.metrics import first_completion, record_stage
 from jobs.queues import current_job
 from jobs.records import TERMINAL, JobRecord, JobRecords, PlanEntry, now_iso
+from jobs.redact import strip_paths
 from jobs.settings import Settings, get_settings
 from jobs.store import LocalStore
 from jobs.webhooks import enqueue_delivery
@@ -65,13 +71,18 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
         raise JobGone(f"job {job_id} no longer exists")
     if rec.status in TERMINAL:
         return {"skipped": f"job is {rec.status}"}
+    if any(p.stage == stage and p.role == role and p.state == "done" for p in rec.progress):
+        # a second delivery of a stage that completed: counted, never run again
+        log.warning("job %s: stage %s (%s) delivered again after it completed; not run again", job_id, stage, role)
+        record_stage(records.conn, stage, 0.0, "redelivered")
+        return {"skipped": "stage already done"}
     records.transition(job_id, "running", ("queued",))
     records.set_fields(job_id, stage=stage)
     entry = records.update_progress(job_id, role, stage, state="running", started_at=now_iso())
     records.update_progress(job_id, role, stage, attempts=(entry.attempts or 0) + 1)
     start = time.perf_counter()
     try:
-        info, cached = _execute(BY_NAME[stage], rec, role, LocalStore(settings.store_dir))
+        info, cached = _execute(BY_NAME[stage], rec, role, LocalStore(settings.store_dir), settings)
     except Exception as exc:  # noqa: BLE001 - every stage error fails the job, with its message
         if records.status(job_id) == "canceled":
             rq_job.retries_left = 0
@@ -83,14 +94,18 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
     records.update_progress(
         job_id, role, stage, state="done", finished_at=now_iso(), duration_s=duration, cached=cached, info=info
     )
-    record_stage(records.conn, stage, duration, cached)
+    first = first_completion(records.conn, job_id, role, stage, settings.job_ttl_s)
+    record_stage(records.conn, stage, duration, ("cached" if cached else "computed") if first else "repeated")
     if stage == "finalize" and records.transition(job_id, "succeeded", ("queued", "running")) == "succeeded":
         enqueue_delivery(records.conn, rec, settings)
     return {"stage": stage, "role": role, "cached": cached, "duration_s": duration}
 
 
-def _execute(stage: Stage, rec: JobRecord, role: str | None, store: LocalStore) -> tuple[dict, bool]:
-    conf = build_config(rec.options)
+def _execute(
+    stage: Stage, rec: JobRecord, role: str | None, store: LocalStore, settings: Settings
+) -> tuple[dict, bool]:
+    # The VLM endpoint the job names is this worker's deployment's (its URL, key variable, model).
+    conf = build_config(settings.resolve_endpoint(rec.options) if "vlm" in stage.config else rec.options)
     load, keys = _loader(store, rec.plan)
     key = keys[(stage.name, role)]
     if stage.shared and store.has_stage(stage.name, key):
@@ -136,9 +151,10 @@ def _fail(
     """Record the stage error, fail the job, cancel its other stage jobs; no retry of this error."""
     rq_job.retries_left = 0  # the stage's own error: retrying would fail the same way
     where = f"{stage}" + (f" ({role})" if role else "")
-    detail = f"stage {where} failed: {exc}"
-    log.error("job %s: %s\n%s", rec.id, detail, traceback.format_exc())
-    records.update_progress(rec.id, role, stage, state="failed", finished_at=now_iso(), error=str(exc))
+    message = strip_paths(str(exc), [settings.store_dir])  # what the client reads: no server paths
+    detail = f"stage {where} failed: {message}"
+    log.error("job %s: stage %s failed: %s\n%s", rec.id, where, exc, traceback.format_exc())
+    records.update_progress(rec.id, role, stage, state="failed", finished_at=now_iso(), error=message)
     problem = {
         "type": "https://prose.dev/problems/stage-failed",
         "title": "A stage failed",
