@@ -45,6 +45,7 @@ from jobs.retention import housekeeping
 from jobs.settings import get_settings
 from jobs.store import LocalStore
 from workers.advertise import Heartbeat, capabilities
+from workers.pool import reap_local_workers
 from workers.ready import ProseQueue, sweep_stalled
 
 log = logging.getLogger("prose.worker")
@@ -211,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
     preload_stages()
     conn = Redis.from_url(url)
     wait_for_redis(conn)
+    # A restarted container (same hostname, pid 1 again): hand its dead worker's stages to retry
+    # now rather than when RQ's heartbeat expires.
+    reap_local_workers(conn, my_pid=os.getpid())
     worker = make_worker(conn, queues, args.name)
     worker.tmp_dir = tmp
     heartbeat = Heartbeat(url, capabilities(worker.name, queues, get_settings())).start()

@@ -20,10 +20,10 @@ from rq.exceptions import NoSuchJobError
 from rq.job import Job
 from rq.serializers import JSONSerializer
 
+from prose.eval.fake_openai import FakeOpenAI
+from prose.eval.fake_openai import free_port as fake_free_port
 from prose.eval.metrics import pair_error
 from service import models
-from tests.fake_openai import FakeOpenAI
-from tests.fake_openai import free_port as fake_free_port
 from tests.service.conftest import start_service, stop_service, wait_workers
 
 SECRET = "whsec_" + base64.b64encode(b"prose-test-webhook-secret-0123456").decode()
