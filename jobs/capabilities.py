@@ -151,7 +151,7 @@ def no_worker_detail(missing: list[ModelNeed], workers: list[Capabilities]) -> s
             seen = f"; no worker on queue {queue} has advertised in the last {LIVE_S:g} s"
         parts.append(
             f"no worker on queue {queue} can run {need}: start one (prose worker --queues {queue}) with the "
-            f'weights in its Hugging Face cache{where} or at that path (README, "Workers advertise what they '
+            f'weights in its Hugging Face cache{where} or at that path (docs/service.md, "Workers advertise what they '
             f'run"){seen}'
         )
     return strip_paths("; ".join(parts))

@@ -1,6 +1,6 @@
 """Service settings, read from ``PROSE_*`` environment variables (pydantic-settings).
 
-Every field is documented in README.md ("Service"). Nested dicts (``stage_timeouts_s``) are JSON.
+Every field is documented in docs/service.md. Nested dicts (``stage_timeouts_s``) are JSON.
 """
 
 from __future__ import annotations

@@ -42,7 +42,7 @@ COMMANDS_GROUP = "prose.commands"
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="JSON file with a partial PipelineConfig (see README)")
+    p.add_argument("--config", help="JSON file with a partial PipelineConfig (docs/cli.md)")
     p.add_argument("--preset", choices=sorted(PRESETS), help="named configuration preset")
 
 
@@ -217,14 +217,14 @@ def _add_bench_commands(sub) -> None:
         "--suite",
         default="default",
         choices=list(bench.SUITES),
-        help="difficulty levels (README, Benchmark); 'adt' runs only the --adt pairs",
+        help="difficulty levels (docs/benchmarks.md); 'adt' runs only the --adt pairs",
     )
     p.add_argument("--pairs", type=int, default=10, help="synthetic pairs per difficulty level")
     p.add_argument("--seed", type=int, default=1000, help="seed of the first pair (pairs use seed, seed+1, ...)")
     p.add_argument(
         "--methods", help="comma-separated subset of the methods (default: all; see prose.eval.bench.METHODS)"
     )
-    p.add_argument("--adt", help="folder of real pairs: every pair.json under it (README, Benchmark)")
+    p.add_argument("--adt", help="folder of real pairs: every pair.json under it (docs/benchmarks.md)")
     p.add_argument(
         "--out", default="bench-out", help="folder for bench.json, bench.md, the plots and the rendered pairs"
     )
@@ -255,7 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_commands(sub)
     _add_bench_commands(sub)
 
-    # `serve` and `worker` come from the service and the workers (README "Service"), as plugins.
+    # `serve` and `worker` come from the service and the workers (docs/service.md), as plugins.
     add_plugin_commands(sub)
     p = sub.add_parser("submit", help="register SOURCE onto REFERENCE through a running service")
     p.add_argument("reference")

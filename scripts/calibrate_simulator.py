@@ -9,7 +9,7 @@ simulator settings at their defaults, without registration. Printed per setting:
 CR of the final pairs and NP of the unverified candidates (macro over pairs, method.md
 "Metrics"), and the distance to the paper's NP 70.4 / NR 49.6 / F1 56.9 (sum of absolute
 differences in points). The settings with the smallest distance are printed last (the defaults in
-``prose.config.SimulatorConfig`` are one of them; README, "The simulated VLM"). Writes ``OUT/calibration.json``.
+``prose.config.SimulatorConfig`` are one of them; docs/models.md, "The simulated VLM"). Writes ``OUT/calibration.json``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Issue 12's measure: an RGB-D pair whose depth maps are 256x192 beside 640x480 RGB (an iPhone
 LiDAR export) registers within 5 deg / 0.2 m, as the full-resolution pair does.
 
-The measurement behind the default ``capture.depth_resample`` (README "Input formats"):
+The measurement behind the default ``capture.depth_resample`` (docs/formats.md):
 
     python -m tests.test_capture_lowres --seeds 0 1 2 --frames 30
 """

@@ -84,8 +84,10 @@ def test_verdict_of_a_valid_and_a_refused_registration():
 @pytest.mark.slow
 def test_report_page_is_self_contained(pair, registered):
     page = (pair / "report.html").read_text(encoding="utf-8")
-    # No external resource: every src/href is a data: URI or a fragment; plotly.js is inlined.
-    refs = re.findall(r'(?:src|href)="([^"]*)"', page)
+    # No external resource: every src/href of the page's elements is a data: URI or a fragment;
+    # plotly.js is inlined (its own code holds attribution links, never fetched: not elements).
+    markup = re.sub(r"<script[^>]*>.*?</script>", "", page, flags=re.S)
+    refs = re.findall(r'(?:src|href)="([^"]*)"', markup)
     assert refs and all(r.startswith(("data:", "#")) for r in refs), {r[:40] for r in refs}
     assert "<script src" not in page and "Plotly.newPlot" in page
     for name, value in report.counts(registered).items():

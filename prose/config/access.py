@@ -1,4 +1,4 @@
-"""Who may set each configuration field: the trust boundary of the service (README, "Security model").
+"""Who may set each configuration field: the trust boundary of the service (docs/security.md, "Security model").
 
 A request's ``options`` say *what* to compute: stage parameters (:data:`CLIENT`). Where the
 server connects, which credentials, weights and devices it uses, and how much one request may
@@ -321,7 +321,7 @@ def check_client_options(options: dict[str, Any]) -> None:
         hint = " (choose a named endpoint with vlm.endpoint)" if any(p.startswith("vlm.") for p in found) else ""
         raise ConfigError(
             f"options set {', '.join(found)}: chosen by the deployment only (PROSE_DEFAULT_OPTIONS, "
-            f'PROSE_VLM_ENDPOINTS), never by a request{hint}; remove them (README, "Security model")'
+            f'PROSE_VLM_ENDPOINTS), never by a request{hint}; remove them (docs/security.md, "Security model")'
         )
 
 
@@ -330,4 +330,6 @@ def check_request_bounds(options: dict[str, Any]) -> None:
     naming each); run after validation, so that a value the model itself refuses gets its message."""
     beyond = beyond_request_bounds(options)
     if beyond:
-        raise ConfigError(f'options ask for {"; ".join(beyond)}: more than a request may (README, "Security model")')
+        raise ConfigError(
+            f'options ask for {"; ".join(beyond)}: more than a request may (docs/security.md, "Security model")'
+        )

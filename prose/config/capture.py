@@ -40,7 +40,7 @@ class CaptureConfig(ConfigModel):
         description="How depth maps smaller than their image (an iPhone LiDAR export: 256x192 beside 1920x1440) are "
         "brought to the image's pixel grid: 'nearest' copies the nearest depth pixel; 'edge_aware' interpolates "
         "bilinearly where the four neighbours agree within 5 % and takes the nearest elsewhere (never blends across "
-        "a depth edge). Measured choice: README 'Input formats'.",
+        "a depth edge). Measured choice: docs/formats.md.",
     )
     min_depth_confidence: int = Field(
         1,

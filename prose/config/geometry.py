@@ -44,7 +44,7 @@ class GeometryModelConfig(ConfigModel):
         16.0,
         gt=0,
         description="Memory budget for one window; the window size is the most frames whose published peak memory fits "
-        "it (README: figures and sources).",
+        "it (docs/models.md: figures and sources).",
     )
     window_frames: int | None = Field(None, ge=2, description="Frames per window; None: chosen from gpu_memory_gb.")
     window_overlap: int = Field(
@@ -111,7 +111,7 @@ class GeometryConfig(ConfigModel):
         description="rgbd: measure the capture's depth noise k (sigma = k d^2, prose.stages.depth_noise) and scale "
         "the metre thresholds of plane fitting, segmentation and registration by k / noise_reference_k when k is "
         "above noise_tolerance x noise_reference_k. Project choice (method.md has no noise model): noise-x4 "
-        "failed with a wrong valid result at fixed thresholds (README, Noisy depth).",
+        "failed with a wrong valid result at fixed thresholds (docs/benchmarks.md, 'Noisy depth').",
     )
     noise_reference_k: float = Field(
         0.0025,

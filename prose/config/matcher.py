@@ -11,7 +11,7 @@ from prose.config.base import ConfigModel
 
 class SimulatorConfig(ConfigModel):
     """Error model of the simulated VLM (``prose.eval.vlm_sim``; the module docstring states it).
-    Defaults calibrated on synthetic seeds 7000-7009 (provided masks) (README, "VLM correspondence")."""
+    Defaults calibrated on synthetic seeds 7000-7009 (provided masks) (docs/models.md, "VLM correspondence")."""
 
     seed: int = Field(
         0, description="Seed of every simulated answer (each answer is a function of the seed and the query only)."

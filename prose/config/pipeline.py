@@ -8,7 +8,7 @@ The defaults take the numbers of ``shared/docs/method.md`` where it gives them (
 and thresholds, RANSAC iterations, inlier distance and seed, ...), but they are not method.md
 throughout: the backends default to the CPU stand-ins (the paper's models are the
 ``foundation`` preset), and registration departs from method.md §6 in several settings, each
-marked "project choice" in its field's description (README, "Registration": default vs §6 vs
+marked "project choice" in its field's description (docs/pipeline.md, "Defaults against method.md §6": default vs §6 vs
 why). The ``method-registration`` preset is §6 as written; ``paper`` is the paper's chain (VGGT-1B
 geometry) with it; ``foundation`` is the project's foundation-model chain (DA3 geometry).
 """
@@ -87,7 +87,7 @@ _METHOD_REGISTRATION: dict[str, Any] = {
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {},
     "provided-masks": {"segmentation": {"backend": "provided"}},
-    # RGB-only captures on a GPU worker (README, "GPU worker: RGB-only captures").
+    # RGB-only captures on a GPU worker (docs/models.md, "GPU worker: RGB-only captures").
     "rgb-vggt": {"geometry": {"backend": "vggt"}},
     "rgb-mapanything": {"geometry": {"backend": "mapanything"}},
     "foundation": _FOUNDATION,

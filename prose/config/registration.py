@@ -28,7 +28,7 @@ class RegistrationConfig(ConfigModel):
         description="RANSAC stops once this confidence of having drawn an all-inlier sample is reached (adaptive bound "
         "from the best inlier ratio); 1 = always run ransac_iterations (method.md §6: 10 000 fixed). "
         "Project choice 0.999, for speed: on bench pair 1005 the result was the same with and without it "
-        '(README, "RANSAC, determinism").',
+        '(docs/pipeline.md, "RANSAC, determinism").',
     )
     score_max_points: int = Field(
         4000,
@@ -55,7 +55,7 @@ class RegistrationConfig(ConfigModel):
         "'objects' = of the source's object points against the reference's, 'objects+cloud' = the "
         "geometric mean of both. Project choice 'objects+cloud': the whole-cloud vote is fooled by a "
         "symmetric room (RR 90 % against 100 % on bench seeds 1000-1009: pair 1002 took a 178° turn; "
-        "README).",
+        "docs/pipeline.md).",
     )
     score_voxel_m: float = Field(0.05, gt=0, description="The voting points are downsampled to this.")
     score_distance_m: float = Field(
@@ -77,7 +77,7 @@ class RegistrationConfig(ConfigModel):
         description="The winner must score this many times more than any hypothesis that is a different answer (≥ 10° "
         "or ≥ 1 m apart), else the result is invalid as ambiguous. None: no such refusal (method.md §6). "
         "Project choice 1.1: a scene that cannot tell two answers apart gets a refusal, not a coin flip "
-        "(README: seed 1002 at 0.75x is refused, not wrong); not measured on RR.",
+        "(docs/pipeline.md: seed 1002 at 0.75x is refused, not wrong); not measured on RR.",
     )
     min_instance_points: int = Field(
         30, ge=3, description="Pairs whose instances have fewer points make no hypothesis."
@@ -102,7 +102,7 @@ class RegistrationConfig(ConfigModel):
         description="Also make gravity-constrained hypotheses per pair (yaw sweep + 4-DOF ICP under both captures' up "
         "axes); False is method.md §6 (FPFH only). Project choice: they align instances seen from opposite "
         "sides, where FPFH correspondences are mostly wrong; their effect on RR is not measured alone "
-        "(README).",
+        "(docs/pipeline.md).",
     )
     gravity_candidates: int = Field(
         3,
@@ -118,7 +118,7 @@ class RegistrationConfig(ConfigModel):
         "pairs, and at least early_exit_support of them (centroids within support_distance_m); the "
         "remaining pairs are listed as skipped. None: every pair makes its hypotheses (method.md §6). "
         "Project choice 0.8, for speed: bench-registration's case ran no FPFH at all and the hard-case "
-        'tests never exit (README, "Registration speed").',
+        'tests never exit (docs/pipeline.md, "Registration speed").',
     )
     early_exit_support: int = Field(
         5,
@@ -131,7 +131,7 @@ class RegistrationConfig(ConfigModel):
         description="Whole-cloud point-to-plane ICP: a coarse pass from the best hypotheses before voting, a fine pass "
         "on the winner (each kept only when the inlier ratio does not drop). Project choice (method.md §6 "
         "has none): without it RR fell from 100 % to 80 % on bench seeds 1000-1009 and the median errors "
-        "grew about fourfold (README).",
+        "grew about fourfold (docs/pipeline.md).",
     )
     icp_candidates: int = Field(6, ge=1, description="How many of the best-scoring hypotheses get the coarse ICP pass.")
     icp_coarse_distances_m: tuple[float, ...] = Field(

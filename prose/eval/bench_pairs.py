@@ -68,7 +68,7 @@ def adt_pairs(root: str | Path, out: Path) -> list[dict]:
                 }
             )
     if not pairs:
-        raise ConfigError(f"{root}: no pair.json found (see README, Benchmark)")
+        raise ConfigError(f"{root}: no pair.json found (see docs/benchmarks.md)")
     return pairs
 
 

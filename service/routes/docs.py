@@ -1,5 +1,5 @@
 """``GET /openapi.json`` and ``/docs``: the API's own description, behind the API key when keys
-are set (README, "Security model"); the same document is openapi/openapi.json.
+are set (docs/security.md, "Security model"); the same document is openapi/openapi.json.
 
 ``/docs`` is Swagger UI with its script and style served by the API itself under
 :data:`ASSETS_URL`, so it renders where the service runs without internet (an on-premises or

@@ -22,7 +22,7 @@ _OPTIONS = (
     + ", ".join(sorted(PRESETS))
     + " (the presets of `prose register --preset`; the request's values win over its preset). Endpoints, "
     "credentials, model weights, devices and resource limits are the deployment's: setting one is a 422 "
-    '(README, "Security model"); the VLM server is chosen by name, vlm.endpoint. At most 64 KiB, 32 levels '
+    '(docs/security.md, "Security model"); the VLM server is chosen by name, vlm.endpoint. At most 64 KiB, 32 levels '
     "deep, integers of at most 18 digits, finite numbers."
 )
 

@@ -74,7 +74,7 @@ def test_the_503_detail_names_the_model_what_to_start_and_why_each_worker_cannot
     assert no_worker_detail([VGGT], [gpu, worker("cpu-1", ["cpu"])]) == (
         "no worker on queue gpu can run geometry.backend=vggt with weights facebook/VGGT-1B: start one "
         "(prose worker --queues gpu) with the weights in its Hugging Face cache (<server>/hub) or at that path "
-        '(README, "Workers advertise what they run"); live workers on gpu: gpu-1: geometry.model.weights = '
+        '(docs/service.md, "Workers advertise what they run"); live workers on gpu: gpu-1: geometry.model.weights = '
         "'facebook/VGGT-1B': not in the local hub cache (<server>/hub)"
     )
     assert no_worker_detail([SAM3], []).endswith("; no worker on queue gpu has advertised in the last 15 s")
