@@ -8,10 +8,6 @@ STAMP  := $(VENV)/.installed-stamp
 # torch + torchvision pairs that import together (the environment's notes: machines/python.md).
 TORCH_PINS := $(if $(filter aarch64,$(shell uname -m)),'torch==2.9.1' 'torchvision==0.24.1','torch==2.14.1' 'torchvision==0.29.1')
 
-# The documentation site (mkdocs.yml): docs/ into site/; --strict fails on any warning (a broken link too).
-docs: $(STAMP)
-	$(BIN)/mkdocs build --strict
-
 .PHONY: docs demo test lint bench bench-vlm sysdeps clean serve openapi service-demo deploy-test podman-setup
 
 sysdeps:
@@ -64,6 +60,10 @@ service-demo: demo
 
 openapi: $(STAMP)
 	$(BIN)/python -m service.openapi
+
+# The documentation site (mkdocs.yml): docs/ into site/; --strict fails on any warning (a broken link too).
+docs: $(STAMP)
+	$(BIN)/mkdocs build --strict
 
 SUITE ?= default
 PAIRS ?= 10
