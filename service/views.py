@@ -13,6 +13,21 @@ from starlette.concurrency import run_in_threadpool
 
 from jobs.records import TERMINAL, JobRecord, resource_links
 from jobs.store import LocalStore
+from service.problems import ProblemError
+
+
+def require_succeeded(rec: JobRecord) -> None:
+    """409 (with ``Retry-After`` while it may still succeed) unless the job succeeded: what its
+    result, report and other outputs answer before then."""
+    if rec.status != "succeeded":
+        why = f": {rec.error['detail']}" if rec.error else ""
+        raise ProblemError(
+            409,
+            "not-ready",
+            f"job {rec.id} is {rec.status}{why}",
+            {"Retry-After": "1"} if rec.status not in TERMINAL else None,
+        )
+
 
 ARTIFACT_TYPES = {
     ".json": "application/json",

@@ -4,12 +4,15 @@ rendered synthetic pair registered by ``prose register`` (its result, artifacts 
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 from pathlib import Path
 
 import pytest
+import redis
 
 from prose import cli
+from service.redis_embedded import EmbeddedRedis
 from tests.capture_bundles import write_bundle
 
 
@@ -48,3 +51,22 @@ def registered(pair: Path) -> dict:
     argv += ["--artifacts", str(pair / "artifacts"), "--report", str(pair / "report.html"), "--quiet"]
     assert cli.main(argv) == 0
     return json.loads(result.read_text())
+
+
+@pytest.fixture(scope="module")
+def redis_url(tmp_path_factory):
+    """A real redis-server for the module's tests (embedded: its own port and folder)."""
+    if shutil.which("redis-server") is None:
+        pytest.skip("redis-server is not installed (make test installs it with apt: scripts/sysdeps.sh)")
+    red = EmbeddedRedis(tmp_path_factory.mktemp("redis") / "redis")
+    yield red.start()
+    red.stop()
+
+
+@pytest.fixture
+def conn(redis_url):
+    """A client of :func:`redis_url`, its database emptied first."""
+    c = redis.Redis.from_url(redis_url)
+    c.flushdb()
+    yield c
+    c.close()

@@ -19,7 +19,7 @@ from jobs.webhooks import enqueue_delivery
 from service import models
 from service.deps import OwnedJob, QueueDep, RecordsDep, SettingsDep, StoreDep
 from service.problems import ProblemError, responses
-from service.views import artifact_list, read_json, status_response
+from service.views import artifact_list, read_json, require_succeeded, status_response
 
 router = APIRouter(prefix="/jobs")
 
@@ -43,14 +43,7 @@ async def job(rec: OwnedJob, store: StoreDep, settings: SettingsDep):
     summary="The result document (prose.result/1) of a succeeded job",
 )
 async def result(rec: OwnedJob, store: StoreDep):
-    if rec.status != "succeeded":
-        why = f": {rec.error['detail']}" if rec.error else ""
-        raise ProblemError(
-            409,
-            "not-ready",
-            f"job {rec.id} is {rec.status}{why}",
-            {"Retry-After": "1"} if rec.status not in TERMINAL else None,
-        )
+    require_succeeded(rec)
     doc = await run_in_threadpool(read_json, store.job_dir(rec.id) / "result.json")
     if doc is None:
         raise ProblemError(404, "not-found", f"the result of job {rec.id} was deleted (retention)")

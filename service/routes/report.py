@@ -15,10 +15,10 @@ from fastapi import APIRouter
 from fastapi.responses import HTMLResponse
 from starlette.concurrency import run_in_threadpool
 
-from jobs.records import TERMINAL, JobRecord
 from prose.io.result import REPORT, Result
 from service.deps import OwnedJob, StoreDep
 from service.problems import ProblemError, responses
+from service.views import require_succeeded
 
 router = APIRouter(prefix="/jobs")
 
@@ -41,17 +41,6 @@ def report_page(job_dir: Path) -> str | None:
     return Result.load(job_dir).report_html()
 
 
-def _require_succeeded(rec: JobRecord) -> None:
-    if rec.status != "succeeded":
-        why = f": {rec.error['detail']}" if rec.error else ""
-        raise ProblemError(
-            409,
-            "not-ready",
-            f"job {rec.id} is {rec.status}{why}",
-            {"Retry-After": "1"} if rec.status not in TERMINAL else None,
-        )
-
-
 @router.get(
     "/{job_id}/report",
     response_class=HTMLResponse,
@@ -59,7 +48,7 @@ def _require_succeeded(rec: JobRecord) -> None:
     summary="The HTML report of a succeeded job: verdict, top-down view, clouds, matches, changes, timings",
 )
 async def report(rec: OwnedJob, store: StoreDep):
-    _require_succeeded(rec)
+    require_succeeded(rec)
     page = await run_in_threadpool(report_page, store.job_dir(rec.id))
     if page is None:
         raise ProblemError(404, "not-found", f"the result of job {rec.id} was deleted (retention)")

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -24,29 +23,12 @@ from rq.job import Job, JobStatus
 from rq.registry import ReadyJobRegistry
 from rq.serializers import JSONSerializer
 
-from service.redis_embedded import EmbeddedRedis
 from tests.service.conftest import ROOT
 from workers.pool import WorkerPool
 from workers.ready import sweep_stalled
 from workers.worker import make_worker
 
 NOOP = "time.sleep"  # a real importable function: time.sleep(0) does nothing
-
-
-@pytest.fixture(scope="module")
-def redis_url(tmp_path_factory):
-    if shutil.which("redis-server") is None:
-        pytest.skip("redis-server is not installed (make test installs it with apt: scripts/sysdeps.sh)")
-    red = EmbeddedRedis(tmp_path_factory.mktemp("dependents") / "redis")
-    yield red.start()
-    red.stop()
-
-
-@pytest.fixture
-def conn(redis_url):
-    c = redis.Redis.from_url(redis_url)
-    c.flushdb()
-    return c
 
 
 def _queue(conn, name: str) -> Queue:

@@ -5,34 +5,14 @@ process that started it exits."""
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
 import time
 
-import pytest
-import redis
 from rq import Worker
 
-from service.redis_embedded import EmbeddedRedis
 from tests.service.conftest import ROOT
-
-
-@pytest.fixture(scope="module")
-def redis_url(tmp_path_factory):
-    if shutil.which("redis-server") is None:
-        pytest.skip("redis-server is not installed (make test installs it with apt: scripts/sysdeps.sh)")
-    red = EmbeddedRedis(tmp_path_factory.mktemp("pool") / "redis")
-    yield red.start()
-    red.stop()
-
-
-@pytest.fixture
-def conn(redis_url):
-    c = redis.Redis.from_url(redis_url)
-    c.flushdb()
-    return c
 
 
 def env(redis_url: str) -> dict:

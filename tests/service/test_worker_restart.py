@@ -5,33 +5,13 @@ check (workers.health) says whether a worker of this host is registered."""
 from __future__ import annotations
 
 import os
-import shutil
 import socket
 
-import pytest
-import redis
 from rq import Queue, Worker
 from rq.serializers import JSONSerializer
 
-from service.redis_embedded import EmbeddedRedis
 from workers import health
 from workers.pool import reap_local_workers
-
-
-@pytest.fixture(scope="module")
-def redis_url(tmp_path_factory):
-    if shutil.which("redis-server") is None:
-        pytest.skip("redis-server is not installed (make test installs it with apt: scripts/sysdeps.sh)")
-    red = EmbeddedRedis(tmp_path_factory.mktemp("restart") / "redis")
-    yield red.start()
-    red.stop()
-
-
-@pytest.fixture
-def conn(redis_url):
-    c = redis.Redis.from_url(redis_url)
-    c.flushdb()
-    return c
 
 
 def previous_life(conn) -> Worker:
