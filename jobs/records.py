@@ -137,7 +137,7 @@ def resource_links(kind: str, job_id: str) -> dict[str, str]:
     if kind == "scan":
         return {"self": f"/scans/{job_id}"}
     base = f"/jobs/{job_id}"
-    return {"self": base, "result": f"{base}/result", "artifacts": f"{base}/artifacts"}
+    return {"self": base, "result": f"{base}/result", "report": f"{base}/report", "artifacts": f"{base}/artifacts"}
 
 
 # --------------------------------------------------------------------------- codec

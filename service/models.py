@@ -14,6 +14,7 @@ from jobs.records import StageProgress, Status
 class Links(BaseModel):
     self: str
     result: str | None = None
+    report: str | None = None
     artifacts: str | None = None
 
 

@@ -105,7 +105,12 @@ def test_the_owner_sees_its_job(client):
         ],
         "created_at": "2026-01-01T00:00:00.000Z",
         "updated_at": "2026-01-01T00:00:00.000Z",
-        "links": {"self": "/jobs/job_a", "result": "/jobs/job_a/result", "artifacts": "/jobs/job_a/artifacts"},
+        "links": {
+            "self": "/jobs/job_a",
+            "result": "/jobs/job_a/result",
+            "report": "/jobs/job_a/report",
+            "artifacts": "/jobs/job_a/artifacts",
+        },
     }
     assert client.get("/scans/scn_a", headers={"X-API-Key": KEY_A}).json()["links"] == {"self": "/scans/scn_a"}
 
