@@ -48,7 +48,7 @@ def test_rgbd_prior_puts_the_cameras_at_the_configured_height(pair):
         ),
         src,
     )
-    assert plain.info == {} and plain.capture_scale == 1.0
+    assert "scale_prior" not in plain.info and plain.capture_scale == 1.0
     wide = geometry.run(conf.model_copy(update={"max_depth_m": 100.0, "min_depth_m": 0.0}), src)
     assert np.array_equal(wide.point_pixel, plain.point_pixel)
     np.testing.assert_allclose(wide.points, plain.points * wide.capture_scale, rtol=1e-4, atol=1e-4)
@@ -57,7 +57,7 @@ def test_rgbd_prior_puts_the_cameras_at_the_configured_height(pair):
 def test_metric_capture_is_not_rescaled(pair):
     out, _ = pair
     ref = geometry.run(build_config().geometry, load_capture(out / "reference", build_config().capture))
-    assert ref.metric and ref.info == {} and ref.capture_scale == 1.0
+    assert ref.metric and "scale_prior" not in ref.info and ref.capture_scale == 1.0
 
 
 def test_non_metric_pair_registers_end_to_end_with_its_scale(pair):

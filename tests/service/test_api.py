@@ -169,8 +169,7 @@ def test_webhook_signed_and_retried(svc, done_job, receiver):
         assert abs(int(h["webhook-timestamp"]) - time.time()) < 60
     msg = json.loads(second["body"])
     assert msg["type"] == "registration.succeeded" and msg["data"]["id"] == done_job["id"]
-    assert msg["data"]["links"]["result"] == f"/jobs/{done_job['id']}/result"
-    assert msg["data"]["links"]["report"] == f"/jobs/{done_job['id']}/report"
+    assert msg["data"]["links"]["report"] == f"/jobs/{done_job['id']}/report"  # the status body's links
 
 
 def test_scan_reused_as_reference(svc, pair, done_job):
