@@ -12,6 +12,8 @@
   worker can run, refreshed by its heartbeat).
 - ``prose:artifact:<stage>/<key>:refs``, ``prose:job:<id>:artifacts``, ``prose:artifacts:holders``:
   which jobs and scans use which stage artifacts (:mod:`jobs.retention`).
+- ``prose:stage-order``: sorted set, RQ id of a stage job -> the submission time of its job (the
+  order in which workers take stage jobs, :mod:`jobs.planning`).
 
 :func:`reply_text` reads a reply of these (and RQ's) keys as text.
 """
@@ -29,6 +31,8 @@ VLM_ERRORS = f"{PREFIX}:metrics:vlm_errors"
 WORKERS = f"{PREFIX}:workers"
 #: The ids of the jobs and scans holding references to stage artifacts (:mod:`jobs.retention`).
 ARTIFACT_HOLDERS = f"{PREFIX}:artifacts:holders"
+#: Sorted set of stage jobs by the submission time of their job (:mod:`jobs.planning`).
+STAGE_ORDER = f"{PREFIX}:stage-order"
 
 
 def job_key(job_id: str) -> str:

@@ -6,6 +6,15 @@ chained with dependencies.
 from a stored scan, are not enqueued (their progress starts ``done``). Jobs carry ids only:
 ``workers.run.run_stage(job_id, stage, role)`` with the JSON serializer; the stage reads
 everything else from the job record and the store.
+
+Jobs finish in the order they came: every stage job is ranked by the submission time of its job
+(``order``, kept in the :data:`~jobs.keys.STAGE_ORDER` sorted set), and a worker takes the
+lowest-ranked stage job waiting on any of its queues, not the head of a queue
+(:class:`workers.ready.ProseQueue`). A per-job rank rather than RQ's ``at_front`` for dependents:
+at the front, the dependent readied *last* runs first, so two workers finishing stages of jobs 1
+and 2 put job 2's next stage ahead of job 1's; and a stage that reaches its queue another way (a
+retry, the stall sweep, the stranded-job requeue) would lose its place. A rank holds whichever
+way a stage job got onto its queue, and is decided in one place, the dequeue.
 """
 
 from __future__ import annotations
@@ -15,12 +24,18 @@ from typing import Any
 from redis import Redis
 from rq import Queue, Retry
 
+from jobs.keys import STAGE_ORDER
 from jobs.queues import QUEUES, STAGE_FUNC, queue
 from jobs.records import PlanEntry, StageProgress
 from prose.chain import BY_NAME, CAPTURE_STAGES, PAIR_STAGES, ROLES, Kind, Stage, capture_keys, pair_keys
 from prose.config import PipelineConfig
 
 Keys = dict[str, dict[str, str | None]]
+
+#: How long a stage job keeps its rank (seconds after its job's submission). Older ranks are
+#: dropped at the next submission; a stage job without a rank is taken first (as a webhook
+#: delivery is), so a job older than this is not starved.
+ORDER_KEEP_S = 7 * 24 * 3600
 
 
 def rq_id(job_id: str, stage: str, role: str | None) -> str:
@@ -110,8 +125,17 @@ def build_plan(
     return plan, [progress for _, progress in rows], keys
 
 
-def enqueue_plan(conn: Redis, job_id: str, plan: list[PlanEntry], timeouts: dict[str, int], retries: int) -> None:
-    """Enqueue every pending entry, dependencies first (the plan is in table order)."""
+def enqueue_plan(
+    conn: Redis, job_id: str, plan: list[PlanEntry], timeouts: dict[str, int], retries: int, order: float
+) -> None:
+    """Enqueue every pending entry, dependencies first (the plan is in table order), each ranked
+    ``order`` (the job's submission time, Unix seconds: earlier jobs' stages are taken first)."""
+    pending = {e.rq_id: order for e in plan if e.enqueue}
+    with conn.pipeline() as pipe:
+        pipe.zremrangebyscore(STAGE_ORDER, "-inf", f"({order - ORDER_KEEP_S}")
+        if pending:
+            pipe.zadd(STAGE_ORDER, pending)
+        pipe.execute()
     queues: dict[str, Queue] = {name: queue(conn, name) for name in QUEUES}  # PlanEntry.queue is a str
     for e in plan:
         if not e.enqueue:

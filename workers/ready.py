@@ -24,6 +24,15 @@ A Redis restart also strands a job inside a dequeue: RQ moves the job id off the
 worker logs the connection error and dequeues again, taking the *next* job, while the first stays
 ``queued`` in the intermediate list, run by nobody. :class:`ProseQueue` keeps retrying the fetch of
 a job it has moved until Redis answers, so the worker runs that job.
+
+Jobs finish in the order they came (:mod:`jobs.planning`): :meth:`ProseQueue.dequeue_any` takes,
+of all the stage jobs waiting on the worker's queues, the one of the earliest job (its rank in
+:data:`jobs.keys.STAGE_ORDER`), not the head of the first non-empty queue; unranked jobs (webhook
+deliveries) first, ties in queue order, then list order. The choice and the move off the queue
+are one Lua script (:data:`_TAKE_FIRST`), so two workers never take the same job; it reads each
+waiting id's rank, which costs O(jobs waiting) in Redis per dequeue (a few microseconds each).
+Only when every queue is empty does the worker block, as RQ does, and take the first job to
+arrive.
 """
 
 from __future__ import annotations
@@ -37,12 +46,13 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import RedisError, WatchError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 from rq import Queue
+from rq.intermediate_queue import IntermediateQueue
 from rq.job import Job, JobStatus
 from rq.registry import DeferredJobRegistry, ReadyJobRegistry
 from rq.serializers import JSONSerializer, Serializer
 from rq.timeouts import BaseDeathPenalty
 
-from jobs.keys import reply_text
+from jobs.keys import STAGE_ORDER, reply_text
 from jobs.queues import QUEUES
 from workers.stranded import StrandedTracker
 
@@ -92,6 +102,40 @@ def enqueue_ready(queue: Queue, job_ids: list[str], attempts: int = HANDOFF_ATTE
 #: Longest wait between two fetches of a dequeued job while Redis does not answer.
 FETCH_RETRY_CAP_S = 1.0
 
+#: Take the waiting job of the lowest rank. KEYS[1]: the rank sorted set; KEYS[2..]: the queue
+#: lists in the worker's order, then (ARGV[1] == "1") the intermediate list to move the job to,
+#: as RQ's LMOVE does for a worker on one queue. Returns {queue key, job id}, or nil.
+_TAKE_FIRST = """
+local last = #KEYS
+if ARGV[1] == '1' then last = last - 1 end
+local best_key, best_id, best_rank = nil, nil, nil
+for i = 2, last do
+  for _, id in ipairs(redis.call('LRANGE', KEYS[i], 0, -1)) do
+    local rank = redis.call('ZSCORE', KEYS[1], id)
+    rank = rank and tonumber(rank) or -1
+    if best_rank == nil or rank < best_rank then best_key, best_id, best_rank = KEYS[i], id, rank end
+  end
+end
+if best_id == nil then return nil end
+redis.call('LREM', best_key, 1, best_id)
+if ARGV[1] == '1' then redis.call('RPUSH', KEYS[#KEYS], best_id) end
+return {best_key, best_id}
+"""
+
+
+def take_first(conn: Redis, queue_keys: list[str]) -> tuple[str, str] | None:
+    """(queue key, job id) of the waiting job of the earliest job across ``queue_keys``, taken off
+    its queue (into the intermediate list when there is one queue key); None when all are empty."""
+    keys = [STAGE_ORDER, *queue_keys]
+    single = len(queue_keys) == 1
+    if single:
+        keys.append(IntermediateQueue.get_intermediate_queue_key(queue_keys[0]))
+    reply = conn.eval(_TAKE_FIRST, len(keys), *keys, "1" if single else "0")
+    if not reply:
+        return None
+    key, job_id = reply
+    return reply_text(key), reply_text(job_id)
+
 
 class ProseQueue(Queue):
     """RQ's queue, with a hand-off of ready dependents that does not give up on contention, and a
@@ -130,6 +174,29 @@ class ProseQueue(Queue):
             if failures:
                 log.info("dequeued job %s fetched after %d failed attempts; running it", job_id, failures)
             return found
+
+    @classmethod
+    def dequeue_any(
+        cls,
+        queues,
+        timeout: int | None,
+        connection: Redis,
+        job_class: type[Job] | None = None,
+        serializer: Serializer | str | None = None,
+        death_penalty_class: type[BaseDeathPenalty] | None = None,
+    ) -> tuple[Job, Queue] | None:
+        """The waiting job of the earliest job on ``queues`` (:func:`take_first`); when all are
+        empty, RQ's blocking dequeue (``timeout`` None: None at once)."""
+        queues = list(queues)
+        while True:
+            taken = take_first(connection, [q.key for q in queues])
+            if taken is None:
+                if timeout is None:
+                    return None
+                return super().dequeue_any(queues, timeout, connection, job_class, serializer, death_penalty_class)
+            found = cls._fetch_dequeued_job(connection, *taken, job_class, serializer, death_penalty_class)
+            if found is not None:
+                return found
 
     def enqueue_ready_jobs_by_queue(self, job_ids_by_queue_name: dict[str, list[str]]) -> None:
         for name, ids in job_ids_by_queue_name.items():
