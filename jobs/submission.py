@@ -123,7 +123,5 @@ async def create_job(records: AsyncJobRecords, queue_conn: Redis, settings: Sett
     await records.create(rec)
     await asyncio.to_thread(retain, queue_conn, rec)  # its artifacts live as long as a job uses them
     timeouts = {e.stage: settings.stage_timeout(e.stage) for e in plan}
-    await asyncio.to_thread(
-        enqueue_plan, queue_conn, rec.id, plan, timeouts, settings.stage_retries, rec.created_at_ts
-    )
+    await asyncio.to_thread(enqueue_plan, queue_conn, rec.id, plan, timeouts, settings.stage_retries, rec.created_at_ts)
     return rec
