@@ -22,9 +22,12 @@ import asyncio
 import os
 import random
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -34,7 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.api_process import api_process  # noqa: E402
+from prose.client import wait_until_up  # noqa: E402
 from prose.eval.synth import SynthConfig, render_pair  # noqa: E402
+from service.redis_embedded import free_port  # noqa: E402
 
 
 def cpu_seconds(pid: int) -> float:
@@ -55,21 +60,78 @@ async def poll(c: httpx.AsyncClient, path: str, until: float, lat: list[float], 
             await asyncio.sleep(float(r.headers.get("retry-after", 1)))
 
 
-async def load(url: str, path: str, pollers: int, seconds: float, honour_retry_after: bool) -> list[float]:
-    """One client (one keep-alive connection) per poller, created and connected before the timed
-    window: creating an httpx client costs milliseconds of client CPU, which would otherwise stall
-    the other pollers' event loop and be counted as server latency."""
+async def load(
+    url: str, path: str, pollers: int, seconds: float, honour_retry_after: bool, pid: int
+) -> tuple[list[float], float]:
+    """(latencies, server CPU seconds) of ``seconds`` of polling. One client (one keep-alive
+    connection) per poller, created and connected before the timed window: creating an httpx
+    client costs milliseconds of client CPU, which would otherwise stall the other pollers' event
+    loop and be counted as server latency; and the server's CPU is counted from the end of those
+    first requests (accepting 100 connections is not the cost of a poll)."""
     clients = [httpx.AsyncClient(base_url=url, timeout=10) for _ in range(pollers)]
     try:
         for c in clients:
             (await c.get(path)).raise_for_status()
         lat: list[float] = []
+        cpu0 = cpu_seconds(pid)
         until = time.monotonic() + seconds
         await asyncio.gather(*(poll(c, path, until, lat, honour_retry_after) for c in clients))
-        return lat
+        return lat, cpu_seconds(pid) - cpu0
     finally:
         for c in clients:
             await c.aclose()
+
+
+#: What the floor app answers: the size of a queued job's status body (about 2.4 kB).
+FLOOR_BODY = b'{"status":"queued","progress":[' + b",".join([b'{"stage":"decode","state":"pending"}'] * 64) + b"]}"
+
+
+async def floor_app(scope, receive, send) -> None:
+    """A bare ASGI app answering every request with :data:`FLOOR_BODY` (``--floor``): what uvicorn
+    and the client cost without FastAPI, Redis or the service."""
+    if scope["type"] == "lifespan":
+        while (await receive())["type"] != "lifespan.shutdown":
+            await send({"type": "lifespan.startup.complete"})
+        await send({"type": "lifespan.shutdown.complete"})
+        return
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(FLOOR_BODY)).encode())]
+    await send({"type": "http.response.start", "status": 200, "headers": headers + [(b"retry-after", b"1")]})
+    await send({"type": "http.response.body", "body": FLOOR_BODY})
+
+
+@contextmanager
+def floor_process(*uvicorn_args: str) -> Iterator[tuple[str, subprocess.Popen]]:
+    port = free_port()
+    cmd = [sys.executable, "-m", "uvicorn", "bench.poll_load:floor_app", "--port", str(port), "--log-level", "warning"]
+    proc = subprocess.Popen([*cmd, *uvicorn_args], env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_until_up(url, "/", proc, 30)
+        yield url, proc
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def submit_small_job(url: str, tmp: Path) -> str:
+    render_pair(tmp / "pair", 0, SynthConfig(width=96, height=72, n_frames=4))
+    files = {
+        r: (f"{r}.zip", Path(shutil.make_archive(str(tmp / r), "zip", tmp / "pair" / r)).read_bytes())
+        for r in ("reference", "source")
+    }
+    return httpx.post(url + "/register", files=files, timeout=60).json()["id"]
+
+
+def measure(url: str, pid: int, path: str, args: argparse.Namespace) -> str:
+    times, cpu_s = asyncio.run(load(url, path, args.pollers, args.seconds, args.model == "retry-after", pid))
+    lat = np.asarray(times) * 1000
+    cpu_ms = cpu_s * 1000 / len(lat)
+    return (
+        f"{args.model} model: {len(lat)} requests from {args.pollers} pollers in {args.seconds:.0f} s "
+        f"({len(lat) / args.seconds:.0f} req/s): p50 {np.percentile(lat, 50):.1f} ms, "
+        f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms; API CPU {cpu_ms:.2f} ms/request; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    )
 
 
 def main() -> int:
@@ -82,31 +144,25 @@ def main() -> int:
         default="retry-after",
         help="pollers wait Retry-After between polls (default), or poll back to back",
     )
+    p.add_argument(
+        "--path",
+        help="poll this path instead of the job (e.g. /healthz: the cost of the HTTP stack and routing alone)",
+    )
+    p.add_argument(
+        "--floor", action="store_true", help="poll a bare ASGI app instead of the API (uvicorn's cost alone)"
+    )
     p.add_argument("--http", default="auto", help="uvicorn --http (auto: httptools when installed, else h11)")
     p.add_argument("--loop", default="auto", help="uvicorn --loop (auto: uvloop when installed, else asyncio)")
     args = p.parse_args()
+    uvicorn_args = ("--http", args.http, "--loop", args.loop)
+    if args.floor:
+        with floor_process(*uvicorn_args) as (url, proc):
+            print("GET, bare ASGI app (floor):", measure(url, proc.pid, "/", args))
+        return 0
     tmp = Path(tempfile.mkdtemp(prefix="prose-poll-"))
-    with api_process(tmp, "--http", args.http, "--loop", args.loop) as (url, api):
-        render_pair(tmp / "pair", 0, SynthConfig(width=96, height=72, n_frames=4))
-        files = {
-            r: (f"{r}.zip", Path(shutil.make_archive(str(tmp / r), "zip", tmp / "pair" / r)).read_bytes())
-            for r in ("reference", "source")
-        }
-        job = httpx.post(url + "/register", files=files, timeout=60).json()
-        cpu0 = cpu_seconds(api.pid)
-        lat = (
-            np.asarray(
-                asyncio.run(load(url, f"/jobs/{job['id']}", args.pollers, args.seconds, args.model == "retry-after"))
-            )
-            * 1000
-        )
-        cpu_ms = (cpu_seconds(api.pid) - cpu0) * 1000 / (len(lat) + args.pollers)
-        print(
-            f"{args.model} model: {len(lat)} requests from {args.pollers} pollers in {args.seconds:.0f} s "
-            f"({len(lat) / args.seconds:.0f} req/s): p50 {np.percentile(lat, 50):.1f} ms, "
-            f"p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms; API CPU {cpu_ms:.2f} ms/request; "
-            f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
-        )
+    with api_process(tmp, *uvicorn_args) as (url, api):
+        path = args.path or f"/jobs/{submit_small_job(url, tmp)}"
+        print(f"GET {args.path or '/jobs/{id}'}:", measure(url, api.pid, path, args))
     shutil.rmtree(tmp, ignore_errors=True)
     return 0
 

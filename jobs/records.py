@@ -17,6 +17,16 @@ a consistent snapshot; the poll path):
 Status moves only forward (queued -> running -> succeeded | failed | canceled), atomically (a
 Lua script), so a late worker can never resurrect a canceled job.
 
+The poll path reads a ready-made body. Three more fields of the job hash, none of them a
+:class:`JobRecord` field: ``rev`` counts the writes to the record (every write increments it in
+the same atomic step), ``body`` is the status body (:func:`status_body`, JSON, without a
+succeeded job's result document) built at revision ``body_rev``. Whoever writes rebuilds the body
+after its write (:meth:`JobRecords.refresh_body`) and stores it only if no write came between
+(a compare-and-set on ``rev``), so the body of the last write wins. ``GET /jobs/{id}`` reads
+owner, kind, status, both revisions and the body in one HMGET (:meth:`AsyncJobRecords.poll`) and
+serves the body as it is when ``body_rev == rev``; otherwise (a writer died between its write and
+its rebuild) it reads the whole record.
+
 The encoding is written once, as pure functions; :class:`JobRecords` (synchronous, the workers)
 and :class:`AsyncJobRecords` (``redis.asyncio``, the API) only send the commands.
 """
@@ -25,6 +35,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any, Literal
 
@@ -38,6 +49,8 @@ from prose.chain import Kind
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
 TERMINAL = ("succeeded", "failed", "canceled")
 _JSON_FIELDS = frozenset({"options", "plan", "error", "scans", "digests", "uploads", "keys", "webhook"})
+#: Fields of the job hash that belong to the poll path, not to the record (module docstring).
+_POLL_ONLY = frozenset({"rev", "body_rev", "body"})
 
 _TRANSITION = """
 local cur = redis.call('HGET', KEYS[1], 'status')
@@ -47,10 +60,12 @@ for s in string.gmatch(ARGV[2], '[^,]+') do if s == cur then allowed = true end 
 if not allowed then return cur end
 redis.call('HSET', KEYS[1], 'status', ARGV[1])
 for i = 3, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+redis.call('HINCRBY', KEYS[1], 'rev', 1)
 return ARGV[1]
 """
 #: Apply a JSON object of changes to one progress entry, atomically: a worker recording how its
 #: stage ended and the API marking the same stage canceled must not overwrite each other.
+#: KEYS: the progress hash, the job hash (whose ``rev`` counts the write).
 _UPDATE_PROGRESS = """
 local raw = redis.call('HGET', KEYS[1], ARGV[1])
 if not raw then return false end
@@ -58,7 +73,21 @@ local entry = cjson.decode(raw)
 for k, v in pairs(cjson.decode(ARGV[2])) do entry[k] = v end
 raw = cjson.encode(entry)
 redis.call('HSET', KEYS[1], ARGV[1], raw)
+if redis.call('EXISTS', KEYS[2]) == 1 then redis.call('HINCRBY', KEYS[2], 'rev', 1) end
 return raw
+"""
+#: Set the fields ARGV of a record that exists and count the write (no half record is made).
+_SET_FIELDS = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+for i = 1, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+redis.call('HINCRBY', KEYS[1], 'rev', 1)
+return 1
+"""
+#: Store the body built at revision ARGV[1] unless the record has been written since.
+_STORE_BODY = """
+if redis.call('HGET', KEYS[1], 'rev') ~= ARGV[1] then return 0 end
+redis.call('HSET', KEYS[1], 'body', ARGV[2], 'body_rev', ARGV[1])
+return 1
 """
 
 
@@ -171,18 +200,95 @@ def encode_progress(entry: StageProgress) -> str:
     return entry.model_dump_json(exclude_unset=True)
 
 
+def _plan_order(plan: list[dict]) -> dict[str, int]:
+    """Progress field -> its place in the plan (the order of the progress entries when read)."""
+    return {progress_field(p["role"], p["stage"]): i for i, p in enumerate(plan)}
+
+
+def in_plan_order(rec: JobRecord) -> JobRecord:
+    """``rec`` with its progress entries in plan order, as :func:`decode_record` reads them."""
+    order = _plan_order([{"role": e.role, "stage": e.stage} for e in rec.plan])
+    progress = sorted(rec.progress, key=lambda p: order.get(progress_field(p.role, p.stage), len(order)))
+    return rec.model_copy(update={"progress": progress})
+
+
 def decode_record(raw: dict[bytes, bytes], progress: dict[bytes, bytes]) -> JobRecord | None:
     """A record from its two hashes (None when the job hash is empty: unknown or expired)."""
     if not raw:
         return None
     data: dict[str, Any] = {}
     for k, v in raw.items():
-        name, text = k.decode(), v.decode()
+        name = k.decode()
+        if name in _POLL_ONLY:
+            continue
+        text = v.decode()
         data[name] = json.loads(text) if name in _JSON_FIELDS and text else (text or None)
-    order = {progress_field(p["role"], p["stage"]): i for i, p in enumerate(data.get("plan") or [])}
+    order = _plan_order(data.get("plan") or [])
     entries = sorted(((k.decode(), v) for k, v in progress.items()), key=lambda kv: order.get(kv[0], len(order)))
     data["progress"] = [json.loads(v) for _, v in entries]
     return JobRecord.model_validate(data)
+
+
+def status_body(rec: JobRecord, document: dict | None) -> dict:
+    """``GET /jobs/{id}`` / ``GET /scans/{id}``; ``document``: the result (registration) or scan
+    summary (scan) of a succeeded job."""
+    body = {
+        "id": rec.id,
+        "kind": rec.kind,
+        "status": rec.status,
+        "stage": rec.stage,
+        "progress": [p.model_dump(exclude_unset=True) for p in rec.progress],
+        "error": rec.error,
+        "created_at": rec.created_at,
+        "updated_at": rec.updated_at,
+        "links": resource_links(rec.kind, rec.id),
+    }
+    if rec.status == "succeeded":
+        if rec.kind == "scan":
+            body.update(document or {})
+        else:
+            body["result"] = document
+    return body
+
+
+def encode_body(body: dict) -> bytes:
+    """A response body as the API sends JSON (Starlette's ``JSONResponse`` encoding)."""
+    return json.dumps(body, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":")).encode()
+
+
+def stored_body(raw: dict[bytes, bytes], progress: dict[bytes, bytes]) -> tuple[bytes, bytes] | None:
+    """(revision, encoded status body) of a record read by :func:`_read`; None when it is gone."""
+    rec = decode_record(raw, progress)
+    if rec is None:
+        return None
+    return raw.get(b"rev", b"0"), encode_body(status_body(rec, None))
+
+
+@dataclass(frozen=True)
+class Poll:
+    """What ``GET /jobs/{id}`` needs of a record: ``body`` is the stored status body when it is
+    that of the latest write, else None (read the whole record)."""
+
+    owner: str
+    kind: str
+    status: str
+    body: bytes | None
+
+
+_POLL_FIELDS = ("owner", "kind", "status", "rev", "body_rev", "body")
+
+
+def decode_poll(reply: list) -> Poll | None:
+    """The HMGET of :data:`_POLL_FIELDS` (bytes replies) as a :class:`Poll`."""
+    owner, kind, status, rev, body_rev, body = reply
+    if owner is None or kind is None or status is None:
+        return None
+    fresh = body is not None and body_rev is not None and body_rev == (rev or b"0")
+    return Poll(reply_text(owner), reply_text(kind), reply_text(status), body if fresh else None)
+
+
+def set_fields_args(fields: dict[str, Any]) -> list[str]:
+    return [x for name, value in fields.items() for x in (name, encode_field(name, value))]
 
 
 def progress_changes(role: str | None, stage: str, changes: dict[str, Any]) -> list[str]:
@@ -233,19 +339,33 @@ class JobRecords:
         self.ttl_s = ttl_s
         self._transition = conn.register_script(_TRANSITION)
         self._update_progress = conn.register_script(_UPDATE_PROGRESS)
+        self._set_fields = conn.register_script(_SET_FIELDS)
+        self._store_body = conn.register_script(_STORE_BODY)
 
     def get(self, job_id: str) -> JobRecord | None:
         with self.conn.pipeline() as pipe:
             _read(pipe, job_id)
             return decode_record(*pipe.execute())
 
+    def refresh_body(self, job_id: str) -> None:
+        """Rebuild the stored status body after a write (see the module docstring)."""
+        with self.conn.pipeline() as pipe:
+            _read(pipe, job_id)
+            built = stored_body(*pipe.execute())
+        if built is not None:
+            self._store_body(keys=[job_key(job_id)], args=list(built))
+
     def set_fields(self, job_id: str, **fields: Any) -> None:
-        self.conn.hset(job_key(job_id), mapping={k: encode_field(k, v) for k, v in fields.items()})
+        """Set record fields of an existing job (an unknown or expired one is left alone)."""
+        if self._set_fields(keys=[job_key(job_id)], args=set_fields_args(fields)):
+            self.refresh_body(job_id)
 
     def transition(self, job_id: str, new: str, allowed_from: tuple[str, ...], **fields: Any) -> str | None:
         """Set ``status = new`` when the current status is in ``allowed_from``; returns the status
         now stored (``new`` on success), None for an unknown job. A terminal status starts the TTL."""
         out = _decoded(self._transition(keys=[job_key(job_id)], args=transition_args(new, allowed_from, fields)))
+        if out == new:
+            self.refresh_body(job_id)
         if new in TERMINAL and out == new:
             with self.conn.pipeline() as pipe:
                 _expire(pipe, job_id, self.ttl_s)
@@ -257,8 +377,11 @@ class JobRecords:
 
     def update_progress(self, job_id: str, role: str | None, stage: str, **changes: Any) -> StageProgress:
         """Apply ``changes`` to the progress entry of ``(role, stage)`` atomically; returns it."""
-        reply = self._update_progress(keys=[progress_key(job_id)], args=progress_changes(role, stage, changes))
-        return updated_progress(reply, job_id, role, stage)
+        keys = [progress_key(job_id), job_key(job_id)]
+        reply = self._update_progress(keys=keys, args=progress_changes(role, stage, changes))
+        entry = updated_progress(reply, job_id, role, stage)
+        self.refresh_body(job_id)
+        return entry
 
 
 class AsyncJobRecords:
@@ -269,14 +392,29 @@ class AsyncJobRecords:
         self.ttl_s = ttl_s
         self._transition = conn.register_script(_TRANSITION)
         self._update_progress = conn.register_script(_UPDATE_PROGRESS)
+        self._store_body = conn.register_script(_STORE_BODY)
 
     async def get(self, job_id: str) -> JobRecord | None:
         async with self.conn.pipeline() as pipe:
             _read(pipe, job_id)
             return decode_record(*await pipe.execute())
 
+    async def poll(self, job_id: str) -> Poll | None:
+        """The poll path's one round trip (one HMGET); None for an unknown or expired job."""
+        return decode_poll(await self.conn.hmget(job_key(job_id), _POLL_FIELDS))
+
+    async def refresh_body(self, job_id: str) -> None:
+        """:meth:`JobRecords.refresh_body` on the async connection."""
+        async with self.conn.pipeline() as pipe:
+            _read(pipe, job_id)
+            built = stored_body(*await pipe.execute())
+        if built is not None:
+            await self._store_body(keys=[job_key(job_id)], args=list(built))
+
     async def create(self, rec: JobRecord) -> None:
         fields, progress = encode_record(rec)
+        # the first revision and its body, in the same transaction as the record
+        fields.update(rev="1", body_rev="1", body=encode_body(status_body(in_plan_order(rec), None)).decode())
         async with self.conn.pipeline() as pipe:
             # redis types mapping= with a union key type, and Mapping is invariant in it: dict[str, str] is refused
             pipe.hset(job_key(rec.id), mapping=fields)  # type: ignore[arg-type]
@@ -286,6 +424,8 @@ class AsyncJobRecords:
     async def transition(self, job_id: str, new: str, allowed_from: tuple[str, ...], **fields: Any) -> str | None:
         """:meth:`JobRecords.transition` on the async connection."""
         out = _decoded(await self._transition(keys=[job_key(job_id)], args=transition_args(new, allowed_from, fields)))
+        if out == new:
+            await self.refresh_body(job_id)
         if new in TERMINAL and out == new:
             async with self.conn.pipeline() as pipe:
                 _expire(pipe, job_id, self.ttl_s)
@@ -293,5 +433,8 @@ class AsyncJobRecords:
         return out
 
     async def update_progress(self, job_id: str, role: str | None, stage: str, **changes: Any) -> StageProgress:
-        reply = await self._update_progress(keys=[progress_key(job_id)], args=progress_changes(role, stage, changes))
-        return updated_progress(reply, job_id, role, stage)
+        keys = [progress_key(job_id), job_key(job_id)]
+        reply = await self._update_progress(keys=keys, args=progress_changes(role, stage, changes))
+        entry = updated_progress(reply, job_id, role, stage)
+        await self.refresh_body(job_id)
+        return entry

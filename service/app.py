@@ -18,6 +18,7 @@ from jobs.settings import Settings
 from jobs.store import LocalStore
 from service import deps, handlers
 from service.middleware import Instrument
+from service.poll import PollShortcut, get_route
 from service.problems import patch_openapi
 from service.routes import docs, health, jobs, report, scans, submissions
 
@@ -46,9 +47,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         "correspondences and a scene graph per capture. Errors are application/problem+json.",
     )
     handlers.install(app, LocalStore(settings.store_dir).root)
-    app.add_middleware(Instrument, latency=latency, max_body_bytes=settings.max_upload_bytes)
     for router in (submissions.router, jobs.router, report.router, scans.router, health.router):
         app.include_router(router)
+    routes = {"jobs": get_route(jobs.router, "/jobs/{job_id}"), "scans": get_route(scans.router, "/scans/{scan_id}")}
+    app.add_middleware(PollShortcut, routes=routes)  # inside Instrument: its answers are timed too
+    app.add_middleware(Instrument, latency=latency, max_body_bytes=settings.max_upload_bytes)
     docs.install(app)
     base_openapi = app.openapi
 

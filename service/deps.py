@@ -80,30 +80,32 @@ def lifespan(
     return run
 
 
-def resources(request: Request) -> Resources:
+async def resources(request: Request) -> Resources:
+    # async, as every dependency here: FastAPI runs a plain ``def`` dependency in the thread pool,
+    # a hop per dependency per request (the poll path's largest cost before)
     return request.state.resources
 
 
 ResourcesDep = Annotated[Resources, Depends(resources)]
 
 
-def settings(res: ResourcesDep) -> Settings:
+async def settings(res: ResourcesDep) -> Settings:
     return res.settings
 
 
-def store(res: ResourcesDep) -> LocalStore:
+async def store(res: ResourcesDep) -> LocalStore:
     return res.store
 
 
-def async_redis(res: ResourcesDep) -> aredis.Redis:
+async def async_redis(res: ResourcesDep) -> aredis.Redis:
     return res.redis
 
 
-def queue_conn(res: ResourcesDep) -> redis.Redis:
+async def queue_conn(res: ResourcesDep) -> redis.Redis:
     return res.queue_conn
 
 
-def records(res: ResourcesDep) -> AsyncJobRecords:
+async def records(res: ResourcesDep) -> AsyncJobRecords:
     return res.records
 
 
@@ -124,11 +126,17 @@ def _key_digest(key: str | None, accepted: frozenset[str], header: str = "X-API-
     return digest
 
 
-async def owner(request: Request, settings: SettingsDep) -> str:
-    """The tenant of the request: the API key's hash prefix, or 'anonymous' when auth is off."""
+def owner_of(api_key: str | None, settings: Settings) -> str:
+    """The tenant of a request sending ``api_key`` (X-API-Key): the key's hash prefix, or
+    'anonymous' when auth is off; 401 (ProblemError) for a missing or unknown key."""
     if not settings.api_key_hashes:
         return ANONYMOUS
-    return "key_" + _key_digest(request.headers.get("x-api-key"), settings.api_key_hashes)[:16]
+    return "key_" + _key_digest(api_key, settings.api_key_hashes)[:16]
+
+
+async def owner(request: Request, settings: SettingsDep) -> str:
+    """The tenant of the request (:func:`owner_of`)."""
+    return owner_of(request.headers.get("x-api-key"), settings)
 
 
 Owner = Annotated[str, Depends(owner)]
@@ -174,12 +182,17 @@ async def submitter(request: Request, owner: Owner, settings: SettingsDep, conn:
 Submitter = Annotated[str, Depends(submitter)]
 
 
+def not_found(kind: str, job_id: str) -> ProblemError:
+    """The 404 of an unknown, expired or another tenant's job or scan: the same detail for all,
+    so ids cannot be probed."""
+    return ProblemError(404, "not-found", f"{'scan' if kind == 'scan' else 'job'} {job_id!r} not found")
+
+
 async def _owned(records: AsyncJobRecords, job_id: str, owner: str, kind: str) -> JobRecord:
-    """The record of ``job_id`` when it is the caller's ``kind``: another tenant's job is as
-    unknown as a missing one (404, same detail), so ids cannot be probed."""
+    """The record of ``job_id`` when it is the caller's ``kind`` (else :func:`not_found`)."""
     rec = await records.get(job_id)
     if rec is None or rec.owner != owner or rec.kind != kind:
-        raise ProblemError(404, "not-found", f"{'scan' if kind == 'scan' else 'job'} {job_id!r} not found")
+        raise not_found(kind, job_id)
     return rec
 
 

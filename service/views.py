@@ -1,6 +1,7 @@
 """The JSON answers about a job or scan: its status body, the 202 of a submission, its artifacts.
 
-Files of the store are read in the thread pool; everything else here is pure.
+Files of the store are read in the thread pool; everything else here is pure but the poll path
+(:func:`poll_response`), which reads the stored body of :mod:`jobs.records`.
 """
 
 from __future__ import annotations
@@ -8,11 +9,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from jobs.records import TERMINAL, JobRecord, resource_links
+from jobs.records import TERMINAL, AsyncJobRecords, JobRecord, resource_links, status_body
 from jobs.store import LocalStore
+from service.deps import not_found
 
 ARTIFACT_TYPES = {
     ".json": "application/json",
@@ -26,28 +28,6 @@ def read_json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def status_body(rec: JobRecord, document: dict | None) -> dict:
-    """``GET /jobs/{id}`` / ``GET /scans/{id}``; ``document``: the result (registration) or scan
-    summary (scan) of a succeeded job."""
-    body = {
-        "id": rec.id,
-        "kind": rec.kind,
-        "status": rec.status,
-        "stage": rec.stage,
-        "progress": [p.model_dump(exclude_unset=True) for p in rec.progress],
-        "error": rec.error,
-        "created_at": rec.created_at,
-        "updated_at": rec.updated_at,
-        "links": resource_links(rec.kind, rec.id),
-    }
-    if rec.status == "succeeded":
-        if rec.kind == "scan":
-            body.update(document or {})
-        else:
-            body["result"] = document
-    return body
-
-
 async def status_response(rec: JobRecord, store: LocalStore, poll_after_s: int) -> JSONResponse:
     """The status body, with ``Retry-After`` while the job runs. Only a succeeded job's document
     is read (in the thread pool): the poll of a running job stays on the event loop."""
@@ -57,6 +37,24 @@ async def status_response(rec: JobRecord, store: LocalStore, poll_after_s: int) 
         document = await run_in_threadpool(read_json, store.job_dir(rec.id) / name)
     headers = {} if rec.status in TERMINAL else {"Retry-After": str(poll_after_s)}
     return JSONResponse(status_body(rec, document), headers=headers)
+
+
+async def poll_response(
+    records: AsyncJobRecords, store: LocalStore, job_id: str, owner: str, kind: str, poll_after_s: int
+) -> Response:
+    """``GET /jobs/{id}`` / ``GET /scans/{id}``: the stored body as it is (one HMGET, nothing
+    parsed, nothing serialised) while the job has not succeeded and the body is that of the
+    latest write; otherwise the whole record is read and the body built (:func:`status_response`)."""
+    poll = await records.poll(job_id)
+    if poll is None or poll.owner != owner or poll.kind != kind:
+        raise not_found(kind, job_id)
+    if poll.body is not None and poll.status != "succeeded":
+        headers = {} if poll.status in TERMINAL else {"Retry-After": str(poll_after_s)}
+        return Response(poll.body, media_type="application/json", headers=headers)
+    rec = await records.get(job_id)
+    if rec is None or rec.owner != owner or rec.kind != kind:
+        raise not_found(kind, job_id)
+    return await status_response(rec, store, poll_after_s)
 
 
 def accepted_response(rec: JobRecord, replay: bool = False) -> JSONResponse:

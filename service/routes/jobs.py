@@ -1,7 +1,8 @@
 """``GET|DELETE /jobs/{id}``, ``GET /jobs/{id}/result``, ``GET /jobs/{id}/artifacts[/{name}]``.
 
-The poll path (``GET /jobs/{id}``) is async end to end: one pipelined Redis read, no thread-pool
-hop, unless the job succeeded, when its result file is read in the thread pool.
+The poll path (``GET /jobs/{id}``) is async end to end: one HMGET, and the stored status body sent
+as it is (:func:`service.views.poll_response`), unless the job succeeded, when its record and
+result file are read (the file in the thread pool).
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ from jobs.records import TERMINAL
 from jobs.retention import delete_job
 from jobs.webhooks import enqueue_delivery
 from service import models
-from service.deps import OwnedJob, QueueDep, RecordsDep, SettingsDep, StoreDep
+from service.deps import OwnedJob, Owner, QueueDep, RecordsDep, SettingsDep, StoreDep
 from service.problems import ProblemError, responses
-from service.views import artifact_list, read_json, status_response
+from service.views import artifact_list, poll_response, read_json, status_response
 
 router = APIRouter(prefix="/jobs")
 
@@ -32,8 +33,8 @@ CANCELED = {
 
 
 @router.get("/{job_id}", response_model=models.JobStatus, responses=responses(401, 404, 503))
-async def job(rec: OwnedJob, store: StoreDep, settings: SettingsDep):
-    return await status_response(rec, store, settings.poll_after_s)
+async def job(job_id: str, owner: Owner, records: RecordsDep, store: StoreDep, settings: SettingsDep):
+    return await poll_response(records, store, job_id, owner, "registration", settings.poll_after_s)
 
 
 @router.get(

@@ -5,13 +5,13 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from service import models
-from service.deps import OwnedScan, SettingsDep, StoreDep
+from service.deps import Owner, RecordsDep, SettingsDep, StoreDep
 from service.problems import responses
-from service.views import status_response
+from service.views import poll_response
 
 router = APIRouter(prefix="/scans")
 
 
 @router.get("/{scan_id}", response_model=models.ScanStatus, responses=responses(401, 404, 503))
-async def scan(rec: OwnedScan, store: StoreDep, settings: SettingsDep):
-    return await status_response(rec, store, settings.poll_after_s)
+async def scan(scan_id: str, owner: Owner, records: RecordsDep, store: StoreDep, settings: SettingsDep):
+    return await poll_response(records, store, scan_id, owner, "scan", settings.poll_after_s)

@@ -15,10 +15,13 @@ from jobs.records import (
     JobRecord,
     JobRecords,
     PlanEntry,
+    Poll,
     StageProgress,
     WebhookDelivery,
     decode_record,
+    encode_body,
     encode_record,
+    status_body,
 )
 
 
@@ -213,3 +216,49 @@ def test_set_fields_webhook(conn, redis_url):
     assert json.loads(conn.hget(job_key("job_abc"), "webhook")) == {"attempts": ["500", "2xx"], "delivered": True}
     rec = records.get("job_abc")
     assert rec.stage == "decode" and rec.webhook == WebhookDelivery(attempts=["500", "2xx"], delivered=True)
+
+
+def test_poll_reads_the_body_of_the_latest_write(conn, redis_url):
+    """Every write (sync or async) leaves the stored body equal to the body built from the whole
+    record; a write whose rebuild did not happen (its writer died) makes the poll read the record."""
+
+    def built(records: JobRecords) -> bytes:
+        rec = records.get("job_abc")
+        assert rec is not None
+        return encode_body(status_body(rec, None))
+
+    async def poll() -> Poll | None:
+        aconn = aredis.Redis.from_url(redis_url)
+        try:
+            return await AsyncJobRecords(aconn).poll("job_abc")
+        finally:
+            await aconn.aclose()
+
+    async def create_and_cancel_one() -> None:
+        aconn = aredis.Redis.from_url(redis_url)
+        try:
+            await AsyncJobRecords(aconn).create(record())
+            first = await AsyncJobRecords(aconn).poll("job_abc")
+            assert first is not None and first.status == "queued" and first.owner == "key_0123"
+            assert first.body is not None and json.loads(first.body)["progress"][0]["stage"] == "decode"
+            await AsyncJobRecords(aconn).update_progress("job_abc", None, "finalize", state="canceled")
+        finally:
+            await aconn.aclose()
+
+    asyncio.run(create_and_cancel_one())
+    records = JobRecords(conn)
+    assert asyncio.run(poll()).body == built(records)
+    records.transition("job_abc", "running", ("queued",))
+    records.set_fields("job_abc", stage="decode")
+    records.update_progress("job_abc", "reference", "decode", state="running", started_at="2026-01-01T00:00:01.000Z")
+    now = asyncio.run(poll())
+    assert now.status == "running" and now.body == built(records)
+    body = json.loads(now.body)
+    assert body["stage"] == "decode" and body["progress"][0]["state"] == "running"
+    assert body["progress"][2]["state"] == "canceled"
+    conn.hincrby(job_key("job_abc"), "rev", 1)  # a write whose writer died before rebuilding the body
+    assert asyncio.run(poll()).body is None
+    assert asyncio.run(AsyncJobRecords(aredis.Redis.from_url(redis_url)).poll("job_nope")) is None
+    records.set_fields("job_nope", stage="decode")  # no half record of an unknown job
+    assert not conn.exists(job_key("job_nope"))
+    assert records.get("job_abc") == in_plan_order(records.get("job_abc"))  # the poll fields are not record fields
