@@ -12,7 +12,8 @@ it ended (server clock, same host), so the poll interval does not blur it.
 
 Prints, per worker count: pairs per minute, p50 / p95 / first / last job latency, and the CPU
 seconds the API, Redis, the workers and this client used over the window, against what the
-machine's cores offered (the API, Redis and the client share the cores with the workers).
+machine's cores offered (the API, Redis and the client share the cores with the workers), and what
+every other process of the machine used meanwhile (/proc/stat: other users of a shared machine).
 """
 
 from __future__ import annotations
@@ -108,6 +109,13 @@ def _wait_workers(redis_url: str, count: int, timeout_s: float = 120.0) -> None:
         time.sleep(0.2)
 
 
+def machine_busy_s() -> float:
+    """CPU seconds all processes of the machine have used since boot (Linux /proc/stat: every
+    state but idle and iowait), to tell the benchmark's own load from other users'."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    return (sum(fields[:8]) - fields[3] - fields[4]) / os.sysconf("SC_CLK_TCK")
+
+
 def _client_cpu_s() -> float:
     use = resource.getrusage(resource.RUSAGE_SELF)
     return use.ru_utime + use.ru_stime
@@ -127,12 +135,13 @@ def measure(workers: int, jobs: int, zips: dict[str, bytes], tmp: Path, threads:
             (alone,) = asyncio.run(submit_and_wait(url, zips, ["warm-up"]))
             pids = {"api": [api.pid], "redis": [red.proc.pid], "workers": [p.pid for p, _ in pool.procs.values()]}
             before = {k: sum(cpu_seconds(p) for p in v) for k, v in pids.items()}
-            client0 = _client_cpu_s()
+            client0, machine0 = _client_cpu_s(), machine_busy_s()
             t0 = time.time()
             lat = asyncio.run(submit_and_wait(url, zips, [f"job-{i}" for i in range(jobs)]))
             wall = max(t0 + x for x in lat) - t0
             cpu = {k: sum(cpu_seconds(p) for p in v) - before[k] for k, v in pids.items()}
             cpu["client"] = _client_cpu_s() - client0
+            cpu["other processes"] = machine_busy_s() - machine0 - sum(cpu.values())
         finally:
             pool.stop()
     red.stop()
