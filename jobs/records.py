@@ -1,7 +1,7 @@
 """Job and scan records in Redis, shared by the API and the workers.
 
 A record (:class:`JobRecord`) is two Redis hashes, read together in one round trip (MULTI/EXEC:
-a consistent snapshot; the poll path):
+a consistent snapshot; the poll path reads less, see below):
 
 - ``prose:job:<id>``: one field per :class:`JobRecord` field but ``progress``. Text fields as
   they are (``""`` for none): id, kind (registration | scan), owner, status, created_at,
