@@ -156,13 +156,14 @@ services:
           devices: [{driver: nvidia, device_ids: ["${PROSE_VLM_GPU:-0}"], capabilities: [gpu]}]
     restart: unless-stopped
 
-  # --profile fake-vlm: a fake OpenAI-compatible server (prose.eval.fake_openai) answering every
-  # request with the same object list; with PROSE_VLM_BASE_URL=http://fake-vlm:8000/v1 the stages
-  # use it in place of vLLM (make deploy-test).
+  # --profile fake-vlm: a fake OpenAI-compatible server (prose.eval.fake_openai --plausible) that
+  # answers each question of the stages in its shape (an object list, a pair of the listed objects,
+  # "the same object" to both verification questions); with PROSE_VLM_BASE_URL=http://fake-vlm:8000/v1
+  # the stages use it in place of vLLM (make deploy-test).
   fake-vlm:
     <<: *cpu-image
     profiles: ["fake-vlm"]
-    entrypoint: ["python", "-m", "prose.eval.fake_openai", "--host", "0.0.0.0", "--port", "8000"]
+    entrypoint: ["python", "-m", "prose.eval.fake_openai", "--host", "0.0.0.0", "--port", "8000", "--plausible"]
     command: []
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v1/models')"]
@@ -181,5 +182,6 @@ services:
 volumes:
   redis-data: {}
   store: {}
-  # The hub cache of worker-gpu and vLLM, under one name (docker/README.md fills it).
-  models: {name: prose-models}
+  # The hub cache of worker-gpu and vLLM, under one name (docker/README.md fills it); the deploy
+  # test names its own (PROSE_MODELS_VOLUME) so that it never touches a deployment's weights.
+  models: {name: "${PROSE_MODELS_VOLUME:-prose-models}"}

@@ -75,6 +75,9 @@ class StageProgress(BaseModel):
     cached: bool | None = Field(None, description="Its artifact existed for the same inputs and configuration.")
     reused: bool | None = Field(None, description="Taken from a stored scan; never ran in this job.")
     attempts: int | None = None
+    worker: str | None = Field(
+        None, description="The worker that ran its last attempt (the RQ worker name, as GET /readyz lists it)."
+    )
     started_at: str | None = None
     finished_at: str | None = None
     duration_s: float | None = None

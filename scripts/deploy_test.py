@@ -4,15 +4,26 @@ Phases, each timed and printed:
   wheels     a host-side wheelhouse of every pinned dependency (cached, keyed by the lists), so
              the image builds install with `--no-index` and reach no index themselves;
   build      the images on the local Debian base (scripts/podman_setup.sh makes it): cpu (also
-             runs Redis), gpu (CPU_SMOKE=1: CPU torch, no git-only model packages);
-  up         `podman-compose --profile cpu --profile fake-vlm up -d` on a loopback port, one cpu
-             and one vlm worker; every container's health check is run and must pass;
+             runs Redis), gpu (CPU_SMOKE=1: torch + torchvision that run on the CPU, no git-only
+             model packages);
+  up         `prose tiny-models` in the gpu image writes tiny random DA3 / SAM 3 checkpoints into
+             the test's models volume and prints the options that point at them, which become the
+             deployment's (PROSE_DEFAULT_OPTIONS, in a compose override file: where the weights
+             are, never which backend); then `podman-compose --profile cpu --profile fake-vlm
+             up -d` on a loopback port, one cpu and one vlm worker; every container's health
+             check is run and must pass;
   register   `prose submit` of a synthetic RGB-D pair with the VLM listing on (the fake VLM
              answers); RRE < 5 deg and RTE < 0.2 m against the ground truth;
   kill       a second pair; the cpu worker container is SIGKILLed while it runs a stage and
              started again; the job still succeeds, within the same bounds;
   redis      the cpu worker stopped, a third pair queued, the Redis container restarted (AOF on
              its volume), the worker started: the job still completes;
+  foundation the cpu profile's gpu-queue worker stopped and the gpu profile's `worker-gpu` (the
+             gpu image) started in its place; `prose submit ref.mp4 src.mp4 --preset foundation`
+             of two short videos: the job succeeds with every stage run (DA3 geometry and SAM 3
+             segmentation on the CPU, listing and correspondence against the fake VLM), and each
+             stage ran in the container of the worker its queue names (GET /jobs/{id}: the
+             worker of every stage, against the worker names each container's health check prints);
   down       containers, networks and the test's volumes removed; its images too unless KEEP=1.
 
 usage: python scripts/deploy_test.py [--keep] [--skip-build]   (run as root, after podman_setup.sh)
@@ -24,11 +35,13 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -38,6 +51,7 @@ import numpy as np
 from prose.client import Client, wait_until_up
 from prose.eval.metrics import pair_error
 from prose.eval.synth import SynthConfig, render_pair
+from prose.eval.synth.video import bundle_to_mp4
 from service.redis_embedded import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,13 +60,22 @@ BASE_IMAGE = os.environ.get("PROSE_BASE_IMAGE", "localhost/debian-base:bookworm"
 IMAGES = {name: f"localhost/prose-{name}:deploy-test" for name in ("cpu", "gpu")}
 API_KEY = "deploy-test-key"
 MAX_RRE_DEG, MAX_RTE_M = 5.0, 0.2
-#: The listing through the fake VLM (its default answer is an object list): the vlm queue's
+MODELS_VOLUME = f"{PROJECT}-models"
+#: The listing through the fake VLM (it answers a listing with an object list): the vlm queue's
 #: worker container really calls the fake-vlm container.
 OPTIONS = {"listing": {"backend": "vlm", "frames": 2}}
-#: Not on the images' index: torch's CPU build of this machine (/opt/wheels), and the package
-#: markers the host's Python 3.11.7 would skip but bookworm's 3.11.2 needs (redis: async-timeout).
-GPU_SMOKE_EXTRA = ["torch==2.13.0+cpu", "depth-anything-3==0.1.1"]
+#: The gpu image's torch + torchvision with CPU_SMOKE=1 (docker/Dockerfile SMOKE_TORCH_SPEC): the
+#: pair that imports together on this machine (a CUDA build, which runs on the CPU; pip takes both
+#: from this machine's disk). Depth Anything 3 is installed with --no-deps. The package markers
+#: the host's Python 3.11.7 would skip but bookworm's 3.11.2 needs (redis: async-timeout).
+SMOKE_TORCH = ["torch==2.14.1", "torchvision==0.29.1"]
+GPU_SMOKE_EXTRA = ["depth-anything-3==0.1.1"]
 BOOKWORM_EXTRA = ["async-timeout>=4.0.3", "setuptools>=77", "wheel"]
+#: The foundation phase's videos: 8 frames at 160 x 120 (tests/service/test_foundation_e2e.py).
+CLIP = SynthConfig(width=160, height=120, n_frames=8, overlap=0.8)
+STAGES = ("decode", "geometry", "listing", "segmentation", "fusion", "correspondence", "registration", "finalize")
+#: The compose service whose containers serve each queue in the foundation phase.
+QUEUE_SERVICE = {"cpu": "worker-cpu", "vlm": "worker-vlm", "gpu": "worker-gpu"}
 
 TIMES: list[tuple[str, float]] = []
 
@@ -85,7 +108,7 @@ def requirement_lines() -> tuple[list[str], list[str]]:
         return sh(*cmd, quiet=True).stdout.splitlines()
 
     runtime = [*group("runtime"), *BOOKWORM_EXTRA]
-    gpu = [*group("gpu", "torch,torchvision"), *group("da3"), "torch==2.13.0+cpu"]
+    gpu = [*group("gpu", "torch,torchvision"), *group("da3"), *SMOKE_TORCH]
     return runtime, gpu
 
 
@@ -106,28 +129,75 @@ def wheelhouse() -> Path:
     return cache
 
 
+def timed_build(*cmd: str) -> list[tuple[str, float]]:
+    """Run ``podman build``; returns each step (its instruction, shortened) with its seconds."""
+    proc = subprocess.Popen(cmd, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    assert proc.stdout is not None
+    tail: deque[str] = deque(maxlen=40)
+    starts: list[tuple[str, float]] = []
+    for line in proc.stdout:
+        tail.append(line)
+        step = re.match(r"(?:\[\d+/\d+\] )?STEP \d+/\d+: (.*)", line)
+        if step:
+            starts.append((step.group(1)[:48], time.monotonic()))
+    end = time.monotonic()
+    if proc.wait() != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}:\n{''.join(tail)}")
+    ends = [t for _, t in starts[1:]] + [end]
+    return [(what, stop - begin) for (what, begin), stop in zip(starts, ends, strict=True)]
+
+
 def build(wheels: Path) -> None:
     common = ["podman", "build", "--network", "host", "--build-arg", f"BASE_IMAGE={BASE_IMAGE}"]
     pip = ["--build-arg", "PIP_OPTS=--no-index --find-links /wheels", "-v", f"{wheels}:/wheels:ro"]
     targets = {
         "cpu": ["-f", "docker/Dockerfile", "--target", "cpu", *pip],
-        "gpu": ["-f", "docker/Dockerfile", "--target", "gpu", "--build-arg", "CPU_SMOKE=1", *pip],
+        "gpu": [
+            *("-f", "docker/Dockerfile", "--target", "gpu", "--build-arg", "CPU_SMOKE=1"),
+            *("--build-arg", f"SMOKE_TORCH_SPEC={' '.join(SMOKE_TORCH)}", *pip),
+        ],
     }
     for name, args in targets.items():  # one at a time: the machine has two cores
         start = time.monotonic()
-        sh(*common, *args, "-t", IMAGES[name], str(ROOT), quiet=True)
+        steps = timed_build(*common, *args, "-t", IMAGES[name], str(ROOT))
         size = sh("podman", "image", "inspect", "--format", "{{.Size}}", IMAGES[name], quiet=True).stdout.strip()
         print(f"built {IMAGES[name]} in {time.monotonic() - start:.0f} s ({int(size) / 1e9:.2f} GB)", flush=True)
+        slow = ", ".join(f"{what} {s:.0f} s" for what, s in steps if s >= 5) or "none (cached)"
+        print(f"  its steps over 5 s (each with its layer's commit): {slow}", flush=True)
     sh("podman", "run", "--rm", IMAGES["gpu"], "--help", quiet=True)
-    probe = "import torch, transformers, depth_anything_3.cfg, workers.pool; print(torch.__version__)"
+    probe = "import torch, torchvision, transformers, depth_anything_3.cfg, workers.pool; print(torch.__version__)"
     out = sh("podman", "run", "--rm", "--entrypoint", "python", IMAGES["gpu"], "-c", probe, quiet=True)
-    print(f"gpu image (cpu-smoke) imports torch {out.stdout.strip()}, transformers, depth_anything_3, workers")
+    print(f"gpu image (cpu-smoke) imports torch {out.stdout.strip()}, torchvision, transformers, depth_anything_3")
+
+
+def tiny_models() -> dict:
+    """``prose tiny-models`` in the gpu image: tiny random DA3 / SAM 3 checkpoints into the test's
+    models volume (at /models/tiny, where worker-gpu mounts it); returns the options it prints."""
+    cmd = ["podman", "run", "--rm", "-v", f"{MODELS_VOLUME}:/models", IMAGES["gpu"], "tiny-models", "/models/tiny"]
+    options = json.loads(sh(*cmd, quiet=True).stdout)
+    print(
+        f"tiny models in volume {MODELS_VOLUME}: {options['geometry']['model']['weights']}, "
+        f"{options['segmentation']['sam3']['model']}"
+    )
+    return options
+
+
+def deployment_options(models: dict) -> dict:
+    """PROSE_DEFAULT_OPTIONS of the test's deployment: compose.yaml's VLM section (the fake VLM), and
+    from ``prose tiny-models``' options where the weights are and on which device, not the backends:
+    a client chooses what runs (``--preset foundation``), the deployment which weights it uses."""
+    vlm = {"base_url": "http://fake-vlm:8000/v1", "model": "fake-model", "max_images_per_request": 8}
+    geometry = {k: v for k, v in models["geometry"].items() if k != "backend"}
+    segmentation = {k: v for k, v in models["segmentation"].items() if k != "backend"}
+    return {"vlm": {**vlm, "disable_thinking": True}, "geometry": geometry, "segmentation": segmentation}
 
 
 class Deployment:
-    """The compose project, driven through podman-compose with a generated env file."""
+    """The compose project, driven through podman-compose with a generated env file and a compose
+    override file (compose.yaml unchanged): the deployment options of every API and worker
+    container, and the gpu profile's worker without its GPU reservation (this machine has none)."""
 
-    def __init__(self, tmp: Path, port: int):
+    def __init__(self, tmp: Path, port: int, options: dict):
         self.port = port
         self.url = f"http://127.0.0.1:{port}"
         self.env_file = tmp / "deploy.env"
@@ -138,6 +208,7 @@ class Deployment:
             "PROSE_REDIS_IMAGE": IMAGES["cpu"],  # it has redis-server; no registry to pull redis from
             "PROSE_CPU_IMAGE": IMAGES["cpu"],
             "PROSE_GPU_IMAGE": IMAGES["gpu"],
+            "PROSE_MODELS_VOLUME": MODELS_VOLUME,
             "PROSE_VLM_BASE_URL": "http://fake-vlm:8000/v1",
             "PROSE_VLM_MODEL": "fake-model",
             "PROSE_CPU_WORKERS": "1",
@@ -145,11 +216,19 @@ class Deployment:
         }
         self.env_file.write_text("".join(f"{k}={v}\n" for k, v in values.items()))
         self.env = {**os.environ, **values}
+        self.override = tmp / "compose.deploy-test.yaml"
+        env = f"    environment: {{PROSE_DEFAULT_OPTIONS: {json.dumps(json.dumps(options))}}}\n"
+        services = ("api", "worker-cpu", "worker-vlm", "worker-gpu-on-cpu", "worker-gpu")
+        text = "services:\n" + "".join(f"  {name}:\n{env}" for name in services)
+        self.override.write_text(text + "    deploy: !reset {}\n")  # worker-gpu: no GPU to reserve
 
-    def compose(self, *args: str, check: bool = True) -> subprocess.CompletedProcess:
-        cmd = [str(Path(sys.executable).parent / "podman-compose"), "--env-file", str(self.env_file)]
-        cmd += ["-p", PROJECT, "-f", str(ROOT / "compose.yaml"), "--profile", "cpu", "--profile", "fake-vlm", *args]
-        return sh(*cmd, env=self.env, check=check, quiet=True)
+    def compose(
+        self, *args: str, check: bool = True, profiles: tuple[str, ...] = ("cpu", "fake-vlm")
+    ) -> subprocess.CompletedProcess:
+        cmd = [str(Path(sys.executable).parent / "podman-compose"), "--env-file", str(self.env_file), "-p", PROJECT]
+        cmd += ["-f", str(ROOT / "compose.yaml"), "-f", str(self.override)]
+        cmd += [arg for name in profiles for arg in ("--profile", name)]
+        return sh(*cmd, *args, env=self.env, check=check, quiet=True)
 
     def container(self, service: str) -> str:
         """The name of the (single) container of ``service``."""
@@ -272,11 +351,55 @@ def restart_redis_with_job_queued(dep: Deployment, tmp: Path) -> None:
     check_error(doc, truth, "after the Redis restart")
 
 
+def worker_names(dep: Deployment, service: str) -> set[str]:
+    """The RQ names of the workers in ``service``'s container, as its health check prints them."""
+    out = sh("podman", "exec", dep.container(service), "python", "-m", "workers.health", quiet=True).stdout
+    return set(out.split(":", 1)[1].split())
+
+
+def foundation_through_the_gpu_profile(dep: Deployment, tmp: Path) -> None:
+    """The gpu profile's worker (the gpu image) in place of the cpu profile's on the gpu queue; two
+    short videos with ``--preset foundation``: every stage runs, each in its queue's container."""
+    sh("podman", "stop", "-t", "10", dep.container("worker-gpu-on-cpu"), quiet=True)
+    dep.compose("up", "-d", "--no-deps", "worker-gpu", profiles=("gpu",))
+    dep.wait_healthy()
+    render_pair(tmp / "clip", 3, CLIP)
+    videos = [str(bundle_to_mp4(tmp / "clip" / role, tmp / f"{role}.mp4")) for role in ("reference", "source")]
+    out = tmp / "foundation.json"
+    cmd = [sys.executable, "-m", "prose.cli", "submit", *videos, "--preset", "foundation", "--url", dep.url]
+    run = sh(*cmd, "-o", str(out), env={**os.environ, "PROSE_API_KEY": API_KEY})
+    job_id = run.stderr.split("submitted ", 1)[1].split(";", 1)[0]
+    doc = json.loads(out.read_text())
+    with Client(dep.url, API_KEY) as client:
+        job = client.status(job_id)
+    if job["status"] != "succeeded":
+        raise RuntimeError(f"foundation job {job_id} {job['status']}: {job.get('error')}")
+    progress = job["progress"]
+    unrun = [p for p in progress if p["state"] != "done" or p.get("skipped") or p.get("cached")]
+    if unrun or {p["stage"] for p in progress} != set(STAGES):
+        raise RuntimeError(f"foundation job {job_id}: not every stage ran: {progress}")
+    backends = {k: doc["backends"][k] for k in ("geometry", "segmentation", "matcher")}
+    if backends != {"geometry": "da3", "segmentation": "sam3", "matcher": "vlm"}:
+        raise RuntimeError(f"foundation job {job_id}: backends {backends}")
+    names = {queue: worker_names(dep, service) for queue, service in QUEUE_SERVICE.items()}
+    wrong = [p for p in progress if p.get("worker") not in names[p["queue"]]]
+    if wrong:
+        raise RuntimeError(f"stages not run in their queue's container ({names}): {wrong}")
+    ran_in = {f"{p['role'] or 'pair'}/{p['stage']}": QUEUE_SERVICE[p["queue"]] for p in progress}
+    how = doc.get("reason") or doc.get("registration", {}).get("method")
+    print(f"job {job_id} succeeded, valid={doc['valid']} ({how})")
+    print("ran in: " + ", ".join(f"{k} {v}" for k, v in ran_in.items()))
+    print(
+        "stages: " + ", ".join(f"{p['role'] or 'pair'}/{p['stage']} {p.get('duration_s') or 0:.2f}s" for p in progress)
+    )
+
+
 def teardown(dep: Deployment | None, keep: bool) -> None:
     if dep is not None:
-        dep.compose("down", "-t", "5", check=False)
+        dep.compose("down", "-t", "5", check=False, profiles=("cpu", "fake-vlm", "gpu"))
     label = f"label=io.podman.compose.project={PROJECT}"
-    for vol in sh("podman", "volume", "ls", "-q", "--filter", label, check=False, quiet=True).stdout.split():
+    volumes = sh("podman", "volume", "ls", "-q", "--filter", label, check=False, quiet=True).stdout.split()
+    for vol in {*volumes, MODELS_VOLUME}:
         sh("podman", "volume", "rm", "-f", vol, check=False, quiet=True)
     if not keep:
         sh("podman", "rmi", "-f", *IMAGES.values(), check=False, quiet=True)
@@ -292,7 +415,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     dep = None
     try:
         with phase("up"):
-            dep = Deployment(tmp, free_port())
+            dep = Deployment(tmp, free_port(), deployment_options(tiny_models()))
             dep.compose("up", "-d")
             wait_until_up(dep.url, "/readyz", timeout_s=180.0, interval_s=1.0)
             dep.wait_healthy()
@@ -302,6 +425,8 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
             kill_worker_mid_stage(dep, tmp)
         with phase("redis"):
             restart_redis_with_job_queued(dep, tmp)
+        with phase("foundation"):
+            foundation_through_the_gpu_profile(dep, tmp)
     except BaseException:
         if dep is not None:
             print(dep.logs(), file=sys.stderr)

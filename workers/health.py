@@ -1,7 +1,8 @@
 """Container health check of a stage worker: ``python -m workers.health``.
 
 Exits 0 when Redis answers and a worker registered from this host (the container's hostname)
-is alive in RQ's registry, else 1 with the reason on stderr. It reads ``PROSE_REDIS_URL`` as the
+is alive in RQ's registry, printing the names of this host's workers (the names a job's progress
+gives for the stages they ran); else 1 with the reason on stderr. It reads ``PROSE_REDIS_URL`` as the
 worker does. A worker still loading its stages, or one whose heartbeat lapsed, is not healthy.
 """
 
@@ -27,9 +28,11 @@ def main() -> int:
         print(f"unhealthy: Redis at {url} did not answer: {exc}", file=sys.stderr)
         return 1
     host = socket.gethostname()
-    if not any(w.hostname == host for w in workers):
+    names = sorted(w.name for w in workers if w.hostname == host)
+    if not names:
         print(f"unhealthy: no worker of host {host} is registered", file=sys.stderr)
         return 1
+    print(f"healthy: {' '.join(names)}")
     return 0
 
 

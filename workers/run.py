@@ -78,7 +78,9 @@ def run_stage(job_id: str, stage: str, role: str | None) -> dict:
         return {"skipped": "stage already done"}
     records.transition(job_id, "running", ("queued",))
     records.set_fields(job_id, stage=stage)
-    entry = records.update_progress(job_id, role, stage, state="running", started_at=now_iso())
+    entry = records.update_progress(
+        job_id, role, stage, state="running", started_at=now_iso(), worker=rq_job.worker_name
+    )
     records.update_progress(job_id, role, stage, attempts=(entry.attempts or 0) + 1)
     start = time.perf_counter()
     try:

@@ -41,9 +41,11 @@ As a pytest fixture (the script can be replaced at any time; it is read per requ
         server.script = lambda req: '["lamp"]'
 
 As a process (the deploy test's stand-in for vLLM, ``docker/`` and ``compose.yaml``), every
-request answered with the same text::
+request answered with the same text, or (``--plausible``) by :func:`plausible_answer`, which
+answers each of the pipeline's questions in the shape it asks for::
 
     python -m prose.eval.fake_openai --host 0.0.0.0 --port 8000 --answer '["chair", "table"]'
+    python -m prose.eval.fake_openai --host 0.0.0.0 --port 8000 --plausible
 
 Helpers: :func:`message_text` and :func:`message_images` read back what a client sent;
 :func:`free_port` gives a port with nothing listening (for connect-error tests).
@@ -54,6 +56,7 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import re
 import signal
 import socket
 import threading
@@ -362,16 +365,42 @@ class _Handler(BaseHTTPRequestHandler):
 
 #: What the process answers by default: an object list, the shape the listing stage asks for.
 DEFAULT_ANSWER = '["sofa", "chair", "table", "lamp", "shelf"]'
+#: The names :func:`plausible_answer` lists.
+PLAUSIBLE_OBJECTS = '["chair", "table", "sofa"]'
+
+
+def plausible_answer(req: Received) -> str:
+    """A VLM that answers each question of the pipeline in its shape: an object list for a listing
+    request, the first listed reference and source objects as the pair of a bin question, and
+    "the same object" to both verification questions (``same?`` yes, ``different?`` no)."""
+    text = message_text(req.json) if isinstance(req.json, dict) else ""
+    if "JSON list of strings" in text:
+        return PLAUSIBLE_OBJECTS
+    if "Reference objects:" in text:
+        ref = re.search(r"Reference objects: (\d+)", text)
+        src = re.search(r"Source objects: (\d+)", text)
+        return json.dumps([{"ref": int(ref.group(1)), "src": int(src.group(1))}] if ref and src else [])
+    if '{"same": true}' in text:
+        return '{"same": true}'
+    return '{"different": false}'
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Serve until SIGTERM / SIGINT, answering every chat completion with ``--answer``."""
+    """Serve until SIGTERM / SIGINT, answering every chat completion with ``--answer`` (or, with
+    ``--plausible``, by :func:`plausible_answer`)."""
     parser = argparse.ArgumentParser(prog="python -m prose.eval.fake_openai", description=main.__doc__)
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8000)
-    parser.add_argument("--answer", default=DEFAULT_ANSWER, help="the assistant message text of every reply")
+    answers = parser.add_mutually_exclusive_group()
+    answers.add_argument("--answer", default=DEFAULT_ANSWER, help="the assistant message text of every reply")
+    answers.add_argument(
+        "--plausible",
+        action="store_true",
+        help="answer each pipeline question in its shape (listing, bin pairs, verification): plausible_answer",
+    )
     args = parser.parse_args(argv)
-    server = FakeOpenAI(lambda req: args.answer, host=args.host, port=args.port).start()
+    script: Script = plausible_answer if args.plausible else (lambda req: args.answer)
+    server = FakeOpenAI(script, host=args.host, port=args.port).start()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -111,7 +111,7 @@ def done_job(svc, pair, receiver):
     return final
 
 
-def test_registration_end_to_end(done_job, pair):
+def test_registration_end_to_end(svc, done_job, pair):
     assert done_job["status"] == "succeeded", done_job["error"]
     models.JobStatus.model_validate(done_job)  # the body conforms to the documented schema
     doc = done_job["result"]
@@ -123,6 +123,13 @@ def test_registration_end_to_end(done_job, pair):
     assert all(p["state"] == "done" for p in states.values())
     assert states[("reference", "listing")]["skipped"] is True  # no listing section / backend off
     assert states[("reference", "geometry")]["queue"] == "gpu" and states[(None, "registration")]["queue"] == "cpu"
+    # Each stage names the worker that ran it: one on the stage's queue (one worker per queue here).
+    with svc.client() as c:
+        live = c.get("/readyz").json()["capabilities"]
+    on_queue = {q: {w["name"] for w in live if q in w["queues"]} for q in ("gpu", "vlm", "cpu")}
+    assert all(len(names) == 1 for names in on_queue.values()), on_queue
+    for p in states.values():
+        assert p.get("worker") == (None if p.get("skipped") else next(iter(on_queue[p["queue"]]))), p
     assert set(doc["timings_s"]) == {"reference", "source", "correspondence", "registration", "total"}
     assert set(doc["timings_s"]["source"]) == {"decode", "geometry", "segmentation", "fusion"}
 

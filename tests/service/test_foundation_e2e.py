@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import re
 
 import pytest
 
 from prose.eval import tiny_models
-from prose.eval.fake_openai import FakeOpenAI, message_text
+from prose.eval.fake_openai import FakeOpenAI, message_text, plausible_answer
 from prose.eval.synth import SynthConfig, render_pair
 from prose.eval.synth.video import bundle_to_mp4
 from tests.service.conftest import start_service, stop_service, wait_workers
@@ -38,21 +37,6 @@ CLIP = SynthConfig(width=160, height=120, n_frames=8, overlap=0.8)
 STAGES = ("decode", "geometry", "listing", "segmentation", "fusion", "correspondence", "registration", "finalize")
 
 
-def answer(req) -> str:
-    """A plausible VLM: names for a listing request, the first listed pair for a bin question,
-    'same' for both verification questions."""
-    text = message_text(req.json)
-    if "JSON list of strings" in text:
-        return '["chair", "table", "sofa"]'
-    if "Reference objects:" in text:
-        ref = re.search(r"Reference objects: (\d+)", text)
-        src = re.search(r"Source objects: (\d+)", text)
-        return json.dumps([{"ref": int(ref.group(1)), "src": int(src.group(1))}] if ref and src else [])
-    if '{"same": true}' in text:
-        return '{"same": true}'
-    return '{"different": false}'
-
-
 @pytest.fixture(scope="module")
 def videos(tmp_path_factory):
     out = tmp_path_factory.mktemp("videos")
@@ -62,7 +46,7 @@ def videos(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def vlm():
-    with FakeOpenAI(answer) as server:
+    with FakeOpenAI(plausible_answer) as server:
         yield server
 
 

@@ -64,6 +64,7 @@ def test_health_needs_a_worker_of_this_host(conn, redis_url, monkeypatch, capsys
     assert f"no worker of host {socket.gethostname()} is registered" in capsys.readouterr().err
     previous_life(conn)
     assert health.main() == 0
+    assert capsys.readouterr().out == "healthy: prose-cpu-killed\n"  # the names a job's progress gives
 
 
 def test_health_without_redis(monkeypatch, capsys):
