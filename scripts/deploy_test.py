@@ -394,19 +394,32 @@ def foundation_through_the_gpu_profile(dep: Deployment, tmp: Path) -> None:
     )
 
 
-def teardown(dep: Deployment | None, keep: bool) -> None:
-    if dep is not None:
-        dep.compose("down", "-t", "5", check=False, profiles=("cpu", "fake-vlm", "gpu"))
+def dangling_images() -> set[str]:
+    return set(sh("podman", "images", "-q", "--filter", "dangling=true", check=False, quiet=True).stdout.split())
+
+
+def teardown(dep: Deployment | None, keep: bool, dangling_before: set[str]) -> None:
+    """Containers (killed at once: nothing here tests a graceful stop), networks, the test's
+    volumes; unless ``keep``, its images and the stage images its builds left untagged."""
     label = f"label=io.podman.compose.project={PROJECT}"
+    containers = sh("podman", "ps", "-aq", "--filter", label, check=False, quiet=True).stdout.split()
+    if containers:
+        sh("podman", "rm", "-f", "-t", "0", *containers, check=False, quiet=True)
+    if dep is not None:
+        dep.compose("down", "-t", "0", check=False, profiles=("cpu", "fake-vlm", "gpu"))
     volumes = sh("podman", "volume", "ls", "-q", "--filter", label, check=False, quiet=True).stdout.split()
     for vol in {*volumes, MODELS_VOLUME}:
         sh("podman", "volume", "rm", "-f", vol, check=False, quiet=True)
     if not keep:
         sh("podman", "rmi", "-f", *IMAGES.values(), check=False, quiet=True)
-        print(f"removed {', '.join(IMAGES.values())}")
+        left = dangling_images() - dangling_before  # e.g. the Dockerfile's requirements stage
+        if left:
+            sh("podman", "rmi", "-f", *left, check=False, quiet=True)
+        print(f"removed {', '.join(IMAGES.values())} and {len(left)} untagged stage image(s) of the build")
 
 
 def run(args: argparse.Namespace, tmp: Path) -> None:
+    dangling_before = dangling_images()
     if not args.skip_build:
         with phase("wheels"):
             wheels = wheelhouse()
@@ -433,7 +446,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
         raise
     finally:
         with phase("down"):
-            teardown(dep, args.keep)
+            teardown(dep, args.keep, dangling_before)
 
 
 def main() -> int:
