@@ -10,9 +10,7 @@ import json
 import socket
 import subprocess
 import sys
-import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 import pytest
@@ -25,32 +23,10 @@ from prose.eval.fake_openai import free_port as fake_free_port
 from prose.eval.metrics import pair_error
 from service import models
 from tests.service.conftest import start_service, stop_service, wait_workers
+from tests.service.webhook_receiver import Receiver
 
 SECRET = "whsec_" + base64.b64encode(b"prose-test-webhook-secret-0123456").decode()
 LIMIT = 5 * 1024 * 1024
-
-
-class Receiver:
-    """A webhook endpoint on loopback: answers 500 to the first delivery, then 204."""
-
-    def __init__(self):
-        self.calls: list[dict] = []
-        outer = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def do_POST(self):
-                body = self.rfile.read(int(self.headers["content-length"]))
-                outer.calls.append({"headers": {k.lower(): v for k, v in self.headers.items()}, "body": body})
-                self.send_response(500 if len(outer.calls) == 1 else 204)
-                self.send_header("content-length", "0")
-                self.end_headers()
-
-            def log_message(self, *args):
-                pass
-
-        self.server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.url = f"http://127.0.0.1:{self.server.server_address[1]}/hook"
-        threading.Thread(target=self.server.serve_forever, daemon=True).start()
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +87,7 @@ def done_job(svc, pair, receiver):
     return final
 
 
-def test_registration_end_to_end(done_job, pair):
+def test_registration_end_to_end(svc, done_job, pair):
     assert done_job["status"] == "succeeded", done_job["error"]
     models.JobStatus.model_validate(done_job)  # the body conforms to the documented schema
     doc = done_job["result"]
@@ -123,6 +99,13 @@ def test_registration_end_to_end(done_job, pair):
     assert all(p["state"] == "done" for p in states.values())
     assert states[("reference", "listing")]["skipped"] is True  # no listing section / backend off
     assert states[("reference", "geometry")]["queue"] == "gpu" and states[(None, "registration")]["queue"] == "cpu"
+    # Each stage names the worker that ran it: one on the stage's queue (one worker per queue here).
+    with svc.client() as c:
+        live = c.get("/readyz").json()["capabilities"]
+    on_queue = {q: {w["name"] for w in live if q in w["queues"]} for q in ("gpu", "vlm", "cpu")}
+    assert all(len(names) == 1 for names in on_queue.values()), on_queue
+    for p in states.values():
+        assert p.get("worker") == (None if p.get("skipped") else next(iter(on_queue[p["queue"]]))), p
     assert set(doc["timings_s"]) == {"reference", "source", "correspondence", "registration", "total"}
     assert set(doc["timings_s"]["source"]) == {"decode", "geometry", "segmentation", "fusion"}
 
