@@ -248,15 +248,23 @@ def _add_bench_commands(sub) -> None:
     _add_config_args(add_bench_scale(sub))
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``prose`` parser. ``command``: the subcommand about to run, if known; the plugin
+    commands (``serve`` and ``worker``, from the service and the workers: docs/service.md) are
+    loaded only when it is none of the built-in ones, since importing the service costs about
+    2 s of CPU that ``prose register`` has no use for."""
     parser = argparse.ArgumentParser(prog="prose", description="PROSE: register two captures of the same indoor space.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_pair_commands(sub)
     _add_data_commands(sub)
     _add_bench_commands(sub)
+    _add_submit_command(sub)
+    if command is None or command not in sub.choices:
+        add_plugin_commands(sub)
+    return parser
 
-    # `serve` and `worker` come from the service and the workers (docs/service.md), as plugins.
-    add_plugin_commands(sub)
+
+def _add_submit_command(sub) -> None:
     p = sub.add_parser("submit", help="register SOURCE onto REFERENCE through a running service")
     p.add_argument("reference")
     p.add_argument("source")
@@ -267,7 +275,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", help="also fetch the job's HTML report (GET /jobs/{id}/report) into this file")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_submit)
-    return parser
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
@@ -300,7 +307,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(next((a for a in argv if not a.startswith("-")), None)).parse_args(argv)
     try:
         return args.func(args)
     except (CaptureError, ConfigError, FileExistsError) as exc:

@@ -98,3 +98,21 @@ def test_prose_lists_serve_and_worker(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("usage: prose worker [-h] [--queues QUEUES] [--name NAME]")
+
+
+def test_a_built_in_command_does_not_import_the_service():
+    code = (
+        "import sys; from prose import cli; cli.build_parser('register');"
+        "print(sorted(m for m in ('service.app', 'workers.worker', 'fastapi') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+
+
+def test_help_and_an_unknown_command_still_list_the_plugins(capsys):
+    for argv in (["--help"], ["regster"]):
+        with pytest.raises(SystemExit):
+            cli.main(argv)
+        text = capsys.readouterr()
+        assert "serve" in text.out + text.err and "worker" in text.out + text.err, argv
