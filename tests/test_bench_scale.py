@@ -1,5 +1,7 @@
 """``prose bench-scale``: the per-stage peak memory sampler and the tables."""
 
+import time
+
 import numpy as np
 
 from prose.eval.bench_scale import format_size, format_summary, peak_rss
@@ -10,6 +12,7 @@ def test_peak_rss_sees_a_temporary_allocation_inside_the_block():
         pass
     with peak_rss(during := {}):
         block = np.ones(200 * 2**20 // 8)  # 200 MB, touched
+        time.sleep(0.2)  # held for 20 sampling periods (the sampler needs a turn on a loaded machine)
         del block
     assert during["peak_mb"] - before["peak_mb"] > 150
 
