@@ -4,33 +4,14 @@ worker takes the stage job of the earliest job waiting on any of its queues, wit
 
 from __future__ import annotations
 
-import shutil
 from datetime import datetime
 
 import pytest
-import redis
 from rq.intermediate_queue import IntermediateQueue
 
 from jobs.keys import STAGE_ORDER
-from service.redis_embedded import EmbeddedRedis
 from tests.service.conftest import start_service, stop_service, variant, wait_workers
 from workers.ready import take_first
-
-
-@pytest.fixture(scope="module")
-def redis_url(tmp_path_factory):
-    if shutil.which("redis-server") is None:
-        pytest.skip("redis-server is not installed (make test installs it with apt: scripts/sysdeps.sh)")
-    red = EmbeddedRedis(tmp_path_factory.mktemp("fifo") / "redis")
-    yield red.start()
-    red.stop()
-
-
-@pytest.fixture
-def conn(redis_url):
-    c = redis.Redis.from_url(redis_url)
-    c.flushdb()
-    return c
 
 
 def test_take_first_follows_the_rank_across_queues(conn):
