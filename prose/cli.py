@@ -230,6 +230,7 @@ def _add_bench_commands(sub) -> None:
     )
     p.add_argument("--keep", action="store_true", help="keep the rendered pairs")
     p.add_argument("--synth-options", help="JSON SynthConfig overrides applied on top of every level")
+    p.add_argument("-q", "--quiet", action="store_true", help="no stage progress on stderr (the per-pair lines stay)")
     _add_config_args(p)
     p.set_defaults(func=bench.run_bench)
     p = sub.add_parser(

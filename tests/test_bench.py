@@ -25,7 +25,7 @@ TINY = '{"n_frames": 4, "width": 128, "height": 96}'
 
 
 @pytest.mark.slow
-def test_bench_on_one_tiny_pair_writes_tables_json_and_plots(tmp_path, capsys):
+def test_bench_on_one_tiny_pair_writes_tables_json_and_plots(tmp_path, capfd):
     out = tmp_path / "b"
     argv = "bench --pairs 1 --seed 5 --methods prose-appearance,fpfh_ransac,teaser_fpfh".split()
     assert cli.main([*argv, "--out", str(out), "--synth-options", TINY]) == 0
@@ -70,7 +70,10 @@ def test_bench_on_one_tiny_pair_writes_tables_json_and_plots(tmp_path, capsys):
         assert doc["methods"]["teaser_fpfh"]["reason"] == "Python module teaserpp_python not installed"
     for name in ("rr_vs_overlap.png", "rr_vs_moved.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert md in capsys.readouterr().out
+    printed = capfd.readouterr()  # fd level: the pairs run in child processes
+    assert md in printed.out
+    assert "[1/11] decode (reference) done in " in printed.err  # the stage progress of the PROSE run
+    assert "default/5 prose-appearance: registration done (" in printed.err
     assert not (out / "pairs" / "default-5").exists()  # rendered pairs are removed without --keep
 
 
@@ -295,3 +298,18 @@ def test_teaser_real_module_registers_a_clean_room():
     result = run_baseline("teaser_fpfh", pair.reference_cloud, pair.source_cloud)
     err = pair_error(result.transform, pair.T_gt, result.valid)
     assert err.rre_deg < 5.0 and err.rte_m < 0.2, err
+
+
+def test_bench_quiet_runs_the_pairs_without_stage_progress(tmp_path, monkeypatch):
+    seen = {}
+
+    def run_pairs(pairs, methods, config_path, preset, keep, on_pair=None, progress=False):
+        seen["progress"] = progress
+        return []
+
+    monkeypatch.setattr(bench, "run_pairs", run_pairs)
+    monkeypatch.setattr(bench, "synthetic_pairs", lambda *a, **k: [])
+    for flag, expected in (([], True), (["--quiet"], False)):
+        argv = ["bench", "--pairs", "1", "--methods", "prose-appearance", "--out", str(tmp_path / "b"), *flag]
+        cli.main(argv)
+        assert seen.pop("progress") is expected, flag

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import resource
 import shutil
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.chain import register_pair
+from prose.chain import register_pair, steps
 from prose.config import ConfigError, json_object, load_config, validate, with_overrides
 from prose.eval.baselines import available, run_baseline
 from prose.eval.bench_pairs import adt_pairs, random_frame, reframe_bundle, synthetic_pairs
@@ -55,6 +56,7 @@ from prose.eval.synth import SynthConfig, render_pair
 from prose.io.artifacts import read_npz, write_json, write_npz
 from prose.io.capture import load_capture
 from prose.io.result import ROLES
+from prose.progress import StageDisplay
 from prose.stages import geometry
 from prose.stages.registration.scale import scale_graph
 
@@ -181,11 +183,19 @@ def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dic
     return {**refs, **info, "timings_s": {k: round(v, 3) for k, v in times.items()}, "peak_rss_mb": _peak_mb()}
 
 
-def run_prose(pair: dict, override: dict, config_path: str | None, preset: str | None) -> dict:
+def run_prose(
+    pair: dict, override: dict, config_path: str | None, preset: str | None, progress: str | None = None
+) -> dict:
     """PROSE on one pair: errors, per-stage seconds, peak RSS, correspondence counts (every
     reported correspondence, and those supporting the returned transform)."""
     conf = method_config(config_path, preset, override)
-    result = register_pair(conf, pair["reference"], pair["source"])
+    # progress: the title of the stage display on stderr (prose.progress), None for none.
+    display = StageDisplay(len(steps(conf, "registration")), sys.stderr, title=progress) if progress else None
+    try:
+        result = register_pair(conf, pair["reference"], pair["source"], hooks=display)
+    finally:
+        if display is not None:
+            display.close(f"{progress}: registration done")
     doc = result.document
     T_gt = np.asarray(pair["T_ref_src"], float)
     err = pair_error(np.asarray(doc["transform"]["matrix"]), T_gt, doc["valid"], doc["transform"]["scale"])
@@ -284,10 +294,17 @@ def _failed(exc: BaseException) -> dict:
 
 
 def run_pairs(
-    pairs: list[dict], methods: list[str], config_path: str | None, preset: str | None, keep: bool, on_pair=None
+    pairs: list[dict],
+    methods: list[str],
+    config_path: str | None,
+    preset: str | None,
+    keep: bool,
+    on_pair=None,
+    progress: bool = False,
 ) -> list[dict]:
     """Prepare each pair, run every method on it, each step in a fresh process; ``on_pair(records)``
-    after each pair (the CLI rewrites bench.json, so an interrupted run keeps what it did)."""
+    after each pair (the CLI rewrites bench.json, so an interrupted run keeps what it did);
+    ``progress``: each PROSE run shows its stages on stderr (``prose.progress``)."""
     records = []
     ctx = get_context("spawn")
     with ProcessPoolExecutor(max_workers=1, mp_context=ctx, max_tasks_per_child=1) as pool:
@@ -312,7 +329,9 @@ def run_pairs(
             for name in methods:
                 m = METHODS[name]
                 job = (
-                    pool.submit(run_prose, pair, m.config, config_path, preset)
+                    pool.submit(
+                        run_prose, pair, m.config, config_path, preset, f"{pair['id']} {name}" if progress else None
+                    )
                     if m.kind == "prose"
                     else pool.submit(run_scene_baseline, pair, m.baseline)
                 )
@@ -366,7 +385,10 @@ def run_bench(args: argparse.Namespace) -> int:
         write_json(out / "bench.json", _finite(report))
         return report
 
-    report = write(run_pairs(pairs, runnable, args.config, args.preset, args.keep, on_pair=write))
+    records = run_pairs(
+        pairs, runnable, args.config, args.preset, args.keep, on_pair=write, progress=not getattr(args, "quiet", False)
+    )
+    report = write(records)
     text = format_report(report)
     (out / "bench.md").write_text(text + "\n")
     plots = write_plots(report, out) if has_matplotlib() else []
