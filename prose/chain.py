@@ -398,8 +398,8 @@ class LocalRun:
             self.cached.append((stage.name, role))
         else:
             out = stage.run(inputs)
-            if self.cache is not None and key is not None and stage.shared:
-                with self.cache.publish(stage.name, key) as staging:
+            if cache is not None and key is not None and stage.shared:
+                with cache.publish(stage.name, key) as staging:
                     out.save(staging)
         self.outputs[(stage.name, role)] = out
         seconds = round(time.perf_counter() - start, 4)

@@ -385,9 +385,7 @@ def run_bench(args: argparse.Namespace) -> int:
         write_json(out / "bench.json", _finite(report))
         return report
 
-    records = run_pairs(
-        pairs, runnable, args.config, args.preset, args.keep, on_pair=write, progress=not getattr(args, "quiet", False)
-    )
+    records = run_pairs(pairs, runnable, args.config, args.preset, args.keep, on_pair=write, progress=not args.quiet)
     report = write(records)
     text = format_report(report)
     (out / "bench.md").write_text(text + "\n")

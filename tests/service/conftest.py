@@ -125,6 +125,18 @@ class Service:
                 raise AssertionError(f"{path} did not reach the expected state in {timeout} s: {body}")
             time.sleep(0.1)
 
+    def wait_held(self, client: httpx.Client, job_id: str, arm: Path, stage: str, timeout: float = 90.0) -> dict:
+        """The job's status body once a worker took the hold armed by :meth:`arm` (the arm file is
+        gone) and ``stage`` is running: the moment to kill or cancel something mid-stage."""
+        return self.wait(
+            client,
+            f"/jobs/{job_id}",
+            until=lambda b: (
+                not arm.exists() and any(p["stage"] == stage and p["state"] == "running" for p in b["progress"])
+            ),
+            timeout=timeout,
+        )
+
 
 def start_service(
     tmp: Path, env: dict | None = None, workers: list[list[str]] | None = None, hold_s: dict[str, float] | None = None

@@ -406,13 +406,7 @@ def test_cancel_running_stage_on_gpu_worker(svc, pair):
     gpu_pids = svc.pool.pids("gpu")
     with svc.client() as c:
         jid = c.post("/register", files=files(pair, "cancel-gpu")).json()["id"]
-        svc.wait(
-            c,
-            f"/jobs/{jid}",
-            until=lambda b: (
-                not arm.exists() and any(p["stage"] == "geometry" and p["state"] == "running" for p in b["progress"])
-            ),
-        )
+        svc.wait_held(c, jid, arm, "geometry")
         started = time.monotonic()
         assert c.delete(f"/jobs/{jid}").json()["status"] == "canceled"
         stopped = svc.wait(

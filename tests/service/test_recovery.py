@@ -34,14 +34,7 @@ def test_gpu_worker_killed_mid_stage(svc, pair):
     with svc.client() as c:
         files = {r: (f"{r}.zip", pair[r].read_bytes(), "application/zip") for r in ("reference", "source")}
         jid = c.post("/register", files=files).json()["id"]
-        svc.wait(
-            c,
-            f"/jobs/{jid}",
-            until=lambda b: (
-                not arm.exists() and any(p["stage"] == "geometry" and p["state"] == "running" for p in b["progress"])
-            ),
-            timeout=60,
-        )
+        svc.wait_held(c, jid, arm, "geometry", timeout=60)
         os.kill(victim[0], signal.SIGKILL)
         start = time.monotonic()
         svc.wait(c, f"/jobs/{jid}", until=lambda b: geometry_attempts(b) == [1, 2], timeout=90)

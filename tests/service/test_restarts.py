@@ -40,14 +40,7 @@ def test_workers_restarted_through_a_redis_outage(svc, pair):
     gpu = svc.pool.pids("gpu")
     with svc.client() as c:
         jid = c.post("/register", files=variant(pair, "outage")).json()["id"]
-        svc.wait(
-            c,
-            f"/jobs/{jid}",
-            until=lambda b: (
-                not arm.exists() and any(p["stage"] == "geometry" and p["state"] == "running" for p in b["progress"])
-            ),
-            timeout=120,
-        )
+        svc.wait_held(c, jid, arm, "geometry", timeout=120)
         assert svc.redis.proc is not None
         svc.redis.proc.kill()
         svc.redis.proc.wait()
