@@ -99,6 +99,14 @@ class Settings(BaseSettings):
         description="Comma-separated SHA-256 hex digests of the keys GET /metrics accepts (X-API-Key or Authorization: "
         "Bearer); empty: the API keys (none set: open).",
     )
+    cpu_threads: int = Field(
+        1,
+        ge=0,
+        description="OpenMP threads (OMP_NUM_THREADS, unless the environment sets it) of every worker's stages "
+        "(Open3D, torch on the CPU); 0: the libraries' default (one per core). One thread: the CPU stages' work "
+        "items are small and Open3D's extra threads spin-wait (one worker on 2 cores: 19.4 pairs/min with the "
+        "default, 23.0 with one thread; docs/service.md).",
+    )
     embedded_workers: str = Field(
         ",".join(QUEUES),
         description="`prose serve` without PROSE_REDIS_URL: queues of the one local worker it starts ('' = none).",

@@ -37,18 +37,13 @@ def geometry_from_points(
     q = len(points)
     if colors is None:
         colors = np.full((q, 3), 128, np.uint8)
-    pix = np.tile(np.arange(q, dtype=np.int32), n_frames)
+    pix = np.tile(np.arange(q, dtype=np.int32), (n_frames, 1, 1))
     return Geometry(
-        points=points.astype(np.float32),
-        colors=colors,
-        confidence=np.ones(q, np.float32),
-        point_frame=np.zeros(q, np.int32),
-        point_pixel=np.arange(q, dtype=np.int32),
-        pixel_to_point=pix,
-        point_to_down=np.arange(q, dtype=np.int32),
+        pixel_down=pix,
+        pixel_depth=np.ones(pix.shape, np.float32),
         down_points=points.astype(np.float32),
         down_colors=colors,
-        down_counts=np.ones(q, np.int32),
+        down_counts=np.full(q, n_frames, np.int32),
         intrinsics=np.tile(np.eye(3), (n_frames, 1, 1)),
         cam_to_world=np.tile(np.eye(4), (n_frames, 1, 1)),
         up=np.asarray(up, float),
@@ -56,6 +51,8 @@ def geometry_from_points(
         image_size=(1, q),
         n_frames=n_frames,
         down_voxel=voxel,
+        pixel_stride=1,
+        n_points=q * n_frames,
         up_source="bundle",
         metric=True,
         backend="test",
@@ -110,5 +107,12 @@ def marked_scene(objects, n_frames: int = 2, size=(96, 128)):
     parsed = SimpleNamespace(
         capture=SimpleNamespace(images=images, masks=None, path="toy"),
         fusion=SimpleNamespace(label_maps=labels, graph=graph),
+        geometry=SimpleNamespace(to_grid=lambda maps: maps),  # a pixel grid of stride 1
+        image_label_maps=lambda: labels,
     )
     return images, labels, graph, parsed
+
+
+def grid_points(geo: Geometry) -> np.ndarray:
+    """(F, Hg, Wg, 3) world points of every grid pixel of ``geo`` (NaN where none)."""
+    return np.stack([geo.pixel_points(f) for f in range(geo.n_frames)])

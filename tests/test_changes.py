@@ -18,23 +18,22 @@ from tests.report_pair import parsed_pair
 F, SIZE = 20.0, 40  # focal length (px) and image side of the test camera
 
 
-def wall_geometry(depth: float = 2.0) -> Geometry:
+def wall_geometry(depth: float = 2.0, stride: int = 1) -> Geometry:
     """One camera at the origin looking along +z (OpenCV axes) at a wall ``depth`` metres away:
-    every pixel has depth, pixel (u, v) sees the wall point on its ray through its centre."""
+    every pixel has depth, pixel (u, v) sees the wall point on its ray through its centre; with
+    ``stride`` > 1 the index holds every stride-th pixel of every stride-th row."""
     v, u = np.mgrid[0:SIZE, 0:SIZE]
     x = (u.ravel() + 0.5 - SIZE / 2) / F * depth
     y = (v.ravel() + 0.5 - SIZE / 2) / F * depth
     points = np.stack([x, y, np.full_like(x, depth)], axis=1).astype(np.float32)
+    o = stride // 2
+    grid = np.arange(len(points), dtype=np.int32).reshape(1, SIZE, SIZE)[:, o::stride, o::stride]
+    points = points[grid.ravel()]
     n = len(points)
     K = np.array([[F, 0, SIZE / 2], [0, F, SIZE / 2], [0, 0, 1]])
     return Geometry(
-        points=points,
-        colors=np.zeros((n, 3), np.uint8),
-        confidence=np.ones(n, np.float32),
-        point_frame=np.zeros(n, np.int32),
-        point_pixel=np.arange(n, dtype=np.int32),
-        pixel_to_point=np.arange(n, dtype=np.int32),
-        point_to_down=np.arange(n, dtype=np.int32),
+        pixel_down=np.arange(n, dtype=np.int32).reshape(grid.shape),
+        pixel_depth=np.full(grid.shape, depth, np.float32),
         down_points=points,
         down_colors=np.zeros((n, 3), np.uint8),
         down_counts=np.ones(n, np.int32),
@@ -45,15 +44,18 @@ def wall_geometry(depth: float = 2.0) -> Geometry:
         image_size=(SIZE, SIZE),
         n_frames=1,
         down_voxel=0.02,
+        pixel_stride=stride,
+        n_points=n,
         up_source="bundle",
         metric=True,
         backend="test",
     )
 
 
-def test_depth_votes_in_place_free_occluded_and_outside():
+@pytest.mark.parametrize("stride", [1, 2])
+def test_depth_votes_in_place_free_occluded_and_outside(stride):
     conf = ChangesConfig()
-    geo = wall_geometry(2.0)
+    geo = wall_geometry(2.0, stride)
     points = np.array(
         [
             [0.0, 0.0, 2.0],  # on the wall: in place

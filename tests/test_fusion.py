@@ -153,7 +153,7 @@ def test_small_fused_instances_are_dropped():
 def test_label_maps_must_match_geometry():
     pts, a, _ = two_objects()
     seg = segmentation_from_rows([rows_for(len(pts), [(a, 0)])])
-    with pytest.raises(ValueError, match="do not match the geometry"):
+    with pytest.raises(ValueError, match=r"label maps \(1, 1, 3536\) match neither the frames \(2, 1, 3536\)"):
         fusion.run(CONF, geometry_from_points(pts, 2), seg)
 
 

@@ -9,7 +9,7 @@ from prose.gravity import camera_down, estimate_up
 from prose.io.capture import Capture, CaptureError
 from prose.stages import geometry
 from prose.stages.geometry import backproject
-from prose.stages.voxels import voxel_downsample
+from prose.stages.voxels import VoxelAccumulator, voxel_downsample
 from tests.helpers import box_surface
 
 H, W = 24, 32
@@ -65,48 +65,100 @@ def test_backprojection_uses_pixel_centres_and_poses():
     assert np.abs(shifted @ normal - 0.5).max() > 1e-3  # the convention matters, and is the one used
 
 
-def test_index_round_trip_and_invalid_pixels():
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_index_round_trip_and_invalid_pixels(stride):
     poses = [
         look_at(np.array([0, -2.0, 1.0]), np.array([0, 0, 0.0])),
         look_at(np.array([1.0, -2, 1]), np.array([0, 0, 0.0])),
     ]
     depths = np.stack([plane_depth(p, np.array([0, 0, 1.0]), 0.0) for p in poses]).astype(np.float32)
     depths[0, :3, :] = 0.0  # dropouts
-    depths[1, 5, 7] = np.nan  # non-finite
-    geo = geometry.run(GeometryConfig(), capture_of(depths, poses, gravity=np.array([0, 0, -1.0])))
-    assert geo.pixel_to_point.shape == (2 * H * W,)
-    valid = geo.pixel_to_point >= 0
-    conf = GeometryConfig()
+    depths[1, 5, 7] = np.nan  # non-finite (a sampled pixel at strides 1 and 2: row 5 = 2 * 2 + 1)
+    conf = GeometryConfig(pixel_stride=stride)
+    geo = geometry.run(conf, capture_of(depths, poses, gravity=np.array([0, 0, -1.0])))
+    o = stride // 2
+    rows, cols = np.arange(o, H, stride), np.arange(o, W, stride)
+    assert geo.grid_size == (len(rows), len(cols)) and geo.pixel_down.shape == (2, len(rows), len(cols))
     with np.errstate(invalid="ignore"):
         usable = np.isfinite(depths) & (depths > conf.min_depth_m) & (depths <= conf.max_depth_m)
     assert 0 < usable.sum() < depths.size  # the far part of the floor lies beyond max_depth_m
-    np.testing.assert_array_equal(valid, usable.reshape(-1))
-    assert valid.sum() == len(geo.points)
-    assert not valid.reshape(2, H, W)[0, :3].any() and not valid.reshape(2, H, W)[1, 5, 7]
-    flat = np.flatnonzero(valid)
-    idx = geo.pixel_to_point[flat]
-    np.testing.assert_array_equal(geo.point_frame[idx], flat // (H * W))
-    np.testing.assert_array_equal(geo.point_pixel[idx], flat % (H * W))
-    assert np.abs(geo.points[:, 2]).max() < 1e-4  # everything on the floor z = 0
-    # Downsampled points stay within their voxel's reach of the points they summarise.
-    gap = np.linalg.norm(geo.points - geo.down_points[geo.point_to_down], axis=1)
-    assert gap.max() <= geo.down_voxel * np.sqrt(3) + 1e-6
-    assert geo.down_counts.sum() == len(geo.points)
-    pix_down = geo.pixel_to_down()
-    np.testing.assert_array_equal(pix_down[flat], geo.point_to_down[idx])
-    assert (pix_down[~valid] == -1).all()
+    sampled = usable[:, rows][:, :, cols]
+    valid = geo.pixel_down >= 0
+    np.testing.assert_array_equal(valid, sampled)
+    assert geo.n_points == valid.sum() == geo.down_counts.sum()
+    assert not valid[0, : (3 - o + stride - 1) // stride].any()
+    np.testing.assert_array_equal(geo.pixel_depth, np.where(sampled, depths[:, rows][:, :, cols], 0))
+    for f in range(2):
+        pts = geo.pixel_points(f)
+        assert np.isnan(pts[~valid[f]]).all() and np.abs(pts[valid[f]][:, 2]).max() < 1e-4  # the floor z = 0
+        # Downsampled points stay within their voxel's reach of the pixels they summarise.
+        gap = np.linalg.norm(pts[valid[f]] - geo.down_points[geo.pixel_down[f][valid[f]]], axis=1)
+        assert gap.max() <= geo.down_voxel * np.sqrt(3) + 1e-6
+    assert (geo.pixel_to_down()[~valid.reshape(-1)] == -1).all()
     np.testing.assert_allclose(geo.up, [0, 0, 1])
     assert geo.up_source == "bundle"
 
 
-def test_voxel_downsample_means_and_counts():
-    pts = np.array([[0.001, 0.001, 0.001], [0.009, 0.009, 0.009], [0.5, 0.5, 0.5]], np.float32)
-    cols = np.array([[0, 0, 0], [100, 200, 50], [10, 10, 10]], np.uint8)
-    idx, down, dcol, cnt = voxel_downsample(pts, cols, 0.02)
-    assert idx[0] == idx[1] != idx[2]
-    np.testing.assert_allclose(down[idx[0]], [0.005] * 3, atol=1e-6)
-    np.testing.assert_array_equal(dcol[idx[0]], [50, 100, 25])
-    assert sorted(cnt.tolist()) == [1, 2]
+@pytest.mark.parametrize(("height", "width", "stride"), [(24, 32, 2), (7, 5, 2), (7, 5, 3), (6, 9, 1)])
+def test_pixel_grid_maps_and_cells(height, width, stride):
+    size = geometry.grid_size((height, width), stride)
+    o = stride // 2
+    assert size == (len(range(o, height, stride)), len(range(o, width, stride)))
+    maps = np.arange(2 * height * width).reshape(2, height, width)
+    grid = geometry.to_grid(maps, stride)
+    assert grid.shape == (2, *size)
+    row, col = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    geo = empty_geometry(height, width, stride)
+    i, j = geo.cell_of_pixel(row, col)
+    # Every image pixel falls in a cell of its block, and each sampled pixel in its own cell.
+    assert (i < size[0]).all() and (j < size[1]).all()
+    assert (np.abs(i * stride + o - row) < stride).all() and (np.abs(j * stride + o - col) < stride).all()
+    np.testing.assert_array_equal(grid, maps[:, o::stride, o::stride])
+    back = geo.from_grid(grid)
+    assert back.shape == maps.shape
+    np.testing.assert_array_equal(back, grid[:, i, j])
+    np.testing.assert_array_equal(back[:, o::stride, o::stride], grid)
+
+
+def empty_geometry(height: int, width: int, stride: int) -> geometry.Geometry:
+    """A geometry of two empty frames of the given size and stride (for the grid helpers)."""
+    hg, wg = geometry.grid_size((height, width), stride)
+    return geometry.Geometry(
+        pixel_down=np.full((2, hg, wg), -1, np.int32),
+        pixel_depth=np.zeros((2, hg, wg), np.float32),
+        down_points=np.zeros((0, 3), np.float32),
+        down_colors=np.zeros((0, 3), np.uint8),
+        down_counts=np.zeros(0, np.int32),
+        intrinsics=np.tile(np.eye(3), (2, 1, 1)),
+        cam_to_world=np.tile(np.eye(4), (2, 1, 1)),
+        up=np.array([0, 0, 1.0]),
+        floor_height=0.0,
+        image_size=(height, width),
+        n_frames=2,
+        down_voxel=0.02,
+        pixel_stride=stride,
+        n_points=0,
+        up_source="bundle",
+        metric=True,
+        backend="rgbd",
+    )
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_voxel_accumulator_is_the_one_shot_downsample(seed):
+    """Chunks of any size give the voxels of the whole cloud: same order, counts, means, colours."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-0.3, 0.3, (5000, 3)).astype(np.float32)
+    cols = rng.integers(0, 256, (5000, 3)).astype(np.uint8)
+    idx, down, dcol, cnt = voxel_downsample(pts, cols, 0.05)
+    acc = VoxelAccumulator(0.05)
+    cuts = np.sort(rng.choice(np.arange(1, 5000), 6, replace=False))
+    ids = np.concatenate([acc.add(p, c) for p, c in zip(np.split(pts, cuts), np.split(cols, cuts))])
+    table, down2, dcol2, cnt2 = acc.finish()
+    np.testing.assert_array_equal(table[ids], idx)
+    np.testing.assert_array_equal(cnt2, cnt)
+    np.testing.assert_allclose(down2, down, atol=1e-6)
+    assert np.abs(dcol2.astype(int) - dcol).max() <= 1  # float sums in another order may round the other way
 
 
 def test_rgb_only_capture_refused_by_rgbd():

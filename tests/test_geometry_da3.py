@@ -14,6 +14,7 @@ from prose.models import da3
 from prose.models import geometry_math as gm
 from prose.models.da3 import DA3, DA3Adapter
 from prose.stages import geometry
+from tests.helpers import grid_points
 from tests.test_geometry_math import look_at, room_depth
 from tests.test_geometry_models import model_conf, strip, synth_pair  # noqa: F401 (pytest fixture)
 
@@ -73,8 +74,8 @@ def test_da3_double_through_geometry_run_aligned_to_capture_poses(synth_pair):  
     geo = geometry.run(model_conf("da3"), strip(full, keep_poses=True), network=net)
     assert geo.backend == "da3" and geo.metric is True and geo.info["frame"] == "capture"
     assert all(w["aligned_on"] == "capture_poses" for w in geo.info["windows"])
-    both = (geo.pixel_to_point >= 0) & (truth.pixel_to_point >= 0)
-    err = np.linalg.norm(geo.points[geo.pixel_to_point[both]] - truth.points[truth.pixel_to_point[both]], axis=1)
+    both = (geo.pixel_down >= 0) & (truth.pixel_down >= 0)
+    err = np.linalg.norm(grid_points(geo)[both] - grid_points(truth)[both], axis=1)
     assert both.mean() > 0.85 and np.median(err) < 0.01
 
 
@@ -111,8 +112,8 @@ def test_random_da3_network_saved_and_loaded_like_released_weights(tmp_path, syn
     capture = replace(full, images=full.images[:6], frame_names=full.frame_names[:6])  # one window
     geo = geometry.run(conf, capture)
     assert geo.backend == "da3" and geo.image_size == capture.image_size and geo.info["weights"] == str(folder)
-    assert len(geo.down_points) > 0 and np.isfinite(geo.points).all()
-    assert geo.pixel_to_point.shape == (capture.n_frames * capture.image_size[0] * capture.image_size[1],)
+    assert len(geo.down_points) > 0 and np.isfinite(grid_points(geo)[geo.pixel_down >= 0]).all()
+    assert geo.pixel_down.shape == (capture.n_frames, *geo.grid_size)
     # The worker's loader gives back the network that was saved.
     loaded = da3.load_network(da3.WeightsRef(local=folder), "cpu", "fp32", False)
     batch = np.random.default_rng(1).normal(size=(2, 3, 70, 70)).astype(np.float32)

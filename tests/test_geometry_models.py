@@ -15,6 +15,7 @@ from prose.models import geometry_math as gm
 from prose.models.mapanything import MapAnythingAdapter
 from prose.models.vggt import VGGT_1B, VGGTAdapter
 from prose.stages import geometry
+from tests.helpers import grid_points
 from tests.test_geometry_math import H, W, vggt_double
 
 # --------------------------------------------------------------------------- through geometry.run
@@ -53,9 +54,9 @@ def test_vggt_double_through_geometry_run_rgb_only(synth_pair, role):
     assert geo.backend == "vggt" and geo.metric is False and geo.image_size == full.image_size
     assert [w["aligned_on"] for w in geo.info["windows"]] == ["first_window", "overlap_points", "overlap_points"]
     # Same pixels in both geometries: a similarity maps the model's points onto the truth.
-    both = (geo.pixel_to_point >= 0) & (truth.pixel_to_point >= 0)
+    both = (geo.pixel_down >= 0) & (truth.pixel_down >= 0)
     assert both.mean() > 0.85
-    est, ref = geo.points[geo.pixel_to_point[both]], truth.points[truth.pixel_to_point[both]]
+    est, ref = grid_points(geo)[both], grid_points(truth)[both]
     s, R, t = gm.umeyama(est.astype(float), ref.astype(float))
     res = np.linalg.norm(est @ (s * R).T + t - ref, axis=1)
     assert np.median(res) < 0.01 and np.percentile(res, 95) < 0.05
@@ -74,8 +75,8 @@ def test_vggt_double_aligned_to_capture_poses(synth_pair):
     geo = geometry.run(model_conf(), strip(full, keep_poses=True), network=net)
     assert geo.metric is True and geo.up_source == "bundle" and geo.info["capture_poses_used"]
     assert all(w["aligned_on"] == "capture_poses" and w["centre_rms"] < 1e-6 for w in geo.info["windows"])
-    both = (geo.pixel_to_point >= 0) & (truth.pixel_to_point >= 0)
-    err = np.linalg.norm(geo.points[geo.pixel_to_point[both]] - truth.points[truth.pixel_to_point[both]], axis=1)
+    both = (geo.pixel_down >= 0) & (truth.pixel_down >= 0)
+    err = np.linalg.norm(grid_points(geo)[both] - grid_points(truth)[both], axis=1)
     assert np.median(err) < 0.01
 
 
@@ -119,8 +120,8 @@ def test_mapanything_double_gets_calibration_and_poses(synth_pair):
     )
     np.testing.assert_allclose(received[0]["camera_poses"][0], full.cam_to_world[0], atol=1e-6)
     assert received[0]["img"].shape == (1, 3, *grid.model_hw) and received[0]["is_metric_scale"].tolist() == [True]
-    both = (geo.pixel_to_point >= 0) & (truth.pixel_to_point >= 0)
-    err = np.linalg.norm(geo.points[geo.pixel_to_point[both]] - truth.points[truth.pixel_to_point[both]], axis=1)
+    both = (geo.pixel_down >= 0) & (truth.pixel_down >= 0)
+    err = np.linalg.norm(grid_points(geo)[both] - grid_points(truth)[both], axis=1)
     assert both.mean() > 0.85 and np.median(err) < 0.01
 
 

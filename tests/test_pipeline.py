@@ -73,10 +73,11 @@ def test_artifacts_round_trip(pair, registered):
     capture = Capture.load(dirs[("decode", "reference")])
     geo = Geometry.load(dirs[("geometry", "reference")])
     assert capture.images.shape[:3] == (geo.n_frames, *geo.image_size)
-    assert geo.pixel_to_point.shape == (geo.n_frames * geo.image_size[0] * geo.image_size[1],)
+    grid = (geo.n_frames, (geo.image_size[0] + 1) // 2, (geo.image_size[1] + 1) // 2)  # the default stride, 2
+    assert geo.pixel_down.shape == geo.pixel_depth.shape == grid and geo.n_points == (geo.pixel_down >= 0).sum()
     seg = Segmentation.load(dirs[("segmentation", "reference")])
     fused = Fusion.load(dirs[("fusion", "reference")])
-    assert seg.label_maps.shape == fused.label_maps.shape == (geo.n_frames, *geo.image_size)
+    assert seg.label_maps.shape == fused.label_maps.shape == grid
     graph = fused.graph
     doc_graph = dict(registered["scene_graphs"]["reference"])
     cameras = doc_graph.pop("cameras")

@@ -11,6 +11,7 @@ from prose.eval.metrics import pair_error
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.capture import load_capture
 from prose.stages import geometry
+from tests.helpers import grid_points
 
 pytestmark = pytest.mark.slow
 
@@ -50,8 +51,11 @@ def test_rgbd_prior_puts_the_cameras_at_the_configured_height(pair):
     )
     assert "scale_prior" not in plain.info and plain.capture_scale == 1.0
     wide = geometry.run(conf.model_copy(update={"max_depth_m": 100.0, "min_depth_m": 0.0}), src)
-    assert np.array_equal(wide.point_pixel, plain.point_pixel)
-    np.testing.assert_allclose(wide.points, plain.points * wide.capture_scale, rtol=1e-4, atol=1e-4)
+    assert np.array_equal(wide.pixel_down >= 0, plain.pixel_down >= 0)
+    kept = plain.pixel_down >= 0
+    np.testing.assert_allclose(
+        grid_points(wide)[kept], grid_points(plain)[kept] * wide.capture_scale, rtol=1e-4, atol=1e-4
+    )
 
 
 def test_metric_capture_is_not_rescaled(pair):

@@ -32,7 +32,7 @@ def pair(tmp_path_factory):
 def true_pairs(parsed, gt) -> set[tuple[int, int]]:
     """Node pairs showing the same GT object that did not move."""
     moved = set(gt["moved"])
-    objs = [node_objects(p.capture.masks, p.fusion.label_maps, 0.5) for p in parsed]
+    objs = [node_objects(p.geometry.to_grid(p.capture.masks), p.fusion.label_maps, 0.5) for p in parsed]
     return {
         (r, s) for r, g in objs[0].items() for s, h in objs[1].items() if g is not None and g == h and g not in moved
     }
@@ -41,7 +41,7 @@ def true_pairs(parsed, gt) -> set[tuple[int, int]]:
 def build_script(conf, parsed, truth):
     """{key of a request's images: answer text} for every query the stage will send, and the
     pairs the script makes the stage find."""
-    views = [CaptureView(p.capture.images, p.fusion.label_maps, p.fusion.graph) for p in parsed]
+    views = [CaptureView(p.capture.images, p.image_label_maps(), p.fusion.graph) for p in parsed]
     stage = VLMMatcher(conf.matcher, None, *views, conf.vlm.image_long_side, conf.vlm.jpeg_quality)
     answers, found = {}, set()
 

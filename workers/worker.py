@@ -183,6 +183,17 @@ def use_store_tmp(store: LocalStore) -> Path:
     return path
 
 
+def limit_cpu_threads(threads: int) -> str | None:
+    """The worker's OpenMP code (Open3D in registration, torch on the CPU) runs on ``threads``
+    threads (``PROSE_CPU_THREADS``): OMP_NUM_THREADS, unless the environment sets it or ``threads``
+    is 0. Open3D and torch load after this (in the stage, or the work-horse) and read it then; BLAS
+    is already held to one thread inside the CPU stages (``prose.blas``). The value set, or None."""
+    if threads == 0 or "OMP_NUM_THREADS" in os.environ:
+        return None
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    return os.environ["OMP_NUM_THREADS"]
+
+
 def preload_stages() -> None:
     """Import the stage code once, before the first job, so forked work-horses inherit it (no
     per-job import cost). RQ imports the job function by its name; this does the same, earlier.
@@ -209,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     signal.signal(signal.SIGUSR1, _raise_stopped)
     tmp = use_store_tmp(LocalStore(get_settings().store_dir))
+    limit_cpu_threads(get_settings().cpu_threads)
     preload_stages()
     conn = Redis.from_url(url)
     wait_for_redis(conn)

@@ -33,6 +33,7 @@ CLIENT: dict[str, tuple[str, ...]] = {
     "geometry": (
         "backend",
         "down_voxel_m",
+        "pixel_stride",
         "min_depth_m",
         "max_depth_m",
         "gravity",
@@ -228,6 +229,7 @@ DEPLOYMENT: dict[str, tuple[str, ...]] = {
 #: for at most about ten times the default. For a sequence, each item. The deployment is not
 #: bound by these (PROSE_DEFAULT_OPTIONS).
 CLIENT_RANGES: dict[str, tuple[float, float]] = {
+    "geometry.pixel_stride": (1, 4),
     "segmentation.plane_iterations": (1, 10_000),
     "segmentation.max_planes": (0, 64),
     "fusion.knn": (1, 64),

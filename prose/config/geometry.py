@@ -92,6 +92,16 @@ class GeometryConfig(ConfigModel):
     down_voxel_m: float = Field(
         0.02, gt=0, description="Voxel size of the downsampled cloud every later stage works on."
     )
+    pixel_stride: int = Field(
+        2,
+        ge=1,
+        le=8,
+        description="Every s-th pixel of every s-th row is back-projected, and the 2D-3D index and every per-pixel "
+        "map after it (segmentation and fusion label maps) live on that grid. Project choice (method.md "
+        "back-projects every pixel): at 640 x 480 and 2 cm voxels a pixel is 3-13 mm wide at 0.5-4 m, so stride 2 "
+        "still puts several samples in every voxel; it quarters the stages' work and memory per frame with the "
+        "default suite's accuracy unchanged (docs/pipeline.md, 'Speed of the CPU stages').",
+    )
     min_depth_m: float = Field(0.1, ge=0, description="Depth below this is invalid (sensor near limit).")
     max_depth_m: float = Field(
         4.0,

@@ -369,14 +369,16 @@ def gt_object_points(parsed) -> dict[int, np.ndarray]:
     cap, geo = parsed.capture, parsed.geometry
     if cap.masks is None:
         return {}
-    height, width = cap.image_size
-    ids = cap.masks.reshape(-1)[geo.point_frame.astype(np.int64) * height * width + geo.point_pixel]
+    pix = geo.pixel_to_down()
+    ids = np.ascontiguousarray(geo.to_grid(cap.masks)).reshape(-1)
+    sel = (pix >= 0) & (ids >= 0)
+    ids, pix = ids[sel], pix[sel]
     order = np.argsort(ids, kind="stable")
     cuts = np.flatnonzero(np.diff(ids[order])) + 1
     out = {}
     for chunk in np.split(order, cuts):
-        if len(chunk) and ids[chunk[0]] >= 0:
-            out[int(ids[chunk[0]])] = geo.down_points[np.unique(geo.point_to_down[chunk])]
+        if len(chunk):
+            out[int(ids[chunk[0]])] = geo.down_points[np.unique(pix[chunk])]
     return out
 
 

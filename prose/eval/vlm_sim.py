@@ -73,8 +73,8 @@ class NodeTruth:
 def node_objects(gt_masks: np.ndarray, label_maps: np.ndarray, min_overlap: float) -> dict[int, int | None]:
     """GT object of every fused node: node id -> GT id, or None under ``min_overlap``.
 
-    ``gt_masks`` (F, H, W) int32 GT instance ids (-1 none); ``label_maps`` (F, H, W) int32 fused
-    node ids (-1 none), the same frames.
+    ``gt_masks`` int32 GT instance ids and ``label_maps`` int32 fused node ids (-1 none in both),
+    the same pixels: the fused maps' grid (:meth:`prose.stages.geometry.Geometry.to_grid`).
     """
     if gt_masks.shape != label_maps.shape:
         raise ValueError(f"GT masks {gt_masks.shape} and fused label maps {label_maps.shape} differ")
@@ -122,7 +122,8 @@ class SimulatedVLM:
                     f"the simulated VLM needs ground-truth instance masks: the {role} capture "
                     f"{parsed.capture.path} has no masks/ (use a synthetic bundle from `prose synth`)"
                 )
-            gt = node_objects(parsed.capture.masks, parsed.fusion.label_maps, conf.min_overlap)
+            masks = parsed.geometry.to_grid(parsed.capture.masks)
+            gt = node_objects(masks, parsed.fusion.label_maps, conf.min_overlap)
             truth[role] = {
                 n.id: NodeTruth(gt.get(n.id), np.asarray(n.color, float), np.sort(n.obb.extent), float(n.height))
                 for n in parsed.fusion.graph.nodes

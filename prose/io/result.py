@@ -110,7 +110,7 @@ def input_json(parsed: ParsedCapture) -> dict:
         "metric": bool(geo.metric),
         "frame": geo.info.get("frame", "capture"),
         "capture_scale": geo.capture_scale,
-        "n_points": int(len(geo.points)),
+        "n_points": int(geo.n_points),
         "n_points_downsampled": int(len(geo.down_points)),
         "fusion": parsed.fusion.stats,
     }

@@ -85,7 +85,8 @@ def place_votes(
 
     points: (N, 3) in any frame; to_world: (4, 4) maps them into ``geometry``'s world frame.
     Pixel (u, v) is the ray through (u + 0.5, v + 0.5), so a point projecting to p lies in pixel
-    floor(p); the depth of a pixel is its point's z in that camera (OpenCV axes).
+    floor(p); the depth of a pixel is that of its cell of the geometry's pixel grid
+    (:attr:`~prose.stages.geometry.Geometry.pixel_depth`, z in that camera, OpenCV axes).
     """
     world = transform_points(to_world, np.asarray(points, np.float64))
     height, width = geometry.image_size
@@ -101,10 +102,9 @@ def place_votes(
         row = np.floor(K[1, 1] * cam[front, 1] / z[front] + K[1, 2])
         inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
         idx = front[inside]
-        pixel = f * height * width + row[inside].astype(np.int64) * width + col[inside].astype(np.int64)
-        point = geometry.pixel_to_point[pixel]
-        idx, point = idx[point >= 0], point[point >= 0]
-        depth = (geometry.points[point].astype(np.float64) - origin) @ rot[:, 2]
+        cell_row, cell_col = geometry.cell_of_pixel(row[inside].astype(np.int64), col[inside].astype(np.int64))
+        depth = geometry.pixel_depth[f, cell_row, cell_col].astype(np.float64)
+        idx, depth = idx[depth > 0], depth[depth > 0]
         tol = conf.depth_tol_m + conf.depth_tol_rel * z[idx]
         in_place[idx[np.abs(depth - z[idx]) <= tol]] += 1
         free[idx[depth > z[idx] + tol]] += 1

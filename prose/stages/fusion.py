@@ -16,7 +16,7 @@ Inputs: the capture's :class:`~prose.stages.geometry.Geometry` (2D-3D index, dow
 Containment is measured on each instance's *raw* observations: after the vote every voxel
 carries one label, so voted instances never share a voxel.
 
-Artifact: ``fusion.npz`` (``label_maps`` (F,H,W) int32 fused node ids, -1 none),
+Artifact: ``fusion.npz`` (``label_maps`` (F, Hg, Wg) int32 fused node ids on the geometry's pixel grid, -1 none),
 ``fusion.json`` (counts per step, node provenance), plus the scene graph (``prose.stages.scene_graph``).
 """
 
@@ -42,7 +42,7 @@ SCHEMA_VERSION = 1
 
 @dataclass
 class Fusion:
-    """graph: the scene graph; label_maps: (F, H, W) int32 fused node id per pixel (-1 none);
+    """graph: the scene graph; label_maps: (F, Hg, Wg) int32 fused node id per grid pixel (-1 none);
     provenance: node id -> raw instance ids fused into it; stats: counts after each step."""
 
     graph: SceneGraph
@@ -100,14 +100,10 @@ class UnionFind:
 
 def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> Fusion:
     """Fuse one capture's raw instances into a scene graph."""
-    n_frames, (height, width) = geometry.n_frames, geometry.image_size
-    if segmentation.label_maps.shape != (n_frames, height, width):
-        raise ValueError(
-            f"label maps {segmentation.label_maps.shape} do not match the geometry ({n_frames}, {height}, {width})"
-        )
+    maps = on_grid(segmentation.label_maps, geometry)
     pix = geometry.pixel_to_down()
     # Segmenter ids can be anything (ADT's are 64-bit); work on dense ids 0..n_raw-1.
-    raw_ids, raw = dense_ids(segmentation.label_maps.reshape(-1))
+    raw_ids, raw = dense_ids(maps.reshape(-1))
     n_raw = len(raw_ids)
     point, label, weight = lift_observations(pix, raw, n_raw)
     vox = np.unique(voxel_keys(geometry.down_points[point], conf.vote_voxel_m), return_inverse=True)[1]
@@ -125,7 +121,7 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
     upt, first = np.unique(point, return_index=True)  # all observations of a point share its voxel
     node_of_label, lookup = assign_nodes(upt, final[first], n_raw, len(geometry.down_points), conf.min_node_points)
     label_maps = np.where((raw >= 0) & (pix >= 0), lookup[np.maximum(pix, 0)], -1)
-    label_maps = label_maps.reshape(n_frames, height, width).astype(np.int32)
+    label_maps = label_maps.reshape(geometry.pixel_down.shape).astype(np.int32)
     n_nodes = int(node_of_label.max()) + 1 if node_of_label.size else 0
     obs_node = lookup[point]
     graph = build_graph(
@@ -146,6 +142,18 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
         "observations": int(point.size),
     }
     return Fusion(graph, label_maps, provenance, stats)
+
+
+def on_grid(label_maps: np.ndarray, geometry: Geometry) -> np.ndarray:
+    """Segmentation label maps on the geometry's pixel grid: image-size maps (2D backends) are
+    sampled there, grid maps (``geometric``) pass; any other shape is refused."""
+    full = (geometry.n_frames, *geometry.image_size)
+    grid = (geometry.n_frames, *geometry.grid_size)
+    if label_maps.shape == grid:
+        return label_maps
+    if label_maps.shape == full:
+        return geometry.to_grid(label_maps)
+    raise ValueError(f"label maps {label_maps.shape} match neither the frames {full} nor the geometry's grid {grid}")
 
 
 def dense_ids(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -25,39 +25,37 @@ from prose.models import geometry_backends
 from prose.models.base import Prediction
 from prose.models.reconstruction import camera_height_scale, predict_capture
 from prose.stages import depth_noise
-from prose.stages.voxels import voxel_downsample
+from prose.stages.voxels import VoxelAccumulator
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the 2D-3D index on a pixel grid, no full-resolution cloud
 
 
 @dataclass
 class Geometry:
     """The geometry artifact of one capture.
 
-    points:         (P, 3) float32, every kept pixel back-projected, world frame of the capture.
-    colors:         (P, 3) uint8 RGB of those pixels.
-    confidence:     (P,) float32 (``rgbd``: 1 for every valid depth).
-    point_frame:    (P,) int32 frame of each point.
-    point_pixel:    (P,) int32 flat pixel index ``v * W + u`` of each point in its frame.
-    pixel_to_point: (F * H * W,) int32 point of each pixel (frame-major), -1 where none.
-    point_to_down:  (P,) int32 index of each point's voxel in the downsampled cloud.
+    Pixels are sampled on a grid of stride ``s = pixel_stride``: grid cell (i, j) of a frame is
+    image pixel (row ``s i + s // 2``, column ``s j + s // 2``) and stands for the s x s block
+    of pixels from (s i, s j) (:meth:`to_grid`, :meth:`from_grid`, :meth:`cell_of_pixel`).
+    Every later per-pixel map (segmentation and fusion label maps) lives on this grid.
+
+    pixel_down:     (F, Hg, Wg) int32 voxel of each sampled pixel in the downsampled cloud, -1
+                    where its depth is unusable: the 2D-3D index.
+    pixel_depth:    (F, Hg, Wg) float32 z-depth of each sampled pixel (OpenCV camera, geometry
+                    units), 0 where unusable.
     down_points:    (Q, 3) float32 voxel centroids (``down_voxel`` grid), world frame.
     down_colors:    (Q, 3) uint8 mean colour per voxel.
-    down_counts:    (Q,) int32 number of points per voxel.
+    down_counts:    (Q,) int32 number of sampled pixels per voxel.
     intrinsics:     (F, 3, 3) float64; cam_to_world: (F, 4, 4) float64, OpenCV axes.
     up:             (3,) float64 unit vector opposite to gravity, world frame.
     floor_height:   float, height of the floor along ``up`` (``up · x`` of floor points).
+    n_points:       number of sampled pixels back-projected (``pixel_down >= 0``).
     info:           backend details; ``capture_scale`` (rgbd, non-metric bundle): every length
                     here is the capture's own times this factor (:attr:`capture_scale`).
     """
 
-    points: np.ndarray
-    colors: np.ndarray
-    confidence: np.ndarray
-    point_frame: np.ndarray
-    point_pixel: np.ndarray
-    pixel_to_point: np.ndarray
-    point_to_down: np.ndarray
+    pixel_down: np.ndarray
+    pixel_depth: np.ndarray
     down_points: np.ndarray
     down_colors: np.ndarray
     down_counts: np.ndarray
@@ -68,12 +66,25 @@ class Geometry:
     image_size: tuple[int, int]
     n_frames: int
     down_voxel: float
+    pixel_stride: int
+    n_points: int
     up_source: str
     metric: bool
     backend: str
     info: dict = field(default_factory=dict)  # model backends: windows, alignments, scale prior; rgbd: capture_scale
 
-    _SCALARS = ("floor_height", "image_size", "n_frames", "down_voxel", "up_source", "metric", "backend", "info")
+    _SCALARS = (
+        "floor_height",
+        "image_size",
+        "n_frames",
+        "down_voxel",
+        "pixel_stride",
+        "n_points",
+        "up_source",
+        "metric",
+        "backend",
+        "info",
+    )
 
     @property
     def noise_scale(self) -> float:
@@ -87,9 +98,42 @@ class Geometry:
         the camera-height prior to a non-metric bundle (points = capture-frame points x this)."""
         return float(self.info.get("capture_scale", 1.0))
 
+    @property
+    def grid_size(self) -> tuple[int, int]:
+        """(Hg, Wg): rows and columns of the pixel grid."""
+        return grid_size(self.image_size, self.pixel_stride)
+
     def pixel_to_down(self) -> np.ndarray:
-        """(F * H * W,) int32 downsampled point of each pixel, -1 where none."""
-        return np.append(self.point_to_down, np.int32(-1))[self.pixel_to_point]  # -1 reads the -1 appended
+        """(F * Hg * Wg,) int32 downsampled point of each grid pixel (frame-major), -1 where none."""
+        return self.pixel_down.reshape(-1)
+
+    def to_grid(self, maps: np.ndarray) -> np.ndarray:
+        """Per-pixel maps (F, H, W, ...) sampled on the grid: (F, Hg, Wg, ...), a view."""
+        return to_grid(maps, self.pixel_stride)
+
+    def from_grid(self, maps: np.ndarray) -> np.ndarray:
+        """Grid maps (F, Hg, Wg) back at image size (F, H, W): each pixel takes its block's cell."""
+        s = self.pixel_stride
+        rows, cols = (np.minimum(np.arange(n) // s, g - 1) for n, g in zip(self.image_size, self.grid_size))
+        return maps[:, rows][:, :, cols]
+
+    def cell_of_pixel(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Grid cell (i, j) of image pixels (row, col), integer arrays inside the image."""
+        hg, wg = self.grid_size
+        s = self.pixel_stride
+        return np.minimum(row // s, hg - 1), np.minimum(col // s, wg - 1)
+
+    def pixel_points(self, frame: int) -> np.ndarray:
+        """(Hg, Wg, 3) float32 world points of frame ``frame``'s grid pixels, NaN where none."""
+        hg, wg = self.grid_size
+        s, o = self.pixel_stride, self.pixel_stride // 2
+        out = np.full((hg * wg, 3), np.nan, np.float32)
+        depth = self.pixel_depth[frame].reshape(-1)
+        idx = np.flatnonzero(depth > 0)
+        out[idx] = _frame_points(
+            depth[idx], s * (idx % wg) + o, s * (idx // wg) + o, self.intrinsics[frame], self.cam_to_world[frame]
+        )
+        return out.reshape(hg, wg, 3)
 
     def save(self, directory: str | Path) -> None:
         directory = Path(directory)
@@ -103,7 +147,12 @@ class Geometry:
     def load(cls, directory: str | Path) -> Geometry:
         directory = Path(directory)
         meta = json.loads((directory / "geometry.json").read_text())
-        meta.pop("schema_version", None)
+        version = meta.pop("schema_version", None)
+        if version != SCHEMA_VERSION:
+            raise ValueError(
+                f"{directory}: geometry artifact schema {version}, this code reads {SCHEMA_VERSION}; "
+                "rerun the geometry stage"
+            )
         meta["image_size"] = tuple(meta["image_size"])
         arrays: dict[str, Any] = read_npz(directory / "geometry.npz")  # the array fields, by name
         return cls(**arrays, **meta)
@@ -244,42 +293,45 @@ def from_depth(
     metric: bool,
     backend: str,
 ) -> Geometry:
-    """Back-project per-frame depth into one world cloud with its 2D-3D index.
+    """Back-project per-frame depth on the pixel grid into one downsampled world cloud with its
+    2D-3D index.
 
     depths: (F, H, W) metres (0 = none); intrinsics: (F, 3, 3); cam_to_world: (F, 4, 4) OpenCV;
     confidence: optional (F, H, W), pixels below ``conf.min_confidence`` are dropped.
-    Frame by frame, into preallocated arrays: a frame's temporaries stay in cache, and no
-    whole-capture temporary (flat ids, per-point frame and pixel copies) is made.
+    Frames go into a :class:`~prose.stages.voxels.VoxelAccumulator` a chunk at a time, so no
+    full-resolution cloud is ever held: memory grows with the grid maps (8 bytes per grid pixel)
+    and the voxels, and each chunk's temporaries stay small.
     """
     n_frames, height, width = depths.shape
-    kept = [_kept_pixels(depths[f], None if confidence is None else confidence[f], conf) for f in range(n_frames)]
-    sizes = np.array([k.size for k in kept], np.int64)
-    if sizes.sum() == 0:
+    s, o = conf.pixel_stride, conf.pixel_stride // 2
+    hg, wg = grid_size((height, width), s)
+    pixel_down = np.full((n_frames, hg, wg), -1, np.int32)
+    pixel_depth = np.zeros((n_frames, hg, wg), np.float32)
+    voxels = VoxelAccumulator(conf.down_voxel_m)
+    for start in range(0, n_frames, _CHUNK_FRAMES):
+        frames = range(start, min(start + _CHUNK_FRAMES, n_frames))
+        points, colors, kept = [], [], []
+        for f in frames:
+            depth = depths[f, o::s, o::s]
+            idx = _kept_pixels(depth, None if confidence is None else confidence[f, o::s, o::s], conf)
+            d = depth.reshape(-1)[idx]
+            pixel_depth[f].reshape(-1)[idx] = d
+            points.append(_frame_points(d, s * (idx % wg) + o, s * (idx // wg) + o, intrinsics[f], cam_to_world[f]))
+            colors.append(capture.images[f, o::s, o::s].reshape(-1, 3)[idx])
+            kept.append(idx)
+        ids = voxels.add(np.concatenate(points), np.concatenate(colors))
+        ends = np.cumsum([len(k) for k in kept])
+        for f, idx, stop in zip(frames, kept, ends):
+            pixel_down[f].reshape(-1)[idx] = ids[stop - len(idx) : stop]
+    if voxels.n_voxels == 0:
         raise CaptureError(f"{capture.path}: no pixel has a usable depth (all depths 0 or beyond range)")
-    n, ends = int(sizes.sum()), np.cumsum(sizes)
-    points = np.empty((n, 3), np.float32)
-    colors = np.empty((n, 3), np.uint8)
-    conf_values = np.ones(n, np.float32)
-    pixel = np.empty(n, np.int32)
-    pixel_to_point = np.full(n_frames * height * width, -1, np.int32)
-    for f, idx in enumerate(kept):
-        s = slice(int(ends[f] - sizes[f]), int(ends[f]))
-        pixel[s] = idx
-        pixel_to_point[f * height * width + idx.astype(np.int64)] = np.arange(s.start, s.stop, dtype=np.int32)
-        points[s] = _frame_points(depths[f].reshape(-1)[idx], idx % width, idx // width, intrinsics[f], cam_to_world[f])
-        colors[s] = capture.images[f].reshape(-1, 3)[idx]
-        if confidence is not None:
-            conf_values[s] = confidence[f].reshape(-1)[idx]
-    point_to_down, down_points, down_colors, down_counts = voxel_downsample(points, colors, conf.down_voxel_m)
+    table, down_points, down_colors, down_counts = voxels.finish()
+    used = pixel_down >= 0
+    pixel_down[used] = table[pixel_down[used]]
     up, up_source = up_axis(capture.gravity, down_points, cam_to_world, conf.gravity, str(capture.path))
     return Geometry(
-        points=points,
-        colors=colors,
-        confidence=conf_values,
-        point_frame=np.repeat(np.arange(n_frames, dtype=np.int32), sizes),
-        point_pixel=pixel,
-        pixel_to_point=pixel_to_point,
-        point_to_down=point_to_down,
+        pixel_down=pixel_down,
+        pixel_depth=pixel_depth,
         down_points=down_points,
         down_colors=down_colors,
         down_counts=down_counts,
@@ -290,18 +342,35 @@ def from_depth(
         image_size=(height, width),
         n_frames=n_frames,
         down_voxel=conf.down_voxel_m,
+        pixel_stride=s,
+        n_points=int(used.sum()),
         up_source=up_source,
         metric=metric,
         backend=backend,
     )
 
 
+_CHUNK_FRAMES = 8  # frames per voxel-accumulator update (a few hundred thousand points at 640 x 480, stride 2)
+
+
+def grid_size(image_size: tuple[int, int], stride: int) -> tuple[int, int]:
+    """(Hg, Wg) of the pixel grid of stride ``stride`` on images (H, W): the pixels s k + s // 2 inside."""
+    o = stride // 2
+    return ((image_size[0] - o + stride - 1) // stride, (image_size[1] - o + stride - 1) // stride)
+
+
+def to_grid(maps: np.ndarray, stride: int) -> np.ndarray:
+    """Per-pixel maps (F, H, W, ...) sampled on the grid of stride ``stride``: (F, Hg, Wg, ...), a view."""
+    o = stride // 2
+    return maps[:, o::stride, o::stride]
+
+
 def _kept_pixels(depth: np.ndarray, confidence: np.ndarray | None, conf: GeometryConfig) -> np.ndarray:
-    """(n,) int32 flat pixel ids of one frame whose depth (and confidence) is usable."""
+    """(n,) int64 flat pixel ids of one frame (or grid) whose depth (and confidence) is usable."""
     valid = (depth > conf.min_depth_m) & (depth <= conf.max_depth_m) & np.isfinite(depth)
     if confidence is not None:
         valid &= confidence >= conf.min_confidence
-    return np.flatnonzero(valid.reshape(-1)).astype(np.int32)
+    return np.flatnonzero(valid.reshape(-1))
 
 
 def backproject(

@@ -3,7 +3,8 @@
 Backends:
 - ``geometric`` (no weights, class-agnostic): the large planar structure (floor, walls, ceiling)
   is removed from the downsampled cloud, the rest is split into connected components, and the
-  components are projected back into every frame through the 2D-3D index. Instances are named
+  components are projected back into every frame through the 2D-3D index (label maps on the
+  geometry's pixel grid, :attr:`prose.stages.geometry.Geometry.pixel_down`). Instances are named
   ``"<colour> object"``.
 - ``provided``: label maps shipped with the capture (``masks/`` + ``instances.json``).
 - ``sam3``: each object name of the listing stage is a text prompt of SAM 3's video model
@@ -36,8 +37,9 @@ SCHEMA_VERSION = 1
 
 @dataclass
 class Segmentation:
-    """label_maps: (F, H, W) int32 raw instance id per pixel, -1 = none (ids are this stage's own;
-    fusion assigns the canonical node ids). names / scores: per raw instance id."""
+    """label_maps: int32 raw instance id per pixel, -1 = none (ids are this stage's own; fusion
+    assigns the canonical node ids): (F, H, W) from the 2D backends (``provided``, ``sam3``),
+    (F, Hg, Wg) on the geometry's pixel grid from ``geometric``. names / scores: per raw instance id."""
 
     label_maps: np.ndarray
     names: dict[int, str]
@@ -126,9 +128,8 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     remap = np.full(counts.size, -1, np.int32)
     remap[order] = np.arange(order.size, dtype=np.int32)
     labels[keep] = remap[comp]
-    n_frames, (height, width) = geometry.n_frames, geometry.image_size
-    pix = geometry.pixel_to_down()
-    maps = np.append(labels, np.int32(-1))[pix].reshape(n_frames, height, width)  # pix -1 reads the -1 appended
+    pix = geometry.pixel_down
+    maps = np.append(labels, np.int32(-1))[pix]  # on the geometry's pixel grid; pix -1 reads the -1 appended
     colors = mean_colors(labels, geometry.down_colors, order.size)
     names = {i: f"{color_name(colors[i])} object" for i in range(order.size)}
     info = {

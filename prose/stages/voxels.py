@@ -101,3 +101,59 @@ def _cell_bounds(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarr
     if lo.min() < -_OFFSET or hi.max() >= _OFFSET:
         raise ValueError(f"points lie beyond ±{_OFFSET * voxel:.0f} m of the origin at voxel {voxel} m")
     return lo, hi
+
+
+class VoxelAccumulator:
+    """Voxel means of a cloud that arrives in chunks (frames): memory grows with the voxels, not
+    with the points, so a capture's cost in memory is bounded by the room, not by its length.
+
+    :meth:`add` gives each point of a chunk its voxel's provisional id (order of first sight);
+    :meth:`finish` gives the table from provisional ids to the final voxels, which are sorted by
+    key as :func:`voxel_index` sorts them, with their centroids, mean colours and counts.
+    """
+
+    def __init__(self, voxel: float):
+        self.voxel = voxel
+        self._keys = np.zeros(0, np.int64)  # every key seen, sorted
+        self._ids = np.zeros(0, np.int32)  # provisional id of each of those keys
+        self._sums = np.zeros((0, 6), np.float64)  # x, y, z, r, g, b sums per provisional id
+        self._counts = np.zeros(0, np.int64)
+
+    @property
+    def n_voxels(self) -> int:
+        return len(self._counts)
+
+    def add(self, points: np.ndarray, colors: np.ndarray) -> np.ndarray:
+        """(n,) int32 provisional voxel id of each of ``points`` (n, 3) with ``colors`` (n, 3)."""
+        if len(points) == 0:
+            return np.zeros(0, np.int32)
+        chunk_keys, inverse = np.unique(voxel_keys(points, self.voxel), return_inverse=True)
+        inverse = inverse.ravel()
+        pos = np.searchsorted(self._keys, chunk_keys)
+        seen = pos < len(self._keys)
+        seen[seen] = self._keys[pos[seen]] == chunk_keys[seen]
+        ids = np.empty(len(chunk_keys), np.int32)
+        ids[seen] = self._ids[pos[seen]]
+        new = ~seen
+        start = self.n_voxels
+        ids[new] = np.arange(start, start + int(new.sum()), dtype=np.int32)
+        self._keys = np.insert(self._keys, pos[new], chunk_keys[new])  # positions of the old array: stays sorted
+        self._ids = np.insert(self._ids, pos[new], ids[new])
+        self._counts = np.concatenate([self._counts, np.zeros(int(new.sum()), np.int64)])
+        self._sums = np.concatenate([self._sums, np.zeros((int(new.sum()), 6))])
+        m = len(chunk_keys)
+        self._counts[ids] += np.bincount(inverse, minlength=m)
+        for c in range(3):
+            self._sums[ids, c] += np.bincount(inverse, weights=points[:, c], minlength=m)
+            self._sums[ids, 3 + c] += np.bincount(inverse, weights=colors[:, c], minlength=m)
+        return ids[inverse]
+
+    def finish(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """table (V,) int32 final voxel of each provisional id, centroids (V, 3) float32, mean
+        colours (V, 3) uint8 and counts (V,) int32, voxels sorted by key."""
+        table = np.empty(self.n_voxels, np.int32)
+        table[self._ids] = np.arange(self.n_voxels, dtype=np.int32)
+        counts = self._counts[self._ids]
+        means = self._sums[self._ids] / np.maximum(counts, 1)[:, None]
+        colors = np.clip(np.round(means[:, 3:]), 0, 255).astype(np.uint8)
+        return table, means[:, :3].astype(np.float32), colors, counts.astype(np.int32)

@@ -12,6 +12,7 @@ from rq.serializers import JSONSerializer
 
 from workers import health
 from workers.pool import reap_local_workers
+from workers.worker import limit_cpu_threads
 
 
 def previous_life(conn) -> Worker:
@@ -54,3 +55,11 @@ def test_health_without_redis(monkeypatch, capsys):
     monkeypatch.delenv("PROSE_REDIS_URL")
     assert health.main() == 1
     assert "PROSE_REDIS_URL is not set" in capsys.readouterr().err
+
+
+def test_worker_threads_default_to_one_unless_the_environment_says(monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert limit_cpu_threads(0) is None and "OMP_NUM_THREADS" not in os.environ  # 0: the libraries' default
+    assert limit_cpu_threads(1) == "1" and os.environ["OMP_NUM_THREADS"] == "1"
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert limit_cpu_threads(1) is None and os.environ["OMP_NUM_THREADS"] == "3"  # the operator's choice stays
