@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from prose.io.capture import CaptureError
+from prose.normals import estimate_normals
+from prose.stages.voxels import voxel_centroids
 
 
 def up_axis(
@@ -47,15 +49,11 @@ def estimate_up(
     Floors, table tops and seats all share the up normal, so their normals form the dominant
     cluster near the camera prior; walls are perpendicular to it and fall outside the cone.
     """
-    import open3d as o3d
-
     prior = -camera_down(cam_to_world)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    pcd = pcd.voxel_down_sample(0.05)
-    if len(pcd.points) < 50:
+    down = voxel_centroids(points, 0.05)
+    if len(down) < 50:
         return prior, "camera"
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.15, max_nn=30))
-    normals = np.asarray(pcd.normals)
+    normals = estimate_normals(down, 0.15, 30)
     normals = normals * np.sign(normals @ prior)[:, None]  # unoriented normals -> the prior's side
     up = prior
     for cone in (prior_deg, refine_deg, refine_deg / 2):

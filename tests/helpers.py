@@ -107,8 +107,8 @@ def marked_scene(objects, n_frames: int = 2, size=(96, 128)):
     parsed = SimpleNamespace(
         capture=SimpleNamespace(images=images, masks=None, path="toy"),
         fusion=SimpleNamespace(label_maps=labels, graph=graph),
-        geometry=SimpleNamespace(to_grid=lambda maps: maps),  # a pixel grid of stride 1
-        image_label_maps=lambda: labels,
+        geometry=SimpleNamespace(to_grid=lambda maps: maps, pixel_stride=1),  # a pixel grid of stride 1
+        graph=graph,
     )
     return images, labels, graph, parsed
 

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import prose.stages.registration.ransac as ransac
 from prose.stages.registration.ransac import (
@@ -232,3 +233,15 @@ def test_mutual_nearest_keeps_only_two_way_nearest_in_one_dimension():
     # a1's nearest is b2 (0.05) and b2's nearest is a1: kept; b1's nearest is a1, not mutual;
     # a2's nearest is b2, whose nearest is a1: dropped.
     np.testing.assert_array_equal(mutual_nearest(a, b), [[0, 0], [1, 2]])
+
+
+@pytest.mark.parametrize(("na", "nb"), [(1, 1), (300, 2500), (2500, 40)])
+def test_mutual_nearest_is_the_exhaustive_answer(na, nb, monkeypatch):
+    """Blocks of the distance matrix (small blocks here, so several are merged) give the nearest
+    neighbours a k-d tree finds, both ways."""
+    monkeypatch.setattr(ransac, "_BLOCK_ROWS", 128)
+    rng = np.random.default_rng(na + nb)
+    a, b = rng.random((na, 33)) * 100, rng.random((nb, 33)) * 100
+    ab, ba = cKDTree(b).query(a)[1], cKDTree(a).query(b)[1]
+    want = [(i, int(ab[i])) for i in range(na) if ba[ab[i]] == i]
+    assert mutual_nearest(a, b).tolist() == [list(p) for p in want] and len(want) >= 1

@@ -118,3 +118,19 @@ def test_helpers():
     with pytest.raises(ValueError, match="differ in frames or size"):
         images, labels3, graph, _ = marked_scene([(0.5, RED, (4, 4))])
         CaptureView(images[:, :10], labels3, graph)
+
+
+def test_a_view_of_grid_label_maps_draws_at_image_size():
+    """Fused label maps on a stride-2 pixel grid: each frame is drawn at image size, every pixel
+    taking its cell's id, so a node's box is its image box to within one cell."""
+    images, labels, graph, _ = marked_scene([(0.5, RED, (10, 12)), (0.8, BLUE, (7, 9))], n_frames=1)
+    grid = np.ascontiguousarray(labels[:, 1::2, 1::2])
+    view, full = CaptureView(images, grid, graph, stride=2), CaptureView(images, labels, graph)
+    assert view.frame_labels(0).shape == images.shape[1:3]
+    for node in (0, 1):
+        got, want = view.box(0, node), full.box(0, node)
+        assert all(abs(g.start - w.start) <= 1 and abs(g.stop - w.stop) <= 1 for g, w in zip(got, want))
+        assert view.areas[0, node] == (grid[0] == node).sum()
+    assert (view.frame_labels(0)[1::2, 1::2] == grid[0]).all()
+    with pytest.raises(ValueError, match=r"stride 2: \(1, 48, 64\) expected"):
+        CaptureView(images, labels, graph, stride=2)

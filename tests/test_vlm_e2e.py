@@ -41,7 +41,7 @@ def true_pairs(parsed, gt) -> set[tuple[int, int]]:
 def build_script(conf, parsed, truth):
     """{key of a request's images: answer text} for every query the stage will send, and the
     pairs the script makes the stage find."""
-    views = [CaptureView(p.capture.images, p.image_label_maps(), p.fusion.graph) for p in parsed]
+    views = [CaptureView.of(p) for p in parsed]
     stage = VLMMatcher(conf.matcher, None, *views, conf.vlm.image_long_side, conf.vlm.jpeg_quality)
     answers, found = {}, set()
 

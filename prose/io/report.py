@@ -50,7 +50,7 @@ def data_uri(rgb: np.ndarray, quality: int = 82) -> str:
 def thumbnails(parsed: Mapping[str, ParsedCapture], wanted: Mapping[str, set[int]]) -> dict[str, dict[int, str]]:
     """role -> node id -> data URI of the node's outlined crop from its best frame, for the
     ``wanted`` nodes (the largest :data:`MAX_THUMBS` of them per capture)."""
-    views = {r: CaptureView(p.capture.images, p.image_label_maps(), p.graph) for r, p in parsed.items()}
+    views = {r: CaptureView.of(p) for r, p in parsed.items()}
     renderer = Renderer(views["reference"], views["source"], cell_px=THUMB_PX)
     out: dict[str, dict[int, str]] = {}
     for role, p in parsed.items():

@@ -113,9 +113,7 @@ class Geometry:
 
     def from_grid(self, maps: np.ndarray) -> np.ndarray:
         """Grid maps (F, Hg, Wg) back at image size (F, H, W): each pixel takes its block's cell."""
-        s = self.pixel_stride
-        rows, cols = (np.minimum(np.arange(n) // s, g - 1) for n, g in zip(self.image_size, self.grid_size))
-        return maps[:, rows][:, :, cols]
+        return from_grid(maps, self.pixel_stride, self.image_size)
 
     def cell_of_pixel(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Grid cell (i, j) of image pixels (row, col), integer arrays inside the image."""
@@ -363,6 +361,13 @@ def to_grid(maps: np.ndarray, stride: int) -> np.ndarray:
     """Per-pixel maps (F, H, W, ...) sampled on the grid of stride ``stride``: (F, Hg, Wg, ...), a view."""
     o = stride // 2
     return maps[:, o::stride, o::stride]
+
+
+def from_grid(maps: np.ndarray, stride: int, image_size: tuple[int, int]) -> np.ndarray:
+    """Grid maps (F, Hg, Wg) of stride ``stride`` at image size (F, H, W): each pixel takes the
+    cell of its block (:class:`Geometry`)."""
+    rows, cols = (np.minimum(np.arange(n) // stride, g - 1) for n, g in zip(image_size, grid_size(image_size, stride)))
+    return maps[:, rows][:, :, cols]
 
 
 def _kept_pixels(depth: np.ndarray, confidence: np.ndarray | None, conf: GeometryConfig) -> np.ndarray:

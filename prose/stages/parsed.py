@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 from prose.io.capture import Capture
 from prose.stages.fusion import Fusion
 from prose.stages.geometry import Geometry
@@ -24,8 +22,3 @@ class ParsedCapture:
     @property
     def graph(self) -> SceneGraph:
         return self.fusion.graph
-
-    def image_label_maps(self) -> np.ndarray:
-        """(F, H, W) int32 fused node id of every image pixel (the fused label maps live on the
-        geometry's pixel grid; each pixel takes its cell's): what drawing on the frames needs."""
-        return self.geometry.from_grid(self.fusion.label_maps)

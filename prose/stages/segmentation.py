@@ -210,7 +210,7 @@ def fit_plane_ransac(
     ok = norm > 1e-9
     normals, tri = normals[ok] / norm[ok, None], tri[ok]
     offsets = np.einsum("ij,ij->i", normals, tri[:, 0])
-    best = int(np.argmax(_inlier_counts(normals, offsets, sample, threshold)))
+    best = _best_plane(normals, offsets, sample, threshold)
     normal, offset = normals[best], offsets[best]
     inliers = points[np.abs(points @ normal - offset) <= threshold].astype(np.float64)
     if len(inliers) >= 3:
@@ -218,6 +218,24 @@ def fit_plane_ransac(
         normal = np.linalg.svd(inliers - centre, full_matrices=False)[2][-1]
         offset = float(normal @ centre)
     return normal, float(offset)
+
+
+_PRE_POINTS = 2048  # preemptive scoring: every hypothesis on this many evenly strided points first,
+_PRE_KEEP, _PRE_MIN = 0.1, 32  # then this share of them (at least _PRE_MIN) on the whole sample
+
+
+def _best_plane(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray, threshold: float) -> int:
+    """Index of the hypothesis with most inliers among ``points``, scored preemptively (Nistér's
+    preemptive RANSAC): all hypotheses on :data:`_PRE_POINTS` evenly strided points, then the
+    best tenth on all of them. A plane with the most inliers also has a large count on an even
+    subsample, so the winner is the same unless two planes are within the subsample's noise of
+    each other (then either is a good plane); it costs a fifth of scoring everything on all points."""
+    keep = max(_PRE_MIN, int(len(normals) * _PRE_KEEP))
+    if len(points) <= 2 * _PRE_POINTS or len(normals) <= keep:
+        return int(np.argmax(_inlier_counts(normals, offsets, points, threshold)))
+    pre = _inlier_counts(normals, offsets, points[:: len(points) // _PRE_POINTS], threshold)
+    top = np.sort(np.argsort(-pre, kind="stable")[:keep])
+    return int(top[np.argmax(_inlier_counts(normals[top], offsets[top], points, threshold))])
 
 
 def _inlier_counts(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray, threshold: float) -> np.ndarray:

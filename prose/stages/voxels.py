@@ -127,8 +127,10 @@ class VoxelAccumulator:
         """(n,) int32 provisional voxel id of each of ``points`` (n, 3) with ``colors`` (n, 3)."""
         if len(points) == 0:
             return np.zeros(0, np.int32)
-        chunk_keys, inverse = np.unique(voxel_keys(points, self.voxel), return_inverse=True)
-        inverse = inverse.ravel()
+        inverse, _ = voxel_index(points, self.voxel)  # cells in key order, as np.unique would give them
+        first = np.empty(int(inverse.max()) + 1, np.int64)
+        first[inverse[::-1]] = np.arange(len(inverse) - 1, -1, -1)  # a point of each cell
+        chunk_keys = voxel_keys(points[first], self.voxel)
         pos = np.searchsorted(self._keys, chunk_keys)
         seen = pos < len(self._keys)
         seen[seen] = self._keys[pos[seen]] == chunk_keys[seen]

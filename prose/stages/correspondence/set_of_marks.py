@@ -32,6 +32,8 @@ from PIL import ImageDraw, ImageFont
 from scipy import ndimage
 
 from prose.stages.fusion import frame_areas
+from prose.stages.geometry import from_grid, grid_size
+from prose.stages.parsed import ParsedCapture
 from prose.stages.scene_graph import SceneGraph
 
 OUTLINE = np.array([255, 230, 0], np.uint8)  # bright yellow: visible on most materials
@@ -52,35 +54,55 @@ def font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
 
 @dataclass
 class CaptureView:
-    """What rendering needs of one capture. images: (F, H, W, 3) uint8 RGB; label_maps:
-    (F, H, W) int32 fused node ids (-1 none), the ids of ``graph.nodes``."""
+    """What rendering needs of one capture. images: (F, H, W, 3) uint8 RGB; label_maps: fused
+    node ids (-1 none), the ids of ``graph.nodes``, on the geometry's pixel grid of stride
+    ``stride`` ((F, H, W) at stride 1; :class:`prose.stages.geometry.Geometry`). A frame's
+    image-size map (each pixel its cell's id) is made when a crop first needs it."""
 
     images: np.ndarray
     label_maps: np.ndarray
     graph: SceneGraph
+    stride: int = 1
+
+    @classmethod
+    def of(cls, parsed: ParsedCapture) -> CaptureView:
+        return cls(parsed.capture.images, parsed.fusion.label_maps, parsed.graph, parsed.geometry.pixel_stride)
 
     def __post_init__(self) -> None:
-        if self.images.shape[:3] != self.label_maps.shape:
+        size = tuple(self.images.shape[1:3])
+        grid = (len(self.images), *grid_size(size, self.stride))
+        if self.label_maps.shape != grid:
             raise ValueError(
-                f"images {self.images.shape} and fused label maps {self.label_maps.shape} "
-                "differ in frames or size; render from the capture the fusion was run on"
+                f"images {self.images.shape} and fused label maps {self.label_maps.shape} differ in frames or "
+                f"size (stride {self.stride}: {grid} expected); render from the capture the fusion was run on"
             )
         n = max((nd.id for nd in self.graph.nodes), default=-1) + 1
-        self.areas = frame_areas(self.label_maps, n)  # (F, n) pixels of every node in every frame
+        self.areas = frame_areas(self.label_maps, n)  # (F, n) grid cells of every node in every frame
+        self._full: dict[int, np.ndarray] = {}
         self._clean: dict[int, np.ndarray] = {}
         self._boxes: dict[int, list] = {}
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return int(self.images.shape[1]), int(self.images.shape[2])
+
+    def frame_labels(self, frame: int) -> np.ndarray:
+        """(H, W) int32 fused node id of every pixel of one frame (cached)."""
+        if frame not in self._full:
+            self._full[frame] = from_grid(self.label_maps[frame : frame + 1], self.stride, self.image_size)[0]
+        return self._full[frame]
 
     def box(self, frame: int, node_id: int) -> tuple[slice, slice] | None:
         """(rows, cols) slices of a node's mask in one frame, None when absent (one pass per frame)."""
         if frame not in self._boxes:
-            self._boxes[frame] = ndimage.find_objects(self.label_maps[frame] + 1)
+            self._boxes[frame] = ndimage.find_objects(self.frame_labels(frame) + 1)
         boxes = self._boxes[frame]
         return boxes[node_id] if node_id < len(boxes) else None
 
     def labels(self, frame: int) -> np.ndarray:
         """(H, W) int32 fused label map of one frame with depth-dropout speckles filled (cached)."""
         if frame not in self._clean:
-            self._clean[frame] = fill_speckles(self.label_maps[frame])
+            self._clean[frame] = fill_speckles(self.frame_labels(frame))
         return self._clean[frame]
 
 
@@ -229,13 +251,13 @@ class Renderer:
         side = int(math.ceil(side))
         top = int(round((rows.start + rows.stop - 1) / 2 - side / 2))
         left = int(round((cols.start + cols.stop - 1) / 2 - side / 2))
-        h, w = view.label_maps.shape[1:]
+        h, w = view.image_size
         win = np.full((side, side, 3), BACKGROUND, np.uint8)
         win_mask = np.zeros((side, side), bool)
         y0, y1, x0, x1 = max(top, 0), min(top + side, h), max(left, 0), min(left + side, w)
         win[y0 - top : y1 - top, x0 - left : x1 - left] = view.images[frame, y0:y1, x0:x1]
         win_mask[y0 - top : y1 - top, x0 - left : x1 - left] = (
-            fill_speckles(view.label_maps[frame, y0:y1, x0:x1]) == node_id
+            fill_speckles(view.frame_labels(frame)[y0:y1, x0:x1]) == node_id
         )
         img = np.asarray(PILImage.fromarray(win).resize((c, c), PILImage.Resampling.BILINEAR))
         m = np.asarray(PILImage.fromarray(win_mask).resize((c, c), PILImage.Resampling.NEAREST))
@@ -277,7 +299,7 @@ class Renderer:
         view = self.views[role]
         ids = [n for _, n in marked]
         f = self.context_frame(role, ids)
-        h, w = view.label_maps.shape[1:]
+        h, w = view.image_size
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         img = np.asarray(PILImage.fromarray(view.images[f]).resize(size, PILImage.Resampling.BILINEAR)).copy()
         labels = np.asarray(PILImage.fromarray(view.labels(f)).resize(size, PILImage.Resampling.NEAREST))
@@ -301,8 +323,8 @@ class Renderer:
 
     def context(self, ref_marked: list[tuple[int, int]], src_marked: list[tuple[int, int]]):
         """(H, W, 3) uint8: REF context frame above SRC, both labelled; and the markers visible in it."""
-        h_r, w_r = self.views["reference"].label_maps.shape[1:]
-        h_s, w_s = self.views["source"].label_maps.shape[1:]
+        h_r, w_r = self.views["reference"].image_size
+        h_s, w_s = self.views["source"].image_size
         width, height = max(w_r, w_s), h_r + h_s + 2 * HEADER_PX
         scale = fit_scale(width, height, self.pixels, self.long_side)
         top, shown_r = self._context_panel("reference", ref_marked, scale, "REFERENCE (context)")

@@ -453,7 +453,7 @@ def run(conf: MatcherConfig, vlm_conf: VLMConfig, reference, source, vlm: VLM | 
     """
     t0, c0 = time.perf_counter(), time.process_time()
     # The views find each node's pixels in every frame (which frame shows it best): rendering.
-    views = [CaptureView(p.capture.images, p.image_label_maps(), p.fusion.graph) for p in (reference, source)]
+    views = [CaptureView.of(p) for p in (reference, source)]
     views_s, views_cpu_s = time.perf_counter() - t0, time.process_time() - c0
 
     async def go():

@@ -3,7 +3,9 @@
 Registration matches the descriptors of two instances (or, in the full-cloud fallback, of two
 whole clouds) by mutual nearest neighbour and fits RANSAC. All radii are metric: a non-metric
 capture must be brought to the reference's scale first (:mod:`prose.stages.registration.scale`
-does it when it estimates Sim(3)). Open3D is imported only when descriptors are computed.
+does it when it estimates Sim(3)). FPFH is computed here with numpy and scipy's k-d tree, as
+Open3D computes it: importing Open3D cost 0.9 s of CPU per process, a fifth of a whole pair's
+registration on the CPU path.
 """
 
 from __future__ import annotations
@@ -11,8 +13,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from prose.stages.voxels import voxel_keys
+from prose.normals import estimate_normals, hybrid_neighbours
+from prose.stages.voxels import voxel_centroids, voxel_keys
 
 #: The descriptor registration uses (reported as the result's ``backends.descriptor``).
 DESCRIPTOR = "fpfh"
@@ -38,18 +42,17 @@ def descriptor_voxel(point_sets: Sequence[np.ndarray], voxel: float, max_points:
 def fpfh_features(
     points: np.ndarray, voxel: float, max_points: int | None = None, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """FPFH descriptors of a cloud (Open3D).
+    """FPFH descriptors of a cloud.
 
-    points: (N, 3). The cloud is voxel-downsampled at ``voxel``; normals come from a hybrid search
-    of radius 2 * voxel and are oriented away from the cloud's centroid (a rotation-invariant
-    rule, so both captures orient the same surface alike); FPFH uses radius 5 * voxel. When more
-    than ``max_points`` points remain, descriptors are computed only at a seeded random subset of
+    points: (N, 3). The cloud is voxel-downsampled at ``voxel`` (centroids on the fixed grid of
+    :mod:`prose.stages.voxels`); normals come from a hybrid search of radius 2 * voxel and are
+    oriented away from the cloud's centroid (a rotation-invariant rule, so both captures orient
+    the same surface alike); FPFH uses radius 5 * voxel (:func:`fpfh`). When more than
+    ``max_points`` points remain, descriptors are computed only at a seeded random subset of
     that many (each still over its full neighbourhood).
     Returns ``(points_down (M, 3) float64, features (M, 33) float64)``; points whose descriptor
     is all zero (no neighbours) are dropped. Fewer than 3 points give two empty arrays.
     """
-    import open3d as o3d  # lazily: importing this module must stay cheap
-
     pts = np.asarray(points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or not np.isfinite(pts).all():
         raise ValueError(f"fpfh_features points: expected a finite (N, 3) array, got shape {pts.shape}")
@@ -58,22 +61,102 @@ def fpfh_features(
         raise ValueError(f"fpfh_features: voxel must be positive, got {voxel}")
     if len(pts) < 3:
         return empty
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    cloud = cloud.voxel_down_sample(voxel)
-    down = np.asarray(cloud.points)
+    down = voxel_centroids(pts, voxel)
     if len(down) < 3:
         return empty
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel, max_nn=NORMAL_MAX_NN))
-    normals = np.asarray(cloud.normals)
+    normals = estimate_normals(down, 2.0 * voxel, NORMAL_MAX_NN)
     outward = np.einsum("ni,ni->n", down - down.mean(axis=0), normals) < 0
     normals[outward] *= -1.0
-    cloud.normals = o3d.utility.Vector3dVector(normals)
     keys = np.arange(len(down))
     if max_points is not None and len(down) > max_points:
         keys = np.sort(np.random.default_rng(seed).choice(len(down), int(max_points), replace=False))
-    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=FPFH_MAX_NN), keys.tolist()
-    )
-    feats = np.asarray(fpfh.data).T.astype(np.float64)
+    feats = fpfh(down, normals, 5.0 * voxel, FPFH_MAX_NN, keys)
     keep = np.isfinite(feats).all(axis=1) & (np.abs(feats).sum(axis=1) > 0)
     return down[keys[keep]], feats[keep]
+
+
+_BINS = 11  # per angle: 3 x 11 = 33 values
+_ROWS = 2048  # points per block of pair features (their (rows, max_nn, 3) temporaries stay small)
+
+
+def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int, keys: np.ndarray) -> np.ndarray:
+    """(len(keys), 33) FPFH (Rusu et al. 2009, as Open3D computes it) of ``points[keys]``, with
+    the neighbourhoods of a hybrid search (``max_nn`` nearest within ``radius``).
+
+    The simplified histogram (SPFH) of a point bins, over its neighbours, the three angles of
+    each pair (:func:`pair_features`) into 11 bins each, every neighbour adding 100 / (their
+    number). A key's FPFH is the sum of its neighbours' SPFH weighted by 1 / squared distance,
+    each 11-bin group scaled to sum to 100, plus its own SPFH; a point without neighbours has
+    zeros."""
+    tree = cKDTree(points)
+    idx, d2, found = hybrid_neighbours(tree, points[keys], radius, max_nn)
+    found[:, 0] = False  # the nearest is the point itself
+    spfh = np.zeros((len(points), 3 * _BINS))
+    for start in range(0, len(keys), _ROWS):
+        part = slice(start, start + _ROWS)
+        spfh[keys[part]] = _spfh(points, normals, keys[part], idx[part], found[part])
+    others = np.setdiff1d(idx[found], keys)  # neighbours of keys that are not keys: their SPFH too
+    for start in range(0, len(others), _ROWS):
+        rows = others[start : start + _ROWS]
+        nb, _, near = hybrid_neighbours(tree, points[rows], radius, max_nn)
+        near[:, 0] = False
+        spfh[rows] = _spfh(points, normals, rows, nb, near)
+    weight = np.where(found & (d2 > 0), 1.0 / np.where(d2 > 0, d2, 1.0), 0.0)
+    acc = np.zeros((len(keys), 3 * _BINS))
+    for k in range(1, max_nn):
+        acc += weight[:, k, None] * spfh[idx[:, k]]
+    groups = acc.reshape(len(keys), 3, _BINS)
+    total = groups.sum(axis=2, keepdims=True)
+    groups *= np.where(total != 0, 100.0 / np.where(total != 0, total, 1.0), 0.0)
+    out = groups.reshape(len(keys), 3 * _BINS) + spfh[keys]
+    out[~found.any(axis=1)] = 0.0
+    return out
+
+
+def _spfh(points: np.ndarray, normals: np.ndarray, rows: np.ndarray, idx: np.ndarray, found: np.ndarray) -> np.ndarray:
+    """(len(rows), 33) SPFH of ``points[rows]`` (:func:`fpfh`), given their hybrid neighbours
+    ``idx`` (rows, K) and the mask ``found`` of those to count (the point itself excluded)."""
+    count = found.sum(axis=1)
+    angles = pair_features(points[rows][:, None, :], normals[rows][:, None, :], points[idx], normals[idx])
+    lows, spans = (-np.pi, -1.0, -1.0), (2 * np.pi, 2.0, 2.0)
+    hist = np.zeros((len(rows), 3 * _BINS))
+    incr = np.broadcast_to((100.0 / np.maximum(count, 1))[:, None], found.shape)[found]
+    row = np.broadcast_to(np.arange(len(rows))[:, None], found.shape)[found]
+    for g, (angle, low, span) in enumerate(zip(angles, lows, spans)):
+        b = np.clip(np.floor(_BINS * (angle[found] - low) / span), 0, _BINS - 1).astype(np.int64)
+        hist[:, g * _BINS : (g + 1) * _BINS] = np.bincount(
+            row * _BINS + b, weights=incr, minlength=len(rows) * _BINS
+        ).reshape(len(rows), _BINS)
+    return hist
+
+
+def pair_features(
+    p1: np.ndarray, n1: np.ndarray, p2: np.ndarray, n2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The three FPFH angles of point pairs (broadcast (..., 3) arrays): theta in [-pi, pi],
+    alpha and phi in [-1, 1]. The pair is read from the point whose normal is closer to
+    perpendicular to the line joining them (Darboux frame u = its normal, v = d x u / |d x u|,
+    w = u x v); coincident points, or a normal along the line, give zeros. Written per
+    coordinate: the (rows, neighbours) planes stay contiguous (np.cross and einsum on a last axis
+    of 3 cost twice as much)."""
+    p1, n1, p2, n2 = np.broadcast_arrays(p1, n1, p2, n2)
+    dx, dy, dz = (p2[..., i] - p1[..., i] for i in range(3))
+    length = np.sqrt(dx * dx + dy * dy + dz * dz)
+    safe = np.where(length > 0, length, 1.0)
+    a1 = (n1[..., 0] * dx + n1[..., 1] * dy + n1[..., 2] * dz) / safe
+    a2 = (n2[..., 0] * dx + n2[..., 1] * dy + n2[..., 2] * dz) / safe
+    swap = np.arccos(np.minimum(np.abs(a1), 1.0)) > np.arccos(np.minimum(np.abs(a2), 1.0))
+    sign = np.where(swap, -1.0, 1.0)
+    ux, uy, uz = (np.where(swap, n2[..., i], n1[..., i]) for i in range(3))
+    ox, oy, oz = (np.where(swap, n1[..., i], n2[..., i]) for i in range(3))
+    dx, dy, dz = dx * sign, dy * sign, dz * sign
+    phi = np.where(swap, -a2, a1)
+    vx, vy, vz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux  # v = d x u
+    v_norm = np.sqrt(vx * vx + vy * vy + vz * vz)
+    degenerate = (length == 0) | (v_norm == 0)
+    scale = 1.0 / np.where(v_norm > 0, v_norm, 1.0)
+    vx, vy, vz = vx * scale, vy * scale, vz * scale
+    wx, wy, wz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx  # w = u x v
+    alpha = vx * ox + vy * oy + vz * oz
+    theta = np.arctan2(wx * ox + wy * oy + wz * oz, ux * ox + uy * oy + uz * oz)
+    return tuple(np.where(degenerate, 0.0, x) for x in (theta, alpha, phi))  # type: ignore[return-value]

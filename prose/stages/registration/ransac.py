@@ -9,7 +9,6 @@ count: the fits are einsum (no BLAS), the nearest-neighbour queries single-threa
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from prose.transforms import as_points, transform_points
 
@@ -230,7 +229,7 @@ def _refit_on_inliers(
 
 def mutual_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
     """(K, 2) int64 index pairs ``(i, j)`` where ``feat_b[j]`` is the nearest neighbour of
-    ``feat_a[i]`` and ``feat_a[i]`` the nearest of ``feat_b[j]`` (Euclidean, cKDTree both ways).
+    ``feat_a[i]`` and ``feat_a[i]`` the nearest of ``feat_b[j]`` (Euclidean, exhaustive).
 
     feat_a: (Na, D), feat_b: (Nb, D). Either empty gives (0, 2).
     """
@@ -242,8 +241,31 @@ def mutual_nearest(feat_a: np.ndarray, feat_b: np.ndarray) -> np.ndarray:
         return np.zeros((0, 2), np.int64)
     if not (np.isfinite(a).all() and np.isfinite(b).all()):
         raise ValueError("mutual_nearest: features contain NaN or infinite values")
-    _, a_to_b = cKDTree(b, leafsize=32).query(a, k=1)
-    _, b_to_a = cKDTree(a, leafsize=32).query(b, k=1)
+    a_to_b, b_to_a = _nearest_both_ways(a, b)
     idx = np.arange(len(a))
     mutual = b_to_a[a_to_b] == idx
     return np.stack([idx[mutual], a_to_b[mutual]], axis=1).astype(np.int64)
+
+
+_BLOCK_ROWS = 1024  # rows of ``a`` per block of the distance matrix (block x Nb float64)
+
+
+def _nearest_both_ways(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest row of ``b`` for every row of ``a`` and of ``a`` for every row of ``b``, exhaustive:
+    squared distances |a|^2 + |b|^2 - 2 a.b in blocks of one BLAS product each. In 33 dimensions
+    (FPFH) a k-d tree visits most leaves anyway; the products cost a third of two tree queries.
+    Ties go to the lower index."""
+    bb = np.einsum("ij,ij->i", b, b)
+    a_to_b = np.empty(len(a), np.int64)
+    best_b = np.full(len(b), np.inf)
+    b_to_a = np.zeros(len(b), np.int64)
+    for start in range(0, len(a), _BLOCK_ROWS):
+        block = a[start : start + _BLOCK_ROWS]
+        d2 = bb[None, :] - 2.0 * (block @ b.T)  # + |a|^2, the same along each row
+        d2 += np.einsum("ij,ij->i", block, block)[:, None]
+        a_to_b[start : start + len(block)] = np.argmin(d2, axis=1)
+        rows = np.argmin(d2, axis=0)
+        col_best = d2[rows, np.arange(len(b))]
+        better = col_best < best_b
+        best_b[better], b_to_a[better] = col_best[better], rows[better] + start
+    return a_to_b, b_to_a
