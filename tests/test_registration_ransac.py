@@ -9,7 +9,6 @@ import sys
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 import prose.stages.registration.ransac as ransac
 from prose.stages.registration.ransac import (
@@ -235,13 +234,17 @@ def test_mutual_nearest_keeps_only_two_way_nearest_in_one_dimension():
     np.testing.assert_array_equal(mutual_nearest(a, b), [[0, 0], [1, 2]])
 
 
-@pytest.mark.parametrize(("na", "nb"), [(1, 1), (300, 2500), (2500, 40)])
-def test_mutual_nearest_is_the_exhaustive_answer(na, nb, monkeypatch):
-    """Blocks of the distance matrix (small blocks here, so several are merged) give the nearest
-    neighbours a k-d tree finds, both ways."""
+@pytest.mark.parametrize(
+    ("na", "nb", "exhaustive_max"), [(1, 1, 1), (300, 2500, 10**7), (2500, 40, 10**7), (300, 700, 100)]
+)
+def test_mutual_nearest_is_the_exhaustive_answer(na, nb, exhaustive_max, monkeypatch):
+    """The pairs are those whose nearest neighbours (by the full distance matrix) agree both ways,
+    by the blocked distance matrix (small blocks here, so several merge) and by the trees."""
     monkeypatch.setattr(ransac, "_BLOCK_ROWS", 128)
+    monkeypatch.setattr(ransac, "_EXHAUSTIVE_MAX", exhaustive_max)
     rng = np.random.default_rng(na + nb)
     a, b = rng.random((na, 33)) * 100, rng.random((nb, 33)) * 100
-    ab, ba = cKDTree(b).query(a)[1], cKDTree(a).query(b)[1]
+    d2 = ((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2)
+    ab, ba = d2.argmin(axis=1), d2.argmin(axis=0)
     want = [(i, int(ab[i])) for i in range(na) if ba[ab[i]] == i]
     assert mutual_nearest(a, b).tolist() == [list(p) for p in want] and len(want) >= 1
