@@ -44,6 +44,7 @@ import redis.asyncio as aredis
 from pydantic import BaseModel, Field
 
 from jobs.keys import job_key, progress_key, reply_text
+from jobs.poll_connection import PollConnection
 from prose.chain import Kind
 
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
@@ -388,11 +389,13 @@ class JobRecords:
 
 
 class AsyncJobRecords:
-    """Records on a ``redis.asyncio`` connection (the API: no thread-pool hop on the poll path)."""
+    """Records on a ``redis.asyncio`` connection (the API: no thread-pool hop on the poll path);
+    ``poll_conn``: the connection :meth:`poll` reads through (:mod:`jobs.poll_connection`), else ``conn``."""
 
-    def __init__(self, conn: aredis.Redis, ttl_s: int = 7 * 24 * 3600):
+    def __init__(self, conn: aredis.Redis, ttl_s: int = 7 * 24 * 3600, poll_conn: PollConnection | None = None):
         self.conn = conn
         self.ttl_s = ttl_s
+        self.poll_conn = poll_conn
         self._transition = conn.register_script(_TRANSITION)
         self._update_progress = conn.register_script(_UPDATE_PROGRESS)
         self._store_body = conn.register_script(_STORE_BODY)
@@ -404,6 +407,8 @@ class AsyncJobRecords:
 
     async def poll(self, job_id: str) -> Poll | None:
         """The poll path's one round trip (one HMGET); None for an unknown or expired job."""
+        if self.poll_conn is not None:
+            return decode_poll(await self.poll_conn.execute("HMGET", job_key(job_id), *_POLL_FIELDS))
         return decode_poll(await self.conn.hmget(job_key(job_id), _POLL_FIELDS))
 
     async def refresh_body(self, job_id: str) -> None:

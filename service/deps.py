@@ -5,6 +5,8 @@ request reaches them through :class:`Resources` (the lifespan state):
 
 - one ``redis.asyncio`` client for the records, the rate limit and idempotency keys (the poll
   path stays on the event loop);
+- one connection of its own for the poll's HMGET (:mod:`jobs.poll_connection`: pipelined, no
+  pool), except on a TLS URL, where the poll uses the client above;
 - one synchronous client for RQ (enqueueing, cancelling, listing workers), which has no async
   API; it is only used in the thread pool.
 """
@@ -25,6 +27,7 @@ from prometheus_client import CollectorRegistry
 
 from jobs.keys import rate_key
 from jobs.metrics import RedisCollector
+from jobs.poll_connection import PollConnection
 from jobs.records import AsyncJobRecords, JobRecord
 from jobs.settings import Settings
 from jobs.store import LocalStore
@@ -59,6 +62,9 @@ def lifespan(
             raise RuntimeError("PROSE_REDIS_URL is not set: run `prose serve` (it starts an embedded Redis) or set it")
         async_conn = aredis.Redis.from_url(settings.redis_url, **_CLIENT_OPTIONS)
         queue_conn = redis.Redis.from_url(settings.redis_url, **_CLIENT_OPTIONS)
+        poll_conn = PollConnection.for_url(
+            settings.redis_url, _CLIENT_OPTIONS["socket_connect_timeout"], _CLIENT_OPTIONS["socket_timeout"]
+        )
         collector = RedisCollector(lambda: queue_conn)
         metrics.register(collector)
         try:
@@ -69,11 +75,13 @@ def lifespan(
                     metrics,
                     async_conn,
                     queue_conn,
-                    AsyncJobRecords(async_conn, settings.job_ttl_s),
+                    AsyncJobRecords(async_conn, settings.job_ttl_s, poll_conn),
                 )
             }
         finally:
             metrics.unregister(collector)
+            if poll_conn is not None:
+                poll_conn.close()
             await async_conn.aclose()
             queue_conn.close()
 

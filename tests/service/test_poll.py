@@ -10,6 +10,7 @@ import re
 import pytest
 
 from jobs.keys import job_key
+from jobs.poll_connection import CLIENT_NAME
 from tests.service.conftest import start_service, stop_service
 
 KEY_A, KEY_B = "key-alpha-0123456789", "key-bravo-9876543210"
@@ -50,3 +51,23 @@ def test_stored_body_is_the_route_body(svc, pair):
         slow = a.get(f"/jobs/{job_id}")
         assert slow.status_code == 200 and slow.headers["retry-after"] == "1"
         assert slow.content == fast.content  # byte for byte: the same body, the same encoding
+
+
+def test_polls_survive_redis_dropping_the_poll_connection(svc, pair):
+    """The API's own poll connection (jobs.poll_connection), killed by Redis as a restart would:
+    every poll is still answered, the same, and the API connects again."""
+    files = {r: (f"{r}.zip", pair[r].read_bytes(), "application/zip") for r in ("reference", "source")}
+    conn = svc.conn()
+
+    def poll_connections() -> list[int]:
+        return [int(c["id"]) for c in conn.client_list() if c["name"] == CLIENT_NAME]
+
+    with svc.client(headers={"X-API-Key": KEY_A}) as a:
+        job_id = a.post("/register", files=files).json()["id"]
+        first = a.get(f"/jobs/{job_id}")
+        (old,) = poll_connections()
+        assert conn.client_kill_filter(_id=old) == 1
+        after = [a.get(f"/jobs/{job_id}") for _ in range(3)]
+    assert [r.status_code for r in after] == [200] * 3 and {r.content for r in after} == {first.content}
+    (new,) = poll_connections()
+    assert new != old
