@@ -28,7 +28,8 @@ serves the body as it is when ``body_rev == rev``; otherwise (a writer died betw
 its rebuild) it reads the whole record.
 
 The encoding is written once, as pure functions; :class:`JobRecords` (synchronous, the workers)
-and :class:`AsyncJobRecords` (``redis.asyncio``, the API) only send the commands.
+and :class:`AsyncJobRecords` (``redis.asyncio``, the API; its poll on a connection of its own,
+:mod:`jobs.poll_connection`) only send the commands.
 """
 
 from __future__ import annotations
