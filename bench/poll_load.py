@@ -26,7 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -61,18 +61,27 @@ async def poll(c: httpx.AsyncClient, path: str, until: float, lat: list[float], 
 
 
 async def load(
-    url: str, path: str, pollers: int, seconds: float, honour_retry_after: bool, pid: int
+    url: str,
+    path: str,
+    pollers: int,
+    seconds: float,
+    honour_retry_after: bool,
+    pid: int,
+    on_start: Callable[[], None] | None = None,
 ) -> tuple[list[float], float]:
     """(latencies, server CPU seconds) of ``seconds`` of polling. One client (one keep-alive
     connection) per poller, created and connected before the timed window: creating an httpx
     client costs milliseconds of client CPU, which would otherwise stall the other pollers' event
     loop and be counted as server latency; and the server's CPU is counted from the end of those
-    first requests (accepting 100 connections is not the cost of a poll)."""
+    first requests (accepting 100 connections is not the cost of a poll). ``on_start`` is called
+    there, when the window opens (``bench/poll_profile.py`` starts the API's profiler)."""
     clients = [httpx.AsyncClient(base_url=url, timeout=10) for _ in range(pollers)]
     try:
         for c in clients:
             (await c.get(path)).raise_for_status()
         lat: list[float] = []
+        if on_start is not None:
+            on_start()
         cpu0 = cpu_seconds(pid)
         until = time.monotonic() + seconds
         await asyncio.gather(*(poll(c, path, until, lat, honour_retry_after) for c in clients))
