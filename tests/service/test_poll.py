@@ -11,6 +11,7 @@ import pytest
 
 from jobs.keys import job_key
 from jobs.poll_connection import CLIENT_NAME
+from jobs.records import JobRecords
 from tests.service.conftest import start_service, stop_service
 
 KEY_A, KEY_B = "key-alpha-0123456789", "key-bravo-9876543210"
@@ -71,3 +72,20 @@ def test_polls_survive_redis_dropping_the_poll_connection(svc, pair):
     assert [r.status_code for r in after] == [200] * 3 and {r.content for r in after} == {first.content}
     (new,) = poll_connections()
     assert new != old
+
+
+def test_every_write_is_seen_by_the_next_poll(svc, pair):
+    """A worker's write (the synchronous records, as workers write) is in the very next poll's
+    body: nothing between Redis and the answer keeps an old status."""
+    files = {r: (f"{r}.zip", pair[r].read_bytes(), "application/zip") for r in ("reference", "source")}
+    records = JobRecords(svc.conn())
+    with svc.client(headers={"X-API-Key": KEY_A}) as a:
+        job_id = a.post("/register", files=files).json()["id"]
+        a.get(f"/jobs/{job_id}")
+        for attempt in range(1, 21):
+            records.update_progress(job_id, "reference", "decode", attempts=attempt)
+            body = a.get(f"/jobs/{job_id}").json()
+            assert body["progress"][0]["stage"] == "decode" and body["progress"][0]["attempts"] == attempt
+        assert records.transition(job_id, "canceled", ("queued",)) == "canceled"
+        last = a.get(f"/jobs/{job_id}")
+    assert last.json()["status"] == "canceled" and "retry-after" not in last.headers
