@@ -77,6 +77,7 @@ def synthetic_capture(n_nodes: int, n_frames: int, seed: int, size=(480, 640)):
     return SimpleNamespace(
         capture=SimpleNamespace(images=images, masks=None, path="synthetic"),
         fusion=SimpleNamespace(label_maps=labels, graph=graph),
+        geometry=SimpleNamespace(pixel_stride=1),  # label maps at image size
     )
 
 

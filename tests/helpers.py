@@ -108,7 +108,6 @@ def marked_scene(objects, n_frames: int = 2, size=(96, 128)):
         capture=SimpleNamespace(images=images, masks=None, path="toy"),
         fusion=SimpleNamespace(label_maps=labels, graph=graph),
         geometry=SimpleNamespace(to_grid=lambda maps: maps, pixel_stride=1),  # a pixel grid of stride 1
-        graph=graph,
     )
     return images, labels, graph, parsed
 

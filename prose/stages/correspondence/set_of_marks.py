@@ -66,7 +66,7 @@ class CaptureView:
 
     @classmethod
     def of(cls, parsed: ParsedCapture) -> CaptureView:
-        return cls(parsed.capture.images, parsed.fusion.label_maps, parsed.graph, parsed.geometry.pixel_stride)
+        return cls(parsed.capture.images, parsed.fusion.label_maps, parsed.fusion.graph, parsed.geometry.pixel_stride)
 
     def __post_init__(self) -> None:
         size = tuple(self.images.shape[1:3])
