@@ -100,6 +100,8 @@ CLIENT: dict[str, tuple[str, ...]] = {
         "part_gap_m",
         "repair_leftovers",
         "veto_observed",
+        "min_margin",
+        "removed_min_free",
     ),
     "matcher.simulator": (
         "seed",

@@ -41,6 +41,14 @@ class ChangesConfig(ConfigModel):
         description="Share of a node's seen points that must have been seen free for its place to count as vacated "
         "(removed, added, a moved object's old or new place).",
     )
+    removed_min_free: float = Field(
+        0.8,
+        ge=0,
+        le=1,
+        description="Share of a removed or added node's seen points that must have been seen free (stricter than "
+        "min_free: no pairing supports a removal, only the depth; thin parts and fragments of objects still there are "
+        "seen past on part of their points).",
+    )
     veto_observed: float = Field(
         0.1,
         ge=0,
@@ -79,8 +87,17 @@ class ChangesConfig(ConfigModel):
     )
     repair_leftovers: bool = Field(
         True,
-        description="Pair removed and added nodes that look alike (the appearance score of the matcher section, above "
-        "its min_score) as objects that moved, when the matcher did not pair them.",
+        description="Pair the nodes no match explains that look alike (the appearance score of the matcher section, "
+        "above its min_score) as objects that moved, when one of the two places was seen vacated and neither seen "
+        "occupied, as the matcher's pairs are judged.",
+    )
+    min_margin: float = Field(
+        0.05,
+        ge=0,
+        le=1,
+        description="A move is reported only when its two nodes look more alike (appearance score) than either looks "
+        "like any other node that could have changed, by at least this: a look-alike elsewhere (another chair the "
+        "other capture did not see) makes the pairing a guess, and a guessed 'moved' hides a true 'removed'.",
     )
     max_points: int = Field(
         2000, ge=50, le=100_000, description="Points per node tested (evenly strided), to bound the work on big nodes."

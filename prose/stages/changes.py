@@ -156,7 +156,8 @@ def object_motion(ref_points: np.ndarray, src_points: np.ndarray, up: np.ndarray
 
 @dataclass
 class _Scene:
-    """Both captures' node points, registered into the reference geometry's frame, and their places."""
+    """Both captures' node points, registered into the reference geometry's frame, their places,
+    the appearance scores of every (reference, source) pair and the nodes that could have changed."""
 
     reference: SceneGraph
     source: SceneGraph
@@ -165,9 +166,20 @@ class _Scene:
     ref_places: dict[int, Place]
     src_places: dict[int, Place]
     unit: float  # reference geometry units per reference capture unit
+    scores: np.ndarray  # (N_ref, N_src) appearance similarity, rows and columns in node order
+    open: dict[str, set[int]]  # role -> nodes of min_points or more not seen occupied (and not in place)
+    index: dict[str, dict[int, int]] = field(default_factory=dict)  # role -> node id -> row / column of scores
 
     @classmethod
-    def build(cls, conf: ChangesConfig, reference: ParsedCapture, source: ParsedCapture, T: np.ndarray) -> _Scene:
+    def build(
+        cls,
+        conf: ChangesConfig,
+        matcher: MatcherConfig,
+        reference: ParsedCapture,
+        source: ParsedCapture,
+        T: np.ndarray,
+        scale: float,
+    ) -> _Scene:
         R, S = reference.graph, source.graph
         ref_points = {n.id: subsample(R.node_points(n.id), conf.max_points).astype(np.float64) for n in R.nodes}
         src_points = {
@@ -175,18 +187,61 @@ class _Scene:
             for n in S.nodes
         }
         to_source = np.linalg.inv(T)
+        ref_places = {i: place(p, source.geometry, to_source, conf) for i, p in ref_points.items()}
+        src_places = {i: place(p, reference.geometry, np.eye(4), conf) for i, p in src_points.items()}
+        open_ = {
+            role: {
+                i
+                for i, p in places.items()
+                if len(points[i]) >= conf.min_points and not p.occupied(conf, conf.veto_observed)
+            }
+            for role, places, points in (("reference", ref_places, ref_points), ("source", src_places, src_points))
+        }
         return cls(
             R,
             S,
             ref_points,
             src_points,
-            {i: place(p, source.geometry, to_source, conf) for i, p in ref_points.items()},
-            {i: place(p, reference.geometry, np.eye(4), conf) for i, p in src_points.items()},
+            ref_places,
+            src_places,
             reference.geometry.capture_scale,
+            appearance_scores(matcher, R, S, scale),
+            open_,
+            {role: {n.id: k for k, n in enumerate(g.nodes)} for role, g in (("reference", R), ("source", S))},
         )
 
     def lengths(self, v: np.ndarray) -> list[float]:
         return [round(float(x), 4) for x in np.asarray(v, float) / self.unit]
+
+    def score(self, ref_node: int, src_node: int) -> float:
+        return float(self.scores[self.index["reference"][ref_node], self.index["source"][src_node]])
+
+    def could_have_moved(self, conf: ChangesConfig, ref_node: int, src_node: int) -> bool:
+        """The depth evidence of a move: one of the two places seen vacated, neither seen still
+        holding the object (on ``veto_observed`` of its points, mostly in place)."""
+        places = (self.ref_places[ref_node], self.src_places[src_node])
+        return any(p.vacated(conf) for p in places) and not any(p.occupied(conf, conf.veto_observed) for p in places)
+
+    def distinct(self, conf: ChangesConfig, ref_node: int, src_node: int) -> bool:
+        """Whether the two nodes look more alike than either looks like a *rival* by ``min_margin``:
+        another node of the other's capture that could have changed too (``open``), not a part of
+        the node it stands in for (within ``part_gap_m`` of it), of the same label under
+        ``same_label``. The depth cannot tell a moved object from a removed one whose look-alike
+        stands where the other capture did not look; only a clear appearance margin can."""
+        best = self.score(ref_node, src_node)
+        points = {"reference": self.ref_points, "source": self.src_points}
+        graphs = {"reference": self.reference, "source": self.source}
+        rival_score = -np.inf
+        for role, own, other in (("reference", ref_node, src_node), ("source", src_node, ref_node)):
+            label = graphs[role].node(own).label
+            for x in self.open[role]:
+                if x == own or _touches(points[role][x], points[role][own], conf.part_gap_m):
+                    continue
+                if conf.same_label and graphs[role].node(x).label != label:
+                    continue
+                pair = (x, other) if role == "reference" else (other, x)
+                rival_score = max(rival_score, self.score(*pair))
+        return bool(rival_score < best - conf.min_margin)
 
 
 @dataclass
@@ -204,21 +259,26 @@ def _touches(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
 
 
 def classify_matches(conf: ChangesConfig, scene: _Scene, matches: list[Match]) -> tuple[list[Match], list[_Move]]:
-    """The matches laid onto each other (in place), and those that moved (module docstring); the
-    rest are wrong matches whose nodes are treated as unmatched."""
-    in_place, moved = [], []
+    """The matches laid onto each other (in place; their nodes leave ``scene.open``), and those that
+    moved (module docstring); the rest are wrong matches whose nodes are treated as unmatched."""
+    in_place = [
+        m
+        for m in matches
+        if overlay(scene.ref_points[m.reference_node], scene.src_points[m.source_node], conf.overlay_m)
+        >= conf.min_overlay
+    ]
+    for m in in_place:
+        scene.open["reference"].discard(m.reference_node)
+        scene.open["source"].discard(m.source_node)
+    moved = []
     for m in matches:
-        if overlay(scene.ref_points[m.reference_node], scene.src_points[m.source_node], conf.overlay_m) >= (
-            conf.min_overlay
-        ):
-            in_place.append(m)
-            continue
-        if conf.same_label and m.reference_label != m.source_label:
+        if m in in_place or (conf.same_label and m.reference_label != m.source_label):
             continue
         if min(len(scene.ref_points[m.reference_node]), len(scene.src_points[m.source_node])) < conf.min_points:
             continue
-        places = (scene.ref_places[m.reference_node], scene.src_places[m.source_node])
-        if any(p.vacated(conf) for p in places) and not any(p.occupied(conf, conf.veto_observed) for p in places):
+        if scene.could_have_moved(conf, m.reference_node, m.source_node) and scene.distinct(
+            conf, m.reference_node, m.source_node
+        ):
             moved.append(_Move(m))
     return in_place, moved
 
@@ -267,31 +327,71 @@ def fold_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: 
     return kept
 
 
+def fold_rigid_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: dict[str, list[int]]) -> None:
+    """A rigid object split into nodes that lie apart (a lamp's shade and its stand, farther than
+    ``part_gap_m``) moves as one: a reference node and a source node that no match or move
+    explains (``scene.open``), which one of the move's own motions lays onto each other
+    (``min_overlay`` within ``overlay_m``), are parts of that move. The motions are the yaws that
+    fit the move's nodes (``min_overlay``; a symmetric stand fits several, and only its other part
+    tells them apart). Folds into ``moves`` and out of ``vacated`` in place."""
+    used = _in_moves(moves)
+    for mv in moves:
+        ref_node, src_node = mv.match.reference_node, mv.match.source_node
+        up = scene.reference.up
+        hypotheses = gravity_pair_hypotheses(
+            scene.ref_points[ref_node], scene.src_points[src_node], up, up, conf.overlay_m
+        )
+        carries = [np.linalg.inv(motion) for motion, fit in hypotheses if fit >= conf.min_overlay]  # ref -> src place
+        for r in sorted(scene.open["reference"] - used["reference"]):
+            s = next(
+                (
+                    s
+                    for s in sorted(scene.open["source"] - used["source"])
+                    for carry in carries
+                    if overlay(transform_points(carry, scene.ref_points[r]), scene.src_points[s], conf.overlay_m)
+                    >= conf.min_overlay
+                ),
+                None,
+            )
+            if s is None:
+                continue
+            for role, node_id in (("reference", r), ("source", s)):
+                mv.parts[role].append(node_id)
+                used[role].add(node_id)
+                if node_id in vacated[role]:
+                    vacated[role].remove(node_id)
+
+
 def pair_leftovers(
-    conf: ChangesConfig, matcher: MatcherConfig, scene: _Scene, vacated: dict[str, list[int]], scale: float
+    conf: ChangesConfig, matcher: MatcherConfig, scene: _Scene, vacated: dict[str, list[int]], used: dict[str, set]
 ) -> list[_Move]:
-    """Removed and added nodes that look alike, assigned one-to-one (Hungarian) on the appearance
-    matcher's score (:func:`~prose.stages.correspondence.appearance.appearance_scores`, source
-    lengths times the transform's ``scale``) above ``matcher.min_score``: an object the matcher did
-    not pair, seen gone from one place and new at another, moved. The pairs leave ``vacated``."""
-    ref_ids, src_ids = vacated["reference"], vacated["source"]
-    if not ref_ids or not src_ids:
-        return []
+    """Nodes no match explains (``scene.open`` less ``used``: role -> nodes already in a move)
+    that look alike, assigned one-to-one (Hungarian) on the appearance score above
+    ``matcher.min_score``, each pair judged as a matched one is (:meth:`_Scene.could_have_moved`,
+    :meth:`_Scene.distinct`): an object the matcher did not pair, seen gone from one place and
+    new at another (or new where the other capture did not look), moved. The pairs leave
+    ``vacated`` (role -> unmatched vacated node ids)."""
     R, S = scene.reference, scene.source
-    rows = [i for i, n in enumerate(R.nodes) if n.id in ref_ids]
-    cols = [j for j, n in enumerate(S.nodes) if n.id in src_ids]
-    score = appearance_scores(matcher, R, S, scale)[np.ix_(rows, cols)]
+    rows = [n.id for n in R.nodes if n.id in scene.open["reference"] and n.id not in used["reference"]]
+    cols = [n.id for n in S.nodes if n.id in scene.open["source"] and n.id not in used["source"]]
+    if not rows or not cols:
+        return []
+    score = np.array([[scene.score(r, c) for c in cols] for r in rows])
+    allowed = np.array([[scene.could_have_moved(conf, r, c) for c in cols] for r in rows], bool)
     if conf.same_label:
-        labels = np.array([[R.nodes[i].label == S.nodes[j].label for j in cols] for i in rows], bool)
-        score = np.where(labels, score, -1.0)
+        allowed &= np.array([[R.node(r).label == S.node(c).label for c in cols] for r in rows], bool)
+    score = np.where(allowed, score, -1.0)
     out = []
     for a, b in zip(*linear_sum_assignment(-score)):
-        if score[a, b] < matcher.min_score:
+        r, c = rows[a], cols[b]
+        if score[a, b] < matcher.min_score or not scene.distinct(conf, r, c):
             continue
-        r, s = R.nodes[rows[a]], S.nodes[cols[b]]
-        out.append(_Move(Match(r.id, s.id, r.label, s.label, float(score[a, b]), False), matched_by="changes"))
-        ref_ids.remove(r.id)
-        src_ids.remove(s.id)
+        out.append(
+            _Move(Match(r, c, R.node(r).label, S.node(c).label, float(score[a, b]), False), matched_by="changes")
+        )
+        for role, node_id in (("reference", r), ("source", c)):
+            if node_id in vacated[role]:
+                vacated[role].remove(node_id)
     return out
 
 
@@ -334,6 +434,14 @@ def _unmatched_entry(conf: ChangesConfig, scene: _Scene, role: str, node_id: int
     }
 
 
+def _in_moves(moves: list[_Move]) -> dict[str, set[int]]:
+    """role -> the nodes the moves cover (their match's and their parts)."""
+    return {
+        "reference": {mv.match.reference_node for mv in moves} | {i for mv in moves for i in mv.parts["reference"]},
+        "source": {mv.match.source_node for mv in moves} | {i for mv in moves for i in mv.parts["source"]},
+    }
+
+
 def not_evaluated(reason: str) -> dict:
     """The ``changes`` block when nothing can be said (an invalid registration, detection off)."""
     return {
@@ -360,7 +468,7 @@ def detect(
             "the registration is invalid: without a transform no place of one capture can be found in the other"
         )
     cc = conf.changes
-    scene = _Scene.build(cc, reference, source, np.asarray(reg.transform, float))
+    scene = _Scene.build(cc, conf.matcher, reference, source, np.asarray(reg.transform, float), float(reg.scale))
     in_place, moves = classify_matches(cc, scene, corr.matches)
     kept = in_place + [mv.match for mv in moves]
     taken = {"reference": {m.reference_node for m in kept}, "source": {m.source_node for m in kept}}
@@ -377,7 +485,11 @@ def detect(
     }
     vacated = {r: [i for i in ids if i not in small[r]] for r, ids in vacated.items()}
     if cc.repair_leftovers:
-        moves += fold_parts(cc, scene, pair_leftovers(cc, conf.matcher, scene, vacated, float(reg.scale)), vacated)
+        leftovers = pair_leftovers(cc, conf.matcher, scene, vacated, _in_moves(moves))
+        moves += fold_parts(cc, scene, leftovers, vacated)
+    fold_rigid_parts(cc, scene, moves, vacated)
+    taken = {r: taken[r] | used for r, used in _in_moves(moves).items()}
+    unmatched = {r: [i for i in ids if places[r][i].free >= cc.removed_min_free] for r, ids in vacated.items()}
     unobserved = {
         r: [
             n.id
@@ -390,8 +502,8 @@ def detect(
         "evaluated": True,
         "reason": None,
         "moved": [_moved_entry(cc, scene, mv) for mv in moves],
-        "removed": [_unmatched_entry(cc, scene, "reference", i) for i in vacated["reference"]],
-        "added": [_unmatched_entry(cc, scene, "source", i) for i in vacated["source"]],
+        "removed": [_unmatched_entry(cc, scene, "reference", i) for i in unmatched["reference"]],
+        "added": [_unmatched_entry(cc, scene, "source", i) for i in unmatched["source"]],
         "in_place": [[int(m.reference_node), int(m.source_node)] for m in in_place],
         "unobserved": unobserved,
         "small": small,
