@@ -48,6 +48,7 @@ from prose.eval.metrics import (
     gt_object_points,
     node_objects,
     pair_error,
+    shown_changes,
     summarize,
     summarize_changes,
     summarize_correspondence,
@@ -230,14 +231,16 @@ def run_prose(
 def change_detection(result, T_gt: np.ndarray, truth: dict, conf) -> dict:
     """The change-detection counts of one registered pair (:func:`prose.eval.metrics.change_counts`):
     nodes mapped to ground-truth objects through the captures' masks, as the correspondence metric
-    maps them; ``truth`` has gt.json's ``moved`` and ``removed``; ``conf``: the ChangesConfig."""
+    maps them; ``truth`` has gt.json's ``moved`` and ``removed``, scored as the captures show them
+    (:func:`prose.eval.metrics.shown_changes`); ``conf``: the ChangesConfig."""
     parsed = (result.reference, result.source)
     objects = (gt_object_points(parsed[0]), gt_object_points(parsed[1]))
     node_gt = (node_objects(parsed[0].graph, objects[0]), node_objects(parsed[1].graph, objects[1]))
     f_ref, f_src = (p.geometry.capture_scale for p in parsed)
     T_geo = np.diag([f_ref] * 3 + [1.0]) @ np.asarray(T_gt, float) @ np.diag([1.0 / f_src] * 3 + [1.0])
-    findable = findable_changes(truth, parsed, objects, node_gt, T_geo, conf)
-    return change_counts(result.document["changes"], node_gt, truth, findable)
+    shown = shown_changes(truth, parsed, node_gt, conf)
+    findable = findable_changes(shown, parsed, objects, node_gt, T_geo, conf)
+    return change_counts(result.document["changes"], node_gt, shown, findable)
 
 
 def _capture_frame_graph(parsed):

@@ -405,15 +405,38 @@ class ChangeCounts:
         return {k: getattr(self, k) for k in ("n_predicted", "n_correct", "n_gt", "n_found")}
 
 
+def judged_objects(parsed: tuple, node_gt: tuple[dict, dict], conf) -> tuple[set, set]:
+    """The ground-truth objects each capture shows as a node change detection judges (of
+    ``conf.min_points`` points or more; smaller ones are fragments it lists as ``small``).
+    ``parsed``: (reference, source) ParsedCapture; ``node_gt``: their :func:`node_objects`."""
+    ref, src = (
+        {g for node, g in gt.items() if g is not None and len(p.graph.node_points(node)) >= conf.min_points}
+        for p, gt in zip(parsed, node_gt)
+    )
+    return ref, src
+
+
+def shown_changes(truth: dict, parsed: tuple, node_gt: tuple[dict, dict], conf) -> dict:
+    """gt.json's ``moved`` and ``removed`` as the two captures can show them: a moved object the
+    source shows no judged node of (:func:`judged_objects`: it stands where the source did not
+    look, or only a fragment of it was seen) has no counterpart there, which is what ``removed``
+    means in the result (a reference node with no counterpart), so it counts as removed."""
+    in_src = judged_objects(parsed, node_gt, conf)[1]
+    gone = [g for g in truth["moved"] if g not in in_src]
+    return {"moved": [g for g in truth["moved"] if g in in_src], "removed": sorted({*truth["removed"], *gone})}
+
+
 def findable_changes(truth: dict, parsed: tuple, objects: tuple[dict, dict], node_gt: tuple[dict, dict], T_geo, conf):
-    """The moved and removed ground-truth objects a scene pair can show: present as nodes (a moved
-    one in both captures), and a place of theirs seen by the other capture (a removed object's old
-    place by the source; for a moved one, either place), tested as ``prose.stages.changes`` tests a
-    node's place but with the ground-truth transform ``T_geo`` (source geometry -> reference
-    geometry) and the objects' own points. ``parsed``: (reference, source) ParsedCapture;
-    ``objects``: their :func:`gt_object_points`; ``conf``: the ChangesConfig."""
+    """The moved and removed ground-truth objects a scene pair can show: present as nodes that
+    change detection judges (``conf.min_points`` points or more: smaller ones are fragments it
+    lists as ``small``, never moved or removed; a moved object needs one in both captures), and a
+    place of theirs seen by the other capture (a removed object's old place by the source; for a
+    moved one, either place), tested as ``prose.stages.changes`` tests a node's place but with the
+    ground-truth transform ``T_geo`` (source geometry -> reference geometry) and the objects' own
+    points. ``parsed``: (reference, source) ParsedCapture; ``objects``: their
+    :func:`gt_object_points`; ``conf``: the ChangesConfig."""
     (ref, src), (obj_ref, obj_src) = parsed, objects
-    in_ref, in_src = set(node_gt[0].values()), set(node_gt[1].values())
+    in_ref, in_src = judged_objects(parsed, node_gt, conf)
     to_src = np.linalg.inv(T_geo)
 
     def seen(points, geometry, T) -> bool:
