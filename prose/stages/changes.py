@@ -327,14 +327,16 @@ def fold_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: 
     return kept
 
 
-def fold_rigid_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: dict[str, list[int]]) -> None:
+def fold_rigid_parts(
+    conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: dict[str, list[int]], used: dict[str, set[int]]
+) -> None:
     """A rigid object split into nodes that lie apart (a lamp's shade and its stand, farther than
     ``part_gap_m``) moves as one: a reference node and a source node that no match or move
     explains (``scene.open``), which one of the move's own motions lays onto each other
     (``min_overlay`` within ``overlay_m``), are parts of that move. The motions are the yaws that
     fit the move's nodes (``min_overlay``; a symmetric stand fits several, and only its other part
-    tells them apart). Folds into ``moves`` and out of ``vacated`` in place."""
-    used = _in_moves(moves)
+    tells them apart). Folds into ``moves``, out of ``vacated`` and into ``used`` (role -> nodes
+    any move covers) in place."""
     for mv in moves:
         ref_node, src_node = mv.match.reference_node, mv.match.source_node
         up = scene.reference.up
@@ -484,10 +486,13 @@ def detect(
         for r in places
     }
     vacated = {r: [i for i in ids if i not in small[r]] for r, ids in vacated.items()}
+    used = _in_moves(moves)
+    fold_rigid_parts(cc, scene, moves, vacated, used)  # parts of the matcher's moves before any leftover pairs
     if cc.repair_leftovers:
-        leftovers = pair_leftovers(cc, conf.matcher, scene, vacated, _in_moves(moves))
-        moves += fold_parts(cc, scene, leftovers, vacated)
-    fold_rigid_parts(cc, scene, moves, vacated)
+        leftovers = fold_parts(cc, scene, pair_leftovers(cc, conf.matcher, scene, vacated, used), vacated)
+        used = _in_moves(moves + leftovers)
+        fold_rigid_parts(cc, scene, leftovers, vacated, used)
+        moves += leftovers
     taken = {r: taken[r] | used for r, used in _in_moves(moves).items()}
     unmatched = {r: [i for i in ids if places[r][i].free >= cc.removed_min_free] for r, ids in vacated.items()}
     unobserved = {
