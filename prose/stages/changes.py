@@ -13,20 +13,38 @@ depth. A point is *seen* when any frame voted, *free* when most of its votes say
 *vacated* when at least ``min_observed`` of the node's points were seen and ``min_free`` of those
 were free, and *occupied* when as many were seen but fewer were free.
 
-- ``moved``: a matched pair whose instances the returned transform does not lay onto each other
-  (less than ``min_overlay`` of either's points within ``overlay_m`` of the other's), with one
-  label on both nodes (``same_label``), at least one of its two places vacated and neither seen
-  still holding the object (seen on ``veto_observed`` of its points, mostly in place: then the
-  pair is a wrong match, not a move). Its motion is the object's own: the source instance,
-  registered, is aligned onto the reference instance by a yaw about gravity and a translation
+A node *could have changed* when it has ``min_points`` points or more and its place was not
+seen occupied (on ``veto_observed`` of its points): the nodes of in-place pairs and of objects seen
+still standing are out.
+
+- ``moved``: a pair whose instances the returned transform does not lay onto each other (less
+  than ``min_overlay`` of either's points within ``overlay_m`` of the other's), with one label on
+  both nodes (``same_label``), at least one of its two places vacated and neither seen still
+  holding the object (then the pair is a wrong match, not a move), and *distinct*: the two nodes
+  look more alike (appearance score of the matcher section) than either looks like a rival, by
+  ``min_margin``. A rival is another node of the other capture that could have changed (same
+  label under ``same_label``, not a part of the node it stands in for): depth cannot tell an
+  object moved to where the reference did not look from one removed while its look-alike stood
+  there all along, and a guessed move would hide a true removal. The pairs come from the matcher
+  and, for the nodes it left (or paired wrongly), from a one-to-one assignment on appearance
+  above ``matcher.min_score`` (``repair_leftovers``), each judged by the same rules.
+  Its motion is the object's own: the source instance, registered, is aligned onto the reference
+  instance by a yaw about gravity and a translation
   (:func:`~prose.stages.registration.gravity.gravity_pair_hypotheses`); ``translation`` is where
   the reference instance's centroid went and ``rotation_deg`` the yaw (counter-clockwise seen
   from above), in the reference capture's frame. When that alignment fits less than
   ``min_overlay`` of the points (the two captures saw different sides), the translation is the
   centroids' difference and the rotation is null.
+- Parts: segmentation splits one object into several nodes. A node within ``part_gap_m`` of a
+  moved node in its capture, and a pair of nodes that one of the move's own well-fitting motions
+  lays onto each other (a lamp's shade and stand, farther apart), are ``parts`` of that move,
+  never removed, added or a second move.
 - ``removed`` (``added``): a reference (source) node with no counterpart, neither in place nor
-  moved, whose place the other capture saw vacated. A node the other capture did not see enough
-  of is ``unobserved``: outside the shared region nothing can be said, so it is never removed.
+  moved, whose place the other capture saw vacated, on ``removed_min_free`` of its seen points
+  (stricter than a move's places: only the depth supports a removal, and thin parts or fragments
+  of objects still there are seen past on part of their points). A node the other capture did
+  not see enough of is ``unobserved``: outside the shared region nothing can be said, so it is
+  never removed.
 - ``in_place``: the matched pairs laid onto each other.
 - ``small``: unmatched nodes of fewer than ``min_points`` points (segmentation fragments), too
   small to judge; a fragment touching a moved object is folded into it first.
@@ -365,7 +383,7 @@ def fold_rigid_parts(
 
 
 def pair_leftovers(
-    conf: ChangesConfig, matcher: MatcherConfig, scene: _Scene, vacated: dict[str, list[int]], used: dict[str, set]
+    conf: ChangesConfig, matcher: MatcherConfig, scene: _Scene, vacated: dict[str, list[int]], used: dict[str, set[int]]
 ) -> list[_Move]:
     """Nodes no match explains (``scene.open`` less ``used``: role -> nodes already in a move)
     that look alike, assigned one-to-one (Hungarian) on the appearance score above
@@ -493,7 +511,7 @@ def detect(
         used = _in_moves(moves + leftovers)
         fold_rigid_parts(cc, scene, leftovers, vacated, used)
         moves += leftovers
-    taken = {r: taken[r] | used for r, used in _in_moves(moves).items()}
+    taken = {r: taken[r] | covered for r, covered in _in_moves(moves).items()}
     unmatched = {r: [i for i in ids if places[r][i].free >= cc.removed_min_free] for r, ids in vacated.items()}
     unobserved = {
         r: [
