@@ -1,7 +1,8 @@
 """Change detection's rules on ray-cast rooms (prose.stages.changes): a moved object the matcher
 paired with another object is still found, a look-alike the reference did not see makes the
 pairing a guess (the object is reported removed, not moved to a guessed place), a rigid object
-split into parts that lie apart moves as one, and the bench scores a moved object the source never
+split into parts that lie apart moves as one, a removal needs a clearly empty place, and the bench
+scores a moved object the source never
 shows as removed (prose.eval.metrics.shown_changes)."""
 
 from __future__ import annotations
@@ -73,14 +74,17 @@ def raycast(boxes: list[tuple[np.ndarray, np.ndarray]], cams: list[np.ndarray]) 
     )
 
 
-def capture(objects: dict[int, tuple[str, tuple, tuple, tuple]], cams: list[np.ndarray]) -> SimpleNamespace:
+def capture(
+    objects: dict[int, tuple[str, tuple, tuple, tuple]], cams: list[np.ndarray], extra: dict | None = None
+) -> SimpleNamespace:
     """A parsed capture (its ``graph`` and ``geometry``) of a room holding ``objects``: node id ->
     (label, centre, size, RGB in 0-255), each object one box and one node of the points of its
-    surface a camera could see."""
+    surface a camera could see, plus ``extra`` (node id -> (n, 3) points) in its node."""
     nodes, points, colors, owner = [], [], [], []
     for node_id, (label, center, size, rgb) in objects.items():
         p = box_surface(center, size)
         p = p[p[:, 1] < center[1] + size[1] / 2 - 1e-6]  # no bottom face: no camera sees it, no node has it
+        p = np.concatenate([p, (extra or {}).get(node_id, np.zeros((0, 3)))]).astype(np.float32)
         c = p.mean(axis=0)
         height = float(c @ UP + 1.0)
         extent = np.ptp(p, axis=0)
@@ -167,6 +171,23 @@ def test_a_rigid_object_in_parts_that_lie_apart_moves_as_one():
     assert moved_pairs(block) == [(1, 11)], block["moved"]
     assert block["moved"][0]["parts"] == {"reference": [2], "source": [12]}
     assert block["removed"] == [] and block["added"] == []
+
+
+def test_a_removal_needs_its_place_seen_free_on_removed_min_free_of_its_points():
+    """The box is gone in the source, its place seen empty. A node that also holds points of the
+    wall behind it (a third as many: seen in place) is seen free on about 0.75 of its points:
+    vacated (min_free 0.6), but not clearly enough to report a removal on the depth alone."""
+    y, x = np.mgrid[0.4:1.0:0.02, 1.0:1.4:0.02]
+    wall = np.stack([x.ravel(), y.ravel(), np.full(x.size, 4.0)], 1)  # on the wall at z = 4, behind the box
+    src = capture({10: TABLE}, [FRONT])
+    clear = capture({0: TABLE, 2: boxed("old")}, [FRONT])
+    assert [e["reference_node"] for e in detect(clear, src, [(0, 10)])["removed"]] == [2]
+    n_box = len(clear.graph.node_points(2))
+    mixed = capture({0: TABLE, 2: boxed("old")}, [FRONT], extra={2: wall[: n_box // 3]})
+    block = detect(mixed, src, [(0, 10)])
+    free = changes.place(mixed.graph.node_points(2), src.geometry, np.eye(4), build_config().changes).free
+    assert build_config().changes.min_free <= free < build_config().changes.removed_min_free, free
+    assert block["removed"] == [] and 2 not in block["unobserved"]["reference"]
 
 
 def _graph(sizes: dict[int, int]) -> SceneGraph:
