@@ -2,8 +2,7 @@
 paired with another object is still found, a look-alike the reference did not see makes the
 pairing a guess (the object is reported removed, not moved to a guessed place), a rigid object
 split into parts that lie apart moves as one, a removal needs a clearly empty place, and the bench
-scores a moved object the source never
-shows as removed (prose.eval.metrics.shown_changes)."""
+scores a moved object the source never shows as removed (prose.eval.metrics.shown_changes)."""
 
 from __future__ import annotations
 
