@@ -36,7 +36,7 @@ def raycast(boxes: list[tuple[np.ndarray, np.ndarray]], cams: list[np.ndarray]) 
     through the pixel's centre, and every pixel has depth."""
     v, u = np.mgrid[0:SIZE, 0:SIZE]
     rays = np.stack([(u.ravel() + 0.5 - SIZE / 2) / F, (v.ravel() + 0.5 - SIZE / 2) / F, np.ones(SIZE * SIZE)], 1)
-    points = []
+    points, depths = [], []
     with np.errstate(divide="ignore", invalid="ignore"):
         for c2w in cams:
             d, o = rays @ c2w[:3, :3].T, c2w[:3, 3]
@@ -46,17 +46,13 @@ def raycast(boxes: list[tuple[np.ndarray, np.ndarray]], cams: list[np.ndarray]) 
                 near, far = np.max(np.minimum(t1, t2), axis=1), np.min(np.maximum(t1, t2), axis=1)
                 t = np.where((near <= far) & (near > 0), np.minimum(t, near), t)
             points.append(o + t[:, None] * d)
+            depths.append(t)  # the camera ray has z = 1: t is the pixel's z-depth
     pts = np.concatenate(points).astype(np.float32)
     n, frames = len(pts), len(cams)
     K = np.array([[F, 0, SIZE / 2], [0, F, SIZE / 2], [0, 0, 1]])
     return Geometry(
-        points=pts,
-        colors=np.zeros((n, 3), np.uint8),
-        confidence=np.ones(n, np.float32),
-        point_frame=np.repeat(np.arange(frames, dtype=np.int32), SIZE * SIZE),
-        point_pixel=np.tile(np.arange(SIZE * SIZE, dtype=np.int32), frames),
-        pixel_to_point=np.arange(n, dtype=np.int32),
-        point_to_down=np.arange(n, dtype=np.int32),
+        pixel_down=np.arange(n, dtype=np.int32).reshape(frames, SIZE, SIZE),
+        pixel_depth=np.stack(depths).astype(np.float32).reshape(frames, SIZE, SIZE),
         down_points=pts,
         down_colors=np.zeros((n, 3), np.uint8),
         down_counts=np.ones(n, np.int32),
@@ -67,6 +63,8 @@ def raycast(boxes: list[tuple[np.ndarray, np.ndarray]], cams: list[np.ndarray]) 
         image_size=(SIZE, SIZE),
         n_frames=frames,
         down_voxel=0.02,
+        pixel_stride=1,
+        n_points=n,
         up_source="bundle",
         metric=True,
         backend="test",
