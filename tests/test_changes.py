@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from prose.config import ChangesConfig, build_config, with_overrides
-from prose.eval.metrics import gt_object_points, node_objects
-from prose.stages import changes
+from prose.eval.change_metrics import gt_object_points, node_objects
+from prose.stages import changes, places
 from prose.stages.geometry import Geometry
 from tests.helpers import box_surface
 from tests.report_pair import parsed_pair
@@ -65,15 +65,15 @@ def test_depth_votes_in_place_free_occluded_and_outside(stride):
             [0.0, 0.0, -1.0],  # behind the camera: no vote
         ]
     )
-    in_place, free = changes.place_votes(points, geo, np.eye(4), conf)
+    in_place, free = places.place_votes(points, geo, np.eye(4), conf)
     assert in_place.tolist() == [1, 0, 0, 0, 0] and free.tolist() == [0, 1, 0, 0, 0]
     # Moving the points by to_world first: the same points 1 m nearer along z are all seen free.
     shift = np.eye(4)
     shift[2, 3] = -1.0
-    assert changes.place_votes(points[:1], geo, shift, conf)[1].tolist() == [1]
+    assert places.place_votes(points[:1], geo, shift, conf)[1].tolist() == [1]
     # The tolerance grows with depth: 9 cm off at 2 m is within 0.08 + 0.02 * 2 = 0.12 m.
     near = np.array([[0.0, 0.0, 1.91], [0.0, 0.0, 1.85]])
-    assert changes.place_votes(near, geo, np.eye(4), conf)[0].tolist() == [1, 0]
+    assert places.place_votes(near, geo, np.eye(4), conf)[0].tolist() == [1, 0]
 
 
 def test_place_shares_decide_vacated_and_occupied():
@@ -81,11 +81,11 @@ def test_place_shares_decide_vacated_and_occupied():
     geo = wall_geometry(2.0)
     gone = box_surface((0.0, 0.0, 1.0), (0.3, 0.3, 0.3))  # 1 m in front of the wall: the wall was seen
     there = box_surface((0.0, 0.0, 2.0), (0.3, 0.3, 0.02))  # flat on the wall
-    p_gone, p_there = changes.place(gone, geo, np.eye(4), conf), changes.place(there, geo, np.eye(4), conf)
+    p_gone, p_there = places.place(gone, geo, np.eye(4), conf), places.place(there, geo, np.eye(4), conf)
     assert p_gone.vacated(conf) and not p_gone.occupied(conf)
     assert p_there.occupied(conf) and not p_there.vacated(conf) and p_there.free < 0.1
-    unseen = changes.place(gone + [10.0, 0, 0], geo, np.eye(4), conf)
-    assert unseen == changes.Place(0.0, 0.0) and not unseen.vacated(conf) and not unseen.occupied(conf)
+    unseen = places.place(gone + [10.0, 0, 0], geo, np.eye(4), conf)
+    assert unseen == places.Place(0.0, 0.0) and not unseen.vacated(conf) and not unseen.occupied(conf)
 
 
 def test_object_motion_is_the_objects_own_translation_and_yaw():
@@ -94,11 +94,11 @@ def test_object_motion_is_the_objects_own_translation_and_yaw():
     yaw = np.radians(90.0)
     R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
     moved = obj @ R.T + [1.5, -0.5, 0.0]
-    motion = changes.object_motion(obj, moved, up, ChangesConfig())
+    motion = places.object_motion(obj, moved, up, ChangesConfig())
     np.testing.assert_allclose(motion["translation"], [1.5, -0.5, 0.0], atol=0.03)
     # A box turned by 90 degrees is the same box turned by -90: either is its yaw.
     assert abs(abs(motion["rotation_deg"]) - 90.0) < 5.0 and motion["fit"] > 0.9  # the yaw search is coarse
-    assert changes.yaw_deg(R, up) == pytest.approx(90.0)
+    assert places.yaw_deg(R, up) == pytest.approx(90.0)
 
 
 class _Invalid:

@@ -2,7 +2,7 @@
 paired with another object is still found, a look-alike the reference did not see makes the
 pairing a guess (the object is reported removed, not moved to a guessed place), a rigid object
 split into parts that lie apart moves as one, a removal needs a clearly empty place, and the bench
-scores a moved object the source never shows as removed (prose.eval.metrics.shown_changes)."""
+scores a moved object the source never shows as removed (prose.eval.change_metrics.shown_changes)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from types import SimpleNamespace
 import numpy as np
 
 from prose.config import build_config
-from prose.eval.metrics import shown_changes
-from prose.stages import changes
+from prose.eval.change_metrics import shown_changes
+from prose.stages import changes, places
 from prose.stages.correspondence.correspondences import Correspondences, Match
 from prose.stages.geometry import Geometry
 from prose.stages.scene_graph import OBB, Node, SceneGraph
@@ -182,7 +182,7 @@ def test_a_removal_needs_its_place_seen_free_on_removed_min_free_of_its_points()
     n_box = len(clear.graph.node_points(2))
     mixed = capture({0: TABLE, 2: boxed("old")}, [FRONT], extra={2: wall[: n_box // 3]})
     block = detect(mixed, src, [(0, 10)])
-    free = changes.place(mixed.graph.node_points(2), src.geometry, np.eye(4), build_config().changes).free
+    free = places.place(mixed.graph.node_points(2), src.geometry, np.eye(4), build_config().changes).free
     assert build_config().changes.min_free <= free < build_config().changes.removed_min_free, free
     assert block["removed"] == [] and 2 not in block["unobserved"]["reference"]
 

@@ -96,7 +96,8 @@ def gt_pairs(ref, src, gt: dict) -> list[tuple[int, int]]:
 
     def owner(parsed):
         out = {}
-        masks, fused = parsed.capture.masks.reshape(-1), parsed.fusion.label_maps.reshape(-1)
+        masks = np.ascontiguousarray(parsed.geometry.to_grid(parsed.capture.masks)).reshape(-1)
+        fused = parsed.fusion.label_maps.reshape(-1)
         for n in parsed.fusion.graph.nodes:
             ids, counts = np.unique(masks[fused == n.id], return_counts=True)
             out.setdefault(int(ids[np.argmax(counts)]), n.id)

@@ -38,19 +38,21 @@ from prose.config import ConfigError, json_object, load_config, validate, with_o
 from prose.eval.baselines import available, run_baseline
 from prose.eval.bench_pairs import adt_pairs, random_frame, reframe_bundle, synthetic_pairs
 from prose.eval.bench_report import format_report, has_matplotlib, write_plots
+from prose.eval.change_metrics import (
+    change_counts,
+    findable_changes,
+    gt_object_points,
+    node_objects,
+    shown_changes,
+    summarize_changes,
+)
 from prose.eval.metrics import (
     CorrespondenceCounts,
     PairError,
-    change_counts,
     correspondence_counts,
-    findable_changes,
     gt_node_pairs,
-    gt_object_points,
-    node_objects,
     pair_error,
-    shown_changes,
     summarize,
-    summarize_changes,
     summarize_correspondence,
 )
 from prose.eval.synth import SynthConfig, render_pair
@@ -229,10 +231,10 @@ def run_prose(
 
 
 def change_detection(result, T_gt: np.ndarray, truth: dict, conf) -> dict:
-    """The change-detection counts of one registered pair (:func:`prose.eval.metrics.change_counts`):
+    """The change-detection counts of one registered pair (:func:`prose.eval.change_metrics.change_counts`):
     nodes mapped to ground-truth objects through the captures' masks, as the correspondence metric
     maps them; ``truth`` has gt.json's ``moved`` and ``removed``, scored as the captures show them
-    (:func:`prose.eval.metrics.shown_changes`); ``conf``: the ChangesConfig."""
+    (:func:`prose.eval.change_metrics.shown_changes`); ``conf``: the ChangesConfig."""
     parsed = (result.reference, result.source)
     objects = (gt_object_points(parsed[0]), gt_object_points(parsed[1]))
     node_gt = (node_objects(parsed[0].graph, objects[0]), node_objects(parsed[1].graph, objects[1]))

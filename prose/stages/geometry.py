@@ -301,6 +301,45 @@ def from_depth(
     and the voxels, and each chunk's temporaries stay small.
     """
     n_frames, height, width = depths.shape
+    pixel_down, pixel_depth, voxels = _grid_voxels(capture, depths, intrinsics, cam_to_world, conf, confidence)
+    if voxels.n_voxels == 0:
+        raise CaptureError(f"{capture.path}: no pixel has a usable depth (all depths 0 or beyond range)")
+    table, down_points, down_colors, down_counts = voxels.finish()
+    used = pixel_down >= 0
+    pixel_down[used] = table[pixel_down[used]]
+    up, up_source = up_axis(capture.gravity, down_points, cam_to_world, conf.gravity, str(capture.path))
+    return Geometry(
+        pixel_down=pixel_down,
+        pixel_depth=pixel_depth,
+        down_points=down_points,
+        down_colors=down_colors,
+        down_counts=down_counts,
+        intrinsics=np.asarray(intrinsics, np.float64),
+        cam_to_world=np.asarray(cam_to_world, np.float64),
+        up=up,
+        floor_height=floor_height(down_points, up),
+        image_size=(height, width),
+        n_frames=n_frames,
+        down_voxel=conf.down_voxel_m,
+        pixel_stride=conf.pixel_stride,
+        n_points=int(used.sum()),
+        up_source=up_source,
+        metric=metric,
+        backend=backend,
+    )
+
+
+def _grid_voxels(
+    capture: Capture,
+    depths: np.ndarray,
+    intrinsics: np.ndarray,
+    cam_to_world: np.ndarray,
+    conf: GeometryConfig,
+    confidence: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, VoxelAccumulator]:
+    """The grid pixels' provisional voxel ids (F, Hg, Wg) int32 (-1 none) and depths (F, Hg, Wg)
+    float32 (0 none), and the voxel sums they went into, a chunk of frames at a time."""
+    n_frames, height, width = depths.shape
     s, o = conf.pixel_stride, conf.pixel_stride // 2
     hg, wg = grid_size((height, width), s)
     pixel_down = np.full((n_frames, hg, wg), -1, np.int32)
@@ -321,31 +360,7 @@ def from_depth(
         ends = np.cumsum([len(k) for k in kept])
         for f, idx, stop in zip(frames, kept, ends):
             pixel_down[f].reshape(-1)[idx] = ids[stop - len(idx) : stop]
-    if voxels.n_voxels == 0:
-        raise CaptureError(f"{capture.path}: no pixel has a usable depth (all depths 0 or beyond range)")
-    table, down_points, down_colors, down_counts = voxels.finish()
-    used = pixel_down >= 0
-    pixel_down[used] = table[pixel_down[used]]
-    up, up_source = up_axis(capture.gravity, down_points, cam_to_world, conf.gravity, str(capture.path))
-    return Geometry(
-        pixel_down=pixel_down,
-        pixel_depth=pixel_depth,
-        down_points=down_points,
-        down_colors=down_colors,
-        down_counts=down_counts,
-        intrinsics=np.asarray(intrinsics, np.float64),
-        cam_to_world=np.asarray(cam_to_world, np.float64),
-        up=up,
-        floor_height=floor_height(down_points, up),
-        image_size=(height, width),
-        n_frames=n_frames,
-        down_voxel=conf.down_voxel_m,
-        pixel_stride=s,
-        n_points=int(used.sum()),
-        up_source=up_source,
-        metric=metric,
-        backend=backend,
-    )
+    return pixel_down, pixel_depth, voxels
 
 
 _CHUNK_FRAMES = 8  # frames per voxel-accumulator update (a few hundred thousand points at 640 x 480, stride 2)

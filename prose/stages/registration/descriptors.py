@@ -117,17 +117,16 @@ def _spfh(points: np.ndarray, normals: np.ndarray, rows: np.ndarray, idx: np.nda
     """(len(rows), 33) SPFH of ``points[rows]`` (:func:`fpfh`), given their hybrid neighbours
     ``idx`` (rows, K) and the mask ``found`` of those to count (the point itself excluded)."""
     count = found.sum(axis=1)
-    angles = pair_features(points[rows][:, None, :], normals[rows][:, None, :], points[idx], normals[idx])
+    r, k = np.nonzero(found)  # the pairs that count, row-major: no work on the padding
+    a, b = rows[r], idx[r, k]
+    angles = pair_features(points[a], normals[a], points[b], normals[b])
+    incr = (100.0 / np.maximum(count, 1))[r]
     lows, spans = (-np.pi, -1.0, -1.0), (2 * np.pi, 2.0, 2.0)
-    hist = np.zeros((len(rows), 3 * _BINS))
-    incr = np.broadcast_to((100.0 / np.maximum(count, 1))[:, None], found.shape)[found]
-    row = np.broadcast_to(np.arange(len(rows))[:, None], found.shape)[found]
+    flat = np.zeros(len(rows) * 3 * _BINS)
     for g, (angle, low, span) in enumerate(zip(angles, lows, spans)):
-        b = np.clip(np.floor(_BINS * (angle[found] - low) / span), 0, _BINS - 1).astype(np.int64)
-        hist[:, g * _BINS : (g + 1) * _BINS] = np.bincount(
-            row * _BINS + b, weights=incr, minlength=len(rows) * _BINS
-        ).reshape(len(rows), _BINS)
-    return hist
+        bins = np.clip(np.floor(_BINS * (angle - low) / span), 0, _BINS - 1).astype(np.int64)
+        flat += np.bincount(r * 3 * _BINS + g * _BINS + bins, weights=incr, minlength=len(flat))
+    return flat.reshape(len(rows), 3 * _BINS)
 
 
 def pair_features(
