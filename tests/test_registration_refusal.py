@@ -46,6 +46,28 @@ def test_ambiguity_refuses_a_close_rival_that_is_a_different_answer():
     assert ambiguity(winner, [winner, hyp(0.5, degrees=90.0)], centre, off) is None  # no margin refusal
 
 
+def test_ambiguity_refuses_a_winner_the_objects_disagree_with():
+    """A box room fits itself turned by 180°: a turned winner carried by the cloud ratio is refused
+    when a usable different answer fits the objects better by the margin (noise-x4/1002, 30 %
+    overlap/1000 of the graded suite)."""
+
+    def hyp(score, objects, cloud, degrees=0.0, inliers=10):
+        T = np.eye(4)
+        T[:3, :3] = axis_rotation(np.array([0.0, 0.0, 1.0]), np.radians(degrees))
+        return Hypothesis(1, 2, 20, inliers, score, T, scores={"objects": objects, "cloud": cloud})
+
+    winner, centre = hyp(0.697, 0.568, 0.856, degrees=180.0), np.zeros(3)
+    why = ambiguity(winner, [winner, hyp(0.561, 0.631, 0.499)], centre, CONF)
+    assert why is not None and "fits the objects less well (objects ratio 0.568)" in why
+    assert "objects ratio 0.631" in why and why.endswith("the room's shape and its furniture disagree")
+    # Within the margin (0.620 < 1.1 x 0.568), the same answer, or an unusable rival: no refusal.
+    assert ambiguity(winner, [winner, hyp(0.561, 0.620, 0.499)], centre, CONF) is None
+    assert ambiguity(winner, [winner, hyp(0.561, 0.9, 0.3, degrees=185.0)], centre, CONF) is None
+    assert ambiguity(winner, [winner, hyp(0.561, 0.9, 0.3, inliers=2)], centre, CONF) is None
+    off = CONF.model_copy(update={"min_margin": None})
+    assert ambiguity(winner, [winner, hyp(0.561, 0.9, 0.3)], centre, off) is None
+
+
 def test_wrong_pairs_and_featureless_clouds_are_invalid_with_a_reason():
     rng = np.random.default_rng(7)
 

@@ -43,27 +43,49 @@ def ambiguity(
     top score alone would then pick one at random. The winner must beat every hypothesis that
     is a different answer (rotations 10° or more apart, or the source centre placed 1 m or more
     apart) by the factor ``min_margin``. Smaller offsets are the same answer seen through a
-    partial view (an instance slid along itself), not a rival. centre: (3,) source point (the
+    partial view (an instance slid along itself), not a rival. Nor may a usable rival fit the
+    objects better by that factor (:func:`_objects_disagree`). centre: (3,) source point (the
     source cloud's mean) whose placement measures how far apart two answers are.
     """
     if conf.min_margin is None:
         return None
-    rival = None
-    for h in hypotheses:
-        if h is winner:
-            continue
-        angle = rotation_error_deg(h.transform[:3, :3], winner.transform[:3, :3])
-        moved = np.linalg.norm(
-            transform_points(h.transform, centre[None]) - transform_points(winner.transform, centre[None])
+    rivals = [h for h in hypotheses if h is not winner and _different(h, winner, centre)]
+    rival = max(rivals, key=lambda h: h.score, default=None)
+    if rival is not None and winner.score < conf.min_margin * rival.score:
+        return (
+            f"ambiguous: the best hypothesis (score {winner.score:.3f}, pair "
+            f"{winner.reference_node}-{winner.source_node}) is within {conf.min_margin:g}x of a disagreeing one "
+            f"(score {rival.score:.3f}, pair {rival.reference_node}-{rival.source_node}); the scene does not tell "
+            "them apart"
         )
-        if (angle >= 10.0 or moved >= 1.0) and (rival is None or h.score > rival.score):
-            rival = h
-    if rival is None or winner.score >= conf.min_margin * rival.score:
+    return _objects_disagree(winner, [h for h in rivals if usable(h, conf)], conf.min_margin)
+
+
+def _different(h: Hypothesis, winner: Hypothesis, centre: np.ndarray) -> bool:
+    """A different answer: rotations 10° or more apart, or the source centre 1 m or more apart."""
+    angle = rotation_error_deg(h.transform[:3, :3], winner.transform[:3, :3])
+    moved = np.linalg.norm(
+        transform_points(h.transform, centre[None]) - transform_points(winner.transform, centre[None])
+    )
+    return bool(angle >= 10.0 or moved >= 1.0)
+
+
+def _objects_disagree(winner: Hypothesis, rivals: Sequence[Hypothesis], margin: float) -> str | None:
+    """The vote multiplies two inlier ratios, the whole clouds' and the objects' (scoring.py). A
+    box room fits itself turned by 180°, so the cloud ratio can carry a turned answer past the
+    margin while the objects' ratio prefers another: when a usable different answer beats the
+    winner's objects ratio by ``margin``, the room's shape and its furniture disagree, and the
+    result is refused rather than returned on the shape alone."""
+    mine = winner.scores.get("objects")
+    if mine is None:
+        return None
+    best = max(rivals, key=lambda h: h.scores.get("objects", 0.0), default=None)
+    if best is None or best.scores.get("objects", 0.0) <= margin * mine:
         return None
     return (
-        f"ambiguous: the best hypothesis (score {winner.score:.3f}, pair {winner.reference_node}-{winner.source_node}) "
-        f"is within {conf.min_margin:g}x of a disagreeing one (score {rival.score:.3f}, pair "
-        f"{rival.reference_node}-{rival.source_node}); the scene does not tell them apart"
+        f"ambiguous: the best hypothesis (score {winner.score:.3f}) fits the objects less well (objects ratio "
+        f"{mine:.3f}) than a disagreeing one (score {best.score:.3f}, objects ratio {best.scores['objects']:.3f}, "
+        f"pair {best.reference_node}-{best.source_node}); the room's shape and its furniture disagree"
     )
 
 
