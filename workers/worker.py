@@ -199,7 +199,7 @@ def preload_stages() -> None:
     per-job import cost). RQ imports the job function by its name; this does the same, earlier.
     Model backends load their weights on first use in GPU workers, which never fork, so the
     weights stay resident; the CPU backends have nothing to load."""
-    importlib.import_module(STAGE_FUNC.rpartition(".")[0])  # prose's stages, numpy / scipy / open3d
+    importlib.import_module(STAGE_FUNC.rpartition(".")[0])  # prose's stages, numpy, scipy
 
 
 def main(argv: list[str] | None = None) -> int:
