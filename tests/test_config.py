@@ -234,6 +234,8 @@ def test_request_bounds_are_on_client_fields_and_admit_the_defaults_and_every_pr
         ({"matcher": {"scale_step": 1e-12}}, "matcher.scale_step = 1e-12 (a request may ask for 0.005 to 1)"),
         ({"matcher": {"scale_range": [1e-9, 5.0]}}, "matcher.scale_range = 1e-09 (a request may ask for 0.01 to 100)"),
         ({"listing": {"frames": 10_000}}, "listing.frames = 10000 (a request may ask for 1 to 64)"),
+        ({"segmentation": {"cluster_voxel_m": 1e-4}}, "segmentation.cluster_voxel_m = 0.0001 (a request may ask"),
+        ({"geometry": {"down_voxel_m": 0.001}}, "geometry.down_voxel_m = 0.001 (a request may ask for 0.005 to 0.5)"),
         ({"registration": {"icp_distances_m": [0.05] * 100}}, "registration.icp_distances_m lists 100 items"),
     ],
 )

@@ -231,7 +231,16 @@ DEPLOYMENT: dict[str, tuple[str, ...]] = {
 #: for at most about ten times the default. For a sequence, each item. The deployment is not
 #: bound by these (PROSE_DEFAULT_OPTIONS).
 CLIENT_RANGES: dict[str, tuple[float, float]] = {
+    # Voxels: the cost grows as a surface sampled at the voxel (1 / voxel^2) or, for the dense
+    # grid of segmentation's connected components, a volume (1 / cell^3).
+    "geometry.down_voxel_m": (0.005, 0.5),
     "geometry.pixel_stride": (1, 4),
+    "segmentation.cluster_voxel_m": (0.02, 1.0),
+    "fusion.vote_voxel_m": (0.01, 1.0),
+    "registration.descriptor_voxel_m": (0.005, 1.0),
+    "registration.score_voxel_m": (0.01, 1.0),
+    "registration.fallback_voxel_m": (0.01, 1.0),
+    "registration.icp_voxel_m": (0.01, 1.0),
     "segmentation.plane_iterations": (1, 10_000),
     "segmentation.max_planes": (0, 64),
     "fusion.knn": (1, 64),
