@@ -24,16 +24,22 @@ def hybrid_neighbours(
 
 
 def estimate_normals(points: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
-    """(N, 3) float64 unit normals of ``points`` (N, 3): the eigenvector of the smallest eigenvalue
-    of the covariance of each point's hybrid neighbourhood; points with fewer than 3 neighbours
-    (their own included) get +z."""
+    """(N, 3) float64 unit normals of ``points`` (N, 3) over each point's hybrid neighbourhood
+    (:func:`neighbourhood_normals`)."""
     pts = np.asarray(points, np.float64)
     if len(pts) == 0:
         return np.zeros((0, 3))
     idx, _, found = hybrid_neighbours(cKDTree(pts), pts, radius, max_nn)
+    return neighbourhood_normals(pts, idx, found)
+
+
+def neighbourhood_normals(points: np.ndarray, idx: np.ndarray, found: np.ndarray) -> np.ndarray:
+    """(M, 3) unit normals from neighbourhoods ``idx`` (M, K) into ``points`` masked by ``found``
+    (:func:`hybrid_neighbours`): the eigenvector of the smallest eigenvalue of each
+    neighbourhood's covariance; fewer than 3 neighbours (the point itself included) give +z."""
     n = found.sum(axis=1)
     w = found / np.maximum(n, 1)[:, None]
-    nbrs = pts[idx]  # (N, K, 3)
+    nbrs = points[idx]  # (M, K, 3)
     mean = np.einsum("nk,nki->ni", w, nbrs)
     centred = nbrs - mean[:, None, :]
     cov = np.einsum("nk,nki,nkj->nij", w, centred, centred)

@@ -9,7 +9,7 @@ from prose.gravity import camera_down, estimate_up
 from prose.io.capture import Capture, CaptureError
 from prose.stages import geometry
 from prose.stages.geometry import backproject
-from prose.stages.voxels import VoxelAccumulator, voxel_downsample
+from prose.stages.voxels import VoxelAccumulator, cell_means, voxel_index
 from tests.helpers import box_surface
 
 H, W = 24, 32
@@ -150,7 +150,8 @@ def test_voxel_accumulator_is_the_one_shot_downsample(seed):
     rng = np.random.default_rng(seed)
     pts = rng.uniform(-0.3, 0.3, (5000, 3)).astype(np.float32)
     cols = rng.integers(0, 256, (5000, 3)).astype(np.uint8)
-    idx, down, dcol, cnt = voxel_downsample(pts, cols, 0.05)
+    idx, cnt = voxel_index(pts, 0.05)  # the one-shot index, and the means from it
+    down, dcol = cell_means(pts, idx, cnt), np.clip(np.round(cell_means(cols, idx, cnt)), 0, 255)
     acc = VoxelAccumulator(0.05)
     cuts = np.sort(rng.choice(np.arange(1, 5000), 6, replace=False))
     ids = np.concatenate([acc.add(p, c) for p, c in zip(np.split(pts, cuts), np.split(cols, cuts))])
@@ -159,6 +160,19 @@ def test_voxel_accumulator_is_the_one_shot_downsample(seed):
     np.testing.assert_array_equal(cnt2, cnt)
     np.testing.assert_allclose(down2, down, atol=1e-6)
     assert np.abs(dcol2.astype(int) - dcol).max() <= 1  # float sums in another order may round the other way
+
+
+def test_voxel_means_and_counts():
+    pts = np.array([[0.001, 0.001, 0.001], [0.009, 0.009, 0.009], [0.5, 0.5, 0.5]], np.float32)
+    cols = np.array([[0, 0, 0], [100, 200, 50], [10, 10, 10]], np.uint8)
+    acc = VoxelAccumulator(0.02)
+    ids = acc.add(pts, cols)
+    table, down, dcol, cnt = acc.finish()
+    idx = table[ids]
+    assert idx[0] == idx[1] != idx[2]
+    np.testing.assert_allclose(down[idx[0]], [0.005] * 3, atol=1e-6)
+    np.testing.assert_array_equal(dcol[idx[0]], [50, 100, 25])
+    assert sorted(cnt.tolist()) == [1, 2]
 
 
 def test_rgb_only_capture_refused_by_rgbd():

@@ -31,18 +31,6 @@ def _keys_of_cells(cells: np.ndarray, voxel: float) -> np.ndarray:
     return (grid[:, 0] << 42) | (grid[:, 1] << 21) | grid[:, 2]
 
 
-def voxel_downsample(points: np.ndarray, colors: np.ndarray, voxel: float):
-    """Voxel-grid downsampling that keeps the index.
-
-    Returns point_to_down (N,) int32, down_points (Q, 3) float32 centroids, down_colors (Q, 3)
-    uint8 mean colours, down_counts (Q,) int32.
-    """
-    inverse, counts = voxel_index(points, voxel)
-    down = cell_means(points, inverse, counts).astype(np.float32)
-    down_colors = np.clip(np.round(cell_means(colors, inverse, counts)), 0, 255).astype(np.uint8)
-    return inverse, down, down_colors, counts.astype(np.int32)
-
-
 def voxel_centroids(points: np.ndarray, voxel: float) -> np.ndarray:
     """(M, 3) float64 centroids of the occupied ``voxel`` cells of ``points`` (sorted by cell)."""
     points = np.asarray(points, np.float64).reshape(-1, 3)

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from prose.config import RegistrationConfig
+from prose.normals import hybrid_neighbours, neighbourhood_normals
 from prose.stages.registration.result import Hypothesis
 from prose.stages.registration.scoring import VoteScorer, subsample
 from prose.stages.voxels import voxel_centroids
@@ -45,17 +46,8 @@ class PointToPlaneICP:
         with fewer than 3 neighbours). Sign arbitrary: the point-to-plane step does not see it."""
         need = np.unique(idx[np.isnan(self.normals[idx, 0])])
         if len(need):
-            d, nb = self.tree.query(self.reference[need], k=NORMAL_NEIGHBOURS, distance_upper_bound=self.radius)
-            ok = np.isfinite(d)
-            pts = self.reference[np.where(ok, nb, 0)]
-            w = ok[..., None].astype(np.float64)
-            count = np.maximum(ok.sum(axis=1), 1)[:, None]
-            mean = (pts * w).sum(axis=1) / count
-            centred = (pts - mean[:, None]) * w
-            cov = np.einsum("kni,knj->kij", centred, centred)
-            normals = np.linalg.eigh(cov)[1][:, :, 0]
-            normals[ok.sum(axis=1) < 3] = (0.0, 0.0, 1.0)
-            self.normals[need] = normals
+            nb, _, ok = hybrid_neighbours(self.tree, self.reference[need], self.radius, NORMAL_NEIGHBOURS)
+            self.normals[need] = neighbourhood_normals(self.reference, nb, ok)
         return self.normals[idx]
 
     def __call__(
