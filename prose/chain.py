@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import tempfile
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -55,7 +56,9 @@ KEY_VERSION = "2"
 class StageInputs:
     """What a runner sees: the configuration, its capture (``role``; None for pair stages), the
     outputs of earlier stages (``get``), and, for ``decode``, the upload; ``info`` is reported
-    with the stage's progress; ``timings`` (finalize) are the seconds each stage took."""
+    with the stage's progress; ``timings`` (finalize) are the seconds each stage took;
+    ``workdir`` is an empty folder where the stage may write its large arrays as it makes them
+    (the output's staging folder where it is saved, so its ``save`` keeps them in place)."""
 
     conf: PipelineConfig
     role: str | None
@@ -64,6 +67,7 @@ class StageInputs:
     upload: Path | None = None
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    workdir: Path | None = None
 
     def get(self, stage: str, role: str | None = None) -> Any:
         """The output of ``stage`` for ``role`` (default: this stage's own capture)."""
@@ -100,10 +104,11 @@ class Stage:
 
 def run_decode(i: StageInputs) -> Capture:
     """The capture, checked against the configured backends (not their models: decode runs on a
-    CPU worker; each model is checked by the stage that loads it)."""
+    CPU worker; each model is checked by the stage that loads it). Its frames are decoded into
+    the workdir's ``.npy`` files one at a time, so a long capture is never in memory whole."""
     if i.upload is None:
         raise ValueError(f"decode of {i.role}: no upload to decode")
-    capture = load_capture(i.upload, i.conf.capture, name=i.role)
+    capture = load_capture(i.upload, i.conf.capture, name=i.role, into=i.workdir)
     geometry.check(capture.kind, capture.has_depth, i.conf.geometry, models=False)
     segmentation.check(str(i.upload), capture.masks is not None, i.conf.segmentation, models=False)
     i.info.update(n_frames=capture.n_frames, kind=capture.kind)
@@ -338,6 +343,10 @@ def steps(conf: PipelineConfig, kind: Kind) -> list[tuple[Stage, str | None]]:
 # --------------------------------------------------------------------------- the in-process runner
 
 
+#: The outputs :func:`register_pair` returns; the others are dropped once read.
+RESULT_STAGES = frozenset({"decode", "geometry", "fusion", "correspondence", "registration"})
+
+
 @dataclass
 class PairResult:
     """What :func:`register_pair` returns: every stage's output and the result document."""
@@ -363,9 +372,12 @@ class StageHooks(Protocol):
 
 
 class LocalRun:
-    """Runs the table in this process. Outputs stay in memory; with ``cache`` each shared stage's
-    output is also saved under its key, and a key already there is loaded instead of computed;
-    ``hooks`` hear of each stage's start and end."""
+    """Runs the table in this process. Outputs stay in memory (the capture's frames on disk: in
+    the cache, or in a temporary folder removed with this runner, whose files stay readable
+    while their arrays live); with ``cache`` each shared stage's output is also saved under its
+    key, and a key already there is loaded instead of computed; ``hooks`` hear of each stage's
+    start and end. With ``keep``, an output of a stage not in it is dropped once no later step
+    of ``steps(conf, kind)`` reads it (a long capture's segmentation maps, once fused)."""
 
     def __init__(
         self,
@@ -374,15 +386,34 @@ class LocalRun:
         uploads: dict[str, Path],
         cache: ArtifactCache | None = None,
         hooks: StageHooks | None = None,
+        keep: frozenset[str] | None = None,
+        kind: Kind = "registration",
     ):
         self.conf, self.keys, self.uploads, self.cache, self.hooks = conf, keys, uploads, cache, hooks
         self.outputs: dict[tuple[str, str | None], Any] = {}
+        self._scratch: tempfile.TemporaryDirectory | None = None
+        self._last_use = None if keep is None else _last_uses(steps(conf, kind), keep)
         self.timings: dict = {}
         self.cpu_timings: dict = {}  # the same keys as timings, in process CPU seconds
         self.cached: list[tuple[str, str | None]] = []
 
     def load(self, stage: str, role: str | None) -> Any:
         return self.outputs[(stage, role)]
+
+    def _workdir(self, stage: str, role: str | None) -> Path:
+        if self._scratch is None:
+            self._scratch = tempfile.TemporaryDirectory(prefix="prose-run-")
+        path = Path(self._scratch.name) / f"{stage}-{role or 'pair'}"
+        path.mkdir()
+        return path
+
+    def _release(self, stage: str, role: str | None) -> None:
+        """Drop the outputs whose last reader was this step (``keep``)."""
+        if self._last_use is None:
+            return
+        for output, last in self._last_use.items():
+            if last == (stage, role):
+                self.outputs.pop(output, None)
 
     def run(self, stage: Stage, role: str | None, kind: Kind = "registration") -> Any:
         key = self.keys["pair" if role is None else role].get(stage.name)
@@ -396,12 +427,16 @@ class LocalRun:
             cached = True
             out = output.load(cache.path(stage.name, key))
             self.cached.append((stage.name, role))
+        elif cache is not None and key is not None and stage.shared:
+            with cache.publish(stage.name, key) as staging:
+                inputs.workdir = staging
+                out = stage.run(inputs)
+                out.save(staging)
         else:
+            inputs.workdir = self._workdir(stage.name, role)
             out = stage.run(inputs)
-            if cache is not None and key is not None and stage.shared:
-                with cache.publish(stage.name, key) as staging:
-                    out.save(staging)
         self.outputs[(stage.name, role)] = out
+        self._release(stage.name, role)
         seconds = round(time.perf_counter() - start, 4)
         for table, spent in ((self.timings, seconds), (self.cpu_timings, round(time.process_time() - cpu_start, 4))):
             if stage.scope == "capture":
@@ -411,6 +446,22 @@ class LocalRun:
         if self.hooks is not None:
             self.hooks.finished(stage.name, role, seconds, "done", cached, inputs.info)
         return out
+
+
+def _last_uses(
+    plan: list[tuple[Stage, str | None]], keep: frozenset[str]
+) -> dict[tuple[str, str | None], tuple[str, str | None]]:
+    """For every output of ``plan`` not in ``keep``: the last step that reads it (a capture
+    stage reads its own capture's outputs, a pair stage both captures')."""
+    last: dict[tuple[str, str | None], tuple[str, str | None]] = {}
+    for stage, role in plan:
+        for need in stage.needs:
+            if need in keep:
+                continue
+            readers = [role] if BY_NAME[need].scope == "pair" or stage.scope == "capture" else list(ROLES)
+            for r in readers:
+                last[(need, None if BY_NAME[need].scope == "pair" else r)] = (stage.name, role)
+    return last
 
 
 def plan_keys(conf: PipelineConfig, digests: dict[str, str]) -> dict[str, dict[str, str | None]]:
@@ -437,7 +488,7 @@ def register_pair(
     check(conf, uploads)
     keys = plan_keys(conf, {role: upload_digest(p) for role, p in uploads.items()})
     out = Path(artifacts) if artifacts is not None else None
-    local = LocalRun(conf, keys, uploads, ArtifactCache(out) if out is not None else None, hooks)
+    local = LocalRun(conf, keys, uploads, ArtifactCache(out) if out is not None else None, hooks, keep=RESULT_STAGES)
     *parsing, (finalize, _) = steps(conf, "registration")
     for stage, role in parsing:
         local.run(stage, role)

@@ -116,6 +116,7 @@ def _execute(
     if stage.shared:
         inputs = StageInputs(conf, role, load, rec.kind, upload)
         with store.publish_stage(stage.name, key) as out:
+            inputs.workdir = out  # large arrays (decoded frames) are written where they are published
             stage.run(inputs).save(out)
     else:
         rec = JobRecords(current_job().connection).get(rec.id) or rec  # fresh timings

@@ -25,7 +25,7 @@ from contextlib import contextmanager
 from multiprocessing import get_context
 from pathlib import Path
 
-from prose.chain import LocalRun, check, plan_keys, steps, upload_digest
+from prose.chain import RESULT_STAGES, LocalRun, check, plan_keys, steps, upload_digest
 from prose.config import load_config
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.result import ROLES
@@ -69,7 +69,9 @@ def register_measured(pair_dir: str, config_path: str | None, preset: str | None
     uploads = {r: Path(pair_dir) / r for r in ROLES}
     t0, c0 = time.perf_counter(), time.process_time()
     check(conf, uploads)
-    local = LocalRun(conf, plan_keys(conf, {r: upload_digest(p) for r, p in uploads.items()}), uploads)
+    keys = plan_keys(conf, {r: upload_digest(p) for r, p in uploads.items()})
+    # As register_pair runs it: frames decoded to disk, outputs dropped once read.
+    local = LocalRun(conf, keys, uploads, keep=RESULT_STAGES)
     rows = []
     whole: dict[str, float] = {}
     with peak_rss(whole):

@@ -21,19 +21,22 @@ import math
 
 import numpy as np
 
+from prose.io.frames import Frames
+
 #: Frames sampled (evenly spaced) for the estimate: a few are enough, and the cost stays fixed.
 NOISE_FRAMES = 8
 _MAD_TO_SIGMA = 1.4826  # median absolute deviation -> standard deviation of a normal
 
 
-def measure(depths: np.ndarray, min_depth: float, max_depth: float, frames: int = NOISE_FRAMES) -> dict:
+def measure(depths: Frames, min_depth: float, max_depth: float, frames: int = NOISE_FRAMES, scale: float = 1.0) -> dict:
     """{"k": k of sigma(d) = k d^2, "triplets": how many second differences it rests on,
-    "frames": frames used}; k is None when no three consecutive valid pixels exist."""
+    "frames": frames used}; k is None when no three consecutive valid pixels exist. ``scale``
+    multiplies the depths as they are read (the limits are in scaled units)."""
     n = len(depths)
     picks = np.unique(np.linspace(0, n - 1, min(frames, n)).round().astype(int)) if n else np.zeros(0, int)
     values = []
     for f in picks:
-        z = np.asarray(depths[f], np.float64)
+        z = np.asarray(depths[f] * np.float32(scale) if scale != 1.0 else depths[f], np.float64)
         ok = (z > min_depth) & (z <= max_depth) & np.isfinite(z)
         inv = np.where(ok, 1.0 / np.where(ok, z, 1.0), 0.0)
         second = inv[:, :-2] - 2.0 * inv[:, 1:-1] + inv[:, 2:]

@@ -16,7 +16,11 @@ Inputs: the capture's :class:`~prose.stages.geometry.Geometry` (2D-3D index, dow
 Containment is measured on each instance's *raw* observations: after the vote every voxel
 carries one label, so voted instances never share a voxel.
 
-Artifact: ``fusion.npz`` (``label_maps`` (F, Hg, Wg) int32 fused node ids on the geometry's pixel grid, -1 none),
+Every pass over the label maps runs a window of frames at a time (:data:`WINDOW_FRAMES`), so
+the stage's temporaries do not grow with the capture's length.
+
+Artifact: ``fusion.npz`` (``label_maps`` (F, Hg, Wg) int16 (int32 from 32 767 nodes) fused node
+ids on the geometry's pixel grid, -1 none),
 ``fusion.json`` (counts per step, node provenance), plus the scene graph (``prose.stages.scene_graph``).
 """
 
@@ -34,7 +38,7 @@ from prose.config import FusionConfig
 from prose.io.artifacts import read_npz, write_json, write_npz
 from prose.stages.geometry import Geometry
 from prose.stages.scene_graph import OBB, Edge, Node, SceneGraph
-from prose.stages.segmentation import Segmentation
+from prose.stages.segmentation import Segmentation, label_dtype
 from prose.stages.voxels import voxel_keys
 
 SCHEMA_VERSION = 1
@@ -42,7 +46,8 @@ SCHEMA_VERSION = 1
 
 @dataclass
 class Fusion:
-    """graph: the scene graph; label_maps: (F, Hg, Wg) int32 fused node id per grid pixel (-1 none);
+    """graph: the scene graph; label_maps: (F, Hg, Wg) int16 (int32 from 32 767 nodes) fused node
+    id per grid pixel (-1 none);
     provenance: node id -> raw instance ids fused into it; stats: counts after each step."""
 
     graph: SceneGraph
@@ -101,11 +106,11 @@ class UnionFind:
 def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> Fusion:
     """Fuse one capture's raw instances into a scene graph."""
     maps = on_grid(segmentation.label_maps, geometry)
-    pix = geometry.pixel_to_down()
+    pix = geometry.pixel_down
     # Segmenter ids can be anything (ADT's are 64-bit); work on dense ids 0..n_raw-1.
-    raw_ids, raw = dense_ids(maps.reshape(-1))
+    raw_ids = distinct_ids(maps)
     n_raw = len(raw_ids)
-    point, label, weight = lift_observations(pix, raw, n_raw)
+    point, label, weight = pooled_observations(pix, maps, raw_ids)
     vox = np.unique(voxel_keys(geometry.down_points[point], conf.vote_voxel_m), return_inverse=True)[1]
     voted = voxel_majority(vox, label, weight)[vox]
     uf = UnionFind(n_raw)
@@ -120,9 +125,8 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
     final = voxel_majority(vox, root[label], weight)[vox]
     upt, first = np.unique(point, return_index=True)  # all observations of a point share its voxel
     node_of_label, lookup = assign_nodes(upt, final[first], n_raw, len(geometry.down_points), conf.min_node_points)
-    label_maps = np.where((raw >= 0) & (pix >= 0), lookup[np.maximum(pix, 0)], -1)
-    label_maps = label_maps.reshape(geometry.pixel_down.shape).astype(np.int32)
     n_nodes = int(node_of_label.max()) + 1 if node_of_label.size else 0
+    label_maps = node_maps(pix, maps, raw_ids, lookup, label_dtype(n_nodes))
     obs_node = lookup[point]
     graph = build_graph(
         conf,
@@ -156,19 +160,82 @@ def on_grid(label_maps: np.ndarray, geometry: Geometry) -> np.ndarray:
     raise ValueError(f"label maps {label_maps.shape} match neither the frames {full} nor the geometry's grid {grid}")
 
 
-def dense_ids(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The distinct ids >= 0 of ``flat`` (sorted), and ``flat`` renumbered to 0..n-1 (-1 stays).
+#: Frames of label maps per window: every pass over the maps (ids, observations, node maps,
+#: areas) works a window at a time, so its temporaries do not grow with the capture's length.
+WINDOW_FRAMES = 32
 
-    Small non-negative ids (every CPU backend's) are counted and renumbered with a table, one
-    pass each; others (ADT's 64-bit ids) by a sort and a binary search, with the same result."""
-    if flat.size and -1 <= int(flat.min()) and int(flat.max()) < 1 << 24:
-        present = np.bincount(flat + 1)[1:] > 0
-        raw_ids = np.flatnonzero(present).astype(flat.dtype)
-        table = np.full(present.size + 1, -1, np.int64)
-        table[raw_ids + 1] = np.arange(raw_ids.size)
-        return raw_ids, table[flat + 1]
-    raw_ids = np.unique(flat[flat >= 0])
-    return raw_ids, np.where(flat >= 0, np.searchsorted(raw_ids, flat), -1)
+
+def _windows(n_frames: int) -> range:
+    return range(0, n_frames, WINDOW_FRAMES)
+
+
+def _small_ids(flat: np.ndarray) -> bool:
+    """Ids a table can renumber: all in -1 .. 2^24 (every CPU backend's; ADT's 64-bit ids are not)."""
+    return not flat.size or (-1 <= int(flat.min()) and int(flat.max()) < 1 << 24)
+
+
+def distinct_ids(maps: np.ndarray) -> np.ndarray:
+    """The distinct ids >= 0 of the label maps (F, ...), sorted, a window of frames at a time."""
+    found = np.zeros(0, maps.dtype)
+    for start in _windows(len(maps)):
+        flat = np.asarray(maps[start : start + WINDOW_FRAMES]).reshape(-1)
+        if _small_ids(flat):
+            ids = np.flatnonzero(np.bincount(flat + 1)[1:] > 0).astype(maps.dtype)
+        else:
+            ids = np.unique(flat[flat >= 0])
+        found = np.union1d(found, ids)
+    return found.astype(maps.dtype, copy=False)
+
+
+def renumber(flat: np.ndarray, raw_ids: np.ndarray) -> np.ndarray:
+    """``flat`` with each id of ``raw_ids`` (sorted) replaced by its index 0..n-1 (int64; -1 stays).
+
+    Small ids by a table, others (ADT's 64-bit ids) by a binary search, with the same result."""
+    if _small_ids(flat) and _small_ids(raw_ids):
+        table = np.full((int(raw_ids[-1]) + 2) if raw_ids.size else 1, -1, np.int64)
+        table[raw_ids.astype(np.int64) + 1] = np.arange(raw_ids.size)
+        return table[flat.astype(np.int64) + 1]
+    return np.where(flat >= 0, np.searchsorted(raw_ids, flat), -1)
+
+
+def dense_ids(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct ids >= 0 of ``flat`` (sorted), and ``flat`` renumbered to 0..n-1 (-1 stays)."""
+    raw_ids = distinct_ids(flat[None])
+    return raw_ids, renumber(flat, raw_ids)
+
+
+def pooled_observations(pix: np.ndarray, maps: np.ndarray, raw_ids: np.ndarray):
+    """:func:`lift_observations` of all frames, pooled a window at a time: pix (F, Hg, Wg)
+    downsampled point per grid pixel, maps (F, Hg, Wg) raw ids; the same arrays as one call on
+    every frame, with temporaries of one window."""
+    n_raw = max(len(raw_ids), 1)
+    keys, weights = [], []
+    for start in _windows(len(pix)):
+        stop = start + WINDOW_FRAMES
+        raw = renumber(np.asarray(maps[start:stop]).reshape(-1), raw_ids)
+        point, label, weight = lift_observations(pix[start:stop].reshape(-1), raw, n_raw)
+        keys.append(point * n_raw + label)
+        weights.append(weight)
+    if not keys:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty
+    key, inv = np.unique(np.concatenate(keys), return_inverse=True)
+    weight = np.bincount(inv.reshape(-1), weights=np.concatenate(weights)).astype(np.int64)
+    return key // n_raw, key % n_raw, weight
+
+
+def node_maps(
+    pix: np.ndarray, maps: np.ndarray, raw_ids: np.ndarray, lookup: np.ndarray, dtype: np.dtype
+) -> np.ndarray:
+    """(F, Hg, Wg) fused node id per grid pixel (-1 none) of type ``dtype``: the node of the
+    pixel's point where the segmenter labelled the pixel, a window of frames at a time."""
+    out = np.empty(pix.shape, dtype)
+    for start in _windows(len(pix)):
+        stop = start + WINDOW_FRAMES
+        p = pix[start:stop]
+        raw = renumber(np.asarray(maps[start:stop]).reshape(-1), raw_ids).reshape(p.shape)
+        out[start:stop] = np.where((raw >= 0) & (p >= 0), lookup[np.maximum(p, 0)], -1)
+    return out
 
 
 def lift_observations(pixel_point: np.ndarray, pixel_label: np.ndarray, n_raw: int):
@@ -276,12 +343,18 @@ def assign_nodes(points: np.ndarray, labels: np.ndarray, n_labels: int, n_down: 
 
 
 def frame_areas(label_maps: np.ndarray, n_nodes: int) -> np.ndarray:
-    """(F, N) int64 mask area in pixels of every node in every frame."""
+    """(F, N) int64 mask area in pixels of every node in every frame (a window of frames at a time)."""
     n_frames = label_maps.shape[0]
-    flat = label_maps.reshape(n_frames, -1)
-    frame = np.broadcast_to(np.arange(n_frames)[:, None], flat.shape)
-    sel = flat >= 0
-    return np.bincount(frame[sel] * n_nodes + flat[sel], minlength=n_frames * n_nodes).reshape(n_frames, n_nodes)
+    out = np.zeros((n_frames, n_nodes), np.int64)
+    for start in _windows(n_frames):
+        window = label_maps[start : start + WINDOW_FRAMES]
+        flat = window.reshape(len(window), -1)
+        frame = np.broadcast_to(np.arange(len(flat))[:, None], flat.shape)
+        sel = flat >= 0
+        out[start : start + len(flat)] = np.bincount(
+            frame[sel] * n_nodes + flat[sel].astype(np.int64), minlength=len(flat) * n_nodes
+        ).reshape(len(flat), n_nodes)
+    return out
 
 
 def _node_names(obs_node, label, weight, segmentation: Segmentation, n_nodes: int, raw_ids: np.ndarray):

@@ -21,6 +21,7 @@ from prose.config import GeometryConfig
 from prose.gravity import floor_height, up_axis
 from prose.io.artifacts import read_npz, write_json, write_npz
 from prose.io.capture import Capture, CaptureError
+from prose.io.frames import Frames
 from prose.models import geometry_backends
 from prose.models.base import Prediction
 from prose.models.reconstruction import camera_height_scale, predict_capture
@@ -107,8 +108,9 @@ class Geometry:
         """(F * Hg * Wg,) int32 downsampled point of each grid pixel (frame-major), -1 where none."""
         return self.pixel_down.reshape(-1)
 
-    def to_grid(self, maps: np.ndarray) -> np.ndarray:
-        """Per-pixel maps (F, H, W, ...) sampled on the grid: (F, Hg, Wg, ...), a view."""
+    def to_grid(self, maps: Frames) -> np.ndarray:
+        """Per-pixel maps (F, H, W, ...) sampled on the grid: (F, Hg, Wg, ...), a view (of a
+        :class:`~prose.io.frames.FrameStack`: the grid pixels read frame by frame)."""
         return to_grid(maps, self.pixel_stride)
 
     def from_grid(self, maps: np.ndarray) -> np.ndarray:
@@ -189,19 +191,26 @@ def _run_rgbd(conf: GeometryConfig, capture: Capture) -> Geometry:
     thresholds of this and later stages mean metres; ``info["capture_scale"]`` keeps the factor
     (the result document maps back to the capture's own frame) and the capture stays non-metric."""
     depths, intrinsics, cam_to_world = _rgbd(capture)
-    prior = None
+    prior, factor = None, 1.0
     if not capture.metric and conf.model.camera_height_m is not None:
         factor, prior = depth_scale_prior(capture, conf)
-        depths = depths * np.float32(factor)
         cam_to_world = np.array(cam_to_world, np.float64)
         cam_to_world[:, :3, 3] *= factor
     geo = from_depth(
-        capture, depths, intrinsics, cam_to_world, conf, confidence=None, metric=capture.metric, backend="rgbd"
+        capture,
+        depths,
+        intrinsics,
+        cam_to_world,
+        conf,
+        confidence=None,
+        metric=capture.metric,
+        backend="rgbd",
+        depth_factor=factor,
     )
     if prior is not None:
         geo.info = {"scale_prior": prior, "capture_scale": float(prior["factor"])}
     if conf.noise_adaptive:
-        noise = depth_noise.measure(depths, conf.min_depth_m, conf.max_depth_m)
+        noise = depth_noise.measure(depths, conf.min_depth_m, conf.max_depth_m, scale=factor)
         noise["scale"] = depth_noise.noise_scale(noise["k"], conf.noise_reference_k, conf.noise_tolerance)
         geo.info["depth_noise"] = noise
     return geo
@@ -215,7 +224,8 @@ def depth_scale_prior(capture: Capture, conf: GeometryConfig) -> tuple[float, di
     (:func:`prose.gravity.up_axis`)."""
     if conf.model.camera_height_m is None:
         raise ValueError("depth_scale_prior needs geometry.model.camera_height_m (it is null)")
-    depths, intrinsics, cam_to_world = _rgbd(capture)
+    frames, intrinsics, cam_to_world = _rgbd(capture)
+    depths = np.asarray(frames)  # every frame (a non-metric capture's prior reads them all at once)
     valid = (depths > 0) & np.isfinite(depths)
     pred = Prediction(
         depths,
@@ -235,7 +245,7 @@ def depth_scale_prior(capture: Capture, conf: GeometryConfig) -> tuple[float, di
         ) from None
 
 
-def _rgbd(capture: Capture) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _rgbd(capture: Capture) -> tuple[Frames, np.ndarray, np.ndarray]:
     """Depths, intrinsics and camera-to-world of a capture with depth (:func:`check` refuses others)."""
     if capture.depths is None or capture.intrinsics is None or capture.cam_to_world is None:
         raise CaptureError(f"{capture.path}: geometry backend 'rgbd' needs depth, intrinsics and poses")
@@ -283,30 +293,38 @@ def _run_model(conf: GeometryConfig, capture: Capture, network) -> Geometry:
 
 def from_depth(
     capture: Capture,
-    depths: np.ndarray,
+    depths: Frames,
     intrinsics: np.ndarray,
     cam_to_world: np.ndarray,
     conf: GeometryConfig,
     confidence: np.ndarray | None,
     metric: bool,
     backend: str,
+    depth_factor: float = 1.0,
 ) -> Geometry:
     """Back-project per-frame depth on the pixel grid into one downsampled world cloud with its
     2D-3D index.
 
     depths: (F, H, W) metres (0 = none); intrinsics: (F, 3, 3); cam_to_world: (F, 4, 4) OpenCV;
-    confidence: optional (F, H, W), pixels below ``conf.min_confidence`` are dropped.
+    confidence: optional (F, H, W), pixels below ``conf.min_confidence`` are dropped;
+    ``depth_factor`` multiplies every depth (a non-metric capture's scale prior) as it is read.
     Frames go into a :class:`~prose.stages.voxels.VoxelAccumulator` a chunk at a time, so no
     full-resolution cloud is ever held: memory grows with the grid maps (8 bytes per grid pixel)
     and the voxels, and each chunk's temporaries stay small.
     """
     n_frames, height, width = depths.shape
-    pixel_down, pixel_depth, voxels = _grid_voxels(capture, depths, intrinsics, cam_to_world, conf, confidence)
+    pixel_down, pixel_depth, voxels = _grid_voxels(
+        capture, depths, intrinsics, cam_to_world, conf, confidence, depth_factor
+    )
     if voxels.n_voxels == 0:
         raise CaptureError(f"{capture.path}: no pixel has a usable depth (all depths 0 or beyond range)")
     table, down_points, down_colors, down_counts = voxels.finish()
-    used = pixel_down >= 0
-    pixel_down[used] = table[pixel_down[used]]
+    n_points = 0
+    for start in range(0, n_frames, _CHUNK_FRAMES):  # provisional -> final ids, a chunk at a time
+        window = pixel_down[start : start + _CHUNK_FRAMES]
+        used = window >= 0
+        window[used] = table[window[used]]
+        n_points += int(used.sum())
     up, up_source = up_axis(capture.gravity, down_points, cam_to_world, conf.gravity, str(capture.path))
     return Geometry(
         pixel_down=pixel_down,
@@ -322,7 +340,7 @@ def from_depth(
         n_frames=n_frames,
         down_voxel=conf.down_voxel_m,
         pixel_stride=conf.pixel_stride,
-        n_points=int(used.sum()),
+        n_points=n_points,
         up_source=up_source,
         metric=metric,
         backend=backend,
@@ -331,11 +349,12 @@ def from_depth(
 
 def _grid_voxels(
     capture: Capture,
-    depths: np.ndarray,
+    depths: Frames,
     intrinsics: np.ndarray,
     cam_to_world: np.ndarray,
     conf: GeometryConfig,
     confidence: np.ndarray | None,
+    depth_factor: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray, VoxelAccumulator]:
     """The grid pixels' provisional voxel ids (F, Hg, Wg) int32 (-1 none) and depths (F, Hg, Wg)
     float32 (0 none), and the voxel sums they went into, a chunk of frames at a time."""
@@ -350,11 +369,14 @@ def _grid_voxels(
         points, colors, kept = [], [], []
         for f in frames:
             depth = depths[f, o::s, o::s]
+            if depth_factor != 1.0:
+                depth = depth * np.float32(depth_factor)
             idx = _kept_pixels(depth, None if confidence is None else confidence[f, o::s, o::s], conf)
             d = depth.reshape(-1)[idx]
             pixel_depth[f].reshape(-1)[idx] = d
-            points.append(_frame_points(d, s * (idx % wg) + o, s * (idx // wg) + o, intrinsics[f], cam_to_world[f]))
-            colors.append(capture.images[f, o::s, o::s].reshape(-1, 3)[idx])
+            u, v = s * (idx % wg) + o, s * (idx // wg) + o
+            points.append(_frame_points(d, u, v, intrinsics[f], cam_to_world[f]))
+            colors.append(capture.images[f].reshape(-1, 3)[v * width + u])
             kept.append(idx)
         ids = voxels.add(np.concatenate(points), np.concatenate(colors))
         ends = np.cumsum([len(k) for k in kept])
@@ -372,8 +394,9 @@ def grid_size(image_size: tuple[int, int], stride: int) -> tuple[int, int]:
     return ((image_size[0] - o + stride - 1) // stride, (image_size[1] - o + stride - 1) // stride)
 
 
-def to_grid(maps: np.ndarray, stride: int) -> np.ndarray:
-    """Per-pixel maps (F, H, W, ...) sampled on the grid of stride ``stride``: (F, Hg, Wg, ...), a view."""
+def to_grid(maps: Frames, stride: int) -> np.ndarray:
+    """Per-pixel maps (F, H, W, ...) sampled on the grid of stride ``stride``: (F, Hg, Wg, ...), a view
+    (of a :class:`~prose.io.frames.FrameStack`: a new array, read frame by frame)."""
     o = stride // 2
     return maps[:, o::stride, o::stride]
 

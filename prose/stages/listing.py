@@ -31,6 +31,7 @@ import numpy as np
 from prose.config import ListingConfig, VLMConfig
 from prose.io.artifacts import write_json
 from prose.io.capture import Capture
+from prose.io.frames import Frames
 from prose.models.vlm import make_vlm
 from prose.models.vlm_types import VLM, Image, Query, VLMError
 
@@ -59,7 +60,7 @@ def sharpness(image: np.ndarray) -> float:
     return float(lap.var())
 
 
-def select_frames(images: np.ndarray, n: int, prefer_sharp: bool = True) -> list[int]:
+def select_frames(images: Frames, n: int, prefer_sharp: bool = True) -> list[int]:
     """Indices of ``n`` frames of ``images`` (F, H, W, 3), increasing.
 
     The capture is cut into ``n`` equal windows of consecutive frames; with ``prefer_sharp``

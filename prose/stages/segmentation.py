@@ -37,9 +37,10 @@ SCHEMA_VERSION = 1
 
 @dataclass
 class Segmentation:
-    """label_maps: int32 raw instance id per pixel, -1 = none (ids are this stage's own; fusion
-    assigns the canonical node ids): (F, H, W) from the 2D backends (``provided``, ``sam3``),
-    (F, Hg, Wg) on the geometry's pixel grid from ``geometric``. names / scores: per raw instance id."""
+    """label_maps: raw instance id per pixel, -1 = none (ids are this stage's own; fusion assigns
+    the canonical node ids): (F, H, W) int32 from ``sam3``; on the geometry's pixel grid
+    (F, Hg, Wg) from ``provided`` (int32; (F, H, W) when no geometry is given) and ``geometric``
+    (:func:`label_dtype`). names / scores: per raw instance id."""
 
     label_maps: np.ndarray
     names: dict[int, str]
@@ -92,9 +93,11 @@ def run(
     if conf.backend == "provided":
         if capture.masks is None:
             raise _no_masks(capture.path)
-        present = [int(i) for i in np.unique(capture.masks) if i >= 0]
+        # On the geometry's pixel grid, where fusion reads them (read a frame at a time).
+        maps = np.asarray(capture.masks if geometry is None else geometry.to_grid(capture.masks), np.int32)
+        present = [int(i) for i in np.unique(maps) if i >= 0]
         shipped = {i: capture.instance_names.get(i, "object") for i in present}
-        return Segmentation(capture.masks.astype(np.int32), shipped, {i: 1.0 for i in shipped}, "provided")
+        return Segmentation(maps, shipped, {i: 1.0 for i in shipped}, "provided")
     if conf.backend == "sam3":
         return sam3(conf.sam3, capture, names)
     if geometry is None:
@@ -129,7 +132,8 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
     remap[order] = np.arange(order.size, dtype=np.int32)
     labels[keep] = remap[comp]
     pix = geometry.pixel_down
-    maps = np.append(labels, np.int32(-1))[pix]  # on the geometry's pixel grid; pix -1 reads the -1 appended
+    dtype = label_dtype(order.size)
+    maps = np.append(labels.astype(dtype), dtype.type(-1))[pix]  # on the pixel grid; pix -1 reads the -1 appended
     colors = mean_colors(labels, geometry.down_colors, order.size)
     names = {i: f"{color_name(colors[i])} object" for i in range(order.size)}
     info = {
@@ -138,7 +142,13 @@ def geometric(conf: SegmentationConfig, geometry: Geometry) -> Segmentation:
         "instances": int(order.size),
         "noise_scale": noise,
     }
-    return Segmentation(maps.astype(np.int32, copy=False), names, {i: 1.0 for i in names}, "geometric", info)
+    return Segmentation(maps, names, {i: 1.0 for i in names}, "geometric", info)
+
+
+def label_dtype(n_ids: int) -> np.dtype:
+    """The type of label maps holding ids 0 .. n_ids - 1 and -1: int16 while they fit (half the
+    memory of a long capture's maps), else int32."""
+    return np.dtype(np.int16 if n_ids < np.iinfo(np.int16).max else np.int32)
 
 
 def structural_mask(
@@ -345,7 +355,7 @@ def sam3(conf: Sam3SegmentationConfig, capture: Capture, names: Sequence[str] | 
     maps, inst_names, scores, info = track_in_windows(
         lambda start, end: model.segment(capture.images[start:end], prompts),
         capture.images.shape[0],
-        capture.images.shape[1:3],
+        capture.image_size,
         conf.window_frames,
         conf.window_overlap,
         conf.link_iou,

@@ -49,7 +49,16 @@ def cell_means(values: np.ndarray, inverse: np.ndarray, counts: np.ndarray) -> n
 
 def voxel_index(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """inverse (N,) int32 voxel of each point, counts (Q,) int64 points per voxel: exactly
-    ``np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)[1:]``.
+    ``np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)[1:]``
+    (:func:`voxel_cells` also gives the voxels' keys)."""
+    inverse, counts, _ = voxel_cells(points, voxel)
+    return inverse, counts
+
+
+def voxel_cells(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """inverse (N,) int32, counts (Q,) int64 and keys (Q,) int64 of the occupied voxels, sorted:
+    exactly ``np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)``
+    with the keys last.
 
     Why not that: its index sort (argsort) of millions of keys runs out of cache. Here each
     point's cell within the cloud's bounding box and its index are packed into one int64, so a
@@ -58,13 +67,13 @@ def voxel_index(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarra
     """
     n = len(points)
     if n == 0:
-        return np.zeros(0, np.int32), np.zeros(0, np.int64)
+        return np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros(0, np.int64)
     lo, hi = _cell_bounds(points, voxel)
     shape = hi - lo + 1
     index_bits = max(int(n - 1).bit_length(), 1)
     if int(np.prod(shape, dtype=np.float64) - 1).bit_length() + index_bits > _PACK_BITS:
-        _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
-        return inverse.astype(np.int32).ravel(), counts
+        keys, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
+        return inverse.astype(np.int32).ravel(), counts, keys
     packed = np.empty(n, np.int64)
     for start in range(0, n, _BLOCK):
         cells = _cells(points[start : start + _BLOCK], voxel) - lo
@@ -78,7 +87,10 @@ def voxel_index(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarra
     np.not_equal(packed[1:], packed[:-1], out=first[1:])
     inverse = np.empty(n, np.int32)
     inverse[order] = np.cumsum(first, dtype=np.int32) - 1
-    return inverse, np.diff(np.append(np.flatnonzero(first), n))
+    starts = np.flatnonzero(first)
+    linear = packed[starts]  # the occupied cells, linear in the box, increasing: so are their keys
+    cells = np.stack(np.unravel_index(linear, tuple(int(x) for x in shape)), axis=1) + lo
+    return inverse, np.diff(np.append(starts, n)), _keys_of_cells(cells, voxel)
 
 
 def _cell_bounds(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -104,21 +116,29 @@ class VoxelAccumulator:
         self.voxel = voxel
         self._keys = np.zeros(0, np.int64)  # every key seen, sorted
         self._ids = np.zeros(0, np.int32)  # provisional id of each of those keys
-        self._sums = np.zeros((0, 6), np.float64)  # x, y, z, r, g, b sums per provisional id
+        # Per provisional id: x, y, z, r, g, b sums and counts, in buffers that grow by doubling
+        # (one copy per doubling, not one per chunk); the first n_voxels rows are used.
+        self._sums = np.zeros((0, 6), np.float64)
         self._counts = np.zeros(0, np.int64)
+        self._n = 0
 
     @property
     def n_voxels(self) -> int:
-        return len(self._counts)
+        return self._n
+
+    def _grow(self, n: int) -> None:
+        if n > len(self._counts):
+            size = max(n, 2 * len(self._counts), 1024)
+            sums, counts = np.zeros((size, 6), np.float64), np.zeros(size, np.int64)
+            sums[: self._n], counts[: self._n] = self._sums[: self._n], self._counts[: self._n]
+            self._sums, self._counts = sums, counts
+        self._n = n
 
     def add(self, points: np.ndarray, colors: np.ndarray) -> np.ndarray:
         """(n,) int32 provisional voxel id of each of ``points`` (n, 3) with ``colors`` (n, 3)."""
         if len(points) == 0:
             return np.zeros(0, np.int32)
-        inverse, _ = voxel_index(points, self.voxel)  # cells in key order, as np.unique would give them
-        first = np.empty(int(inverse.max()) + 1, np.int64)
-        first[inverse[::-1]] = np.arange(len(inverse) - 1, -1, -1)  # a point of each cell
-        chunk_keys = voxel_keys(points[first], self.voxel)
+        inverse, _, chunk_keys = voxel_cells(points, self.voxel)  # cells in key order, as np.unique gives them
         pos = np.searchsorted(self._keys, chunk_keys)
         seen = pos < len(self._keys)
         seen[seen] = self._keys[pos[seen]] == chunk_keys[seen]
@@ -129,8 +149,7 @@ class VoxelAccumulator:
         ids[new] = np.arange(start, start + int(new.sum()), dtype=np.int32)
         self._keys = np.insert(self._keys, pos[new], chunk_keys[new])  # positions of the old array: stays sorted
         self._ids = np.insert(self._ids, pos[new], ids[new])
-        self._counts = np.concatenate([self._counts, np.zeros(int(new.sum()), np.int64)])
-        self._sums = np.concatenate([self._sums, np.zeros((int(new.sum()), 6))])
+        self._grow(start + int(new.sum()))
         m = len(chunk_keys)
         self._counts[ids] += np.bincount(inverse, minlength=m)
         for c in range(3):
@@ -143,7 +162,7 @@ class VoxelAccumulator:
         colours (V, 3) uint8 and counts (V,) int32, voxels sorted by key."""
         table = np.empty(self.n_voxels, np.int32)
         table[self._ids] = np.arange(self.n_voxels, dtype=np.int32)
-        counts = self._counts[self._ids]
-        means = self._sums[self._ids] / np.maximum(counts, 1)[:, None]
+        counts = self._counts[: self._n][self._ids]
+        means = self._sums[: self._n][self._ids] / np.maximum(counts, 1)[:, None]
         colors = np.clip(np.round(means[:, 3:]), 0, 255).astype(np.uint8)
         return table, means[:, :3].astype(np.float32), colors, counts.astype(np.int32)

@@ -10,6 +10,9 @@ alike (the same rays, so the same 3D points).
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 
 from prose.config import CaptureConfig
@@ -20,39 +23,85 @@ from prose.io.capture.model import GL_TO_CV, Capture
 from prose.io.capture.pixels import _read_confidence, _read_depth, _read_pixels
 from prose.io.capture.resample import Grid, depth_on_grid, identity_grid, sample_bilinear_rgb, sample_nearest, scaled
 from prose.io.capture.survey import LEVEL_MODES
+from prose.io.frames import Frames, FrameWriter
 
 
-def _decode_images(plan: _ImagesPlan, source: _DirSource, name: str, path: str) -> Capture:
+class _FrameSink:
+    """Where decoded frames of one array go, in frame order: a preallocated array in memory, or
+    (``into`` a folder) its ``<key>.npy`` artifact written frame by frame (:class:`FrameWriter`)."""
+
+    def __init__(self, into: Path | None, key: str, shape: tuple[int, ...], dtype: Any):
+        self.writer = FrameWriter(into / f"{key}.npy", shape, dtype) if into is not None else None
+        self.array = np.empty(shape, dtype) if into is None else None
+        self.count = 0
+
+    def add(self, frame: np.ndarray) -> None:
+        if self.writer is not None:
+            self.writer.add(frame)
+        else:
+            assert self.array is not None
+            self.array[self.count] = frame
+        self.count += 1
+
+    def finish(self) -> Frames:
+        if self.writer is not None:
+            return self.writer.finish()
+        assert self.array is not None
+        return self.array
+
+    def abort(self) -> None:
+        if self.writer is not None:
+            self.writer.abort()
+
+
+def _decode_images(plan: _ImagesPlan, source: _DirSource, name: str, path: str, into: Path | None = None) -> Capture:
     """A folder's images, each turned upright by its EXIF orientation, as one (F, H, W, 3) stack."""
-    images: np.ndarray | None = None
-    for i, (rel, orientation) in enumerate(zip(plan.files, plan.orientations, strict=True)):
-        rgb = _orient(_read_pixels(source.path(rel), source.show(rel), "image", None, "RGB"), orientation)
-        if images is None:
-            images = np.empty((len(plan.files), *rgb.shape), np.uint8)
-        images[i] = rgb  # the survey checked that every displayed size is the first one's
-    assert images is not None  # a plan has at least 2 files
-    return Capture(name, path, "images", images, list(plan.files), metric=False)
+    sink: _FrameSink | None = None
+    try:
+        for rel, orientation in zip(plan.files, plan.orientations, strict=True):
+            rgb = _orient(_read_pixels(source.path(rel), source.show(rel), "image", None, "RGB"), orientation)
+            if sink is None:
+                sink = _FrameSink(into, "images", (len(plan.files), *rgb.shape), np.uint8)
+            sink.add(rgb)  # the survey checked that every displayed size is the first one's
+    except BaseException:
+        if sink is not None:
+            sink.abort()
+        raise
+    assert sink is not None  # a plan has at least 2 files
+    return Capture(name, path, "images", sink.finish(), list(plan.files), metric=False)
 
 
-def _decode_bundle(plan: _BundlePlan, source: _DirSource, conf: CaptureConfig, name: str, path: str) -> Capture:
-    """Decode the planned frames into preallocated arrays (see :class:`Capture` for layouts)."""
+def _decode_bundle(
+    plan: _BundlePlan, source: _DirSource, conf: CaptureConfig, name: str, path: str, into: Path | None = None
+) -> Capture:
+    """Decode the planned frames into preallocated arrays, or (``into``) frame by frame into the
+    decode artifact's ``.npy`` files there (see :class:`Capture` for layouts)."""
     frames = plan.frames
     (w, h) = frames[0].stored if frames[0].turns % 2 == 0 else frames[0].stored[::-1]
     n = len(frames)
-    images = np.empty((n, h, w, 3), np.uint8)
-    depths = np.empty((n, h, w), np.float32) if plan.has_depth else None
-    masks = np.empty((n, h, w), np.int32) if plan.has_masks else None
+    sinks = {"images": _FrameSink(into, "images", (n, h, w, 3), np.uint8)}
+    if plan.has_depth:
+        sinks["depths"] = _FrameSink(into, "depths", (n, h, w), np.float32)
+    if plan.has_masks:
+        sinks["masks"] = _FrameSink(into, "masks", (n, h, w), np.int32)
     ks, poses = np.empty((n, 3, 3)), np.empty((n, 4, 4))
-    for i, fr in enumerate(frames):
-        image, depth, mask = _decode_frame(fr, source, plan, conf)
-        images[i] = np.rot90(image, fr.turns)
-        if depths is not None and depth is not None:
-            depths[i] = np.rot90(depth, fr.turns)
-        if masks is not None and mask is not None:
-            masks[i] = np.rot90(mask, fr.turns)
-        ks[i], poses[i] = _turned_camera(fr.camera.k_matrix(), fr.c2w_gl @ GL_TO_CV, fr.turns, fr.stored)
-    if masks is not None:
-        masks[masks <= 0] = -1  # formats.md: 0 in the PNG is "no instance"; -1 inside prose/
+    try:
+        for i, fr in enumerate(frames):
+            image, depth, mask = _decode_frame(fr, source, plan, conf)
+            sinks["images"].add(np.rot90(image, fr.turns))
+            if "depths" in sinks and depth is not None:
+                sinks["depths"].add(np.rot90(depth, fr.turns))
+            if "masks" in sinks and mask is not None:
+                ids = np.rot90(mask, fr.turns).astype(np.int32)
+                ids[ids <= 0] = -1  # formats.md: 0 in the PNG is "no instance"; -1 inside prose/
+                sinks["masks"].add(ids)
+            ks[i], poses[i] = _turned_camera(fr.camera.k_matrix(), fr.c2w_gl @ GL_TO_CV, fr.turns, fr.stored)
+        arrays = {key: sink.finish() for key, sink in sinks.items()}
+    except BaseException:
+        for sink in sinks.values():
+            sink.abort()
+        raise
+    images, depths, masks = arrays["images"], arrays.get("depths"), arrays.get("masks")
     timestamps = [np.nan if f.timestamp is None else f.timestamp for f in frames]
     return Capture(
         name=name,

@@ -35,9 +35,16 @@ def probe_capture(path: str | Path, conf: CaptureConfig | None = None) -> Captur
 
 
 def load_capture(
-    path: str | Path, conf: CaptureConfig | None = None, name: str | None = None, tmp_dir: Path | None = None
+    path: str | Path,
+    conf: CaptureConfig | None = None,
+    name: str | None = None,
+    tmp_dir: Path | None = None,
+    into: Path | None = None,
 ) -> Capture:
-    """Load and validate an upload into memory; raises :class:`CaptureError`.
+    """Load and validate an upload into memory, or (``into``, a folder) frame by frame into the
+    decode artifact's ``.npy`` files there, the capture's frame arrays then read from them a window
+    at a time (:class:`~prose.io.frames.FrameStack`; a video's frames stay in memory); raises
+    :class:`CaptureError`.
 
     ``name`` defaults to the folder name or the file name without its suffix. A ``.zip`` is
     extracted into a temporary directory under ``tmp_dir`` (default: ``tempfile``'s; the service
@@ -52,8 +59,8 @@ def load_capture(
         assert isinstance(source, _DirSource)  # extracted, or a folder
         plan = _surveyed_plan(source, conf)
         if isinstance(plan, _ImagesPlan):
-            return _decode_images(plan, source, name, str(path))
-        return _decode_bundle(plan, source, conf, name, str(path))
+            return _decode_images(plan, source, name, str(path), into)
+        return _decode_bundle(plan, source, conf, name, str(path), into)
 
 
 def _surveyed_plan(source: _Source, conf: CaptureConfig) -> _BundlePlan | _ImagesPlan:

@@ -8,15 +8,18 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from prose.io.artifacts import read_npy, write_json, write_npy
+from prose.io.frames import Frames, FrameStack
 
 #: Version of the decode artifact (``Capture.save``).
 ARTIFACT_VERSION = 1
 _OPTIONAL_ARRAYS = ("depths", "intrinsics", "cam_to_world", "timestamps", "gravity", "masks")
+#: The per-frame arrays, read from the artifact a window at a time (:class:`FrameStack`).
+FRAME_ARRAYS = ("images", "depths", "masks")
 
 #: OpenGL camera axes (x right, y up, z back) -> OpenCV (x right, y down, z forward).
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -35,7 +38,10 @@ class CaptureError(ValueError):
 
 @dataclass
 class Capture:
-    """One capture, in memory, in the conventions of ``prose/`` (docs/formats.md).
+    """One capture, in the conventions of ``prose/`` (docs/formats.md). ``images``, ``depths`` and
+    ``masks`` are numpy arrays or, decoded into or loaded from the decode artifact,
+    :class:`~prose.io.frames.FrameStack` s that read frames from it when indexed (a stage reads
+    them a frame or a window at a time, so a long capture is never in memory whole).
 
     images:       (F, H, W, 3) uint8 RGB.
     depths:       (F, H, W) float32 metres, 0 where there is no measurement; None for RGB-only.
@@ -53,14 +59,14 @@ class Capture:
     name: str
     path: str
     kind: str
-    images: np.ndarray
+    images: Frames
     frame_names: list[str]
-    depths: np.ndarray | None = None
+    depths: Frames | None = None
     intrinsics: np.ndarray | None = None
     cam_to_world: np.ndarray | None = None
     timestamps: np.ndarray | None = None
     gravity: np.ndarray | None = None
-    masks: np.ndarray | None = None
+    masks: Frames | None = None
     instance_names: dict[int, str] = field(default_factory=dict)
     metric: bool = True
 
@@ -79,12 +85,17 @@ class Capture:
 
     def save(self, directory: str | Path) -> None:
         """The decode stage's artifact: ``capture.json`` (name, kind, metric, frame and instance
-        names, which arrays are present) and one ``<array>.npy`` per array the capture has."""
+        names, which arrays are present) and one ``<array>.npy`` per array the capture has (a
+        :class:`FrameStack` already in ``directory`` stays; one elsewhere is linked or copied)."""
         directory = Path(directory)
-        arrays = {"images": self.images}
+        arrays: dict[str, Frames] = {"images": self.images}
         arrays.update({k: getattr(self, k) for k in _OPTIONAL_ARRAYS if getattr(self, k) is not None})
         for key, array in arrays.items():
-            write_npy(directory / f"{key}.npy", array)
+            if isinstance(array, FrameStack):
+                directory.mkdir(parents=True, exist_ok=True)
+                array.copy_to(directory / f"{key}.npy")
+            else:
+                write_npy(directory / f"{key}.npy", array)
         write_json(
             directory / "capture.json",
             {
@@ -103,10 +114,14 @@ class Capture:
 
     @classmethod
     def load(cls, directory: str | Path) -> Capture:
-        """The :class:`Capture` written by :meth:`save`, its arrays memory-mapped (read-only)."""
+        """The :class:`Capture` written by :meth:`save`: its frame arrays :class:`FrameStack` s,
+        the others memory-mapped (read-only)."""
         directory = Path(directory)
         meta = json.loads((directory / "capture.json").read_text())
-        arrays = {key: read_npy(directory / f"{key}.npy") for key in meta["arrays"]}
+        arrays: dict[str, Frames] = {
+            key: (FrameStack if key in FRAME_ARRAYS else read_npy)(directory / f"{key}.npy") for key in meta["arrays"]
+        }
+        optional: dict[str, Any] = {k: arrays.get(k) for k in _OPTIONAL_ARRAYS}
         return cls(
             meta["name"],
             meta["path"],
@@ -115,7 +130,7 @@ class Capture:
             list(meta["frame_names"]),
             instance_names={int(k): v for k, v in meta["instance_names"].items()},
             metric=meta["metric"],
-            **{k: arrays.get(k) for k in _OPTIONAL_ARRAYS},
+            **optional,
         )
 
 

@@ -31,6 +31,7 @@ from PIL import Image as PILImage
 from PIL import ImageDraw, ImageFont
 from scipy import ndimage
 
+from prose.io.frames import Frames
 from prose.stages.fusion import frame_areas
 from prose.stages.geometry import from_grid, grid_size
 from prose.stages.parsed import ParsedCapture
@@ -59,7 +60,7 @@ class CaptureView:
     ``stride`` ((F, H, W) at stride 1; :class:`prose.stages.geometry.Geometry`). A frame's
     image-size map (each pixel its cell's id) is made when a crop first needs it."""
 
-    images: np.ndarray
+    images: Frames
     label_maps: np.ndarray
     graph: SceneGraph
     stride: int = 1
