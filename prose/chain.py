@@ -407,6 +407,12 @@ class LocalRun:
         path.mkdir()
         return path
 
+    def close(self) -> None:
+        """Remove the temporary folder (arrays still open read on; their files go with them)."""
+        if self._scratch is not None:
+            self._scratch.cleanup()
+            self._scratch = None
+
     def _release(self, stage: str, role: str | None) -> None:
         """Drop the outputs whose last reader was this step (``keep``)."""
         if self._last_use is None:
@@ -490,11 +496,14 @@ def register_pair(
     out = Path(artifacts) if artifacts is not None else None
     local = LocalRun(conf, keys, uploads, ArtifactCache(out) if out is not None else None, hooks, keep=RESULT_STAGES)
     *parsing, (finalize, _) = steps(conf, "registration")
-    for stage, role in parsing:
-        local.run(stage, role)
-    local.timings["total"] = round(time.perf_counter() - start, 4)
-    local.cpu_timings["total"] = round(time.process_time() - cpu_start, 4)
-    result: Result = local.run(finalize, None)
+    try:
+        for stage, role in parsing:
+            local.run(stage, role)
+        local.timings["total"] = round(time.perf_counter() - start, 4)
+        local.cpu_timings["total"] = round(time.process_time() - cpu_start, 4)
+        result: Result = local.run(finalize, None)
+    finally:
+        local.close()
     if out is not None:
         result.save(out)
     ref, src = (
