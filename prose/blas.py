@@ -1,4 +1,4 @@
-"""BLAS threads for the CPU stages: one.
+"""Threads of the CPU stages: BLAS on one, and how many a stage's own thread pool may use.
 
 Every BLAS product of the CPU stages is tall and thin: (n, 3) points times a 3 x 3 rotation,
 plane hypotheses times points, 3 x 3 covariances. OpenBLAS splits such a product over its
@@ -10,6 +10,7 @@ same bits (the kernel per output element is the same). So the stages run with on
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import TypeVar
@@ -35,3 +36,14 @@ def single_threaded(fn: Callable[..., T]) -> Callable[..., T]:
             return fn(*args, **kwargs)
 
     return wrapper
+
+
+def cpu_threads() -> int:
+    """Threads a stage's own pool (decoding frames) may use: ``OMP_NUM_THREADS`` where set (a
+    worker sets it from ``PROSE_CPU_THREADS``, default 1, so workers sharing a machine do not
+    oversubscribe it), else the cores this process may run on, at most 4."""
+    value = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if value.isdigit() and int(value) >= 1:
+        return int(value)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, 4))

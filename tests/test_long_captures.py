@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from prose import chain
+from prose.blas import cpu_threads
 from prose.config import FusionConfig, PipelineConfig
 from prose.io.capture import Capture, load_capture
+from prose.io.capture.decode import in_order
 from prose.io.frames import FrameStack, FrameWriter
-from prose.stages import fusion, segmentation
+from prose.stages import fusion, segmentation, voxels
 from prose.stages.voxels import voxel_cells, voxel_keys
 from tests.capture_bundles import write_bundle
 from tests.helpers import box_surface, geometry_from_points
@@ -169,13 +171,39 @@ def test_label_maps_widen_only_when_ids_do_not_fit():
     assert segmentation.label_dtype(32767) == np.int32
 
 
-def test_voxel_cells_are_numpys_unique_with_keys():
-    points = np.random.default_rng(1).normal(size=(5000, 3)).astype(np.float32)
-    inverse, counts, keys = voxel_cells(points, 0.1)
-    ukeys, uinv, ucounts = np.unique(voxel_keys(points, 0.1), return_inverse=True, return_counts=True)
+@pytest.mark.parametrize("dense", [1 << 23, 0], ids=["dense-table", "sort"])
+@pytest.mark.parametrize(
+    ("offset", "voxel", "dtype"), [(0.0, 0.1, np.float32), (100.0, 0.013, np.float32), (-77.7, 0.0131, np.float64)]
+)
+def test_voxel_cells_are_numpys_unique_with_keys(monkeypatch, dense, offset, voxel, dtype):
+    monkeypatch.setattr(voxels, "_DENSE_CELLS", dense)
+    points = (np.random.default_rng(1).uniform(-1, 1, size=(20000, 3)) + offset).astype(dtype)
+    inverse, counts, keys = voxel_cells(points, voxel)
+    ukeys, uinv, ucounts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
     np.testing.assert_array_equal(keys, ukeys)
     np.testing.assert_array_equal(inverse, uinv.ravel())
     np.testing.assert_array_equal(counts, ucounts)
+
+
+def test_frames_decode_in_order_on_threads_and_the_first_error_wins():
+    assert list(in_order(lambda x: x * x, range(50), 3)) == [x * x for x in range(50)]
+
+    def fail_from_7(x):
+        if x >= 7:
+            raise ValueError(f"frame {x}")
+        return x
+
+    with pytest.raises(ValueError, match="frame 7"):
+        list(in_order(fail_from_7, range(20), 4))
+
+
+def test_decode_threads_follow_the_workers_setting(monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert cpu_threads() == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert cpu_threads() == 3
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert 1 <= cpu_threads() <= 4
 
 
 def test_runner_drops_outputs_once_their_last_reader_ran():

@@ -364,6 +364,8 @@ def _grid_voxels(
     pixel_down = np.full((n_frames, hg, wg), -1, np.int32)
     pixel_depth = np.zeros((n_frames, hg, wg), np.float32)
     voxels = VoxelAccumulator(conf.down_voxel_m)
+    cell = np.arange(hg * wg)
+    grid_u, grid_v = s * (cell % wg) + o, s * (cell // wg) + o  # pixel column and row of each grid cell
     for start in range(0, n_frames, _CHUNK_FRAMES):
         frames = range(start, min(start + _CHUNK_FRAMES, n_frames))
         points, colors, kept = [], [], []
@@ -374,9 +376,9 @@ def _grid_voxels(
             idx = _kept_pixels(depth, None if confidence is None else confidence[f, o::s, o::s], conf)
             d = depth.reshape(-1)[idx]
             pixel_depth[f].reshape(-1)[idx] = d
-            u, v = s * (idx % wg) + o, s * (idx // wg) + o
+            u, v = grid_u[idx], grid_v[idx]
             points.append(_frame_points(d, u, v, intrinsics[f], cam_to_world[f]))
-            colors.append(capture.images[f].reshape(-1, 3)[v * width + u])
+            colors.append(np.take(capture.images[f].reshape(-1, 3), v * width + u, axis=0))  # take: 4x indexing
             kept.append(idx)
         ids = voxels.add(np.concatenate(points), np.concatenate(colors))
         ends = np.cumsum([len(k) for k in kept])

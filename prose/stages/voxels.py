@@ -13,6 +13,9 @@ import numpy as np
 _OFFSET = 1 << 20  # keys hold x, y, z as 21-bit fields: +-2^20 voxels around the origin
 _PACK_BITS = 62  # a point's cell in the bounding box and its index share one int64 sort key
 _BLOCK = 1 << 18  # points per block of key computation (its temporaries stay in cache)
+#: Bounding boxes up to this many cells are indexed with a dense table (5 bytes a cell, 40 MB)
+#: instead of a sort; 8 frames of a room walk at 2 cm are about 2 M cells.
+_DENSE_CELLS = 1 << 23
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -63,13 +66,17 @@ def voxel_cells(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarra
     Why not that: its index sort (argsort) of millions of keys runs out of cache. Here each
     point's cell within the cloud's bounding box and its index are packed into one int64, so a
     value sort (several times faster) gives the same order; keys are built in blocks so no
-    (N, 3) integer copy is made. A box too large to pack falls back to ``np.unique``.
+    (N, 3) integer copy is made. A box of at most :data:`_DENSE_CELLS` cells (a chunk of frames
+    at the geometry's voxel) needs no sort at all (:func:`_dense_cells`); a box too large to
+    pack falls back to ``np.unique``.
     """
     n = len(points)
     if n == 0:
         return np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros(0, np.int64)
     lo, hi = _cell_bounds(points, voxel)
     shape = hi - lo + 1
+    if float(np.prod(shape, dtype=np.float64)) <= _DENSE_CELLS:
+        return _dense_cells(points, voxel, lo, shape)
     index_bits = max(int(n - 1).bit_length(), 1)
     if int(np.prod(shape, dtype=np.float64) - 1).bit_length() + index_bits > _PACK_BITS:
         keys, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
@@ -91,6 +98,30 @@ def voxel_cells(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarra
     linear = packed[starts]  # the occupied cells, linear in the box, increasing: so are their keys
     cells = np.stack(np.unravel_index(linear, tuple(int(x) for x in shape)), axis=1) + lo
     return inverse, np.diff(np.append(starts, n)), _keys_of_cells(cells, voxel)
+
+
+def _dense_cells(
+    points: np.ndarray, voxel: float, lo: np.ndarray, shape: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`voxel_cells` by marking the occupied cells of the bounding box (``shape`` cells
+    from ``lo``) in a dense table: the marked cells in table order are the voxels sorted by key
+    (the table is linear in x, then y, then z), and a cell's rank among them is its voxel."""
+    n_cells = int(np.prod(shape))  # <= _DENSE_CELLS: linear ids and cells fit int32
+    linear = np.empty(len(points), np.int32)
+    base = lo.astype(points.dtype)
+    ny, nz = np.int32(shape[1]), np.int32(shape[2])
+    for start in range(0, len(points), _BLOCK):
+        # floor(x / voxel) as _cells computes it, offset in floating point: whole numbers, exact.
+        cells = (np.floor(points[start : start + _BLOCK] / voxel) - base).astype(np.int32)
+        linear[start : start + len(cells)] = (cells[:, 0] * ny + cells[:, 1]) * nz + cells[:, 2]
+    marked = np.zeros(n_cells, bool)
+    marked[linear] = True
+    occupied = np.flatnonzero(marked)
+    rank = np.empty(n_cells, np.int32)  # read only where marked
+    rank[occupied] = np.arange(len(occupied), dtype=np.int32)
+    inverse = rank[linear]
+    cells = np.stack(np.unravel_index(occupied, tuple(int(x) for x in shape)), axis=1) + lo
+    return inverse, np.bincount(inverse, minlength=len(occupied)), _keys_of_cells(cells, voxel)
 
 
 def _cell_bounds(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:

@@ -10,11 +10,15 @@ alike (the same rays, so the same 3D points).
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
+from prose.blas import cpu_threads
 from prose.config import CaptureConfig
 from prose.io.capture.archive import _DirSource
 from prose.io.capture.bundle import _BundlePlan, _FrameSpec, _ImagesPlan
@@ -24,6 +28,26 @@ from prose.io.capture.pixels import _read_confidence, _read_depth, _read_pixels
 from prose.io.capture.resample import Grid, depth_on_grid, identity_grid, sample_bilinear_rgb, sample_nearest, scaled
 from prose.io.capture.survey import LEVEL_MODES
 from prose.io.frames import Frames, FrameWriter
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def in_order(fn: Callable[[T], R], items: Sequence[T], threads: int) -> Iterator[R]:
+    """``map(fn, items)`` on ``threads`` threads, in order, at most 2 x ``threads`` results ahead
+    of the caller (frames decode while earlier ones are written; image and PNG decoding release
+    the GIL). One thread: plain ``map``."""
+    if threads <= 1:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(threads, thread_name_prefix="prose-decode") as pool:
+        pending: deque[Future[R]] = deque()
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) >= 2 * threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
 
 
 class _FrameSink:
@@ -85,16 +109,22 @@ def _decode_bundle(
     if plan.has_masks:
         sinks["masks"] = _FrameSink(into, "masks", (n, h, w), np.int32)
     ks, poses = np.empty((n, 3, 3)), np.empty((n, 4, 4))
+
+    def upright(fr: _FrameSpec) -> dict[str, np.ndarray]:
+        image, depth, mask = _decode_frame(fr, source, plan, conf)
+        out = {"images": np.rot90(image, fr.turns)}
+        if depth is not None:
+            out["depths"] = np.rot90(depth, fr.turns)
+        if mask is not None:
+            ids = np.rot90(mask, fr.turns).astype(np.int32)
+            ids[ids <= 0] = -1  # formats.md: 0 in the PNG is "no instance"; -1 inside prose/
+            out["masks"] = ids
+        return out
+
     try:
-        for i, fr in enumerate(frames):
-            image, depth, mask = _decode_frame(fr, source, plan, conf)
-            sinks["images"].add(np.rot90(image, fr.turns))
-            if "depths" in sinks and depth is not None:
-                sinks["depths"].add(np.rot90(depth, fr.turns))
-            if "masks" in sinks and mask is not None:
-                ids = np.rot90(mask, fr.turns).astype(np.int32)
-                ids[ids <= 0] = -1  # formats.md: 0 in the PNG is "no instance"; -1 inside prose/
-                sinks["masks"].add(ids)
+        for i, (fr, decoded) in enumerate(zip(frames, in_order(upright, frames, cpu_threads()))):
+            for key, sink in sinks.items():
+                sink.add(decoded[key])
             ks[i], poses[i] = _turned_camera(fr.camera.k_matrix(), fr.c2w_gl @ GL_TO_CV, fr.turns, fr.stored)
         arrays = {key: sink.finish() for key, sink in sinks.items()}
     except BaseException:
