@@ -126,7 +126,7 @@ def run(conf: FusionConfig, geometry: Geometry, segmentation: Segmentation) -> F
     upt, first = np.unique(point, return_index=True)  # all observations of a point share its voxel
     node_of_label, lookup = assign_nodes(upt, final[first], n_raw, len(geometry.down_points), conf.min_node_points)
     n_nodes = int(node_of_label.max()) + 1 if node_of_label.size else 0
-    label_maps = node_maps(pix, maps, raw_ids, lookup, label_dtype(n_nodes))
+    label_maps = node_maps(pix, maps, lookup, label_dtype(n_nodes))
     obs_node = lookup[point]
     graph = build_graph(
         conf,
@@ -224,17 +224,15 @@ def pooled_observations(pix: np.ndarray, maps: np.ndarray, raw_ids: np.ndarray):
     return key // n_raw, key % n_raw, weight
 
 
-def node_maps(
-    pix: np.ndarray, maps: np.ndarray, raw_ids: np.ndarray, lookup: np.ndarray, dtype: np.dtype
-) -> np.ndarray:
+def node_maps(pix: np.ndarray, maps: np.ndarray, lookup: np.ndarray, dtype: np.dtype) -> np.ndarray:
     """(F, Hg, Wg) fused node id per grid pixel (-1 none) of type ``dtype``: the node of the
     pixel's point where the segmenter labelled the pixel, a window of frames at a time."""
     out = np.empty(pix.shape, dtype)
+    table = lookup.astype(dtype)
     for start in _windows(len(pix)):
         stop = start + WINDOW_FRAMES
         p = pix[start:stop]
-        raw = renumber(np.asarray(maps[start:stop]).reshape(-1), raw_ids).reshape(p.shape)
-        out[start:stop] = np.where((raw >= 0) & (p >= 0), lookup[np.maximum(p, 0)], -1)
+        out[start:stop] = np.where((np.asarray(maps[start:stop]) >= 0) & (p >= 0), table[np.maximum(p, 0)], -1)
     return out
 
 
