@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from scipy import sparse
 from scipy.spatial import cKDTree
 
 from prose.normals import estimate_normals, hybrid_neighbours
@@ -101,10 +102,15 @@ def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int, ke
         nb, _, near = hybrid_neighbours(tree, points[rows], radius, max_nn)
         near[:, 0] = False
         spfh[rows] = _spfh(points, normals, rows, nb, near)
-    weight = np.where(found & (d2 > 0), 1.0 / np.where(d2 > 0, d2, 1.0), 0.0)
-    acc = np.zeros((len(keys), 3 * _BINS))
-    for k in range(1, max_nn):
-        acc += weight[:, k, None] * spfh[idx[:, k]]
+    # The weighted sum over neighbours as one sparse product (row i: its neighbours in search
+    # order, weight 1 / squared distance); a coincident or missing neighbour adds nothing.
+    counted = found & (d2 > 0)
+    rows, cols = np.nonzero(counted)
+    weights = sparse.csr_matrix(
+        (1.0 / d2[rows, cols], idx[rows, cols], np.searchsorted(rows, np.arange(len(keys) + 1))),
+        shape=(len(keys), len(points)),
+    )
+    acc = weights @ spfh
     groups = acc.reshape(len(keys), 3, _BINS)
     total = groups.sum(axis=2, keepdims=True)
     groups *= np.where(total != 0, 100.0 / np.where(total != 0, total, 1.0), 0.0)
