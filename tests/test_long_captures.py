@@ -232,3 +232,10 @@ def test_register_pair_decodes_to_disk_and_keeps_what_the_result_needs(pair, mon
     assert ("segmentation", "reference") not in kept[("fusion", "reference")]
     assert ("fusion", "reference") in kept[("finalize", None)]
     assert np.asarray(result.source.capture.images[0]).shape[-1] == 3  # readable after the run's folder went
+
+
+def test_frame_stack_reads_without_preadv(tmp_path, monkeypatch):
+    """macOS has pread but not preadv: the copy path reads the same frames."""
+    stack = _stack(tmp_path, ARRAY)
+    monkeypatch.delattr(os, "preadv", raising=False)
+    np.testing.assert_array_equal(stack[1:6:2], ARRAY[1:6:2])

@@ -117,7 +117,7 @@ class FrameStack:
         view = out.reshape(-1).view(np.uint8).data
         done, where = 0, self._offset + start * self._frame_bytes
         while done < len(view):
-            got = os.preadv(self._fd, [view[done:]], where + done)
+            got = _pread_into(self._fd, view[done:], where + done)
             if got <= 0:
                 raise OSError(f"{self.path.name}: file ended inside frame data")
             done += got
@@ -152,6 +152,16 @@ class FrameStack:
 
     def __del__(self) -> None:
         self.close()
+
+
+def _pread_into(fd: int, view: memoryview, offset: int) -> int:
+    """Read into ``view`` from ``offset`` without moving the file position: ``preadv`` straight
+    into the array (Linux, BSD), else ``pread`` and a copy (macOS)."""
+    if hasattr(os, "preadv"):
+        return os.preadv(fd, [view], offset)
+    data = os.pread(fd, len(view), offset)
+    view[: len(data)] = data
+    return len(data)
 
 
 class FrameWriter:
