@@ -53,25 +53,33 @@ def place_votes(
     """
     world = transform_points(to_world, np.asarray(points, np.float64))
     height, width = geometry.image_size
-    in_place = np.zeros(len(world), np.int32)
-    free = np.zeros(len(world), np.int32)
-    for f in range(geometry.n_frames):
-        rot, origin = geometry.cam_to_world[f, :3, :3], geometry.cam_to_world[f, :3, 3]
-        cam = (world - origin) @ rot  # R^T (X - t), each row
-        z = cam[:, 2]
-        front = np.flatnonzero(z > NEAR_M)
-        K = geometry.intrinsics[f]
-        col = np.floor(K[0, 0] * cam[front, 0] / z[front] + K[0, 2])
-        row = np.floor(K[1, 1] * cam[front, 1] / z[front] + K[1, 2])
+    n = len(world)
+    in_place = np.zeros(n, np.int64)
+    free = np.zeros(n, np.int64)
+    window = max(1, _WINDOW_VALUES // max(n, 1))  # frames at a time: a few MB of temporaries
+    for start in range(0, geometry.n_frames, window):
+        frames = np.arange(start, min(start + window, geometry.n_frames))
+        rot, origin = geometry.cam_to_world[frames, :3, :3], geometry.cam_to_world[frames, :3, 3]
+        cam = np.matmul(world[None] - origin[:, None, :], rot)  # per frame R^T (X - t), each row
+        z = cam[:, :, 2]
+        f, p = np.nonzero(z > NEAR_M)  # (frame in the window, point) pairs in front of the camera
+        K = geometry.intrinsics[frames[f]]
+        zf = z[f, p]
+        col = np.floor(K[:, 0, 0] * cam[f, p, 0] / zf + K[:, 0, 2])
+        row = np.floor(K[:, 1, 1] * cam[f, p, 1] / zf + K[:, 1, 2])
         inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        idx = front[inside]
+        f, p, zf = f[inside], p[inside], zf[inside]
         cell_row, cell_col = geometry.cell_of_pixel(row[inside].astype(np.int64), col[inside].astype(np.int64))
-        depth = geometry.pixel_depth[f, cell_row, cell_col].astype(np.float64)
-        idx, depth = idx[depth > 0], depth[depth > 0]
-        tol = conf.depth_tol_m + conf.depth_tol_rel * z[idx]
-        in_place[idx[np.abs(depth - z[idx]) <= tol]] += 1
-        free[idx[depth > z[idx] + tol]] += 1
-    return in_place, free
+        depth = geometry.pixel_depth[frames[f], cell_row, cell_col].astype(np.float64)
+        seen = depth > 0
+        p, zf, depth = p[seen], zf[seen], depth[seen]
+        tol = conf.depth_tol_m + conf.depth_tol_rel * zf
+        in_place += np.bincount(p[np.abs(depth - zf) <= tol], minlength=n)
+        free += np.bincount(p[depth > zf + tol], minlength=n)
+    return in_place.astype(np.int32), free.astype(np.int32)
+
+
+_WINDOW_VALUES = 1 << 18  # points x frames projected at once by place_votes
 
 
 def place(points: np.ndarray, geometry: Geometry, to_world: np.ndarray, conf: ChangesConfig) -> Place:
