@@ -125,3 +125,25 @@ def test_malformed_input_raises_value_error(room):
         run(Pair(room.reference, room.source, room.reference_cloud[:, :2], room.source_cloud, room.T_gt), [])
     with pytest.raises(ValueError, match="not in the source scene graph"):
         run(room, [(6, 6)])
+
+
+@pytest.mark.slow
+def test_the_fallback_alone_registers_a_rendered_room_with_more_points_than_its_cap(tmp_path):
+    """The default suite's seed 1007 (3 s of rendering): at 5 cm its clouds have 46 000 and 37 000
+    points, over ``fallback_max_points`` (20 000). The fallback grows its voxel until both fit and
+    describes every point; a random subset of 20 000 keypoints (the former rule) kept each
+    point's counterpart in the other cloud half the time, and the whole-cloud answer was 26° off."""
+    from prose.chain import parse_capture
+    from prose.config import PipelineConfig
+    from prose.eval.synth import SynthConfig, render_pair
+    from prose.io.capture import load_capture
+    from prose.stages.registration.descriptors import descriptor_voxel
+
+    gt = render_pair(tmp_path, 1007, SynthConfig())
+    conf = PipelineConfig()
+    parsed = [parse_capture(conf, load_capture(tmp_path / r), r) for r in ("reference", "source")]
+    clouds = [p.geometry.down_points for p in parsed]
+    assert descriptor_voxel(clouds, CONF.fallback_voxel_m, CONF.fallback_max_points) > CONF.fallback_voxel_m
+    result = register(parsed[0].graph, parsed[1].graph, *clouds, [], conf.registration)
+    assert result.method == "fallback" and result.valid, result.reason
+    assert_accurate(result.transform, np.asarray(gt["T_ref_src"]))

@@ -82,7 +82,9 @@ class RegistrationConfig(ConfigModel):
     min_instance_points: int = Field(
         30, ge=3, description="Pairs whose instances have fewer points make no hypothesis."
     )
-    fallback_voxel_m: float = Field(0.05, gt=0, description="Voxel of the full-cloud FPFH fallback.")
+    fallback_voxel_m: float = Field(
+        0.05, gt=0, description="Voxel of the full-cloud FPFH fallback (grown for large clouds: fallback_max_points)."
+    )
     fallback_below_score: float = Field(
         0.3,
         ge=0,
@@ -155,10 +157,11 @@ class RegistrationConfig(ConfigModel):
     fallback_max_points: int = Field(
         20_000,
         ge=3,
-        description="Full-cloud fallback: FPFH is matched at no more than this many points per cloud (a seeded random "
-        "subset). Project choice (method.md §6 sets no cap): bounds the 33-D nearest-neighbour search on "
-        "large clouds.",
+        description="Full-cloud fallback: its voxel (fallback_voxel_m) grows by steps of 1.25x until each cloud has "
+        "at most this many points, as the pairs' descriptor voxel does (a random subset of keypoints would break "
+        "mutual matching). Project choice (method.md §6 sets no cap): bounds FPFH and the 33-D nearest-neighbour "
+        "search on large clouds.",
     )
     fallback_threshold_factor: float = Field(
-        1.5, gt=0, description="RANSAC inlier distance of the full-cloud fallback, in units of fallback_voxel_m."
+        1.5, gt=0, description="RANSAC inlier distance of the full-cloud fallback, in units of its (grown) voxel."
     )

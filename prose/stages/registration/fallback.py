@@ -1,9 +1,18 @@
 """The full-cloud fallback of registration (method.md §6): when no pair hypothesis is usable,
 register the two whole clouds directly and report it.
 
-FPFH of both clouds at ``fallback_voxel_m`` (at most ``fallback_max_points`` keypoints each),
-mutual nearest neighbours, the same RANSAC with a ``fallback_threshold_factor *
-fallback_voxel_m`` threshold; the result is held to the same ``min_score`` as the pairs.
+FPFH of both clouds at ``fallback_voxel_m``, enlarged by steps of 1.25x until each cloud has at
+most ``fallback_max_points`` points (the pairs' rule, :func:`descriptors.descriptor_voxel`), mutual
+nearest neighbours, the same RANSAC with a ``fallback_threshold_factor`` x voxel threshold; the
+result is held to the same ``min_score`` as the pairs.
+
+Why the voxel and not a random subset of keypoints: a subset keeps each point's counterpart in
+the other cloud with the subset's probability only, so mutual matching mostly pairs points that
+are not counterparts. Measured on the default suite's seeds 1000, 1003, 1006 and 1007: 20 000
+random keypoints of the 5 cm clouds (14 000 to 46 000 points) gave 3 RANSAC inliers on 1007
+(a wrong transform), the enlarged voxel (6 to 10 cm) 72 to 122 inliers and transforms within
+1° and 9 cm of the truth before ICP, at half the FPFH time (every point of a subset's
+neighbourhoods needed its histogram anyway).
 """
 
 from __future__ import annotations
@@ -25,9 +34,11 @@ def full_cloud_hypothesis(
 ) -> Hypothesis | None:
     """The fallback's hypothesis, scored: FPFH of the whole clouds (Q, 3) + mutual NN + RANSAC
     (threshold scaled to the voxel); None when it finds fewer than 3 correspondences or inliers."""
-    voxel = conf.fallback_voxel_m
-    ref_down, ref_feat = descriptors.fpfh_features(reference_cloud, voxel, conf.fallback_max_points, conf.seed)
-    src_down, src_feat = descriptors.fpfh_features(source_cloud, voxel, conf.fallback_max_points, conf.seed)
+    voxel = descriptors.descriptor_voxel(
+        (reference_cloud, source_cloud), conf.fallback_voxel_m, conf.fallback_max_points
+    )
+    ref_down, ref_feat = descriptors.fpfh_features(reference_cloud, voxel)
+    src_down, src_feat = descriptors.fpfh_features(source_cloud, voxel)
     corr = mutual_nearest(src_feat, ref_feat)
     if len(corr) < 3:
         return None
