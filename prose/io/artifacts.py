@@ -90,8 +90,8 @@ def write_npy(path: str | Path, array: np.ndarray) -> Path:
 
 
 def read_npy(path: str | Path) -> np.ndarray:
-    """A read-only memory map of a ``.npy`` artifact: frames are read from disk when used, so a
-    stage that needs a few frames of a long capture does not load them all."""
+    """A read-only memory map of a ``.npy`` artifact, read from disk where used (per-frame arrays
+    are read with :class:`prose.io.frames.FrameStack` instead, whose reads are freed after use)."""
     return np.load(Path(path), mmap_mode="r", allow_pickle=False)
 
 
