@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from prose.config import RegistrationConfig
-from prose.stages.registration.refusal import ambiguity, select_winner
+from prose.stages.registration.refusal import ambiguity, appearance_decides, select_winner
 from prose.stages.registration.register import register
 from prose.stages.registration.result import Hypothesis
 from prose.stages.scene_graph import SceneGraph
@@ -125,3 +125,42 @@ def test_malformed_input_raises_value_error(room):
         run(Pair(room.reference, room.source, room.reference_cloud[:, :2], room.source_cloud, room.T_gt), [])
     with pytest.raises(ValueError, match="not in the source scene graph"):
         run(room, [(6, 6)])
+
+
+def test_appearance_decides_the_disagreement_of_the_room_and_its_furniture():
+    """noise-x4/1002 and overlap-30/1000 of the graded suite: the 180°-turned winner is carried by
+    the room's shape, a different answer fits the objects better, and the objects' colours tell
+    which: the turned answer's object inliers are accidental (other furniture, walls), so its
+    colour-consistent ratio is far lower. The objects' favourite is returned instead of refusing
+    only when its colour ratio beats every different answer's by the margin."""
+
+    def hyp(score, objects, cloud, degrees=0.0, shift=0.0):
+        T = np.eye(4)
+        T[:3, :3] = axis_rotation(np.array([0.0, 0.0, 1.0]), np.radians(degrees))
+        T[0, 3] = shift
+        return Hypothesis(1, 2, 20, 10, score, T, scores={"objects": objects, "cloud": cloud})
+
+    def colours(table):  # colour ratio by the hypothesis' turn (degrees)
+        def ratio(T):
+            return table[round(float(np.degrees(np.arctan2(T[1, 0], T[0, 0])))) % 360]
+
+        return ratio
+
+    centre = np.zeros(3)
+    turned, favourite = hyp(0.697, 0.568, 0.856, degrees=180.0), hyp(0.561, 0.631, 0.499)
+    hypotheses = [turned, favourite, hyp(0.508, 0.485, 0.532, degrees=179.0)]
+    assert ambiguity(turned, hypotheses, centre, CONF) is not None  # refused without the appearance
+    decided = appearance_decides(turned, hypotheses, centre, colours({0: 0.646, 180: 0.282, 179: 0.503}), CONF)
+    assert decided is favourite and decided.scores["objects_colour"] == 0.646
+    # The colours do not tell (0.646 < 1.1 x 0.6): refused.
+    assert appearance_decides(turned, hypotheses, centre, colours({0: 0.646, 180: 0.282, 179: 0.6}), CONF) is None
+    # No colour-consistent inlier at all: nothing to decide on.
+    assert appearance_decides(turned, hypotheses, centre, colours({0: 0.0, 180: 0.0, 179: 0.0}), CONF) is None
+    # A winner within the score margin of a rival stays refused, whatever the colours.
+    close = [turned, favourite, hyp(0.66, 0.3, 0.9, degrees=90.0)]
+    assert appearance_decides(turned, close, centre, colours({0: 0.9, 180: 0.1, 90: 0.1}), CONF) is None
+    # No disagreement to settle (the favourite's objects ratio within the margin), or the rule off.
+    agree = [turned, hyp(0.561, 0.6, 0.499)]
+    assert appearance_decides(turned, agree, centre, colours({0: 0.9, 180: 0.1}), CONF) is None
+    off = CONF.model_copy(update={"appearance_decides": False})
+    assert appearance_decides(turned, hypotheses, centre, colours({0: 0.646, 180: 0.282, 179: 0.503}), off) is None

@@ -8,9 +8,17 @@ from scipy.spatial import cKDTree
 
 from prose.config import RegistrationConfig
 from prose.stages.registration.phases import PhaseClock
-from prose.stages.registration.scoring import inlier_ratio, supporting_pairs, voting_scorer, voxel_downsample
+from prose.stages.registration.scoring import (
+    CloudScorer,
+    ObjectColourScorer,
+    inlier_ratio,
+    supporting_pairs,
+    voting_scorer,
+    voxel_downsample,
+)
 from prose.transforms import transform_points
-from tests.registration_scenes import CONF, Pair, add_node, make_pair
+from tests.helpers import box_surface
+from tests.registration_scenes import CONF, Pair, add_node, make_graph, make_pair
 
 
 @pytest.fixture(scope="module")
@@ -68,3 +76,23 @@ def test_vote_is_the_geometric_mean_of_the_ratios_it_names(room):
     assert both(room.T_gt) == pytest.approx(np.sqrt(parts["objects"] * parts["cloud"]), rel=1e-12)
     assert 0.9 < both(room.T_gt) and both(np.eye(4)) < 0.2  # the truth explains the room, identity does not
     assert clock.t["vote"] > 0  # voting time is its own phase
+
+
+def test_object_colour_ratio_counts_only_inliers_of_their_colour():
+    """Two boxes of one shape and different colours: swapping them keeps every object point
+    an inlier of the geometric objects ratio, and none of the colour-consistent one."""
+    red, blue = box_surface((0.0, 0.0, 0.4), (0.6, 0.6, 0.8)), box_surface((2.0, 0.0, 0.4), (0.6, 0.6, 0.8))
+    reference, _ = make_graph({1: red, 2: blue}, np.zeros((0, 3)))
+    source, _ = make_graph({101: red, 102: blue}, np.zeros((0, 3)))
+    for graph in (reference, source):
+        graph.colors = np.where((graph.point_node % 100 == 1)[:, None], [200, 30, 30], [30, 30, 200]).astype(np.uint8)
+    swap = np.eye(4)  # a half turn about the vertical axis through (1, 0): red onto blue and back
+    swap[:3, :3] = np.diag([-1.0, -1.0, 1.0])
+    swap[0, 3] = 2.0
+    objects = CloudScorer(reference.points, source.points, CONF)
+    colour = ObjectColourScorer(reference, source, CONF)
+    assert objects(np.eye(4)) == pytest.approx(1.0) and objects(swap) == pytest.approx(1.0)
+    assert colour(np.eye(4)) == pytest.approx(1.0)
+    assert colour(swap) == 0.0
+    grey = CONF.model_copy(update={"colour_tolerance": 1.8})  # every colour matches: the geometric ratio
+    assert ObjectColourScorer(reference, source, grey)(swap) == pytest.approx(1.0)

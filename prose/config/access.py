@@ -140,6 +140,8 @@ CLIENT: dict[str, tuple[str, ...]] = {
         "score_distance_m",
         "min_score",
         "min_margin",
+        "appearance_decides",
+        "colour_tolerance",
         "min_instance_points",
         "fallback_voxel_m",
         "fallback_below_score",

@@ -79,6 +79,21 @@ class RegistrationConfig(ConfigModel):
         "Project choice 1.1: a scene that cannot tell two answers apart gets a refusal, not a coin flip "
         "(docs/pipeline.md: seed 1002 at 0.75x is refused, not wrong); not measured on RR.",
     )
+    appearance_decides: bool = Field(
+        True,
+        description="When the vote's winner is refused because a different answer fits the objects better by "
+        "min_margin (the room's shape and its furniture disagree), return that answer instead if its "
+        "colour-consistent objects ratio beats every different answer's by min_margin "
+        "(prose.stages.registration.refusal.appearance_decides). Project choice: a box room turned by 180° "
+        'keeps accidental object inliers but not their colours (docs/pipeline.md, "The furniture\'s appearance").',
+    )
+    colour_tolerance: float = Field(
+        0.2,
+        gt=0,
+        le=1.8,
+        description="appearance_decides: a source object point is a colour-consistent inlier when a reference object "
+        "point this close in mean RGB (0-1 units, Euclidean) lies within score_distance_m of it.",
+    )
     min_instance_points: int = Field(
         30, ge=3, description="Pairs whose instances have fewer points make no hypothesis."
     )

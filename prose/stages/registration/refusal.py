@@ -5,12 +5,13 @@ scores tiny) the full-cloud fallback runs and the result says so; a result is *v
 non-degenerate transform is returned. This module holds those rules and the reasons the result
 reports: :func:`usable` (>= 3 inliers, score >= ``min_score``, proper rotation),
 :func:`select_winner`, the ambiguity refusal (:func:`ambiguity`, ``min_margin``: a project
-addition), :func:`why_fallback` and :func:`invalid`.
+addition) and where the furniture's appearance settles it instead (:func:`appearance_decides`),
+:func:`why_fallback` and :func:`invalid`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -49,16 +50,71 @@ def ambiguity(
     """
     if conf.min_margin is None:
         return None
-    rivals = [h for h in hypotheses if h is not winner and _different(h, winner, centre)]
-    rival = max(rivals, key=lambda h: h.score, default=None)
-    if rival is not None and winner.score < conf.min_margin * rival.score:
+    rival = score_rival(winner, hypotheses, centre, conf.min_margin)
+    if rival is not None:
         return (
             f"ambiguous: the best hypothesis (score {winner.score:.3f}, pair "
             f"{winner.reference_node}-{winner.source_node}) is within {conf.min_margin:g}x of a disagreeing one "
             f"(score {rival.score:.3f}, pair {rival.reference_node}-{rival.source_node}); the scene does not tell "
             "them apart"
         )
-    return _objects_disagree(winner, [h for h in rivals if usable(h, conf)], conf.min_margin)
+    return _objects_disagree(winner, objects_rival(winner, hypotheses, centre, conf))
+
+
+def score_rival(
+    winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.ndarray, margin: float
+) -> Hypothesis | None:
+    """The best-scoring different answer when the winner does not beat it by ``margin``, else None."""
+    rivals = [h for h in hypotheses if h is not winner and _different(h, winner, centre)]
+    rival = max(rivals, key=lambda h: h.score, default=None)
+    return rival if rival is not None and winner.score < margin * rival.score else None
+
+
+def objects_rival(
+    winner: Hypothesis, hypotheses: Sequence[Hypothesis], centre: np.ndarray, conf: RegistrationConfig
+) -> Hypothesis | None:
+    """The usable different answer with the best objects ratio when it beats the winner's by
+    ``min_margin`` (:func:`_objects_disagree`), else None (also when the vote has no objects ratio)."""
+    mine = winner.scores.get("objects")
+    if mine is None or conf.min_margin is None:
+        return None
+    rivals = [h for h in hypotheses if h is not winner and usable(h, conf) and _different(h, winner, centre)]
+    best = max(rivals, key=lambda h: h.scores.get("objects", 0.0), default=None)
+    if best is None or best.scores.get("objects", 0.0) <= conf.min_margin * mine:
+        return None
+    return best
+
+
+def appearance_decides(
+    winner: Hypothesis,
+    hypotheses: Sequence[Hypothesis],
+    centre: np.ndarray,
+    colour_ratio: Callable[[np.ndarray], float],
+    conf: RegistrationConfig,
+) -> Hypothesis | None:
+    """The hypothesis to return instead of refusing when the room's shape and its furniture
+    disagree (:func:`_objects_disagree`), or None (refuse; always None without ``appearance_decides``).
+
+    A 180°-turned box room lays the source's furniture near other furniture and walls of the
+    reference, so its objects ratio keeps accidental inliers; the furniture's colours do not
+    follow. The objects' favourite is returned when its colour-consistent objects ratio
+    (``colour_ratio``, :class:`~prose.stages.registration.scoring.ObjectColourScorer`) beats that
+    of every hypothesis that is a different answer from it by ``min_margin``. Only the disagreement
+    is settled this way: a winner whose score is within the margin of a rival's stays refused.
+    """
+    if not conf.appearance_decides or conf.min_margin is None:
+        return None
+    if score_rival(winner, hypotheses, centre, conf.min_margin) is not None:
+        return None
+    favourite = objects_rival(winner, hypotheses, centre, conf)
+    if favourite is None:
+        return None
+    mine = colour_ratio(favourite.transform)
+    others = [colour_ratio(h.transform) for h in hypotheses if h is not favourite and _different(h, favourite, centre)]
+    if mine <= 0.0 or mine <= conf.min_margin * max(others, default=0.0):
+        return None
+    favourite.scores["objects_colour"] = mine
+    return favourite
 
 
 def _different(h: Hypothesis, winner: Hypothesis, centre: np.ndarray) -> bool:
@@ -70,22 +126,20 @@ def _different(h: Hypothesis, winner: Hypothesis, centre: np.ndarray) -> bool:
     return bool(angle >= 10.0 or moved >= 1.0)
 
 
-def _objects_disagree(winner: Hypothesis, rivals: Sequence[Hypothesis], margin: float) -> str | None:
+def _objects_disagree(winner: Hypothesis, best: Hypothesis | None) -> str | None:
     """The vote multiplies two inlier ratios, the whole clouds' and the objects' (scoring.py). A
     box room fits itself turned by 180°, so the cloud ratio can carry a turned answer past the
-    margin while the objects' ratio prefers another: when a usable different answer beats the
-    winner's objects ratio by ``margin``, the room's shape and its furniture disagree, and the
-    result is refused rather than returned on the shape alone."""
-    mine = winner.scores.get("objects")
-    if mine is None:
-        return None
-    best = max(rivals, key=lambda h: h.scores.get("objects", 0.0), default=None)
-    if best is None or best.scores.get("objects", 0.0) <= margin * mine:
+    margin while the objects' ratio prefers another: when a usable different answer (``best``,
+    :func:`objects_rival`) beats the winner's objects ratio by ``margin``, the room's shape and
+    its furniture disagree, and the result is refused rather than returned on the shape alone
+    (unless the furniture's appearance settles it, :func:`appearance_decides`)."""
+    if best is None:
         return None
     return (
         f"ambiguous: the best hypothesis (score {winner.score:.3f}) fits the objects less well (objects ratio "
-        f"{mine:.3f}) than a disagreeing one (score {best.score:.3f}, objects ratio {best.scores['objects']:.3f}, "
-        f"pair {best.reference_node}-{best.source_node}); the room's shape and its furniture disagree"
+        f"{winner.scores['objects']:.3f}) than a disagreeing one (score {best.score:.3f}, objects ratio "
+        f"{best.scores['objects']:.3f}, pair {best.reference_node}-{best.source_node}); the room's shape and its "
+        "furniture disagree"
     )
 
 

@@ -15,8 +15,9 @@ What the defaults add to method.md §6 (each a ``RegistrationConfig`` field; the
 ``method-registration`` preset turns them all off): gravity-constrained pair hypotheses
 (:mod:`~prose.stages.registration.gravity`), the objects+cloud vote, whole-cloud point-to-plane
 ICP (:mod:`~prose.stages.registration.icp`), the refit of the winner on the correspondences of
-the pairs it aligns (when ICP is off), the ambiguity refusal, the fallback competing with weak
-pairs, the early exit and adaptive RANSAC stopping. When either capture is non-metric the result
+the pairs it aligns (when ICP is off), the ambiguity refusal and the objects' colours settling
+a disagreement of the room's shape and its furniture (``appearance_decides``), the fallback
+competing with weak pairs, the early exit and adaptive RANSAC stopping. When either capture is non-metric the result
 is a similarity (:mod:`~prose.stages.registration.scale`).
 
 Everything is deterministic for ``seed`` and does not depend on the thread count (no BLAS in
@@ -39,10 +40,16 @@ from prose.stages.registration.hypotheses import HypothesisSearch, make_hypothes
 from prose.stages.registration.icp import PointToPlaneICP, final_icp, polish
 from prose.stages.registration.phases import PhaseClock
 from prose.stages.registration.ransac import inlier_mask, kabsch
-from prose.stages.registration.refusal import ambiguity, invalid, select_winner
+from prose.stages.registration.refusal import ambiguity, appearance_decides, invalid, select_winner
 from prose.stages.registration.result import Registration
 from prose.stages.registration.scale import finish_similarity, scale_candidates, scale_graph
-from prose.stages.registration.scoring import Support, VoteScorer, supporting_pairs, voting_scorer
+from prose.stages.registration.scoring import (
+    ObjectColourScorer,
+    Support,
+    VoteScorer,
+    supporting_pairs,
+    voting_scorer,
+)
 from prose.stages.scene_graph import SceneGraph
 from prose.transforms import as_points, is_proper_rigid
 
@@ -194,10 +201,18 @@ def _register_rigid(
             )
         if best is None or (fallback.valid and fallback.score > hypotheses[best].score):
             return fallback, scorer
-    winner = hypotheses[best]
-    ambiguous = ambiguity(winner, hypotheses, src_cloud.mean(axis=0), conf)
+    winner, centre = hypotheses[best], src_cloud.mean(axis=0)
+    ambiguous = ambiguity(winner, hypotheses, centre, conf)
     if ambiguous:
-        return invalid(ambiguous, winner.score, hypotheses, skipped), scorer
+        with clock("vote"):
+            decided = (
+                appearance_decides(winner, hypotheses, centre, ObjectColourScorer(reference, source, conf), conf)
+                if conf.appearance_decides and ObjectColourScorer.applies(reference, source)
+                else None
+            )
+        if decided is None:
+            return invalid(ambiguous, winner.score, hypotheses, skipped), scorer
+        best = next(i for i, h in enumerate(hypotheses) if h is decided)
     return _winner_result(search, best, pairs, reference, source, support, scorer, icp, conf, clock), scorer
 
 

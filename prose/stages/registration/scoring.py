@@ -64,6 +64,45 @@ class CloudScorer:
         return inlier_ratio(T, self.source, self.tree, self.distance)
 
 
+#: Reference object points (nearest first, within the vote's distance) among which a source
+#: object point looks for one of its colour (:class:`ObjectColourScorer`).
+COLOUR_NEIGHBOURS = 8
+
+
+class ObjectColourScorer:
+    """The objects' inlier ratio with appearance: the share of the source's object points (at
+    most ``score_max_points``, evenly strided) that land within ``score_distance_m`` of a
+    reference object point of their colour (mean RGB within ``colour_tolerance``, 0-1 units),
+    among their :data:`COLOUR_NEIGHBOURS` nearest. Not part of the vote: it settles a
+    disagreement between the room's shape and its furniture
+    (:func:`~prose.stages.registration.refusal.appearance_decides`)."""
+
+    def __init__(self, reference: SceneGraph, source: SceneGraph, conf: RegistrationConfig):
+        self.tree = cKDTree(as_points(reference.points, "reference node points"))
+        self.reference_colours = np.asarray(reference.colors, np.float32) / 255.0
+        keep = subsample(np.arange(len(source.points)), conf.score_max_points)
+        self.points = as_points(source.points, "source node points")[keep]
+        self.colours = np.asarray(source.colors, np.float32)[keep] / 255.0
+        self.distance, self.tolerance = conf.score_distance_m, conf.colour_tolerance
+
+    @staticmethod
+    def applies(reference: SceneGraph, source: SceneGraph) -> bool:
+        """Both graphs have object points, each with its colour."""
+        return all(len(g.points) and len(g.colors) == len(g.points) for g in (reference, source))
+
+    def __call__(self, T: np.ndarray) -> float:
+        if len(self.points) == 0 or self.tree.n == 0:
+            return 0.0
+        dist, near = self.tree.query(
+            transform_points(T, self.points),
+            k=COLOUR_NEIGHBOURS,
+            distance_upper_bound=np.nextafter(self.distance, np.inf),
+        )
+        found = np.isfinite(dist)
+        gap = np.linalg.norm(self.reference_colours[np.where(found, near, 0)] - self.colours[:, None], axis=2)
+        return float(np.count_nonzero((found & (gap <= self.tolerance)).any(axis=1))) / len(self.points)
+
+
 class VoteScorer:
     """The vote (``conf.vote_on``): one inlier ratio, or the geometric mean of the object-point
     and whole-cloud ratios (a hypothesis must explain both). :meth:`components` gives each."""
