@@ -68,6 +68,10 @@ def test_frame_stack_file_is_numpys_and_reads_after_its_folder_is_gone(tmp_path)
     assert [start for start, _ in stack.windows(3)] == [0, 3, 6]
     with pytest.raises(IndexError, match="frame 7 out of range for 7 frames"):
         stack[7]
+    with pytest.raises(IndexError, match=r"boolean index of \(3,\) for 7 frames"):
+        stack[np.array([True, False, True])]
+    with pytest.raises(IndexError, match="frame 9 out of range"):
+        stack[np.array([1, 9])]
 
 
 def test_frame_stack_copy_links_on_the_same_file_system(tmp_path):

@@ -90,6 +90,8 @@ class FrameStack:
         else:
             picked = np.asarray(first)
             if picked.dtype == bool:
+                if picked.shape != (n,):
+                    raise IndexError(f"boolean index of {picked.shape} for {n} frames")
                 picked = np.flatnonzero(picked)
             if picked.ndim != 1 or not np.issubdtype(picked.dtype, np.integer):
                 raise TypeError(f"FrameStack: unsupported frame index {first!r}")
