@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.chain import register_pair, steps
+from prose.chain import steps
 from prose.client import Client, ServiceError
 from prose.config import PRESETS, ConfigError, json_object, load_config
 from prose.eval import bench, bench_correspondence, tiny_models
@@ -35,6 +35,7 @@ from prose.io.adt import main_import_adt
 from prose.io.capture import CaptureError
 from prose.models.vlm_types import VLMError
 from prose.progress import JobFollower, StageDisplay
+from prose.runner import register_pair
 from prose.stages.tracking import SegmentationError
 
 #: Entry-point group of the subcommands other packages add (``serve``, ``worker``).

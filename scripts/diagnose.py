@@ -9,9 +9,9 @@ import sys
 
 import numpy as np
 
-from prose.chain import register_pair
 from prose.config import load_config
 from prose.eval.metrics import pair_error
+from prose.runner import register_pair
 
 
 def node_gt(parsed) -> dict[int, tuple[int, float]]:

@@ -298,10 +298,13 @@ def test_bundle_loads_and_provided_segmentation_reads_the_masks(adt):
     assert np.allclose(cap.gravity, [0.0, -1.0, 0.0])
     geo = geometry.run(GeometryConfig(), cap)
     seg = segmentation.run(SegmentationConfig(backend="provided"), cap, geo)
-    assert np.array_equal(seg.label_maps, np.where(b["masks"] > 0, b["masks"], -1))
-    assert seg.names == b["instances"] and len(seg.names) > 30
+    # Read onto the geometry's pixel grid, where fusion uses them (a frame at a time).
+    assert np.array_equal(seg.label_maps, geo.to_grid(np.where(b["masks"] > 0, b["masks"], -1)))
+    on_grid = set(np.unique(seg.label_maps).tolist()) - {-1}  # an instance seen only between grid pixels is not
+    assert seg.names == {i: n for i, n in b["instances"].items() if i in on_grid} and len(seg.names) > 30
     # Names are the ADT categories; the room shell and the person are structure, not instances.
     adt_doc = json.loads((seq / "instances.json").read_text())
     for bid, info in b["adt"]["instances"].items():
-        assert seg.names[int(bid)] == adt_doc[str(info["adt_id"])]["category"]
+        if int(bid) in on_grid:
+            assert seg.names[int(bid)] == adt_doc[str(info["adt_id"])]["category"]
     assert "shelter" not in seg.names.values() and "person" not in seg.names.values()

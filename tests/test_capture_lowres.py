@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prose.chain import register_pair
 from prose.config import PipelineConfig, build_config
 from prose.eval.metrics import PairError, pair_error
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.capture import load_capture
+from prose.runner import register_pair
 from tests.capture_bundles import downsample_depth
 
 LOW = (256, 192)

@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from prose import chain
+from prose import runner
 from prose.config import ConfigError, GeometryConfig, build_config
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.capture import Capture, CaptureError, load_capture
@@ -182,7 +182,7 @@ def test_rgb_only_upload_fails_before_any_stage(tmp_path, monkeypatch):
     monkeypatch.setattr(geometry, "run", lambda *a, **k: pytest.fail("a stage ran"))
     conf = build_config({"geometry": {"backend": "vggt", "model": {"weights": "/nonexistent/vggt.pt"}}})
     with pytest.raises(ConfigError, match="geometry.model.weights"):
-        chain.register_pair(conf, tmp_path, tmp_path)
+        runner.register_pair(conf, tmp_path, tmp_path)
 
 
 def test_rgbd_capture_skips_the_model_without_weights(synth_pair):

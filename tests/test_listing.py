@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image as PILImage
 
-from prose import chain
+from prose import chain, runner
 from prose.config import ConfigError, ListingConfig, VLMConfig, build_config
 from prose.eval.fake_openai import FakeOpenAI, Reply, free_port, message_images, message_text
 from prose.io.capture import Capture
@@ -347,10 +347,10 @@ def test_pipeline_runs_listing_only_when_enabled(tmp_path, monkeypatch):
     monkeypatch.setattr(chain.fusion, "run", lambda conf, geo, seg: Done())
     capture = coded_capture(4)
     with FakeOpenAI(lambda req: '["desk", "monitor"]') as server:
-        chain.parse_capture(build_config(), capture)
+        runner.parse_capture(build_config(), capture)
         assert len(server.received) == 0
         conf = build_config({"listing": {"backend": "vlm", "frames": 4}, "vlm": {"base_url": server.base_url}})
-        chain.parse_capture(conf, capture)
+        runner.parse_capture(conf, capture)
     assert len(server.received) == 1
     assert prompted == [None, ["desk", "monitor"]]  # the listed names reach segmentation (SAM 3's prompts)
 

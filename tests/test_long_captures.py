@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prose import chain
+from prose import chain, runner
 from prose.blas import cpu_threads
 from prose.config import FusionConfig, PipelineConfig
 from prose.io.capture import Capture, load_capture
@@ -212,24 +212,24 @@ def test_decode_threads_follow_the_workers_setting(monkeypatch):
 
 def test_runner_drops_outputs_once_their_last_reader_ran():
     plan = chain.steps(PipelineConfig(), "registration")
-    last = chain._last_uses(plan, chain.RESULT_STAGES)
+    last = runner._last_uses(plan, runner.RESULT_STAGES)
     assert last[("segmentation", "reference")] == ("fusion", "reference")
     assert last[("segmentation", "source")] == ("fusion", "source")
-    assert not any(stage in chain.RESULT_STAGES for stage, _ in last)
+    assert not any(stage in runner.RESULT_STAGES for stage, _ in last)
 
 
 @pytest.mark.slow
 def test_register_pair_decodes_to_disk_and_keeps_what_the_result_needs(pair, monkeypatch):
     kept = {}
-    real = chain.LocalRun.run
+    real = runner.LocalRun.run
 
     def spy(self, stage, role, kind="registration"):
         out = real(self, stage, role, kind)
         kept[(stage.name, role)] = set(self.outputs)
         return out
 
-    monkeypatch.setattr(chain.LocalRun, "run", spy)
-    result = chain.register_pair(PipelineConfig(), pair / "reference", pair / "source")
+    monkeypatch.setattr(runner.LocalRun, "run", spy)
+    result = runner.register_pair(PipelineConfig(), pair / "reference", pair / "source")
     assert result.document["valid"]
     assert isinstance(result.reference.capture.images, FrameStack)
     assert ("segmentation", "reference") in kept[("segmentation", "source")]

@@ -6,7 +6,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from prose import chain, cli
+from prose import chain, cli, runner
 from prose.config import build_config
 from prose.eval.metrics import pair_error
 from prose.io.capture import Capture
@@ -117,7 +117,7 @@ def test_artifacts_folder_is_reused_by_a_rerun(pair, registered, monkeypatch):
         (chain.registration, "register"),
     ):
         monkeypatch.setattr(module, name, lambda *a, **k: pytest.fail("a finished stage ran again"))
-    again = chain.register_pair(build_config(), pair / "reference", pair / "source", artifacts=pair / "artifacts")
+    again = runner.register_pair(build_config(), pair / "reference", pair / "source", artifacts=pair / "artifacts")
     assert again.document["transform"] == registered["transform"]
     assert again.document["correspondences"] == registered["correspondences"]
 

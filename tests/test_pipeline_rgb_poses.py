@@ -10,7 +10,6 @@ import shutil
 import numpy as np
 import pytest
 
-from prose.chain import register_pair
 from prose.config import build_config
 from prose.eval.metrics import pair_error
 from prose.eval.synth import SynthConfig, render_pair
@@ -18,6 +17,7 @@ from prose.io.capture import load_capture
 from prose.models import geometry_backends
 from prose.models import geometry_math as gm
 from prose.models.da3 import DA3
+from prose.runner import register_pair
 from tests.test_geometry_da3 import da3_double
 
 pytestmark = pytest.mark.slow

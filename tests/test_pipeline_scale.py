@@ -5,11 +5,11 @@ search and Sim(3) registration, and the result document comes back in the captur
 import numpy as np
 import pytest
 
-from prose.chain import register_pair
 from prose.config import build_config
 from prose.eval.metrics import pair_error
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.capture import load_capture
+from prose.runner import register_pair
 from prose.stages import geometry
 from tests.helpers import grid_points
 

@@ -133,10 +133,10 @@ def test_the_fallback_alone_registers_a_rendered_room_with_more_points_than_its_
     points, over ``fallback_max_points`` (20 000). The fallback grows its voxel until both fit and
     describes every point; a random subset of 20 000 keypoints (the former rule) kept each
     point's counterpart in the other cloud half the time, and the whole-cloud answer was 26° off."""
-    from prose.chain import parse_capture
     from prose.config import PipelineConfig
     from prose.eval.synth import SynthConfig, render_pair
     from prose.io.capture import load_capture
+    from prose.runner import parse_capture
     from prose.stages.registration.descriptors import descriptor_voxel
 
     gt = render_pair(tmp_path, 1007, SynthConfig())

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import prose.stages.registration.register as registration
-from prose.chain import parse_capture, register_pair
 from prose.config import RegistrationConfig, build_config
 from prose.eval.metrics import pair_error
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.capture import load_capture
 from prose.io.result import to_capture_frames
+from prose.runner import parse_capture, register_pair
 from prose.stages.registration.register import register
 from prose.stages.registration.result import Registration
 from prose.stages.registration.scale import estimate_scale

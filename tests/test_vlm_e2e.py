@@ -8,13 +8,14 @@ import json
 import numpy as np
 import pytest
 
-from prose.chain import ROLES, parse_capture, register_pair
+from prose.chain import ROLES
 from prose.config import build_config
 from prose.eval.fake_openai import FakeOpenAI, message_images, message_text
 from prose.eval.metrics import pair_error
 from prose.eval.synth import SynthConfig, render_pair
 from prose.eval.vlm_sim import node_objects
 from prose.io.capture import load_capture
+from prose.runner import parse_capture, register_pair
 from prose.stages.correspondence.candidates import Candidate
 from prose.stages.correspondence.set_of_marks import CaptureView
 from prose.stages.correspondence.vlm_matcher import VLMMatcher

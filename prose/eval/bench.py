@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from prose.chain import register_pair, steps
+from prose.chain import steps
 from prose.config import ConfigError, json_object, load_config, validate, with_overrides
 from prose.eval.baselines import available, run_baseline
 from prose.eval.bench_pairs import adt_pairs, random_frame, reframe_bundle, synthetic_pairs
@@ -60,6 +60,7 @@ from prose.io.artifacts import read_npz, write_json, write_npz
 from prose.io.capture import load_capture
 from prose.io.result import ROLES
 from prose.progress import StageDisplay
+from prose.runner import register_pair
 from prose.stages import geometry
 from prose.stages.registration.scale import scale_graph
 

@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from prose.chain import parse_capture
 from prose.config import ConfigError, MatcherConfig, json_object, load_config, validate
 from prose.eval.metrics import (
     CorrespondenceCounts,
@@ -33,6 +32,7 @@ from prose.eval.metrics import (
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.capture import load_capture
 from prose.io.result import ROLES
+from prose.runner import parse_capture
 from prose.stages import correspondence
 from prose.stages.registration import register as registration
 

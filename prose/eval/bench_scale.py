@@ -25,10 +25,11 @@ from contextlib import contextmanager
 from multiprocessing import get_context
 from pathlib import Path
 
-from prose.chain import RESULT_STAGES, LocalRun, check, plan_keys, steps, upload_digest
+from prose.chain import check, plan_keys, steps, upload_digest
 from prose.config import load_config
 from prose.eval.synth import SynthConfig, render_pair
 from prose.io.result import ROLES
+from prose.runner import RESULT_STAGES, LocalRun
 
 DEFAULT_SIZES = (30, 100, 300, 1000)
 _PAGE_MB = os.sysconf("SC_PAGE_SIZE") / 2**20 if hasattr(os, "sysconf") else 4096 / 2**20
