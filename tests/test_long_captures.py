@@ -65,7 +65,7 @@ def test_frame_stack_file_is_numpys_and_reads_after_its_folder_is_gone(tmp_path)
     np.testing.assert_array_equal(np.asarray(stack), ARRAY)  # the open file still reads
     stack.copy_to(tmp_path / "copy.npy")  # no file to link: copied through the open file
     np.testing.assert_array_equal(np.load(tmp_path / "copy.npy"), ARRAY)
-    assert [start for start, _ in stack.windows(3)] == [0, 3, 6]
+    np.testing.assert_array_equal(stack.read(5, 99), ARRAY[5:])  # a read stops at the last frame
     with pytest.raises(IndexError, match="frame 7 out of range for 7 frames"):
         stack[7]
     with pytest.raises(IndexError, match=r"boolean index of \(3,\) for 7 frames"):

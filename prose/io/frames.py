@@ -13,14 +13,10 @@ from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-#: Frames per window of :meth:`FrameStack.windows` (about 10 MB of 640 x 480 RGB).
-WINDOW_FRAMES = 32
 
 
 class FrameStack:
@@ -124,11 +120,6 @@ class FrameStack:
                 raise OSError(f"{self.path.name}: file ended inside frame data")
             done += got
         return out
-
-    def windows(self, size: int = WINDOW_FRAMES) -> Iterator[tuple[int, np.ndarray]]:
-        """(first frame, frames) for consecutive windows of ``size`` frames."""
-        for start in range(0, len(self), size):
-            yield start, self.read(start, start + size)
 
     def copy_to(self, path: str | Path) -> None:
         """This stack's file at ``path``: a hard link where the file system allows, else a copy

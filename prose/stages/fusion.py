@@ -198,12 +198,6 @@ def renumber(flat: np.ndarray, raw_ids: np.ndarray) -> np.ndarray:
     return np.where(flat >= 0, np.searchsorted(raw_ids, flat), -1)
 
 
-def dense_ids(flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The distinct ids >= 0 of ``flat`` (sorted), and ``flat`` renumbered to 0..n-1 (-1 stays)."""
-    raw_ids = distinct_ids(flat[None])
-    return raw_ids, renumber(flat, raw_ids)
-
-
 def pooled_observations(pix: np.ndarray, maps: np.ndarray, raw_ids: np.ndarray):
     """:func:`lift_observations` of all frames, pooled a window at a time: pix (F, Hg, Wg)
     downsampled point per grid pixel, maps (F, Hg, Wg) raw ids; the same arrays as one call on
