@@ -26,6 +26,11 @@ Phases, each timed and printed:
              worker of every stage, against the worker names each container's health check prints);
   down       containers, networks and the test's volumes removed; its images too unless KEEP=1.
 
+Before the build, the free space on podman's storage is checked against what the builds take at
+their peak (DISK_GB). Too little for the gpu image: the cpu image is built and every phase but
+foundation runs, and the last line says that foundation was skipped and why. Too little for the
+cpu image: the test fails at once, saying how much it needs and has.
+
 usage: python scripts/deploy_test.py [--keep] [--skip-build]   (run as root, after podman_setup.sh)
 """
 
@@ -77,7 +82,17 @@ STAGES = ("decode", "geometry", "listing", "segmentation", "fusion", "correspond
 #: The compose service whose containers serve each queue in the foundation phase.
 QUEUE_SERVICE = {"cpu": "worker-cpu", "vlm": "worker-vlm", "gpu": "worker-gpu"}
 
+#: Disk the builds take on podman's storage at their peak, over the free space before them
+#: (`make deploy-test` with the wheelhouse cached, no image of an earlier run, the free space of /
+#: sampled every 2 s, 2026-12-18): 7.4 GB while the cpu image builds, 20.8 GB (cpu image included)
+#: while the gpu image commits its torch layer, which podman then holds three times (the
+#: container's files, the layer's tar blob, the layer). Rounded up; the wheelhouse, when it is
+#: not cached yet, adds WHEELS_GB (3.4 GB measured).
+DISK_GB = {"cpu": 8.0, "gpu": 22.0}
+WHEELS_GB = 3.5
+
 TIMES: list[tuple[str, float]] = []
+SKIPPED: list[str] = []
 
 
 @contextmanager
@@ -112,14 +127,25 @@ def requirement_lines() -> tuple[list[str], list[str]]:
     return runtime, gpu
 
 
-def wheelhouse() -> Path:
-    """Download (once per requirement set) every wheel the two images install."""
+def wheelhouse_path() -> Path:
+    """The wheelhouse of the current requirement lists (``wheels-<hash of the lists>``)."""
     runtime, gpu = requirement_lines()
     key = hashlib.sha256(json.dumps([runtime, gpu, GPU_SMOKE_EXTRA]).encode()).hexdigest()[:12]
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "prose-deploy" / f"wheels-{key}"
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "prose-deploy" / f"wheels-{key}"
+
+
+def wheelhouse() -> Path:
+    """Download (once per requirement set) every wheel the two images install; wheelhouses of
+    earlier lists are removed."""
+    cache = wheelhouse_path()
+    for old in cache.parent.glob("wheels-*"):
+        if old != cache:
+            shutil.rmtree(old, ignore_errors=True)
+            print(f"removed the wheelhouse of earlier lists {old}")
     if (cache / ".complete").exists():
         print(f"wheelhouse {cache} (cached)")
         return cache
+    runtime, gpu = requirement_lines()
     cache.mkdir(parents=True, exist_ok=True)
     pip = [sys.executable, "-m", "pip", "download", "-q", "-d", str(cache)]
     sh(*pip, *runtime, *gpu)
@@ -147,7 +173,40 @@ def timed_build(*cmd: str) -> list[tuple[str, float]]:
     return [(what, stop - begin) for (what, begin), stop in zip(starts, ends, strict=True)]
 
 
-def build(wheels: Path) -> None:
+def free_gb(path: Path) -> float:
+    """Free space of the filesystem of ``path`` (or of its nearest existing parent), in GB."""
+    while not path.exists():
+        path = path.parent
+    return shutil.disk_usage(path).free / 1e9
+
+
+def images_that_fit() -> tuple[str, ...]:
+    """The images whose builds fit the free disk (DISK_GB; WHEELS_GB more while the wheelhouse is
+    not cached): ("cpu", "gpu"), or ("cpu",) with the reason recorded in SKIPPED. Raises when not
+    even the cpu image fits. The need is checked on podman's storage and on its blob folder
+    (TMPDIR, else /var/tmp), which are one filesystem on a default install."""
+    graph = sh("podman", "info", "--format", "{{.Store.GraphRoot}}", quiet=True).stdout.strip()
+    places = {Path(graph), Path(os.environ.get("TMPDIR", "/var/tmp"))}
+    wheels = 0.0 if (wheelhouse_path() / ".complete").exists() else WHEELS_GB
+    free = min(free_gb(place) for place in places)
+    where = " and ".join(sorted(str(p) for p in places))
+    if free < DISK_GB["cpu"] + wheels:
+        raise RuntimeError(
+            f"{free:.1f} GB free on {where}; the cpu image's build needs {DISK_GB['cpu'] + wheels:.1f} GB "
+            f"({DISK_GB['gpu'] + wheels:.1f} GB with the gpu image): free disk space and run it again"
+        )
+    if free < DISK_GB["gpu"] + wheels:
+        SKIPPED.append(
+            f"foundation (the gpu image's build needs {DISK_GB['gpu'] + wheels:.1f} GB free on {where}, "
+            f"which has {free:.1f} GB)"
+        )
+        print(f"SKIPPING the gpu image and the foundation phase: {SKIPPED[-1]}", flush=True)
+        return ("cpu",)
+    print(f"disk: {free:.1f} GB free on {where}, the builds need {DISK_GB['gpu'] + wheels:.1f} GB")
+    return ("cpu", "gpu")
+
+
+def build(wheels: Path, images: tuple[str, ...]) -> None:
     common = ["podman", "build", "--network", "host", "--build-arg", f"BASE_IMAGE={BASE_IMAGE}"]
     pip = ["--build-arg", "PIP_OPTS=--no-index --find-links /wheels", "-v", f"{wheels}:/wheels:ro"]
     targets = {
@@ -157,13 +216,16 @@ def build(wheels: Path) -> None:
             *("--build-arg", f"SMOKE_TORCH_SPEC={' '.join(SMOKE_TORCH)}", *pip),
         ],
     }
-    for name, args in targets.items():  # one at a time: the machine has two cores
+    for name in images:  # one at a time: the machine has two cores
+        args = targets[name]
         start = time.monotonic()
         steps = timed_build(*common, *args, "-t", IMAGES[name], str(ROOT))
         size = sh("podman", "image", "inspect", "--format", "{{.Size}}", IMAGES[name], quiet=True).stdout.strip()
         print(f"built {IMAGES[name]} in {time.monotonic() - start:.0f} s ({int(size) / 1e9:.2f} GB)", flush=True)
         slow = ", ".join(f"{what} {s:.0f} s" for what, s in steps if s >= 5) or "none (cached)"
         print(f"  its steps over 5 s (each with its layer's commit): {slow}", flush=True)
+    if "gpu" not in images:
+        return
     sh("podman", "run", "--rm", IMAGES["gpu"], "--help", quiet=True)
     probe = "import torch, torchvision, transformers, depth_anything_3.cfg, workers.pool; print(torch.__version__)"
     out = sh("podman", "run", "--rm", "--entrypoint", "python", IMAGES["gpu"], "-c", probe, quiet=True)
@@ -182,11 +244,14 @@ def tiny_models() -> dict:
     return options
 
 
-def deployment_options(models: dict) -> dict:
+def deployment_options(models: dict | None) -> dict:
     """PROSE_DEFAULT_OPTIONS of the test's deployment: compose.yaml's VLM section (the fake VLM), and
     from ``prose tiny-models``' options where the weights are and on which device, not the backends:
-    a client chooses what runs (``--preset foundation``), the deployment which weights it uses."""
+    a client chooses what runs (``--preset foundation``), the deployment which weights it uses.
+    ``models`` None (no gpu image): the VLM section only."""
     vlm = {"base_url": "http://fake-vlm:8000/v1", "model": "fake-model", "max_images_per_request": 8}
+    if models is None:
+        return {"vlm": {**vlm, "disable_thinking": True}}
     geometry = {k: v for k, v in models["geometry"].items() if k != "backend"}
     segmentation = {k: v for k, v in models["segmentation"].items() if k != "backend"}
     return {"vlm": {**vlm, "disable_thinking": True}, "geometry": geometry, "segmentation": segmentation}
@@ -420,15 +485,18 @@ def teardown(dep: Deployment | None, keep: bool, dangling_before: set[str]) -> N
 
 def run(args: argparse.Namespace, tmp: Path) -> None:
     dangling_before = dangling_images()
-    if not args.skip_build:
-        with phase("wheels"):
-            wheels = wheelhouse()
-        with phase("build"):
-            build(wheels)
     dep = None
-    try:
+    try:  # a failed build is torn down too: its image and stage images are no use
+        images: tuple[str, ...] = tuple(IMAGES)
+        if not args.skip_build:
+            images = images_that_fit()
+            with phase("wheels"):
+                wheels = wheelhouse()
+            with phase("build"):
+                build(wheels, images)
         with phase("up"):
-            dep = Deployment(tmp, free_port(), deployment_options(tiny_models()))
+            models = tiny_models() if "gpu" in images else None
+            dep = Deployment(tmp, free_port(), deployment_options(models))
             dep.compose("up", "-d")
             wait_until_up(dep.url, "/readyz", timeout_s=180.0, interval_s=1.0)
             dep.wait_healthy()
@@ -438,8 +506,9 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
             kill_worker_mid_stage(dep, tmp)
         with phase("redis"):
             restart_redis_with_job_queued(dep, tmp)
-        with phase("foundation"):
-            foundation_through_the_gpu_profile(dep, tmp)
+        if "gpu" in images:
+            with phase("foundation"):
+                foundation_through_the_gpu_profile(dep, tmp)
     except BaseException:
         if dep is not None:
             print(dep.logs(), file=sys.stderr)
@@ -467,7 +536,8 @@ def main() -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         print("phase times: " + ", ".join(f"{name} {s:.0f} s" for name, s in TIMES), flush=True)
-    print(f"deploy test: passed in {time.monotonic() - start:.0f} s")
+    skipped = f" (SKIPPED: {'; '.join(SKIPPED)})" if SKIPPED else ""
+    print(f"deploy test: passed in {time.monotonic() - start:.0f} s{skipped}")
     return 0
 
 
