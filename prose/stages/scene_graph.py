@@ -30,8 +30,12 @@ class OBB:
     rotation: np.ndarray
     extent: np.ndarray
 
-    def to_json(self) -> dict:
-        return {"center": _r(self.center), "rotation": _r(self.rotation), "extent": _r(self.extent)}
+    def to_json(self, digits: int | None = 5) -> dict:
+        return {
+            "center": _r(self.center, digits),
+            "rotation": _r(self.rotation, digits),
+            "extent": _r(self.extent, digits),
+        }
 
     @classmethod
     def from_json(cls, d: dict) -> OBB:
@@ -58,18 +62,18 @@ class Node:
     color: np.ndarray
     score: float = 1.0
 
-    def to_json(self) -> dict:
+    def to_json(self, digits: int | None = 5) -> dict:
         return {
             "id": int(self.id),
             "label": self.label,
-            "centroid": _r(self.centroid),
-            "obb": self.obb.to_json(),
+            "centroid": _r(self.centroid, digits),
+            "obb": self.obb.to_json(digits),
             "n_points": int(self.n_points),
             "frames": [int(f) for f in self.frames],
             "best_frame": int(self.best_frame),
-            "height": round(float(self.height), 5),
-            "color": _r(self.color),
-            "score": round(float(self.score), 5),
+            "height": _f(self.height, digits),
+            "color": _r(self.color, digits),
+            "score": _f(self.score, digits),
         }
 
     @classmethod
@@ -98,11 +102,11 @@ class Edge:
     distance: float
     relation: str
 
-    def to_json(self) -> dict:
+    def to_json(self, digits: int | None = 5) -> dict:
         return {
             "source": int(self.source),
             "target": int(self.target),
-            "distance": round(float(self.distance), 5),
+            "distance": _f(self.distance, digits),
             "relation": self.relation,
         }
 
@@ -130,14 +134,17 @@ class SceneGraph:
         """(n, 3) float32 fused points of one node, world frame."""
         return self.points[self.point_node == node_id]
 
-    def to_json(self) -> dict:
+    def to_json(self, digits: int | None = 5) -> dict:
+        """The scene graph document, its floats rounded to ``digits`` (the result's); None: exact
+        (the stage artifact, so that a graph loads back as it was made: a worker that reads it
+        computes what the process that made it would have)."""
         return {
             "schema_version": SCHEMA_VERSION,
-            "up": _r(self.up),
+            "up": _r(self.up, digits),
             "up_source": self.up_source,
-            "floor_height": round(float(self.floor_height), 5),
-            "nodes": [n.to_json() for n in self.nodes],
-            "edges": [e.to_json() for e in self.edges],
+            "floor_height": _f(self.floor_height, digits),
+            "nodes": [n.to_json(digits) for n in self.nodes],
+            "edges": [e.to_json(digits) for e in self.edges],
         }
 
     @classmethod
@@ -159,7 +166,7 @@ class SceneGraph:
     def save(self, directory: str | Path) -> None:
         directory = Path(directory)
         write_npz(directory / "scene_graph.npz", points=self.points, colors=self.colors, point_node=self.point_node)
-        write_json(directory / "scene_graph.json", self.to_json())
+        write_json(directory / "scene_graph.json", self.to_json(digits=None))
 
     @classmethod
     def load(cls, directory: str | Path) -> SceneGraph:
@@ -168,5 +175,10 @@ class SceneGraph:
         return cls.from_json(json.loads((directory / "scene_graph.json").read_text()), arrays)
 
 
-def _r(a: np.ndarray, nd: int = 5) -> list:
-    return np.round(np.asarray(a, dtype=float), nd).tolist()
+def _r(a: np.ndarray, nd: int | None = 5) -> list:
+    a = np.asarray(a, dtype=float)
+    return (a if nd is None else np.round(a, nd)).tolist()
+
+
+def _f(x: float, nd: int | None = 5) -> float:
+    return float(x) if nd is None else round(float(x), nd)
