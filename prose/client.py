@@ -16,9 +16,10 @@ import random
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import httpx
+if TYPE_CHECKING:  # imported where used: httpx costs 0.09 s that `prose register` does not need
+    import httpx
 
 
 class ServiceError(RuntimeError):
@@ -39,6 +40,8 @@ def wait_until_up(
     """Poll ``GET url + path`` until it answers 200 (``/healthz``: the API runs; ``/readyz``: it
     can also take jobs). ``process``: the ``subprocess.Popen`` serving it; its exit ends the wait
     at once. Raises :class:`ServiceUnavailable` with what happened."""
+    import httpx
+
     target = url.rstrip("/") + path
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -57,6 +60,8 @@ def wait_until_up(
 
 class Client:
     def __init__(self, url: str, api_key: str | None = None, timeout_s: float = 60.0):
+        import httpx
+
         headers = {"X-API-Key": api_key} if api_key else {}
         self.http = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
 
