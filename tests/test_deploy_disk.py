@@ -1,4 +1,4 @@
-"""The deploy test's disk check (scripts/deploy_test.py, `images_that_fit`): which images it builds
+"""The deploy test's disk check (scripts/deploy_images.py, `images_that_fit`): which images it builds
 for the free space on podman's storage, and what it says when the space is short. The builds
 themselves run in `make deploy-test`."""
 
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "deploy_test.py"
-spec = importlib.util.spec_from_file_location("deploy_test", SCRIPT)
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "deploy_images.py"
+spec = importlib.util.spec_from_file_location("deploy_images", SCRIPT)
 deploy = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(deploy)
 
