@@ -38,12 +38,29 @@ def single_threaded(fn: Callable[..., T]) -> Callable[..., T]:
     return wrapper
 
 
+#: How many processes share this one's cores (:func:`share_cores`).
+_SHARING = 1
+
+
 def cpu_threads() -> int:
     """Threads a stage's own pool (decoding frames) may use: ``OMP_NUM_THREADS`` where set (a
     worker sets it from ``PROSE_CPU_THREADS``, default 1, so workers sharing a machine do not
-    oversubscribe it), else the cores this process may run on, at most 4."""
+    oversubscribe it), else the cores this process may run on, at most 4; divided among the
+    processes that share them (:func:`share_cores`), at least 1."""
     value = os.environ.get("OMP_NUM_THREADS", "").strip()
     if value.isdigit() and int(value) >= 1:
-        return int(value)
+        return max(1, int(value) // _SHARING)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(cores, 4))
+    return max(1, min(cores, 4) // _SHARING)
+
+
+@contextmanager
+def share_cores(processes: int) -> Iterator[None]:
+    """Inside the block (and in a process forked inside it) :func:`cpu_threads` counts this
+    process's cores as shared by ``processes`` (two captures parsed side by side)."""
+    global _SHARING
+    before, _SHARING = _SHARING, processes
+    try:
+        yield
+    finally:
+        _SHARING = before

@@ -61,7 +61,10 @@ def cmd_register(args: argparse.Namespace) -> int:
     conf = load_config(args.config, args.preset)
     display = _display(args, len(steps(conf, "registration")), "registering")
     try:
-        result = register_pair(conf, args.reference, args.source, artifacts=args.artifacts, hooks=display)
+        parallel = False if args.one_process else None
+        result = register_pair(
+            conf, args.reference, args.source, artifacts=args.artifacts, hooks=display, parallel=parallel
+        )
     finally:
         display.close()
     doc = result.document
@@ -171,6 +174,12 @@ def _add_pair_commands(sub) -> None:
     p.add_argument("--artifacts", help="also write every stage's artifacts into this folder")
     p.add_argument("--report", help="also write the HTML report (one self-contained page) here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument(
+        "--one-process",
+        action="store_true",
+        help="parse both captures in this process, one after the other (by default, with two cores and "
+        "captures of at most 300 frames, the reference's stages run in a forked child: for profilers)",
+    )
     _add_config_args(p)
     p.set_defaults(func=cmd_register)
 

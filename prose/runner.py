@@ -5,23 +5,35 @@ queued jobs (``workers.run``)."""
 
 from __future__ import annotations
 
+import os
 import tempfile
+import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from prose.blas import cpu_threads, share_cores
 from prose.chain import BY_NAME, CAPTURE_STAGES, Kind, Stage, StageInputs, check, plan_keys, steps, upload_digest
 from prose.config import PipelineConfig
+from prose.fork import ForkedSteps, LockedHooks
 from prose.io.artifacts import ArtifactCache
-from prose.io.capture import Capture
+from prose.io.capture import Capture, CaptureInfo
 from prose.io.result import ROLES, Result
+from prose.models.availability import model_needs
 from prose.stages.correspondence.correspondences import Correspondences
 from prose.stages.parsed import ParsedCapture
 from prose.stages.registration.result import Registration
 
 #: The outputs :func:`register_pair` returns; the others are dropped once read.
 RESULT_STAGES = frozenset({"decode", "geometry", "fusion", "correspondence", "registration"})
+
+#: Captures of at most this many frames each are parsed side by side (:func:`side_by_side`). A
+#: capture of 300 frames peaks at about 0.7 GB (docs/pipeline.md, "Cost against capture
+#: length"), so two at once stay near 1.4 GB; longer ones run one after the other, and the memory
+#: bound of one long capture holds for the pair.
+SIDE_BY_SIDE_MAX_FRAMES = 300
 
 
 @dataclass
@@ -76,6 +88,10 @@ class LocalRun:
 
     def load(self, stage: str, role: str | None) -> Any:
         return self.outputs[(stage, role)]
+
+    def scratch(self, name: str) -> Path:
+        """A new empty folder ``name`` in this runner's temporary folder."""
+        return self._workdir(name, None)
 
     def _workdir(self, stage: str, role: str | None) -> Path:
         if self._scratch is None:
@@ -147,29 +163,49 @@ def _last_uses(
     return last
 
 
+def side_by_side(conf: PipelineConfig, infos: Mapping[str, CaptureInfo], cores: int | None = None) -> bool:
+    """Whether :func:`register_pair` parses the two captures side by side (the reference's
+    stages in a forked child, :mod:`prose.fork`): where ``os.fork`` exists, this process may use
+    two cores or more (``cores``, default :func:`prose.blas.cpu_threads`: ``OMP_NUM_THREADS`` where
+    set), no stage loads a model (two processes would each load it, on one GPU) and each
+    capture's frame count is known (a video's is not before decoding) and at most
+    :data:`SIDE_BY_SIDE_MAX_FRAMES`."""
+    cores = cpu_threads() if cores is None else cores
+    frames = [info.n_frames for info in infos.values()]
+    fits = all(n is not None and n <= SIDE_BY_SIDE_MAX_FRAMES for n in frames)
+    models = any(model_needs(conf, info.has_depth) for info in infos.values())
+    return hasattr(os, "fork") and cores >= 2 and fits and not models
+
+
 def register_pair(
     conf: PipelineConfig,
     reference: str | Path,
     source: str | Path,
     artifacts: str | Path | None = None,
     hooks: StageHooks | None = None,
+    parallel: bool | None = None,
 ) -> PairResult:
     """Register ``source`` onto ``reference`` in this process. With ``artifacts``, every stage's
     output is kept in ``<artifacts>/<stage>/<key>/`` (and reused from there by a later run on the
     same inputs and configuration), and the result's files are written into ``artifacts``;
-    ``hooks`` hear of each of its ``len(steps(conf, "registration"))`` stages."""
+    ``hooks`` hear of each of its ``len(steps(conf, "registration"))`` stages. ``parallel``: parse
+    the captures side by side (None: where :func:`side_by_side` says so); the result is the same
+    either way. The CPU timings then include the child's (its total: ``resource.RUSAGE_CHILDREN``)."""
     start, cpu_start = time.perf_counter(), time.process_time()
     uploads = {"reference": Path(reference), "source": Path(source)}
-    check(conf, uploads)
+    infos = check(conf, uploads)
     keys = plan_keys(conf, {role: upload_digest(p) for role, p in uploads.items()})
     out = Path(artifacts) if artifacts is not None else None
     local = LocalRun(conf, keys, uploads, ArtifactCache(out) if out is not None else None, hooks, keep=RESULT_STAGES)
     *parsing, (finalize, _) = steps(conf, "registration")
     try:
+        child_cpu = 0.0
+        if side_by_side(conf, infos) if parallel is None else parallel:
+            parsing, child_cpu = _parse_side_by_side(local, parsing)
         for stage, role in parsing:
             local.run(stage, role)
         local.timings["total"] = round(time.perf_counter() - start, 4)
-        local.cpu_timings["total"] = round(time.process_time() - cpu_start, 4)
+        local.cpu_timings["total"] = round(time.process_time() - cpu_start + child_cpu, 4)
         result: Result = local.run(finalize, None)
     finally:
         local.close()
@@ -188,6 +224,35 @@ def register_pair(
         cpu_timings=local.cpu_timings,
         result=result,
     )
+
+
+def _parse_side_by_side(
+    local: LocalRun, plan: list[tuple[Stage, str | None]]
+) -> tuple[list[tuple[Stage, str | None]], float]:
+    """The reference's capture steps of ``plan`` in a forked child, the source's here; returns
+    the steps left (the pair's) and the child's CPU seconds."""
+    child_steps = [step for step in plan if step[1] == "reference"]
+    own = [step for step in plan if step[1] == "source"]
+    rest = [step for step in plan if step[1] is None]
+    later = {need for stage, _ in rest for need in stage.needs} | RESULT_STAGES
+    private = local.cache is None
+    cache = ArtifactCache(local.scratch("side-by-side")) if local.cache is None else local.cache
+    hooks, lock = local.hooks, threading.Lock()
+    child = ForkedSteps(local, child_steps, cache, lambda name: name in later, private, hooks, lock)
+    if hooks is not None:
+        local.hooks = LockedHooks(hooks, lock)
+    try:
+        with share_cores(2):
+            child.start()
+            for stage, role in own:
+                local.run(stage, role)
+    except BaseException:
+        child.kill()
+        raise
+    finally:
+        local.hooks = hooks
+    child.join()
+    return rest, child.child_cpu_s
 
 
 def parse_capture(conf: PipelineConfig, capture: Capture, role: str = "reference") -> ParsedCapture:

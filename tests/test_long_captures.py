@@ -229,7 +229,8 @@ def test_register_pair_decodes_to_disk_and_keeps_what_the_result_needs(pair, mon
         return out
 
     monkeypatch.setattr(runner.LocalRun, "run", spy)
-    result = runner.register_pair(PipelineConfig(), pair / "reference", pair / "source")
+    # one process: what it keeps is what this test reads (side by side, the reference's are the child's)
+    result = runner.register_pair(PipelineConfig(), pair / "reference", pair / "source", parallel=False)
     assert result.document["valid"]
     assert isinstance(result.reference.capture.images, FrameStack)
     assert ("segmentation", "reference") in kept[("segmentation", "source")]

@@ -81,8 +81,13 @@ def test_register_shows_every_stage_and_quiet_silences_it(pair, registered, caps
     assert cli.main(argv) == 0
     err = capsys.readouterr().err.splitlines()
     done = [line for line in err if " done in " in line]
-    assert len(done) == 11  # 4 capture stages x 2 (listing off), correspondence, registration, finalize
-    assert done[0].startswith("[1/11] decode (reference) done in ") and "(cached)" in done[0]
+    # 4 capture stages x 2 (listing off), correspondence, registration, finalize; numbered as they end
+    # (the two captures may be parsed side by side, so theirs interleave)
+    assert [line.split("/", 1)[0] for line in done] == [f"[{i}" for i in range(1, 12)]
+    names = sorted(line.split("] ", 1)[1].split(" done in ")[0] for line in done)
+    capture = [f"{s} ({r})" for s in ("decode", "geometry", "segmentation", "fusion") for r in ("reference", "source")]
+    assert names == sorted([*capture, "correspondence", "registration", "finalize"])
+    assert all("(cached)" in line for line in done if line.split("] ", 1)[1].startswith("decode"))
     assert done[-1].startswith("[11/11] finalize done in ")
     assert cli.main([*argv, "--quiet", "--report", str(tmp_path / "r.html")]) == 0
     captured = capsys.readouterr()

@@ -39,8 +39,15 @@ def write_json(path: str | Path, doc: Any) -> Path:
     return path
 
 
+#: False: :func:`write_npz` never compresses, in this process (a forked child that hands its
+#: outputs to its parent through a private folder, :mod:`prose.fork`: zlib there costs time only).
+COMPRESS = True
+
+
 def write_npz(path: str | Path, compress: bool = False, **arrays: np.ndarray) -> Path:
-    """Write named arrays as ``.npz`` (object arrays refused); atomic like :func:`write_json`."""
+    """Write named arrays as ``.npz`` (object arrays refused; ``compress``: zlib, where
+    :data:`COMPRESS`); atomic like :func:`write_json`."""
+    compress = compress and COMPRESS
     path = Path(path)
     for name, arr in arrays.items():
         if np.asarray(arr).dtype == object:
