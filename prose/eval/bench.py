@@ -200,7 +200,9 @@ def run_prose(
     # progress: the title of the stage display on stderr (prose.progress), None for none.
     display = StageDisplay(len(steps(conf, "registration")), sys.stderr, title=progress) if progress else None
     try:
-        result = register_pair(conf, pair["reference"], pair["source"], hooks=display)
+        # One process, as a service worker runs the stages: the bench measures what a pair costs
+        # (prose register parses side by side, for its wall time: docs/pipeline.md, "Fourth round").
+        result = register_pair(conf, pair["reference"], pair["source"], hooks=display, parallel=False)
     finally:
         if display is not None:
             display.close(f"{progress}: registration done")
