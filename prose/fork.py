@@ -21,6 +21,7 @@ import json
 import os
 import signal
 import threading
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -109,7 +110,11 @@ class ForkedSteps:
 
     def start(self) -> None:
         read_fd, write_fd = os.pipe()
-        pid = os.fork()
+        with warnings.catch_warnings():
+            # Python 3.12+ warns of a fork beside other threads (a terminal's progress bar): the
+            # child touches none of their locks, only its own stages and the pipe.
+            warnings.filterwarnings("ignore", "This process .* is multi-threaded", DeprecationWarning)
+            pid = os.fork()
         if pid == 0:  # the child: never returns
             os.close(read_fd)
             self._child(write_fd)
@@ -143,7 +148,10 @@ class ForkedSteps:
     def _read(self, fd: int) -> None:
         with os.fdopen(fd, "rb") as pipe:
             for line in pipe:
-                event = json.loads(line)
+                try:
+                    event = json.loads(line)
+                except ValueError:  # the last line of a child killed while writing it
+                    break
                 kind = event.pop("event")
                 if kind == "error":
                     self.error = event
@@ -164,14 +172,15 @@ class ForkedSteps:
                             )
 
     def kill(self) -> None:
-        """End the child now (the parent's own steps failed) and reap it."""
+        """End the child now (the parent's own steps failed) and reap it; nothing where it was
+        reaped already."""
         if self.pid is not None:
+            pid, self.pid = self.pid, None
             try:
-                os.kill(self.pid, signal.SIGKILL)
-            except ProcessLookupError:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+            except (ProcessLookupError, ChildProcessError):
                 pass
-            os.waitpid(self.pid, 0)
-            self.pid = None
         if self._reader is not None:
             self._reader.join()
 

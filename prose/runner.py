@@ -246,12 +246,12 @@ def _parse_side_by_side(
             child.start()
             for stage, role in own:
                 local.run(stage, role)
-    except BaseException:
+        child.join()
+    except BaseException:  # this side failed, or Ctrl-C: the child goes too
         child.kill()
         raise
     finally:
         local.hooks = hooks
-    child.join()
     return rest, child.child_cpu_s
 
 

@@ -169,3 +169,18 @@ def test_uncompressed_hand_over_writes_stored_members(tmp_path, monkeypatch):
         assert a.infolist()[0].compress_type == zipfile.ZIP_DEFLATED
         assert b.infolist()[0].compress_type == zipfile.ZIP_STORED
     np.testing.assert_array_equal(artifacts.read_npz(tmp_path / "b.npz")["x"], data)
+
+
+def test_an_interrupt_on_this_side_ends_the_child(small_pair, monkeypatch):
+    parent = os.getpid()
+    real = runner.LocalRun.run
+
+    def interrupted_here(self, stage, role, kind="registration"):
+        if os.getpid() == parent and stage.name == "geometry" and role == "source":
+            raise KeyboardInterrupt
+        return real(self, stage, role, kind)
+
+    monkeypatch.setattr(runner.LocalRun, "run", interrupted_here)
+    with pytest.raises(KeyboardInterrupt):
+        runner.register_pair(build_config(None), small_pair / "reference", small_pair / "source", parallel=True)
+    assert no_children_left()
