@@ -101,7 +101,7 @@ def test_method_registration_preset_is_method_md_section_6():
     reg = build_config(preset="method-registration").registration
     assert reg.ransac_iterations == 10_000 and reg.ransac_confidence == 1.0  # fixed count, no adaptive stop
     assert reg.inlier_threshold_m == 0.03 and reg.seed == 42
-    assert reg.early_exit_score is None  # every pair makes its hypotheses
+    assert reg.early_exit_score is None and reg.fpfh_skip_support is None  # every pair makes its hypotheses
     assert reg.vote_on == "cloud"  # inlier ratio of the whole source cloud
     assert reg.gravity_hypotheses is False and reg.icp is False and reg.refine is False
     assert reg.min_margin is None  # no ambiguity refusal
@@ -112,6 +112,7 @@ def test_method_registration_preset_is_method_md_section_6():
     assert changed == {
         "ransac_confidence",
         "early_exit_score",
+        "fpfh_skip_support",
         "vote_on",
         "gravity_hypotheses",
         "icp",

@@ -15,7 +15,9 @@ from prose.eval.bench_registration import build_case
 from prose.eval.metrics import pair_error
 from prose.stages.registration.register import register
 
-FULL = RegistrationConfig(early_exit_score=None)
+FULL = RegistrationConfig(early_exit_score=None, fpfh_skip_support=None)
+#: The early exit alone (no FPFH hypothesis skipped for a pair already aligned).
+EXIT_ONLY = RegistrationConfig(fpfh_skip_support=None)
 
 
 def _run(case, conf: RegistrationConfig):
@@ -35,7 +37,7 @@ def mostly_right():
 
 def test_early_exit_skips_the_remaining_pairs_and_keeps_the_answer(mostly_right):
     case = mostly_right
-    early, full = _run(case, RegistrationConfig()), _run(case, FULL)
+    early, full = _run(case, EXIT_ONLY), _run(case, FULL)
     _accurate(early, case)
     _accurate(full, case)
     assert early.winner == full.winner
@@ -55,10 +57,36 @@ def test_no_early_exit_without_a_majority_of_aligned_pairs():
     # 11 pairs, 4 wrong and 2 moved: the true pose scores above the bar but aligns only 5 pairs
     # (the partial view shifts some centroids past support_distance_m), not a majority.
     case = build_case(3, n_objects=14, n_points=60_000)
-    early, full = _run(case, RegistrationConfig()), _run(case, FULL)
+    early, full = _run(case, EXIT_ONLY), _run(case, FULL)
     best = max(full.hypotheses, key=lambda h: h.score)
     assert best.score >= RegistrationConfig().early_exit_score
     assert RegistrationConfig().early_exit_support <= best.n_support <= len(case.pairs) // 2
     assert len(early.hypotheses) == len(full.hypotheses) and not early.skipped
     np.testing.assert_array_equal(early.transform, full.transform)
     _accurate(early, case)
+
+
+def test_a_pair_the_best_so_far_aligns_with_enough_others_makes_no_fpfh_hypothesis():
+    # The case without an early exit: the true pose aligns 5 pairs, as many as fpfh_skip_support.
+    case = build_case(3, n_objects=14, n_points=60_000)
+    conf = RegistrationConfig()
+    skip, full = _run(case, conf), _run(case, EXIT_ONLY)
+    _accurate(skip, case)
+    assert skip.winner == full.winner
+    np.testing.assert_allclose(skip.transform, full.transform, atol=1e-6)
+    reasons = [(pair, why) for pair, why in skip.skipped if why.startswith("fpfh hypothesis not needed: the ")]
+    assert reasons and len(reasons) == len(skip.skipped)
+    assert len(skip.hypotheses) == len(full.hypotheses) - len(reasons)
+    # every skipped pair is aligned by the winner, and the reason counts the pairs aligned with it
+    aligned = {tuple(p) for p in skip.supporting_pairs}
+    assert {tuple(pair) for pair, _ in reasons} <= aligned
+    assert all(f"of the {len(case.pairs)} matched pairs" in why for _, why in reasons)
+    made_fpfh = {(h.reference_node, h.source_node) for h in skip.hypotheses if h.kind == "fpfh"}
+    assert not made_fpfh & {tuple(pair) for pair, _ in reasons}
+
+
+def test_fewer_aligned_pairs_than_the_bar_make_every_fpfh_hypothesis():
+    case = build_case(3, n_objects=14, n_points=60_000)
+    high = RegistrationConfig(fpfh_skip_support=len(case.pairs) + 1)
+    result = _run(case, high)
+    assert not result.skipped and len(result.hypotheses) == 4 * len(case.pairs)

@@ -150,6 +150,7 @@ CLIENT: dict[str, tuple[str, ...]] = {
         "gravity_candidates",
         "early_exit_score",
         "early_exit_support",
+        "fpfh_skip_support",
         "icp",
         "icp_candidates",
         "icp_coarse_distances_m",

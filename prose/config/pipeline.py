@@ -62,16 +62,18 @@ _FOUNDATION: dict[str, Any] = deep_merge(_FOUNDATION_STAGES, {"geometry": {"back
 
 
 #: Registration as method.md §6 writes it: FPFH pair hypotheses (mutual NN, RANSAC with 10 000
-#: fixed iterations, 3 cm, seed 42: no adaptive stopping, no early exit), each scored by the inlier ratio of
-#: the whole source cloud, highest wins; no gravity hypotheses, no ICP, no refit of the winner,
-#: no ambiguity refusal; the full-cloud fallback only when no hypothesis is usable (min_score
-#: 0.08 rejects only "all scores tiny", for which §6 gives no number). Kept from the defaults,
-#: where §6 fixes nothing: the voxels and distances, the descriptor / voting / fallback point
-#: caps, the tie-break by supporting pairs, and Sim(3) for non-metric captures (method.md §1).
+#: fixed iterations, 3 cm, seed 42: no adaptive stopping, no early exit, no FPFH skipped), each
+#: scored by the inlier ratio of the whole source cloud, highest wins; no gravity hypotheses, no
+#: ICP, no refit of the winner, no ambiguity refusal; the full-cloud fallback only when no
+#: hypothesis is usable (min_score 0.08 rejects only "all scores tiny", for which §6 gives no
+#: number). Kept from the defaults, where §6 fixes nothing: the voxels and distances, the
+#: descriptor / voting / fallback point caps, the tie-break by supporting pairs, and Sim(3) for
+#: non-metric captures (method.md §1).
 _METHOD_REGISTRATION: dict[str, Any] = {
     "registration": {
         "ransac_confidence": 1.0,
         "early_exit_score": None,
+        "fpfh_skip_support": None,
         "vote_on": "cloud",
         "gravity_hypotheses": False,
         "icp": False,

@@ -4,7 +4,9 @@ Each matched pair ``(A_i, A'_i)`` (reference node, source node) makes an FPFH hy
 descriptors of the two instances' fused points, mutual nearest neighbours, RANSAC. With
 ``gravity_hypotheses`` (a project addition) it also makes gravity-constrained ones
 (:mod:`prose.stages.registration.gravity`). Each hypothesis is scored by the vote as soon as it
-is made, so the search can stop early (``early_exit_score``, :func:`make_hypotheses`).
+is made, so the search can stop early (``early_exit_score``, :func:`make_hypotheses`), and a
+pair that the best so far already aligns, with enough others, makes no FPFH one
+(``fpfh_skip_support``, :func:`already_aligned`).
 
 A pair that makes no hypothesis of a kind says why (:attr:`PairOutcome.skipped`); the result
 lists it in ``skipped``.
@@ -162,7 +164,10 @@ def make_hypotheses(
             if stop is not None:
                 made[kind][i] = PairOutcome(skipped=f"{kind} {stop}")
                 continue
-            if kind == "gravity":
+            aligned = already_aligned(scored, support, pair, conf) if kind == "fpfh" else None
+            if aligned is not None:
+                made[kind][i] = PairOutcome(skipped=aligned)
+            elif kind == "gravity":
                 with scorer.clock("gravity"):
                     made[kind][i] = gravity_hypotheses(reference, source, pair, conf)
             else:
@@ -178,6 +183,24 @@ def make_hypotheses(
             if outcome.skipped is not None:
                 search.skipped.append((pair, outcome.skipped))
     return search
+
+
+def already_aligned(
+    hypotheses: Sequence[Hypothesis], support: Support, pair: tuple[int, int], conf: RegistrationConfig
+) -> str | None:
+    """Why ``pair`` needs no FPFH hypothesis (``conf.fpfh_skip_support``), or None: the best
+    hypothesis so far aligns it, and at least ``fpfh_skip_support`` matched pairs with it."""
+    if conf.fpfh_skip_support is None or not hypotheses:
+        return None
+    best = max(hypotheses, key=lambda h: h.score)
+    aligned = support(best.transform)
+    if pair not in aligned or len(aligned) < conf.fpfh_skip_support:
+        return None
+    return (
+        f"fpfh hypothesis not needed: the {best.kind} hypothesis of pair ({best.reference_node}, "
+        f"{best.source_node}), the best so far (score {best.score:.3f}), aligns this pair and "
+        f"{len(aligned) - 1} other of the {len(support.pairs)} matched pairs"
+    )
 
 
 def early_exit(hypotheses: Sequence[Hypothesis], support: Support, conf: RegistrationConfig) -> str | None:
