@@ -185,12 +185,13 @@ def register_pair(
     hooks: StageHooks | None = None,
     parallel: bool | None = None,
 ) -> PairResult:
-    """Register ``source`` onto ``reference`` in this process. With ``artifacts``, every stage's
+    """Register ``source`` onto ``reference`` here (the reference's capture stages in a forked
+    child where they run side by side: ``parallel``). With ``artifacts``, every stage's
     output is kept in ``<artifacts>/<stage>/<key>/`` (and reused from there by a later run on the
     same inputs and configuration), and the result's files are written into ``artifacts``;
     ``hooks`` hear of each of its ``len(steps(conf, "registration"))`` stages. ``parallel``: parse
     the captures side by side (None: where :func:`side_by_side` says so); the result is the same
-    either way. The CPU timings then include the child's (its total: ``resource.RUSAGE_CHILDREN``)."""
+    either way, and the CPU timings count the child's (its steps', and in ``total`` all of its CPU)."""
     start, cpu_start = time.perf_counter(), time.process_time()
     uploads = {"reference": Path(reference), "source": Path(source)}
     infos = check(conf, uploads)
