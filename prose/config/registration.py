@@ -87,6 +87,15 @@ class RegistrationConfig(ConfigModel):
         "(prose.stages.registration.refusal.appearance_decides). Project choice: a box room turned by 180° "
         'keeps accidental object inliers but not their colours (docs/pipeline.md, "The furniture\'s appearance").',
     )
+    colour_check: bool = Field(
+        True,
+        description="A winner that a usable different answer beats on the colour-consistent objects ratio by "
+        "min_margin is not returned: that answer is, when its colour ratio beats every answer different from it "
+        "by min_margin, else the result is refused (prose.stages.registration.refusal.colours_prefer). Project "
+        "choice: on graded overlap-30/1008 a wrong pair out-voted the truth (0.356 against 0.316) with a colour "
+        "ratio of 0.24 against 0.38, on noise-x4/1006 a wrong full-cloud fallback with 0.02 against 0.15 "
+        '(docs/pipeline.md, "The furniture\'s appearance").',
+    )
     colour_tolerance: float = Field(
         0.2,
         gt=0,
@@ -150,6 +159,20 @@ class RegistrationConfig(ConfigModel):
         "has none): without it RR fell from 100 % to 80 % on bench seeds 1000-1009 and the median errors "
         "grew about fourfold (docs/pipeline.md).",
     )
+    icp_levelled: bool = Field(
+        True,
+        description="The fine ICP of the winner keeps both captures' up axes aligned (levels the winner, then moves "
+        "only yaw and translation) when they agree under it to within level_max_tilt_deg and neither up is the "
+        "camera's guess. Project choice (method.md §6 has no ICP): on noisy depth the 6-DOF ICP tilted "
+        'the answer by 1.7-4.3° where the up axes agree to 0.1° (docs/pipeline.md, "Levelled ICP").',
+    )
+    level_max_tilt_deg: float = Field(
+        10.0,
+        gt=0,
+        le=90,
+        description="icp_levelled: the largest angle between the winner's rotated source up and the reference up "
+        "for which the up axes are taken to describe the winner.",
+    )
     icp_candidates: int = Field(6, ge=1, description="How many of the best-scoring hypotheses get the coarse ICP pass.")
     icp_coarse_distances_m: tuple[float, ...] = Field(
         (0.1, 0.05), description="Correspondence distances of the coarse pass."
@@ -157,7 +180,29 @@ class RegistrationConfig(ConfigModel):
     icp_distances_m: tuple[float, ...] = Field(
         (0.05, 0.025), description="Correspondence distances of the fine pass on the winner."
     )
+    icp_kernel_m: float | None = Field(
+        None,
+        gt=0,
+        description="The levelled fine ICP (icp_levelled) weighs each correspondence by the Geman-McClure weight of "
+        "its point-to-plane residual at this scale, metres; None: plain least squares. Set from "
+        "noisy_icp_kernel_m for captures with noisy depth (prose.stages.registration.register.noise_scaled).",
+    )
+    noisy_icp_kernel_m: float | None = Field(
+        0.01,
+        gt=0,
+        description="On captures whose depth noise scales the metre thresholds (noise scale s > 1), icp_kernel_m "
+        "becomes this times s; None: no kernel there either. Project choice: started from the true transform on "
+        "graded noise-x4 pairs the plain fine ICP drifted by up to 2.4°, 21 cm, this one by at most 0.4°, 4 cm; "
+        "on the default suite's clean captures no kernel was better (median RRE 0.08° against 0.15°) "
+        '(docs/pipeline.md, "Levelled ICP").',
+    )
     icp_iterations: int = Field(15, ge=1, description="ICP iterations per distance.")
+    icp_fine_iterations: int = Field(
+        40,
+        ge=1,
+        description="Iterations per distance of the levelled fine ICP on the winner (icp_levelled; the robust kernel "
+        "converges more slowly than plain least squares).",
+    )
     icp_max_points: int = Field(5000, ge=6, description="ICP uses at most this many source points (evenly strided).")
     icp_coarse_max_points: int = Field(
         2000, ge=6, description="The coarse pass (run from several hypotheses) uses at most this many of them."

@@ -21,7 +21,7 @@ import numpy as np
 
 import prose.stages.registration.descriptors as descriptors
 from prose.config import RegistrationConfig
-from prose.stages.registration.icp import PointToPlaneICP, final_icp, polish
+from prose.stages.registration.icp import PointToPlaneICP, final_icp, levelling, polish
 from prose.stages.registration.ransac import mutual_nearest, ransac_rigid
 from prose.stages.registration.refusal import ambiguity, invalid, usable, why_fallback
 from prose.stages.registration.result import Hypothesis, Registration
@@ -93,7 +93,9 @@ def register_fallback(
     ambiguous = ambiguity(fallback, hypotheses, src_cloud.mean(axis=0), conf)
     if ambiguous:
         return invalid(f"{why}; full-cloud fallback {ambiguous}", fallback.score, hypotheses, skipped)
-    T, score, polished = final_icp(fallback.transform, fallback.score, icp, scorer, conf)
+    T, score, polished = final_icp(
+        fallback.transform, fallback.score, icp, scorer, conf, levelling(reference, source, conf)
+    )
     return Registration(
         transform=T,
         scale=1.0,

@@ -120,3 +120,37 @@ def _fit_fractions(T: np.ndarray, src: np.ndarray, tree: cKDTree, threshold: flo
     moved = np.einsum("bij,nj->bni", T[:, :3, :3], src) + T[:, None, :3, 3]
     d, _ = tree.query(moved.reshape(-1, 3), distance_upper_bound=threshold)
     return [float(v) for v in np.isfinite(d).reshape(len(T), len(src)).mean(axis=1)]
+
+
+class Levelling:
+    """The two captures' up axes as a constraint on a whole-cloud transform (``icp_levelled``).
+
+    Under the true transform the source's up, rotated into the reference frame, is the
+    reference's up. A transform that tilts it by less than ``max_tilt_deg`` is taken to be that
+    answer with a tilt error: :meth:`level` removes the tilt, and the ICP then moves only the
+    yaw about up and the translation (:class:`~prose.stages.registration.icp.PointToPlaneICP`).
+    A larger tilt means the up axes do not describe this transform (an up estimated wrongly, a
+    frame whose up is not known); the transform is then left to the 6-DOF ICP.
+    """
+
+    def __init__(self, up_source: np.ndarray, up_reference: np.ndarray, max_tilt_deg: float):
+        self.up_source = np.asarray(up_source, np.float64) / np.linalg.norm(up_source)
+        self.up_reference = np.asarray(up_reference, np.float64) / np.linalg.norm(up_reference)
+        self.max_tilt_deg = float(max_tilt_deg)
+
+    def tilt_deg(self, T: np.ndarray) -> float:
+        """Angle (degrees) between the source's up rotated by ``T`` and the reference's up."""
+        c = float(np.clip(np.asarray(T)[:3, :3] @ self.up_source @ self.up_reference, -1.0, 1.0))
+        return float(np.degrees(np.arccos(c)))
+
+    def applies(self, T: np.ndarray) -> bool:
+        return self.tilt_deg(T) < self.max_tilt_deg
+
+    def level(self, T: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+        """``T`` followed by the smallest rotation that lays its rotated source up onto the
+        reference up, about ``pivot`` (a reference-frame point, where the source's centre
+        lands): the placement there is kept."""
+        fix = np.eye(4)
+        fix[:3, :3] = rotation_between(np.asarray(T)[:3, :3] @ self.up_source, self.up_reference)
+        fix[:3, 3] = pivot - fix[:3, :3] @ pivot
+        return fix @ np.asarray(T, np.float64)

@@ -14,8 +14,10 @@ from scipy.spatial import cKDTree
 
 from prose.config import RegistrationConfig
 from prose.normals import hybrid_neighbours, neighbourhood_normals
+from prose.stages.registration.gravity import Levelling
 from prose.stages.registration.result import Hypothesis
 from prose.stages.registration.scoring import VoteScorer, subsample
+from prose.stages.scene_graph import SceneGraph
 from prose.stages.voxels import voxel_centroids
 from prose.transforms import axis_rotation, is_proper_rigid, transform_points
 
@@ -51,15 +53,25 @@ class PointToPlaneICP:
         return self.normals[idx]
 
     def __call__(
-        self, T: np.ndarray, distances: tuple[float, ...], iterations: int, max_points: int | None = None
+        self,
+        T: np.ndarray,
+        distances: tuple[float, ...],
+        iterations: int,
+        max_points: int | None = None,
+        up: np.ndarray | None = None,
+        kernel: float | None = None,
     ) -> np.ndarray:
         """Refine ``T`` (4, 4) coarse to fine over the correspondence ``distances``, on at most
-        ``max_points`` of the source points (evenly strided; None: all kept at construction)."""
+        ``max_points`` of the source points (evenly strided; None: all kept at construction).
+        With ``up`` (unit (3,), reference frame) each step turns only about ``up`` (a yaw) and
+        translates: 4 degrees of freedom, the tilt of ``T`` kept. With ``kernel`` (metres) each
+        correspondence is weighted by the Geman-McClure weight of its point-to-plane residual r,
+        ``1 / (1 + (r / kernel)^2)^2``, so the thick tails of noisy depth do not pull the fit."""
         T = np.asarray(T, np.float64).copy()
         source = self.source if max_points is None else subsample(self.source, max_points)
         for distance in distances:
             for _ in range(iterations):
-                step = self._step(T, distance, source)
+                step = self._step(T, distance, source, up, kernel)
                 if step is None:
                     break
                 T = step @ T
@@ -67,8 +79,17 @@ class PointToPlaneICP:
                     break
         return T
 
-    def _step(self, T: np.ndarray, distance: float, source: np.ndarray) -> np.ndarray | None:
-        """One Gauss-Newton step of the linearised point-to-plane error, or None (too few pairs)."""
+    def _step(
+        self,
+        T: np.ndarray,
+        distance: float,
+        source: np.ndarray,
+        up: np.ndarray | None = None,
+        kernel: float | None = None,
+    ) -> np.ndarray | None:
+        """One Gauss-Newton step of the linearised point-to-plane error, or None (too few pairs);
+        with ``up``, the rotation is restricted to one about ``up``; with ``kernel``, iteratively
+        reweighted (Geman-McClure, :meth:`__call__`)."""
         p = transform_points(T, source)
         d, idx = self.tree.query(p, distance_upper_bound=distance)
         ok = np.isfinite(d)
@@ -77,7 +98,13 @@ class PointToPlaneICP:
         p, q, n = p[ok], self.reference[idx[ok]], self._normals_at(idx[ok])
         J = np.concatenate([np.cross(p, n), n], axis=1)  # d(residual)/d(rotation vector, translation)
         r = np.einsum("ij,ij->i", p - q, n)
-        x = np.linalg.lstsq(J.T @ J, -J.T @ r, rcond=None)[0]
+        if up is not None:
+            # A rotation vector theta * up: d(residual)/d(theta) = (p x n) . up.
+            J = np.concatenate([(J[:, :3] @ up)[:, None], n], axis=1)
+        Jw = J if kernel is None else J / ((1.0 + (r / kernel) ** 2) ** 2)[:, None]
+        x = np.linalg.lstsq(Jw.T @ J, -Jw.T @ r, rcond=None)[0]
+        if up is not None:
+            x = np.concatenate([x[0] * up, x[1:]])
         step = np.eye(4)
         angle = float(np.linalg.norm(x[:3]))
         step[:3, :3] = axis_rotation(x[:3] / angle, angle) if angle > 1e-12 else np.eye(3)
@@ -102,13 +129,52 @@ def polish(hypotheses: list[Hypothesis], icp: PointToPlaneICP, scorer: VoteScore
             scorer.score(h)
 
 
+def levelling(reference: SceneGraph, source: SceneGraph, conf: RegistrationConfig) -> Levelling | None:
+    """The up axes as a constraint on the fine ICP (``conf.icp_levelled``), or None: off, or an
+    up that is only the camera's guess."""
+    if not conf.icp_levelled or "camera" in (reference.up_source, source.up_source):
+        return None
+    return Levelling(source.up, reference.up, conf.level_max_tilt_deg)
+
+
 def final_icp(
-    T: np.ndarray, score: float, icp: PointToPlaneICP | None, scorer: VoteScorer, conf: RegistrationConfig
+    T: np.ndarray,
+    score: float,
+    icp: PointToPlaneICP | None,
+    scorer: VoteScorer,
+    conf: RegistrationConfig,
+    levelling: Levelling | None = None,
 ) -> tuple[np.ndarray, float, bool]:
-    """Fine point-to-plane ICP on the whole clouds; kept only when the score does not drop."""
+    """Fine point-to-plane ICP on the whole clouds; kept only when the score does not drop.
+
+    With ``levelling`` that applies to ``T`` (the two up axes agree under it to within its
+    tilt bound), ``T`` is levelled first and the ICP moves only yaw and translation, with the
+    robust kernel ``icp_kernel_m`` and ``icp_fine_iterations``. Noisy depth makes the vote's
+    inlier ratio favour a tilted fit of the noise by a few per cent, so the levelled result is
+    kept unless its score drops below the input's over ``min_margin`` (then it is not the same
+    answer, and the 6-DOF pass runs as without levelling)."""
     if icp is None:
         return T, score, False
+    if levelling is not None and levelling.applies(T):
+        start = levelling.level(T, transform_points(T, icp.source.mean(axis=0)[None])[0])
+        refined = icp(
+            start, conf.icp_distances_m, conf.icp_fine_iterations, up=levelling.up_reference, kernel=conf.icp_kernel_m
+        )
+        new = scorer(refined)
+        if is_proper_rigid(refined) and new * (conf.min_margin or 1.0) >= score:
+            return refined, new, True
     refined = icp(T, conf.icp_distances_m, conf.icp_iterations)
+    new = scorer(refined)
+    if is_proper_rigid(refined) and new >= score:
+        return refined, new, True
+    return T, score, False
+    if levelling is not None and levelling.applies(T):
+        start = levelling.level(T, transform_points(T, icp.source.mean(axis=0)[None])[0])
+        refined = icp(
+            start, conf.icp_distances_m, conf.icp_fine_iterations, up=levelling.up_reference, kernel=conf.icp_kernel_m
+        )
+        return refined, scorer(refined), True
+    refined = icp(T, conf.icp_distances_m, conf.icp_fine_iterations, kernel=conf.icp_kernel_m)
     new = scorer(refined)
     if is_proper_rigid(refined) and new >= score:
         return refined, new, True

@@ -117,6 +117,49 @@ def appearance_decides(
     return favourite
 
 
+def colours_prefer(
+    winner: Hypothesis,
+    hypotheses: Sequence[Hypothesis],
+    centre: np.ndarray,
+    colour_ratio: Callable[[np.ndarray], float],
+    conf: RegistrationConfig,
+) -> tuple[Hypothesis | None, str | None]:
+    """Whether the furniture's colours overrule the winner (``colour_check``): ``(None, None)``
+    when they do not, ``(h, None)`` when a different answer ``h`` is to be returned instead, and
+    ``(None, reason)`` when the result is to be refused.
+
+    The vote counts a source object point near *any* reference object point. A wrong answer
+    that lays a partial source onto a stretch of the room with other furniture (a slide along a
+    wall, a pair of similar objects), or a full-cloud fallback on noisy depth, can then score
+    above the truth; the colours of the points it lays onto each other do not follow. When a
+    usable different answer has a colour-consistent objects ratio (``colour_ratio``) above the
+    winner's by ``min_margin``, the best such answer is returned if it beats every answer that
+    is different from it by that margin too (as :func:`appearance_decides`), else the result is
+    refused.
+    """
+    if not conf.colour_check or conf.min_margin is None:
+        return None, None
+    rivals = [h for h in hypotheses if h is not winner and usable(h, conf) and _different(h, winner, centre)]
+    if not rivals:
+        return None, None
+    mine = colour_ratio(winner.transform)
+    theirs = [colour_ratio(h.transform) for h in rivals]
+    best = int(np.argmax(theirs))
+    if theirs[best] <= conf.min_margin * mine:
+        return None, None
+    favourite = rivals[best]
+    others = [mine] + [c for h, c in zip(rivals, theirs) if h is not favourite and _different(h, favourite, centre)]
+    if favourite.reference_node is not None and theirs[best] > conf.min_margin * max(others):
+        favourite.scores["objects_colour"] = theirs[best]
+        return favourite, None
+    return None, (
+        f"ambiguous: the best hypothesis (score {winner.score:.3f}) lays fewer source object points onto reference "
+        f"points of their colour (ratio {mine:.3f}) than a disagreeing one (score {favourite.score:.3f}, colour ratio "
+        f"{theirs[best]:.3f}, pair {favourite.reference_node}-{favourite.source_node}); the furniture's colours "
+        "disagree with the vote"
+    )
+
+
 def _different(h: Hypothesis, winner: Hypothesis, centre: np.ndarray) -> bool:
     """A different answer: rotations 10° or more apart, or the source centre 1 m or more apart."""
     angle = rotation_error_deg(h.transform[:3, :3], winner.transform[:3, :3])

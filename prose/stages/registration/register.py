@@ -37,10 +37,10 @@ import numpy as np
 from prose.config import RegistrationConfig
 from prose.stages.registration.fallback import register_fallback
 from prose.stages.registration.hypotheses import HypothesisSearch, make_hypotheses
-from prose.stages.registration.icp import PointToPlaneICP, final_icp, polish
+from prose.stages.registration.icp import PointToPlaneICP, final_icp, levelling, polish
 from prose.stages.registration.phases import PhaseClock
 from prose.stages.registration.ransac import inlier_mask, kabsch
-from prose.stages.registration.refusal import ambiguity, appearance_decides, invalid, select_winner
+from prose.stages.registration.refusal import ambiguity, appearance_decides, colours_prefer, invalid, select_winner
 from prose.stages.registration.result import Registration
 from prose.stages.registration.scale import finish_similarity, scale_candidates, scale_graph
 from prose.stages.registration.scoring import (
@@ -59,13 +59,16 @@ NOISE_SCALED = ("inlier_threshold_m", "score_distance_m", "icp_coarse_distances_
 
 
 def noise_scaled(conf: RegistrationConfig, scale: float) -> RegistrationConfig:
-    """``conf`` with the :data:`NOISE_SCALED` distances multiplied by ``scale`` (``conf`` itself at 1)."""
+    """``conf`` with the :data:`NOISE_SCALED` distances multiplied by ``scale`` (``conf`` itself at
+    1), and above 1 the levelled fine ICP's robust kernel ``noisy_icp_kernel_m`` times ``scale``."""
     if scale == 1.0:
         return conf
-    update = {}
+    update: dict = {}
     for name in NOISE_SCALED:
         value = getattr(conf, name)
         update[name] = tuple(v * scale for v in value) if isinstance(value, tuple) else value * scale
+    if scale > 1.0 and conf.noisy_icp_kernel_m is not None:
+        update["icp_kernel_m"] = conf.noisy_icp_kernel_m * scale
     return conf.model_copy(update=update)
 
 
@@ -199,20 +202,42 @@ def _register_rigid(
             fallback = register_fallback(
                 reference, source, ref_cloud, src_cloud, scorer, support, hypotheses, skipped, icp, conf
             )
-        if best is None or (fallback.valid and fallback.score > hypotheses[best].score):
+    else:
+        fallback = None
+    centre = src_cloud.mean(axis=0)
+    colours = ObjectColourScorer(reference, source, conf) if ObjectColourScorer.applies(reference, source) else None
+    if fallback is not None and (best is None or (fallback.valid and fallback.score > hypotheses[best].score)):
+        if not fallback.valid or colours is None:
             return fallback, scorer
-    winner, centre = hypotheses[best], src_cloud.mean(axis=0)
+        # The fallback's winner is the last of its hypotheses (register_fallback).
+        with clock("vote"):
+            preferred, refused = colours_prefer(fallback.hypotheses[-1], fallback.hypotheses, centre, colours, conf)
+        if refused is not None:
+            return invalid(f"{fallback.reason}; {refused}", fallback.score, fallback.hypotheses, skipped), scorer
+        if preferred is None:
+            return fallback, scorer
+        best = next(i for i, h in enumerate(hypotheses) if h is preferred)
+        return _winner_result(search, best, pairs, reference, source, support, scorer, icp, conf, clock), scorer
+    assert best is not None
+    winner = hypotheses[best]
     ambiguous = ambiguity(winner, hypotheses, centre, conf)
     if ambiguous:
         with clock("vote"):
             decided = (
-                appearance_decides(winner, hypotheses, centre, ObjectColourScorer(reference, source, conf), conf)
-                if conf.appearance_decides and ObjectColourScorer.applies(reference, source)
+                appearance_decides(winner, hypotheses, centre, colours, conf)
+                if conf.appearance_decides and colours is not None
                 else None
             )
         if decided is None:
             return invalid(ambiguous, winner.score, hypotheses, skipped), scorer
         best = next(i for i, h in enumerate(hypotheses) if h is decided)
+    elif colours is not None:
+        with clock("vote"):
+            preferred, refused = colours_prefer(winner, hypotheses, centre, colours, conf)
+        if refused is not None:
+            return invalid(refused, winner.score, hypotheses, skipped), scorer
+        if preferred is not None:
+            best = next(i for i, h in enumerate(hypotheses) if h is preferred)
     return _winner_result(search, best, pairs, reference, source, support, scorer, icp, conf, clock), scorer
 
 
@@ -240,7 +265,7 @@ def _winner_result(
         with clock("refine"):
             T, score, refined = _refine(search, best, support, scorer, conf)
     with clock("icp_fine"):
-        T, score, polished = final_icp(T, score, icp, scorer, conf)
+        T, score, polished = final_icp(T, score, icp, scorer, conf, levelling(reference, source, conf))
     with clock("support"):
         supporting_final = supporting_pairs(T, pairs, reference, source, conf)
     return Registration(
