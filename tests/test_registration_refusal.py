@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from prose.config import RegistrationConfig
-from prose.stages.registration.refusal import ambiguity, appearance_decides, select_winner
+from prose.stages.registration.refusal import ambiguity, appearance_decides, colours_prefer, select_winner
 from prose.stages.registration.register import register
 from prose.stages.registration.result import Hypothesis
 from prose.stages.scene_graph import SceneGraph
@@ -186,3 +186,42 @@ def test_appearance_decides_the_disagreement_of_the_room_and_its_furniture():
     assert appearance_decides(turned, agree, centre, colours({0: 0.9, 180: 0.1}), CONF) is None
     off = CONF.model_copy(update={"appearance_decides": False})
     assert appearance_decides(turned, hypotheses, centre, colours({0: 0.646, 180: 0.282, 179: 0.503}), off) is None
+
+
+def test_the_colours_overrule_a_winner_that_lays_the_furniture_onto_other_colours():
+    """overlap-30/1008 of the graded suite: a wrong pair slides the partial source 2.3 m along
+    the room and out-votes the truth (0.356 against 0.316), while the truth lays half again as
+    many source object points onto reference points of their colour (0.380 against 0.237). The
+    colours' favourite is returned when it beats every other different answer by the margin,
+    else the result is refused; a winner the colours do not beat by the margin stays."""
+
+    def hyp(score, shift=0.0, degrees=0.0, inliers=10, pair=(1, 2)):
+        T = np.eye(4)
+        T[:3, :3] = axis_rotation(np.array([0.0, 0.0, 1.0]), np.radians(degrees))
+        T[0, 3] = shift
+        return Hypothesis(*pair, 20, inliers, score, T)
+
+    def colours(table):  # colour ratio by the hypothesis' shift (metres)
+        return lambda T: table[round(float(T[0, 3]), 1)]
+
+    centre = np.zeros(3)
+    slid, truth = hyp(0.356, shift=2.3), hyp(0.316, pair=(3, 1))
+    hypotheses = [slid, truth, hyp(0.2, shift=-3.0)]
+    preferred, refused = colours_prefer(slid, hypotheses, centre, colours({2.3: 0.237, 0.0: 0.380, -3.0: 0.1}), CONF)
+    assert preferred is truth and refused is None and truth.scores["objects_colour"] == 0.380
+    # Another different answer nearly as colourful (0.380 < 1.1 x 0.36): refused, with why.
+    preferred, refused = colours_prefer(slid, hypotheses, centre, colours({2.3: 0.237, 0.0: 0.380, -3.0: 0.36}), CONF)
+    assert preferred is None and refused is not None and "the furniture's colours disagree with the vote" in refused
+    # The colours agree with the winner, or beat it by less than the margin: it stays.
+    assert colours_prefer(slid, hypotheses, centre, colours({2.3: 0.4, 0.0: 0.38, -3.0: 0.1}), CONF) == (None, None)
+    assert colours_prefer(slid, hypotheses, centre, colours({2.3: 0.36, 0.0: 0.38, -3.0: 0.1}), CONF) == (None, None)
+    # The same answer (0.5 m away), an unusable rival, or the rule off: no say either.
+    near = [slid, hyp(0.3, shift=2.8), hyp(0.3, inliers=2)]
+    assert colours_prefer(slid, near, centre, colours({2.3: 0.1, 2.8: 0.9, 0.0: 0.9}), CONF) == (None, None)
+    off = CONF.model_copy(update={"colour_check": False})
+    table = colours({2.3: 0.237, 0.0: 0.380, -3.0: 0.1})
+    assert colours_prefer(slid, hypotheses, centre, table, off) == (None, None)
+    # A full-cloud fallback (no pair) is never returned by the colours, only refused.
+    fallback = Hypothesis(None, None, 20, 10, 0.4, np.eye(4))
+    preferred, refused = colours_prefer(slid, [slid, fallback], centre, colours({2.3: 0.1, 0.0: 0.5}), CONF)
+    assert preferred is None and refused is not None
