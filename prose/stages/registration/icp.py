@@ -168,14 +168,3 @@ def final_icp(
     if is_proper_rigid(refined) and new >= score:
         return refined, new, True
     return T, score, False
-    if levelling is not None and levelling.applies(T):
-        start = levelling.level(T, transform_points(T, icp.source.mean(axis=0)[None])[0])
-        refined = icp(
-            start, conf.icp_distances_m, conf.icp_fine_iterations, up=levelling.up_reference, kernel=conf.icp_kernel_m
-        )
-        return refined, scorer(refined), True
-    refined = icp(T, conf.icp_distances_m, conf.icp_fine_iterations, kernel=conf.icp_kernel_m)
-    new = scorer(refined)
-    if is_proper_rigid(refined) and new >= score:
-        return refined, new, True
-    return T, score, False

@@ -205,7 +205,11 @@ def _register_rigid(
     else:
         fallback = None
     centre = src_cloud.mean(axis=0)
-    colours = ObjectColourScorer(reference, source, conf) if ObjectColourScorer.applies(reference, source) else None
+    colours = (
+        ObjectColourScorer(reference, source, conf)
+        if (conf.colour_check or conf.appearance_decides) and ObjectColourScorer.applies(reference, source)
+        else None
+    )
     if fallback is not None and (best is None or (fallback.valid and fallback.score > hypotheses[best].score)):
         if not fallback.valid or colours is None:
             return fallback, scorer
