@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sys
 import threading
 import warnings
 from collections.abc import Callable
@@ -128,6 +129,10 @@ class ForkedSteps:
         hooks = _PipeHooks(fd, self.local)
         try:
             signal.signal(signal.SIGINT, signal.SIG_DFL)  # the parent's Ctrl-C ends the child at once
+            # Fresh stream objects: another thread of the parent may have held the old ones' locks
+            # at the fork; and stdout may carry the parent's result document, so nothing goes there.
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - this process ends with os._exit
+            sys.stderr = os.fdopen(os.dup(2), "w", buffering=1)
             self.local.hooks = hooks
             if self.private:
                 artifacts.COMPRESS = False  # this process only

@@ -184,3 +184,18 @@ def test_an_interrupt_on_this_side_ends_the_child(small_pair, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         runner.register_pair(build_config(None), small_pair / "reference", small_pair / "source", parallel=True)
     assert no_children_left()
+
+
+def test_the_child_writes_nothing_to_stdout(small_pair, monkeypatch, capfd):
+    """stdout may carry the result document (`prose register -o -`)."""
+    parent = os.getpid()
+    real = runner.LocalRun.run
+
+    def chatty(self, stage, role, kind="registration"):
+        if os.getpid() != parent:
+            print(f"child noise {stage.name}", flush=True)
+        return real(self, stage, role, kind)
+
+    monkeypatch.setattr(runner.LocalRun, "run", chatty)
+    runner.register_pair(build_config(None), small_pair / "reference", small_pair / "source", parallel=True)
+    assert "child noise" not in capfd.readouterr().out
