@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prose import blas, runner
+from prose import blas, fork, runner
 from prose.chain import steps
 from prose.config import PipelineConfig
 from prose.config.pipeline import build_config
@@ -33,12 +33,29 @@ def small_pair(tmp_path_factory) -> Path:
     return out
 
 
-def no_children_left() -> bool:
-    try:
-        os.waitpid(-1, os.WNOHANG)
-    except ChildProcessError:
-        return True
-    return False
+@pytest.fixture(autouse=True)
+def forked(monkeypatch) -> list[int]:
+    """The pid of every child the runner forks (other tests' servers may be children too)."""
+    pids: list[int] = []
+    real = fork.ForkedSteps.start
+
+    def start(self):
+        real(self)
+        pids.append(self.pid)
+
+    monkeypatch.setattr(fork.ForkedSteps, "start", start)
+    return pids
+
+
+def reaped(pids: list[int]) -> bool:
+    """Every one of ``pids`` has ended and been waited for (none left running or a zombie)."""
+    for pid in pids:
+        try:
+            os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            continue
+        return False
+    return bool(pids)
 
 
 class Hooks:
@@ -57,12 +74,12 @@ class Hooks:
             self.cached.append((stage, role))
 
 
-def test_side_by_side_gives_the_bits_of_one_after_the_other(small_pair):
+def test_side_by_side_gives_the_bits_of_one_after_the_other(small_pair, forked):
     conf = build_config(None)
     one = runner.register_pair(conf, small_pair / "reference", small_pair / "source", parallel=False)
     hooks = Hooks()
     two = runner.register_pair(conf, small_pair / "reference", small_pair / "source", hooks=hooks, parallel=True)
-    assert no_children_left()
+    assert reaped(forked)
     assert two.document["transform"] == one.document["transform"]
     assert two.document["scene_graphs"] == one.document["scene_graphs"]
     assert two.document["correspondences"] == one.document["correspondences"]
@@ -93,11 +110,12 @@ def test_side_by_side_with_an_artifact_folder_keeps_every_output_there(small_pai
 
 def _break_first_image(capture: Path) -> None:
     first = sorted((capture / "images").iterdir())[0]
-    first.write_bytes(first.read_bytes()[:200])  # a truncated JPEG: the probe passes, decoding fails
+    data = first.read_bytes()
+    first.write_bytes(data[: len(data) // 2])  # a truncated JPEG: its header probes, its pixels do not decode
 
 
 @pytest.mark.parametrize("role", ["reference", "source"])
-def test_a_capture_that_fails_to_decode_raises_the_same_error_either_way(small_pair, tmp_path, role):
+def test_a_capture_that_fails_to_decode_raises_the_same_error_either_way(small_pair, tmp_path, role, forked):
     broken = tmp_path / "pair"
     shutil.copytree(small_pair, broken)
     _break_first_image(broken / role)
@@ -108,10 +126,10 @@ def test_a_capture_that_fails_to_decode_raises_the_same_error_either_way(small_p
         runner.register_pair(conf, broken / "reference", broken / "source", parallel=True)
     assert str(two.value) == str(one.value)
     assert role in str(two.value) or "images" in str(two.value)
-    assert no_children_left()
+    assert reaped(forked)
 
 
-def test_a_child_that_dies_without_a_word_is_reported(small_pair, monkeypatch):
+def test_a_child_that_dies_without_a_word_is_reported(small_pair, monkeypatch, forked):
     parent = os.getpid()
     real = runner.LocalRun.run
 
@@ -123,7 +141,7 @@ def test_a_child_that_dies_without_a_word_is_reported(small_pair, monkeypatch):
     monkeypatch.setattr(runner.LocalRun, "run", dies_in_the_child)
     with pytest.raises(ChildFailed, match=r"^the process parsing a capture was killed by SIGKILL and said nothing"):
         runner.register_pair(build_config(None), small_pair / "reference", small_pair / "source", parallel=True)
-    assert no_children_left()
+    assert reaped(forked)
 
 
 def _infos(frames: int | None, depth: bool = True) -> dict[str, CaptureInfo]:
@@ -171,7 +189,7 @@ def test_uncompressed_hand_over_writes_stored_members(tmp_path, monkeypatch):
     np.testing.assert_array_equal(artifacts.read_npz(tmp_path / "b.npz")["x"], data)
 
 
-def test_an_interrupt_on_this_side_ends_the_child(small_pair, monkeypatch):
+def test_an_interrupt_on_this_side_ends_the_child(small_pair, monkeypatch, forked):
     parent = os.getpid()
     real = runner.LocalRun.run
 
@@ -183,7 +201,7 @@ def test_an_interrupt_on_this_side_ends_the_child(small_pair, monkeypatch):
     monkeypatch.setattr(runner.LocalRun, "run", interrupted_here)
     with pytest.raises(KeyboardInterrupt):
         runner.register_pair(build_config(None), small_pair / "reference", small_pair / "source", parallel=True)
-    assert no_children_left()
+    assert reaped(forked)
 
 
 def test_the_child_writes_nothing_to_stdout(small_pair, monkeypatch, capfd):

@@ -41,7 +41,7 @@ from prose.stages.registration.icp import PointToPlaneICP, final_icp, levelling,
 from prose.stages.registration.phases import PhaseClock
 from prose.stages.registration.ransac import inlier_mask, kabsch
 from prose.stages.registration.refusal import ambiguity, appearance_decides, colours_prefer, invalid, select_winner
-from prose.stages.registration.result import Registration
+from prose.stages.registration.result import Hypothesis, Registration
 from prose.stages.registration.scale import finish_similarity, scale_candidates, scale_graph
 from prose.stages.registration.scoring import (
     ObjectColourScorer,
@@ -196,53 +196,80 @@ def _register_rigid(
         for h in hypotheses:
             h.n_support = len(support(h.transform))
     best = select_winner(hypotheses, conf)
+    fallback = None
     if best is None or hypotheses[best].score < conf.fallback_below_score:
         # No pair, or only weak ones: the full-cloud fallback competes (all pairs may be wrong).
         with clock("fallback"):
             fallback = register_fallback(
                 reference, source, ref_cloud, src_cloud, scorer, support, hypotheses, skipped, icp, conf
             )
-    else:
-        fallback = None
     centre = src_cloud.mean(axis=0)
     colours = (
         ObjectColourScorer(reference, source, conf)
         if (conf.colour_check or conf.appearance_decides) and ObjectColourScorer.applies(reference, source)
         else None
     )
-    if fallback is not None and (best is None or (fallback.valid and fallback.score > hypotheses[best].score)):
-        if not fallback.valid or colours is None:
-            return fallback, scorer
-        # The fallback's winner is the last of its hypotheses (register_fallback).
-        with clock("vote"):
-            preferred, refused = colours_prefer(fallback.hypotheses[-1], fallback.hypotheses, centre, colours, conf)
-        if refused is not None:
-            return invalid(f"{fallback.reason}; {refused}", fallback.score, fallback.hypotheses, skipped), scorer
-        if preferred is None:
-            return fallback, scorer
-        best = next(i for i, h in enumerate(hypotheses) if h is preferred)
-        return _winner_result(search, best, pairs, reference, source, support, scorer, icp, conf, clock), scorer
-    assert best is not None
+    with clock("vote"):
+        if fallback is not None and (best is None or (fallback.valid and fallback.score > hypotheses[best].score)):
+            decided = _check_fallback(fallback, hypotheses, skipped, centre, colours, conf)
+        else:
+            assert best is not None
+            decided = _check_winner(best, hypotheses, skipped, centre, colours, conf)
+    if isinstance(decided, Registration):
+        return decided, scorer
+    best = decided
+    return _winner_result(search, best, pairs, reference, source, support, scorer, icp, conf, clock), scorer
+
+
+def _check_fallback(
+    fallback: Registration,
+    hypotheses: list[Hypothesis],
+    skipped: list,
+    centre: np.ndarray,
+    colours: ObjectColourScorer | None,
+    conf: RegistrationConfig,
+) -> Registration | int:
+    """The full-cloud fallback won: it, or refused, or (the furniture's colours preferring one of
+    the pairs' hypotheses) the index of that hypothesis."""
+    if not fallback.valid or colours is None:
+        return fallback
+    # The fallback's winner is the last of its hypotheses (register_fallback).
+    preferred, refused = colours_prefer(fallback.hypotheses[-1], fallback.hypotheses, centre, colours, conf)
+    if refused is not None:
+        return invalid(f"{fallback.reason}; {refused}", fallback.score, fallback.hypotheses, skipped)
+    if preferred is None:
+        return fallback
+    return next(i for i, h in enumerate(hypotheses) if h is preferred)
+
+
+def _check_winner(
+    best: int,
+    hypotheses: list[Hypothesis],
+    skipped: list,
+    centre: np.ndarray,
+    colours: ObjectColourScorer | None,
+    conf: RegistrationConfig,
+) -> Registration | int:
+    """A pair hypothesis won: the index of the one to return (it, or the one the colours decide
+    for), or refused (ambiguous, or the colours against it)."""
     winner = hypotheses[best]
     ambiguous = ambiguity(winner, hypotheses, centre, conf)
     if ambiguous:
-        with clock("vote"):
-            decided = (
-                appearance_decides(winner, hypotheses, centre, colours, conf)
-                if conf.appearance_decides and colours is not None
-                else None
-            )
+        decided = (
+            appearance_decides(winner, hypotheses, centre, colours, conf)
+            if conf.appearance_decides and colours is not None
+            else None
+        )
         if decided is None:
-            return invalid(ambiguous, winner.score, hypotheses, skipped), scorer
-        best = next(i for i, h in enumerate(hypotheses) if h is decided)
-    elif colours is not None:
-        with clock("vote"):
-            preferred, refused = colours_prefer(winner, hypotheses, centre, colours, conf)
+            return invalid(ambiguous, winner.score, hypotheses, skipped)
+        return next(i for i, h in enumerate(hypotheses) if h is decided)
+    if colours is not None:
+        preferred, refused = colours_prefer(winner, hypotheses, centre, colours, conf)
         if refused is not None:
-            return invalid(refused, winner.score, hypotheses, skipped), scorer
+            return invalid(refused, winner.score, hypotheses, skipped)
         if preferred is not None:
-            best = next(i for i, h in enumerate(hypotheses) if h is preferred)
-    return _winner_result(search, best, pairs, reference, source, support, scorer, icp, conf, clock), scorer
+            return next(i for i, h in enumerate(hypotheses) if h is preferred)
+    return best
 
 
 def _winner_result(
