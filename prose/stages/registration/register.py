@@ -31,6 +31,7 @@ Conventions: metres; ``T`` (4, 4) maps source points into the reference frame,
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -209,67 +210,66 @@ def _register_rigid(
         if (conf.colour_check or conf.appearance_decides) and ObjectColourScorer.applies(reference, source)
         else None
     )
+    checks = _Checks(hypotheses, skipped, centre, colours, conf)
     with clock("vote"):
         if fallback is not None and (best is None or (fallback.valid and fallback.score > hypotheses[best].score)):
-            decided = _check_fallback(fallback, hypotheses, skipped, centre, colours, conf)
+            decided = checks.fallback(fallback)
         else:
             assert best is not None
-            decided = _check_winner(best, hypotheses, skipped, centre, colours, conf)
+            decided = checks.winner(best)
     if isinstance(decided, Registration):
         return decided, scorer
     best = decided
     return _winner_result(search, best, pairs, reference, source, support, scorer, icp, conf, clock), scorer
 
 
-def _check_fallback(
-    fallback: Registration,
-    hypotheses: list[Hypothesis],
-    skipped: list,
-    centre: np.ndarray,
-    colours: ObjectColourScorer | None,
-    conf: RegistrationConfig,
-) -> Registration | int:
-    """The full-cloud fallback won: it, or refused, or (the furniture's colours preferring one of
-    the pairs' hypotheses) the index of that hypothesis."""
-    if not fallback.valid or colours is None:
-        return fallback
-    # The fallback's winner is the last of its hypotheses (register_fallback).
-    preferred, refused = colours_prefer(fallback.hypotheses[-1], fallback.hypotheses, centre, colours, conf)
-    if refused is not None:
-        return invalid(f"{fallback.reason}; {refused}", fallback.score, fallback.hypotheses, skipped)
-    if preferred is None:
-        return fallback
-    return next(i for i, h in enumerate(hypotheses) if h is preferred)
+@dataclass
+class _Checks:
+    """What decides between the vote's winner and the other answers: the hypotheses (and the
+    pairs that made none), the source cloud's centre, the furniture's colours (None: off)."""
 
+    hypotheses: list[Hypothesis]
+    skipped: list
+    centre: np.ndarray
+    colours: ObjectColourScorer | None
+    conf: RegistrationConfig
 
-def _check_winner(
-    best: int,
-    hypotheses: list[Hypothesis],
-    skipped: list,
-    centre: np.ndarray,
-    colours: ObjectColourScorer | None,
-    conf: RegistrationConfig,
-) -> Registration | int:
-    """A pair hypothesis won: the index of the one to return (it, or the one the colours decide
-    for), or refused (ambiguous, or the colours against it)."""
-    winner = hypotheses[best]
-    ambiguous = ambiguity(winner, hypotheses, centre, conf)
-    if ambiguous:
-        decided = (
-            appearance_decides(winner, hypotheses, centre, colours, conf)
-            if conf.appearance_decides and colours is not None
-            else None
-        )
-        if decided is None:
-            return invalid(ambiguous, winner.score, hypotheses, skipped)
-        return next(i for i, h in enumerate(hypotheses) if h is decided)
-    if colours is not None:
-        preferred, refused = colours_prefer(winner, hypotheses, centre, colours, conf)
+    def _index(self, hypothesis: Hypothesis) -> int:
+        return next(i for i, h in enumerate(self.hypotheses) if h is hypothesis)
+
+    def fallback(self, fallback: Registration) -> Registration | int:
+        """The full-cloud fallback won: it, or refused, or (the colours preferring one of the
+        pairs' hypotheses) the index of that hypothesis."""
+        if not fallback.valid or self.colours is None:
+            return fallback
+        # The fallback's winner is the last of its hypotheses (register_fallback).
+        winner, rivals = fallback.hypotheses[-1], fallback.hypotheses
+        preferred, refused = colours_prefer(winner, rivals, self.centre, self.colours, self.conf)
         if refused is not None:
-            return invalid(refused, winner.score, hypotheses, skipped)
-        if preferred is not None:
-            return next(i for i, h in enumerate(hypotheses) if h is preferred)
-    return best
+            return invalid(f"{fallback.reason}; {refused}", fallback.score, fallback.hypotheses, self.skipped)
+        return fallback if preferred is None else self._index(preferred)
+
+    def winner(self, best: int) -> Registration | int:
+        """A pair hypothesis won: the index of the one to return (it, or the one the colours
+        decide for), or refused (ambiguous, or the colours against it)."""
+        winner, conf = self.hypotheses[best], self.conf
+        ambiguous = ambiguity(winner, self.hypotheses, self.centre, conf)
+        if ambiguous:
+            decided = (
+                appearance_decides(winner, self.hypotheses, self.centre, self.colours, conf)
+                if conf.appearance_decides and self.colours is not None
+                else None
+            )
+            if decided is None:
+                return invalid(ambiguous, winner.score, self.hypotheses, self.skipped)
+            return self._index(decided)
+        if self.colours is not None:
+            preferred, refused = colours_prefer(winner, self.hypotheses, self.centre, self.colours, conf)
+            if refused is not None:
+                return invalid(refused, winner.score, self.hypotheses, self.skipped)
+            if preferred is not None:
+                return self._index(preferred)
+        return best
 
 
 def _winner_result(
