@@ -142,17 +142,14 @@ def unavailable(name: str, config_path: str | None = None, preset: str | None = 
 
 
 def _peak_mb() -> float:
-    """Peak RSS of this process plus that of its children (the capture parsed side by side,
-    :func:`prose.runner.side_by_side`): an upper bound, as the two peaks need not coincide."""
-    own, children = (resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
-    return (own + children) / 1024.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _process_cpu() -> float:
-    """User + system CPU seconds of this process and its children so far (a fresh process per
-    step: imports included; the children: a capture parsed side by side)."""
-    usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
-    return round(sum(r.ru_utime + r.ru_stime for r in usage), 3)
+    """User + system CPU seconds of this process so far (a fresh process per step: imports included;
+    PROSE runs in this one process, ``register_pair(parallel=False)``)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return round(r.ru_utime + r.ru_stime, 3)
 
 
 def prepare_pair(pair: dict, config_path: str | None, preset: str | None) -> dict:
