@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed-stamp
 # torch + torchvision pairs that import together (the environment's notes: machines/python.md).
 TORCH_PINS := $(if $(filter aarch64,$(shell uname -m)),'torch==2.9.1' 'torchvision==0.24.1','torch==2.14.1' 'torchvision==0.29.1')
 
-.PHONY: docs demo test lint bench bench-vlm sysdeps clean serve openapi service-demo deploy-test podman-setup
+.PHONY: bytecode docs demo test lint bench bench-vlm sysdeps clean serve openapi service-demo deploy-test podman-setup
 
 sysdeps:
 	@bash scripts/sysdeps.sh
@@ -32,7 +32,15 @@ $(STAMP): pyproject.toml scripts/sysdeps.sh
 	$(BIN)/python -m pip install -q --no-deps 'projectaria-tools==2.3.0' || echo "projectaria-tools not installed: tests/test_adt.py will skip"
 	@touch $(STAMP)
 
-demo: $(STAMP)
+# The project's bytecode, written ahead: an editable install compiles nothing, and where
+# PYTHONDONTWRITEBYTECODE is set (as on this project's machines) every fresh process (a worker, a
+# bench step, a `prose register`) would compile its ~120 modules again, 0.15-0.2 CPU s each time
+# (docs/pipeline.md, "Fifth round"). An installed wheel (docker/Dockerfile) has its bytecode already.
+# Only files changed since the last run are compiled again.
+bytecode: $(STAMP)
+	@$(BIN)/python -m compileall -q prose service workers scripts > /dev/null
+
+demo: bytecode
 	$(BIN)/python scripts/service_demo.py
 
 # Lint, format and type check (ruff and mypy, configured in pyproject.toml), then the suite.
@@ -41,7 +49,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-test: lint
+test: lint bytecode
 	$(BIN)/python -m pytest
 
 # The compose deployment built and run with podman (scripts/deploy_test.py; docker/README.md):
@@ -53,7 +61,7 @@ podman-setup:
 deploy-test: $(STAMP) podman-setup
 	PYTHONPATH=. $(BIN)/python scripts/deploy_test.py
 
-serve: $(STAMP)
+serve: bytecode
 	$(BIN)/prose serve
 
 service-demo: demo
@@ -67,11 +75,11 @@ docs: $(STAMP)
 
 SUITE ?= default
 PAIRS ?= 10
-bench: $(STAMP)
+bench: bytecode
 	$(BIN)/prose bench --suite $(SUITE) --pairs $(PAIRS) --out bench-out
 	$(BIN)/prose bench-registration --repeat 5
 
-bench-vlm: $(STAMP)
+bench-vlm: bytecode
 	-PYTHONPATH=. $(BIN)/python scripts/bench_vlm_speed.py --nodes 40 --latency 1.0
 	$(BIN)/prose bench-correspondence --pairs 20 --seed 1000 --preset provided-masks --out bench-vlm-out
 
