@@ -70,7 +70,7 @@ class CaptureView:
         return cls(parsed.capture.images, parsed.fusion.label_maps, parsed.fusion.graph, parsed.geometry.pixel_stride)
 
     def __post_init__(self) -> None:
-        size = tuple(self.images.shape[1:3])
+        size = (int(self.images.shape[1]), int(self.images.shape[2]))
         grid = (len(self.images), *grid_size(size, self.stride))
         if self.label_maps.shape != grid:
             raise ValueError(
