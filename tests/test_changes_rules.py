@@ -1,7 +1,8 @@
 """Change detection's rules on ray-cast rooms (prose.stages.changes): a moved object the matcher
 paired with another object is still found, a look-alike the reference did not see makes the
 pairing a guess (the object is reported removed, not moved to a guessed place), a rigid object
-split into parts that lie apart moves as one, a removal needs a clearly empty place, and the bench
+split into parts that lie apart moves as one, an object segmented into parts in one capture only
+is judged as one object, a removal needs a clearly empty place, and the bench
 scores a moved object the source never shows as removed (prose.eval.change_metrics.shown_changes)."""
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from prose.stages import changes, places
 from prose.stages.correspondence.correspondences import Correspondences, Match
 from prose.stages.geometry import Geometry
 from prose.stages.scene_graph import OBB, Node, SceneGraph
+from prose.stages.segmentation import color_name
 from tests.helpers import box_surface
 
 F, SIZE = 40.0, 80  # focal length (px) and image side: a 90 degree field of view
@@ -185,6 +187,68 @@ def test_a_removal_needs_its_place_seen_free_on_removed_min_free_of_its_points()
     free = places.place(mixed.graph.node_points(2), src.geometry, np.eye(4), build_config().changes).free
     assert build_config().changes.min_free <= free < build_config().changes.removed_min_free, free
     assert block["removed"] == [] and 2 not in block["unobserved"]["reference"]
+
+
+POT, LEAVES = ((0.3, 0.3, 0.3), (130, 40, 150)), ((0.4, 0.35, 0.4), (50, 130, 50))  # 15 cm apart
+
+
+def plant(where: str) -> dict:
+    """A potted plant at ``BOX_AT[where]``: a purple pot on the floor and green leaves 15 cm above
+    it (farther than part_gap_m: the stem between them is too thin for the depth)."""
+    x, _, z = BOX_AT[where]
+    return {"pot": ("purple object", (x, 0.85, z), *POT), "leaves": ("green object", (x, 0.375, z), *LEAVES)}
+
+
+def joined(cap: SimpleNamespace, keep: int, other: int) -> SimpleNamespace:
+    """``cap`` with node ``other`` segmented into node ``keep``: one node of both boxes' points,
+    named by the colour word of their mean colour, as the geometric segmentation names a node."""
+    g = cap.graph
+    owner = np.where(g.point_node == other, keep, g.point_node).astype(np.int32)
+    p, rgb = g.points[owner == keep], g.colors[owner == keep].mean(axis=0) / 255
+    c = p.mean(axis=0)
+    node = Node(
+        keep,
+        f"{color_name(rgb)} object",
+        c,
+        OBB(c, np.eye(3), np.ptp(p, axis=0)),
+        len(p),
+        [0],
+        0,
+        float(c @ UP + 1.0),
+        rgb,
+    )
+    nodes = [node if n.id == keep else n for n in g.nodes if n.id != other]
+    graph = SceneGraph(nodes, [], UP, -1.0, g.points, g.colors, owner)
+    return SimpleNamespace(graph=graph, geometry=cap.geometry)
+
+
+def test_an_object_segmented_into_parts_in_one_capture_only_is_judged_as_one_object():
+    """The reference saw the plant as one node (gray: its pot and leaves together), the source,
+    where it moved behind the reference camera, as two (a purple pot, green leaves, 15 cm apart).
+    The matcher paired the plant with the leaves: as nodes their labels differ and their boxes do
+    not compare, as objects (the leaves with the pot) they are the one plant, moved. A look-alike
+    plant the reference did not see makes the pairing a guess again."""
+    old, new, twin = plant("old"), plant("new"), plant("twin")
+    ref = joined(capture({0: TABLE, 2: old["pot"], 3: old["leaves"]}, [FRONT]), 2, 3)
+    src = capture({10: TABLE, 12: new["pot"], 13: new["leaves"]}, [FRONT, BACK])
+    assert ref.graph.node(2).label == "gray object" != src.graph.node(13).label
+    block = detect(ref, src, [(0, 10), (2, 13)])
+    assert moved_pairs(block) == [(2, 13)], block["moved"]
+    entry = block["moved"][0]
+    assert entry["parts"] == {"reference": [], "source": [12]} and entry["matched_by"] == "matcher"
+    np.testing.assert_allclose(entry["translation"], [0.0, 0.0, -5.0], atol=0.1)
+    assert block["removed"] == [] and block["added"] == []
+    # As nodes only (the source's plant one node whose colour is not the reference's): removed.
+    solid = capture({10: TABLE, 12: ("green object", (1.2, 0.6, -2.5), (0.4, 0.8, 0.4), (50, 130, 50))}, [FRONT, BACK])
+    assert detect(ref, solid, [(0, 10), (2, 12)])["moved"] == []
+    # A second plant where the reference never looked, whole in the source (its node gray too).
+    both = joined(
+        capture({10: TABLE, 12: new["pot"], 13: new["leaves"], 14: twin["pot"], 15: twin["leaves"]}, [FRONT, BACK]),
+        14,
+        15,
+    )
+    block = detect(ref, both, [(0, 10), (2, 13)])
+    assert block["moved"] == [] and [e["reference_node"] for e in block["removed"]] == [2], block
 
 
 def _graph(sizes: dict[int, int]) -> SceneGraph:

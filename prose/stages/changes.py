@@ -28,13 +28,23 @@ still standing are out.
   there all along, and a guessed move would hide a true removal. The pairs come from the matcher
   and, for the nodes it left (or paired wrongly), from a one-to-one assignment on appearance
   above ``matcher.min_score`` (``repair_leftovers``), each judged by the same rules.
-  Its motion is the object's own: the source instance, registered, is aligned onto the reference
-  instance by a yaw about gravity and a translation
+  Its motion is the object's own: the source instance (with its parts), registered, is aligned
+  onto the reference instance (with its parts) by a yaw about gravity and a translation
   (:func:`~prose.stages.registration.gravity.gravity_pair_hypotheses`); ``translation`` is where
   the reference instance's centroid went and ``rotation_deg`` the yaw (counter-clockwise seen
   from above), in the reference capture's frame. When that alignment fits less than
   ``min_overlay`` of the points (the two captures saw different sides), the translation is the
   centroids' difference and the rotation is null.
+- Objects in parts: segmentation may split an object in one capture and not in the other (a
+  plant seen whole in the reference, as leaves and pot 15 cm apart in the source, each node named
+  by its own colour). A matched pair refused as nodes (labels differ, or no clear margin) is
+  judged again as objects: the source node, then the reference node, grows by the nodes of its
+  capture that could have changed, lie within the other node's size (its box's longest side) and
+  raise the pair's appearance score, the best first, while one does; each group is scored as one
+  node (the union's points, colours, box, height; its label the colour word of its mean colour
+  when its parts are named by colour). The grown pair is held to the same label and margin
+  rules, its rivals grown the same way from nodes no move covers (a look-alike may be split
+  too), and its groups' other nodes are the move's ``parts``. Leftover pairs' rivals are grown so.
 - Parts: segmentation splits one object into several nodes. A node within ``part_gap_m`` of a
   moved node in its capture, and a pair of nodes that one of the move's own well-fitting motions
   lays onto each other (a lamp's shade and stand, farther apart), are ``parts`` of that move,
@@ -57,7 +67,7 @@ without a transform no place of one capture can be found in the other.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -66,12 +76,14 @@ from scipy.spatial import cKDTree
 from prose.config import ChangesConfig, MatcherConfig, PipelineConfig
 from prose.stages.correspondence.appearance import appearance_scores
 from prose.stages.correspondence.correspondences import Correspondences, Match
+from prose.stages.fusion import pca_obb
 from prose.stages.parsed import ParsedCapture
 from prose.stages.places import Place, object_motion, overlay, place
 from prose.stages.registration.gravity import gravity_pair_hypotheses
 from prose.stages.registration.result import Registration
 from prose.stages.registration.scoring import subsample
 from prose.stages.scene_graph import SceneGraph
+from prose.stages.segmentation import COLOR_WORDS, color_name
 from prose.transforms import transform_points
 
 
@@ -90,6 +102,9 @@ class _Scene:
     scores: np.ndarray  # (N_ref, N_src) appearance similarity, rows and columns in node order
     open: dict[str, set[int]]  # role -> nodes of min_points or more not seen occupied (and not in place)
     index: dict[str, dict[int, int]] = field(default_factory=dict)  # role -> node id -> row / column of scores
+    scale: float = 1.0  # reference units per source unit (the registration's), for appearance lengths
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)  # its appearance weights
+    _judged: dict = field(default_factory=dict)  # (reference ids, source ids) -> judge()
 
     @classmethod
     def build(
@@ -129,6 +144,8 @@ class _Scene:
             appearance_scores(matcher, R, S, scale),
             open_,
             {role: {n.id: k for k, n in enumerate(g.nodes)} for role, g in (("reference", R), ("source", S))},
+            scale,
+            matcher,
         )
 
     def lengths(self, v: np.ndarray) -> list[float]:
@@ -143,26 +160,132 @@ class _Scene:
         places = (self.ref_places[ref_node], self.src_places[src_node])
         return any(p.vacated(conf) for p in places) and not any(p.occupied(conf, conf.veto_observed) for p in places)
 
-    def distinct(self, conf: ChangesConfig, ref_node: int, src_node: int) -> bool:
+    def distinct(
+        self,
+        conf: ChangesConfig,
+        ref_node: int,
+        src_node: int,
+        members: dict[str, list[int]] | None = None,
+        covered: dict[str, set[int]] | None = None,
+    ) -> bool:
         """Whether the two nodes look more alike than either looks like a *rival* by ``min_margin``:
         another node of the other's capture that could have changed too (``open``), not a part of
         the node it stands in for (within ``part_gap_m`` of it), of the same label under
         ``same_label``. The depth cannot tell a moved object from a removed one whose look-alike
-        stands where the other capture did not look; only a clear appearance margin can."""
-        best = self.score(ref_node, src_node)
+        stands where the other capture did not look; only a clear appearance margin can. The two
+        stand for their groups ``members`` (role -> node ids, the pair's node first; default: the
+        nodes alone). With ``covered`` (role -> nodes the moves found so far cover) a rival stands
+        for its own group too (:meth:`grow`, from nodes no move covers): a look-alike split into
+        parts; without, for itself (the matcher's pairs judged as nodes, as before groups)."""
+        members = members or {"reference": [ref_node], "source": [src_node]}
+        best, labels = self.judge(members)
         points = {"reference": self.ref_points, "source": self.src_points}
-        graphs = {"reference": self.reference, "source": self.source}
         rival_score = -np.inf
-        for role, own, other in (("reference", ref_node, src_node), ("source", src_node, ref_node)):
-            label = graphs[role].node(own).label
-            for x in self.open[role]:
-                if x == own or _touches(points[role][x], points[role][own], conf.part_gap_m):
+        for role, own in (("reference", ref_node), ("source", src_node)):
+            for x in sorted(self.open[role] - set(members[role])):
+                if _touches(points[role][x], points[role][own], conf.part_gap_m):
                     continue
-                if conf.same_label and graphs[role].node(x).label != label:
+                rival = {**members, role: [x]}
+                if covered is not None:
+                    rival = self.grow(conf, rival, role, set(members[role]) | covered[role])
+                score, rival_labels = self.judge(rival)
+                if conf.same_label and rival_labels[role] != labels[role]:
                     continue
-                pair = (x, other) if role == "reference" else (other, x)
-                rival_score = max(rival_score, self.score(*pair))
+                rival_score = max(rival_score, score)
         return bool(rival_score < best - conf.min_margin)
+
+    def graph(self, role: str) -> SceneGraph:
+        return self.reference if role == "reference" else self.source
+
+    def judge(self, members: dict[str, list[int]]) -> tuple[float, dict[str, str]]:
+        """The appearance score of two groups of nodes (role -> node ids), each taken as one object
+        (:func:`_object`), and their labels (role -> label)."""
+        key = tuple(tuple(members[role]) for role in ("reference", "source"))
+        if key not in self._judged:
+            objects = {role: _object(self.graph(role), ids) for role, ids in members.items()}
+            score = appearance_scores(self.matcher, objects["reference"], objects["source"], self.scale)
+            self._judged[key] = float(score[0, 0]), {role: g.nodes[0].label for role, g in objects.items()}
+        return self._judged[key]
+
+    def grow(
+        self, conf: ChangesConfig, members: dict[str, list[int]], role: str, exclude: set[int]
+    ) -> dict[str, list[int]]:
+        """``members[role]`` (its first node the pair's) grown by the nodes of its capture that
+        could have changed (``open``, ``min_points`` or more, not in ``exclude``) within the other
+        group's size (its box's longest side) of that node, one at a time, the one that raises the
+        pair's appearance score (:meth:`judge`) most, while one does: an object segmentation split
+        into parts in this capture and not in the other."""
+        other = "reference" if role == "source" else "source"
+        own, points = members[role][0], (self.ref_points if role == "reference" else self.src_points)
+        partner = _object(self.graph(other), members[other]).nodes[0]
+        reach = float(np.max(partner.obb.extent)) * (self.scale if other == "source" else 1.0)
+        lo, hi = points[own].min(axis=0), points[own].max(axis=0)
+        candidates = [
+            x
+            for x in sorted(self.open[role] - exclude - set(members[role]))
+            if len(points[x]) >= conf.min_points
+            and np.all(points[x].min(axis=0) <= hi + reach)
+            and np.all(points[x].max(axis=0) >= lo - reach)
+            and _touches(points[x], points[own], reach)
+        ]
+        best = self.judge(members)[0]
+        while candidates:
+            score, x = max((self.judge({**members, role: [*members[role], x]})[0], x) for x in candidates)
+            if score <= best:
+                break
+            best, members = score, {**members, role: [*members[role], x]}
+            candidates.remove(x)
+        return members
+
+    def grouped(self, conf: ChangesConfig, ref_node: int, src_node: int, exclude: dict[str, set[int]]) -> dict | None:
+        """The pair judged as objects (module docstring, "Objects in parts"): the source node, then
+        the reference node, grown into its group (:meth:`grow`; ``exclude``: role -> nodes other
+        moves cover); role -> the groups' other nodes (the move's parts) when a group grew and the
+        two pass the checks a node pair is held to (``same_label``, :meth:`distinct`), else None."""
+        members: dict[str, list[int]] = {"reference": [ref_node], "source": [src_node]}
+        for role in ("source", "reference"):
+            members = self.grow(conf, members, role, exclude[role])
+        if all(len(ids) == 1 for ids in members.values()):
+            return None
+        labels = self.judge(members)[1]
+        if conf.same_label and labels["reference"] != labels["source"]:
+            return None
+        if not self.distinct(conf, ref_node, src_node, members, exclude):
+            return None
+        return {role: sorted(ids[1:]) for role, ids in members.items()}
+
+
+def _object(graph: SceneGraph, members: list[int]) -> SceneGraph:
+    """A graph of one node: the nodes ``members`` of ``graph`` as one object, with the id of the
+    first, the union's points, colours, box, height and label (:func:`_group_label`)."""
+    inside = np.isin(graph.point_node, members)
+    p, rgb = graph.points[inside].astype(np.float64), graph.colors[inside]
+    first = graph.node(members[0])
+    if len(members) == 1:
+        node = first
+    else:
+        centroid, color = p.mean(axis=0), rgb.mean(axis=0) / 255.0
+        node = replace(
+            first,
+            label=_group_label([graph.node(i) for i in members], color),
+            centroid=centroid,
+            obb=pca_obb(p),
+            n_points=len(p),
+            height=float(centroid @ graph.up - graph.floor_height),
+            color=color,
+        )
+    owner = np.full(len(p), members[0], np.int32)
+    return replace(graph, nodes=[node], edges=[], points=p.astype(np.float32), colors=rgb, point_node=owner)
+
+
+def _group_label(parts: list, color: np.ndarray) -> str:
+    """The label of an object split into ``parts`` (nodes): the segmentation's colour word of the
+    union's mean ``color`` when every part is named by colour (the geometric segmentation's
+    "*colour* object"), else the one label they share, else the largest part's."""
+    if all(n.label.endswith(" object") and n.label.split(" ", 1)[0] in COLOR_WORDS for n in parts):
+        return f"{color_name(color)} object"
+    labels = {n.label for n in parts}
+    return labels.pop() if len(labels) == 1 else max(parts, key=lambda n: n.n_points).label
 
 
 @dataclass
@@ -181,7 +304,9 @@ def _touches(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
 
 def classify_matches(conf: ChangesConfig, scene: _Scene, matches: list[Match]) -> tuple[list[Match], list[_Move]]:
     """The matches laid onto each other (in place; their nodes leave ``scene.open``), and those that
-    moved (module docstring); the rest are wrong matches whose nodes are treated as unmatched."""
+    moved (module docstring): judged as nodes first, then the pairs refused as nodes (labels or
+    margin) judged again as objects, each node with its parts (:meth:`_Scene.grouped`); the rest
+    are wrong matches whose nodes are treated as unmatched."""
     in_place = [
         m
         for m in matches
@@ -191,16 +316,26 @@ def classify_matches(conf: ChangesConfig, scene: _Scene, matches: list[Match]) -
     for m in in_place:
         scene.open["reference"].discard(m.reference_node)
         scene.open["source"].discard(m.source_node)
-    moved = []
+    moved, refused = [], []
     for m in matches:
-        if m in in_place or (conf.same_label and m.reference_label != m.source_label):
+        if m in in_place:
             continue
         if min(len(scene.ref_points[m.reference_node]), len(scene.src_points[m.source_node])) < conf.min_points:
             continue
-        if scene.could_have_moved(conf, m.reference_node, m.source_node) and scene.distinct(
-            conf, m.reference_node, m.source_node
-        ):
+        if not scene.could_have_moved(conf, m.reference_node, m.source_node):
+            continue
+        labelled = not conf.same_label or m.reference_label == m.source_label
+        if labelled and scene.distinct(conf, m.reference_node, m.source_node):
             moved.append(_Move(m))
+        else:
+            refused.append(m)
+    for m in refused:
+        covered = _in_moves(moved)
+        if m.reference_node in covered["reference"] or m.source_node in covered["source"]:
+            continue
+        parts = scene.grouped(conf, m.reference_node, m.source_node, covered)
+        if parts is not None:
+            moved.append(_Move(m, parts=parts))
     return in_place, moved
 
 
@@ -307,7 +442,7 @@ def pair_leftovers(
     out = []
     for a, b in zip(*linear_sum_assignment(-score)):
         r, c = rows[a], cols[b]
-        if score[a, b] < matcher.min_score or not scene.distinct(conf, r, c):
+        if score[a, b] < matcher.min_score or not scene.distinct(conf, r, c, covered=used):
             continue
         out.append(
             _Move(Match(r, c, R.node(r).label, S.node(c).label, float(score[a, b]), False), matched_by="changes")
@@ -322,9 +457,15 @@ def _moved_entry(conf: ChangesConfig, scene: _Scene, mv: _Move) -> dict:
     m = mv.match
     places = [scene.ref_places[m.reference_node], scene.src_places[m.source_node]]
     seen = [p.free for p in places if p.observed >= conf.min_observed]
-    motion = object_motion(
-        scene.ref_points[m.reference_node], scene.src_points[m.source_node], scene.reference.up, conf
+    # The object's motion, over all of its nodes in each capture (a part of it may have moved less far).
+    ref_pts, src_pts = (
+        np.concatenate([points[i] for i in (node, *mv.parts[role])])
+        for role, node, points in (
+            ("reference", m.reference_node, scene.ref_points),
+            ("source", m.source_node, scene.src_points),
+        )
     )
+    motion = object_motion(ref_pts, src_pts, scene.reference.up, conf)
     t = np.asarray(motion["translation"], float)
     return {
         "reference_node": int(m.reference_node),
@@ -393,8 +534,11 @@ def detect(
     cc = conf.changes
     scene = _Scene.build(cc, conf.matcher, reference, source, np.asarray(reg.transform, float), float(reg.scale))
     in_place, moves = classify_matches(cc, scene, corr.matches)
-    kept = in_place + [mv.match for mv in moves]
-    taken = {"reference": {m.reference_node for m in kept}, "source": {m.source_node for m in kept}}
+    covered = _in_moves(moves)
+    taken = {
+        "reference": {m.reference_node for m in in_place} | covered["reference"],
+        "source": {m.source_node for m in in_place} | covered["source"],
+    }
     places = {"reference": scene.ref_places, "source": scene.src_places}
     graphs = {"reference": scene.reference, "source": scene.source}
     vacated = {

@@ -310,6 +310,8 @@ _HUES = [
     (335, "pink"),
     (360, "red"),
 ]
+#: Every word :func:`color_name` returns (the geometric segmentation names a node "*word* object").
+COLOR_WORDS = frozenset({"black", "white", "gray", "brown", *(name for _, name in _HUES)})
 
 
 def color_name(rgb: np.ndarray) -> str:
