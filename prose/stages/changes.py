@@ -105,6 +105,8 @@ class _Scene:
     scale: float = 1.0  # reference units per source unit (the registration's), for appearance lengths
     matcher: MatcherConfig = field(default_factory=MatcherConfig)  # its appearance weights
     _judged: dict = field(default_factory=dict)  # (reference ids, source ids) -> judge()
+    _objects: dict = field(default_factory=dict)  # (role, node ids) -> obj()
+    _rows: dict = field(default_factory=dict)  # role -> node id -> indices of its points in the graph
 
     @classmethod
     def build(
@@ -202,10 +204,24 @@ class _Scene:
         (:func:`_object`), and their labels (role -> label)."""
         key = tuple(tuple(members[role]) for role in ("reference", "source"))
         if key not in self._judged:
-            objects = {role: _object(self.graph(role), ids) for role, ids in members.items()}
+            objects = {role: self.obj(role, ids) for role, ids in members.items()}
             score = appearance_scores(self.matcher, objects["reference"], objects["source"], self.scale)
             self._judged[key] = float(score[0, 0]), {role: g.nodes[0].label for role, g in objects.items()}
         return self._judged[key]
+
+    def obj(self, role: str, members: list[int]) -> SceneGraph:
+        """The nodes ``members`` of the ``role`` capture as one object (:func:`_object`), made once."""
+        key = (role, tuple(members))
+        if key not in self._objects:
+            if role not in self._rows:
+                owner = self.graph(role).point_node
+                order = np.argsort(owner, kind="stable")
+                ids = [n.id for n in self.graph(role).nodes]
+                cuts = np.searchsorted(owner[order], [*ids, np.iinfo(np.int32).max])
+                self._rows[role] = {i: order[cuts[k] : cuts[k + 1]] for k, i in enumerate(ids)}
+            rows = np.concatenate([self._rows[role][i] for i in members])
+            self._objects[key] = _object(self.graph(role), members, rows)
+        return self._objects[key]
 
     def grow(
         self, conf: ChangesConfig, members: dict[str, list[int]], role: str, exclude: set[int]
@@ -217,7 +233,7 @@ class _Scene:
         into parts in this capture and not in the other."""
         other = "reference" if role == "source" else "source"
         own, points = members[role][0], (self.ref_points if role == "reference" else self.src_points)
-        partner = _object(self.graph(other), members[other]).nodes[0]
+        partner = self.obj(other, members[other]).nodes[0]
         reach = float(np.max(partner.obb.extent)) * (self.scale if other == "source" else 1.0)
         lo, hi = points[own].min(axis=0), points[own].max(axis=0)
         candidates = [
@@ -255,11 +271,11 @@ class _Scene:
         return {role: sorted(ids[1:]) for role, ids in members.items()}
 
 
-def _object(graph: SceneGraph, members: list[int]) -> SceneGraph:
-    """A graph of one node: the nodes ``members`` of ``graph`` as one object, with the id of the
-    first, the union's points, colours, box, height and label (:func:`_group_label`)."""
-    inside = np.isin(graph.point_node, members)
-    p, rgb = graph.points[inside].astype(np.float64), graph.colors[inside]
+def _object(graph: SceneGraph, members: list[int], rows: np.ndarray) -> SceneGraph:
+    """A graph of one node: the nodes ``members`` of ``graph`` (their points: ``rows``) as one
+    object, with the id of the first, the union's points, colours, box, height and label
+    (:func:`_group_label`)."""
+    p, rgb = graph.points[rows].astype(np.float64), graph.colors[rows]
     first = graph.node(members[0])
     if len(members) == 1:
         node = first
