@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from prose.assignment import linear_sum_assignment
 from prose.transforms import rotation_error_deg, similarity_scale, transform_points
 
 RRE_MAX_DEG = 5.0
@@ -305,8 +306,6 @@ def listing_counts(
     names object categories, and segmentation then finds every instance of a listed name, so
     the ground truth is the set of distinct category names of the objects visible in the capture.
     """
-    from scipy.optimize import linear_sum_assignment
-
     pred, gt = _distinct(predicted), _distinct(gt_names)
     counts = ListingCounts(len(pred), len(gt))
     if not pred or not gt:

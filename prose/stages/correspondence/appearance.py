@@ -27,8 +27,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
+from prose.assignment import linear_sum_assignment
 from prose.config import MatcherConfig
 from prose.stages.correspondence.correspondences import Correspondences, Match, consistent_subset
 from prose.stages.scene_graph import SceneGraph
