@@ -35,16 +35,10 @@ still standing are out.
   from above), in the reference capture's frame. When that alignment fits less than
   ``min_overlay`` of the points (the two captures saw different sides), the translation is the
   centroids' difference and the rotation is null.
-- Objects in parts: segmentation may split an object in one capture and not in the other (a
-  plant seen whole in the reference, as leaves and pot 15 cm apart in the source, each node named
-  by its own colour). A matched pair refused as nodes (labels differ, or no clear margin) is
-  judged again as objects: the source node, then the reference node, grows by the nodes of its
-  capture that could have changed, lie within the other node's size (its box's longest side) and
-  raise the pair's appearance score, the best first, while one does; each group is scored as one
-  node (the union's points, colours, box, height; its label the colour word of its mean colour
-  when its parts are named by colour). The grown pair is held to the same label and margin
-  rules, its rivals grown the same way from nodes no move covers (a look-alike may be split
-  too), and its groups' other nodes are the move's ``parts``. Leftover pairs' rivals are grown so.
+- Objects in parts: a matched pair refused as nodes (labels differ, no clear margin) is judged
+  again as objects, each node grown by the nearby nodes of its capture that make the two look
+  more alike (:mod:`prose.stages.objects`), held to the same label and margin rules, its rivals
+  grown alike; its groups' other nodes are its ``parts``. Leftover pairs' rivals are grown so.
 - Parts: segmentation splits one object into several nodes. A node within ``part_gap_m`` of a
   moved node in its capture, and a pair of nodes that one of the move's own well-fitting motions
   lays onto each other (a lamp's shade and stand, farther apart), are ``parts`` of that move,
@@ -67,23 +61,21 @@ without a transform no place of one capture can be found in the other.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
 
+from prose.assignment import linear_sum_assignment
 from prose.config import ChangesConfig, MatcherConfig, PipelineConfig
 from prose.stages.correspondence.appearance import appearance_scores
 from prose.stages.correspondence.correspondences import Correspondences, Match
-from prose.stages.fusion import pca_obb
+from prose.stages.objects import Objects, touches
 from prose.stages.parsed import ParsedCapture
 from prose.stages.places import Place, object_motion, overlay, place
 from prose.stages.registration.gravity import gravity_pair_hypotheses
 from prose.stages.registration.result import Registration
 from prose.stages.registration.scoring import subsample
 from prose.stages.scene_graph import SceneGraph
-from prose.stages.segmentation import COLOR_WORDS, color_name
 from prose.transforms import transform_points
 
 
@@ -103,10 +95,7 @@ class _Scene:
     open: dict[str, set[int]]  # role -> nodes of min_points or more not seen occupied (and not in place)
     index: dict[str, dict[int, int]] = field(default_factory=dict)  # role -> node id -> row / column of scores
     scale: float = 1.0  # reference units per source unit (the registration's), for appearance lengths
-    matcher: MatcherConfig = field(default_factory=MatcherConfig)  # its appearance weights
-    _judged: dict = field(default_factory=dict)  # (reference ids, source ids) -> judge()
-    _objects: dict = field(default_factory=dict)  # (role, node ids) -> obj()
-    _rows: dict = field(default_factory=dict)  # role -> node id -> indices of its points in the graph
+    objects: Objects | None = None  # groups of nodes judged as objects (prose.stages.objects)
 
     @classmethod
     def build(
@@ -147,7 +136,7 @@ class _Scene:
             open_,
             {role: {n.id: k for k, n in enumerate(g.nodes)} for role, g in (("reference", R), ("source", S))},
             scale,
-            matcher,
+            Objects({"reference": R, "source": S}, matcher, scale),
         )
 
     def lengths(self, v: np.ndarray) -> list[float]:
@@ -177,20 +166,22 @@ class _Scene:
         stands where the other capture did not look; only a clear appearance margin can. The two
         stand for their groups ``members`` (role -> node ids, the pair's node first; default: the
         nodes alone). With ``covered`` (role -> nodes the moves found so far cover) a rival stands
-        for its own group too (:meth:`grow`, from nodes no move covers): a look-alike split into
+        for its own group too (:meth:`Objects.grow`, from nodes no move covers): a look-alike split into
         parts; without, for itself (the matcher's pairs judged as nodes, as before groups)."""
         members = members or {"reference": [ref_node], "source": [src_node]}
-        best, labels = self.judge(members)
+        assert self.objects is not None
+        best, labels = self.objects.judge(members)
         points = {"reference": self.ref_points, "source": self.src_points}
         rival_score = -np.inf
         for role, own in (("reference", ref_node), ("source", src_node)):
             for x in sorted(self.open[role] - set(members[role])):
-                if _touches(points[role][x], points[role][own], conf.part_gap_m):
+                if touches(points[role][x], points[role][own], conf.part_gap_m):
                     continue
                 rival = {**members, role: [x]}
                 if covered is not None:
-                    rival = self.grow(conf, rival, role, set(members[role]) | covered[role])
-                score, rival_labels = self.judge(rival)
+                    pool = self.open[role] - set(members[role]) - covered[role]
+                    rival = self.objects.grow(conf, rival, role, pool, points[role])
+                score, rival_labels = self.objects.judge(rival)
                 if conf.same_label and rival_labels[role] != labels[role]:
                     continue
                 rival_score = max(rival_score, score)
@@ -199,109 +190,24 @@ class _Scene:
     def graph(self, role: str) -> SceneGraph:
         return self.reference if role == "reference" else self.source
 
-    def judge(self, members: dict[str, list[int]]) -> tuple[float, dict[str, str]]:
-        """The appearance score of two groups of nodes (role -> node ids), each taken as one object
-        (:func:`_object`), and their labels (role -> label)."""
-        key = tuple(tuple(members[role]) for role in ("reference", "source"))
-        if key not in self._judged:
-            objects = {role: self.obj(role, ids) for role, ids in members.items()}
-            score = appearance_scores(self.matcher, objects["reference"], objects["source"], self.scale)
-            self._judged[key] = float(score[0, 0]), {role: g.nodes[0].label for role, g in objects.items()}
-        return self._judged[key]
-
-    def obj(self, role: str, members: list[int]) -> SceneGraph:
-        """The nodes ``members`` of the ``role`` capture as one object (:func:`_object`), made once."""
-        key = (role, tuple(members))
-        if key not in self._objects:
-            if role not in self._rows:
-                owner = self.graph(role).point_node
-                order = np.argsort(owner, kind="stable")
-                ids = [n.id for n in self.graph(role).nodes]
-                cuts = np.searchsorted(owner[order], [*ids, np.iinfo(np.int32).max])
-                self._rows[role] = {i: order[cuts[k] : cuts[k + 1]] for k, i in enumerate(ids)}
-            rows = np.concatenate([self._rows[role][i] for i in members])
-            self._objects[key] = _object(self.graph(role), members, rows)
-        return self._objects[key]
-
-    def grow(
-        self, conf: ChangesConfig, members: dict[str, list[int]], role: str, exclude: set[int]
-    ) -> dict[str, list[int]]:
-        """``members[role]`` (its first node the pair's) grown by the nodes of its capture that
-        could have changed (``open``, ``min_points`` or more, not in ``exclude``) within the other
-        group's size (its box's longest side) of that node, one at a time, the one that raises the
-        pair's appearance score (:meth:`judge`) most, while one does: an object segmentation split
-        into parts in this capture and not in the other."""
-        other = "reference" if role == "source" else "source"
-        own, points = members[role][0], (self.ref_points if role == "reference" else self.src_points)
-        partner = self.obj(other, members[other]).nodes[0]
-        reach = float(np.max(partner.obb.extent)) * (self.scale if other == "source" else 1.0)
-        lo, hi = points[own].min(axis=0), points[own].max(axis=0)
-        candidates = [
-            x
-            for x in sorted(self.open[role] - exclude - set(members[role]))
-            if len(points[x]) >= conf.min_points
-            and np.all(points[x].min(axis=0) <= hi + reach)
-            and np.all(points[x].max(axis=0) >= lo - reach)
-            and _touches(points[x], points[own], reach)
-        ]
-        best = self.judge(members)[0]
-        while candidates:
-            score, x = max((self.judge({**members, role: [*members[role], x]})[0], x) for x in candidates)
-            if score <= best:
-                break
-            best, members = score, {**members, role: [*members[role], x]}
-            candidates.remove(x)
-        return members
-
     def grouped(self, conf: ChangesConfig, ref_node: int, src_node: int, exclude: dict[str, set[int]]) -> dict | None:
         """The pair judged as objects (module docstring, "Objects in parts"): the source node, then
-        the reference node, grown into its group (:meth:`grow`; ``exclude``: role -> nodes other
+        the reference node, grown into its group (:meth:`Objects.grow`; ``exclude``: role -> nodes other
         moves cover); role -> the groups' other nodes (the move's parts) when a group grew and the
         two pass the checks a node pair is held to (``same_label``, :meth:`distinct`), else None."""
         members: dict[str, list[int]] = {"reference": [ref_node], "source": [src_node]}
+        assert self.objects is not None
+        points = {"reference": self.ref_points, "source": self.src_points}
         for role in ("source", "reference"):
-            members = self.grow(conf, members, role, exclude[role])
+            members = self.objects.grow(conf, members, role, self.open[role] - exclude[role], points[role])
         if all(len(ids) == 1 for ids in members.values()):
             return None
-        labels = self.judge(members)[1]
+        labels = self.objects.judge(members)[1]
         if conf.same_label and labels["reference"] != labels["source"]:
             return None
         if not self.distinct(conf, ref_node, src_node, members, exclude):
             return None
         return {role: sorted(ids[1:]) for role, ids in members.items()}
-
-
-def _object(graph: SceneGraph, members: list[int], rows: np.ndarray) -> SceneGraph:
-    """A graph of one node: the nodes ``members`` of ``graph`` (their points: ``rows``) as one
-    object, with the id of the first, the union's points, colours, box, height and label
-    (:func:`_group_label`)."""
-    p, rgb = graph.points[rows].astype(np.float64), graph.colors[rows]
-    first = graph.node(members[0])
-    if len(members) == 1:
-        node = first
-    else:
-        centroid, color = p.mean(axis=0), rgb.mean(axis=0) / 255.0
-        node = replace(
-            first,
-            label=_group_label([graph.node(i) for i in members], color),
-            centroid=centroid,
-            obb=pca_obb(p),
-            n_points=len(p),
-            height=float(centroid @ graph.up - graph.floor_height),
-            color=color,
-        )
-    owner = np.full(len(p), members[0], np.int32)
-    return replace(graph, nodes=[node], edges=[], points=p.astype(np.float32), colors=rgb, point_node=owner)
-
-
-def _group_label(parts: list, color: np.ndarray) -> str:
-    """The label of an object split into ``parts`` (nodes): the segmentation's colour word of the
-    union's mean ``color`` when every part is named by colour (the geometric segmentation's
-    "*colour* object"), else the one label they share, else the largest part's."""
-    if all(n.label.endswith(" object") and n.label.split(" ", 1)[0] in COLOR_WORDS for n in parts):
-        return f"{color_name(color)} object"
-    labels = {n.label for n in parts}
-    return labels.pop() if len(labels) == 1 else max(parts, key=lambda n: n.n_points).label
 
 
 @dataclass
@@ -312,10 +218,6 @@ class _Move:
     match: Match
     matched_by: str = "matcher"
     parts: dict[str, list[int]] = field(default_factory=lambda: {"reference": [], "source": []})
-
-
-def _touches(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
-    return bool(len(a) and len(b) and np.isfinite(cKDTree(b).query(a, distance_upper_bound=gap)[0]).any())
 
 
 def classify_matches(conf: ChangesConfig, scene: _Scene, matches: list[Match]) -> tuple[list[Match], list[_Move]]:
@@ -367,12 +269,12 @@ def fold_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: 
             (
                 k
                 for k in kept
-                if _touches(
+                if touches(
                     points["reference"][mv.match.reference_node],
                     points["reference"][k.match.reference_node],
                     conf.part_gap_m,
                 )
-                and _touches(
+                and touches(
                     points["source"][mv.match.source_node], points["source"][k.match.source_node], conf.part_gap_m
                 )
             ),
@@ -389,7 +291,7 @@ def fold_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: 
                 (
                     k
                     for k in kept
-                    if _touches(points[role][node_id], points[role][getattr(k.match, key)], conf.part_gap_m)
+                    if touches(points[role][node_id], points[role][getattr(k.match, key)], conf.part_gap_m)
                 ),
                 None,
             )
