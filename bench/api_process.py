@@ -24,11 +24,17 @@ def bench_env(tmp: Path, redis_url: str) -> dict[str, str]:
 
 @contextmanager
 def api_on(
-    redis_url: str, tmp: Path, *uvicorn_args: str, timeout_s: float = 30.0
+    redis_url: str, tmp: Path, *uvicorn_args: str, timeout_s: float = 30.0, env: dict[str, str] | None = None
 ) -> Iterator[tuple[str, subprocess.Popen]]:
-    """(base URL, API process) of an API on ``redis_url`` whose store lives under ``tmp``; raises
-    RuntimeError when it exits or does not answer /healthz within ``timeout_s``."""
+    """(base URL, API process) of an API on ``redis_url`` whose store lives under ``tmp``, uvicorn at
+    log level warning unless ``uvicorn_args`` say otherwise (``--log-level info``: as ``prose
+    serve``), ``env`` added to its environment, its output (the access log among it) written to
+    ``tmp/api.log`` as a deployment's goes to its log collector; raises RuntimeError, with that
+    log's end, when it exits or does not answer /healthz within ``timeout_s``."""
     port = free_port()
+    tmp.mkdir(parents=True, exist_ok=True)
+    log_path = tmp / "api.log"
+    log = open(log_path, "wb")
     api = subprocess.Popen(
         [
             sys.executable,
@@ -42,20 +48,32 @@ def api_on(
             "warning",
             *uvicorn_args,
         ],
-        env=bench_env(tmp, redis_url),
+        env={**bench_env(tmp, redis_url), **(env or {})},
         cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        wait_until_up(url, "/healthz", api, timeout_s)
+        try:
+            wait_until_up(url, "/healthz", api, timeout_s)
+        except RuntimeError as exc:
+            tail = log_path.read_text(errors="replace")[-4000:]
+            raise RuntimeError(f"{exc}\n--- the API's output ({log_path}) ends:\n{tail}") from None
         yield url, api
     finally:
         api.terminate()
         api.wait(10)
+        log.close()
 
 
 @contextmanager
-def api_process(tmp: Path, *uvicorn_args: str, timeout_s: float = 30.0) -> Iterator[tuple[str, subprocess.Popen]]:
+def api_process(
+    tmp: Path, *uvicorn_args: str, timeout_s: float = 30.0, env: dict[str, str] | None = None
+) -> Iterator[tuple[str, subprocess.Popen]]:
     """:func:`api_on` an embedded Redis whose data lives under ``tmp``."""
-    with EmbeddedRedis(tmp / "redis") as redis_url, api_on(redis_url, tmp, *uvicorn_args, timeout_s=timeout_s) as out:
+    with (
+        EmbeddedRedis(tmp / "redis") as redis_url,
+        api_on(redis_url, tmp, *uvicorn_args, timeout_s=timeout_s, env=env) as out,
+    ):
         yield out

@@ -3,8 +3,10 @@
     python bench/poll_load.py [--pollers 100] [--seconds 10] [--model retry-after|closed]
 
 Starts an embedded redis-server and the API (uvicorn, one process, no workers: the job stays
-queued, which is what pollers see most of the time), submits one small synthetic pair, then
-polls with N concurrent clients and prints the latency percentiles. Target (issue 5): p99 < 20 ms
+queued, which is what pollers see most of the time; at log level info with the access log
+``PROSE_ACCESS_LOG`` chooses, as ``prose serve`` runs it, its output in ``api.log``), submits
+one small synthetic pair, then polls with N concurrent clients and prints the latency
+percentiles. Target (issue 5): p99 < 20 ms
 at 100 pollers on the development machine.
 
 Load models:
@@ -162,14 +164,26 @@ def main() -> int:
     )
     p.add_argument("--http", default="auto", help="uvicorn --http (auto: httptools when installed, else h11)")
     p.add_argument("--loop", default="auto", help="uvicorn --loop (auto: uvloop when installed, else asyncio)")
+    p.add_argument(
+        "--log-level",
+        default="info",
+        help="uvicorn --log-level of the API (info, as `prose serve`: its access log is on, as deployed; "
+        "the floor runs at warning)",
+    )
+    p.add_argument(
+        "--access-log",
+        choices=("all", "no-polls", "off"),
+        help="PROSE_ACCESS_LOG of the API (default: the service's default, no-polls)",
+    )
     args = p.parse_args()
     uvicorn_args = ("--http", args.http, "--loop", args.loop)
-    if args.floor:
+    if args.floor:  # uvicorn alone: at log level warning, no access log
         with floor_process(*uvicorn_args) as (url, proc):
             print("GET, bare ASGI app (floor):", measure(url, proc.pid, "/", args))
         return 0
     tmp = Path(tempfile.mkdtemp(prefix="prose-poll-"))
-    with api_process(tmp, *uvicorn_args) as (url, api):
+    env = {"PROSE_ACCESS_LOG": args.access_log} if args.access_log else {}
+    with api_process(tmp, *uvicorn_args, "--log-level", args.log_level, env=env) as (url, api):
         path = args.path or f"/jobs/{submit_small_job(url, tmp)}"
         print(f"GET {args.path or '/jobs/{id}'}:", measure(url, api.pid, path, args))
     shutil.rmtree(tmp, ignore_errors=True)

@@ -81,6 +81,12 @@ class Settings(BaseSettings):
     )
     job_ttl_s: int = Field(7 * 24 * 3600, gt=0, description="How long finished job records stay in Redis.")
     poll_after_s: int = Field(1, ge=1, description="Retry-After sent while a job is not finished.")
+    access_log: Literal["all", "no-polls", "off"] = Field(
+        "no-polls",
+        description="The API's access log (one line per request, uvicorn's): 'all'; 'no-polls': every request but "
+        "the polls answered 200 (GET /jobs/{id}, /scans/{id}; counted in /metrics all the same), which at 100 "
+        "clients polling once a second are 100 lines a second and a third of a poll's CPU; 'off'.",
+    )
     default_options: dict = Field(
         default_factory=dict,
         description="JSON configuration of the deployment, merged under every submission's options: the fields "

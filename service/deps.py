@@ -14,6 +14,7 @@ request reaches them through :class:`Resources` (the lifespan state):
 from __future__ import annotations
 
 import hashlib
+import logging
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
@@ -31,6 +32,7 @@ from jobs.poll_connection import PollConnection
 from jobs.records import AsyncJobRecords, JobRecord
 from jobs.settings import Settings
 from jobs.store import LocalStore
+from service.access_log import AccessLogFilter
 from service.problems import ProblemError
 
 ANONYMOUS = "anonymous"
@@ -53,8 +55,9 @@ class Resources:
 def lifespan(
     settings: Settings, metrics: CollectorRegistry
 ) -> Callable[[FastAPI], AbstractAsyncContextManager[dict[str, Any]]]:
-    """The app's lifespan handler: opens the clients (they connect on first use) and registers the
-    Redis-side metrics; refuses to start without ``PROSE_REDIS_URL``."""
+    """The app's lifespan handler: opens the clients (they connect on first use), registers the
+    Redis-side metrics and filters the server's access log (``PROSE_ACCESS_LOG``,
+    :mod:`service.access_log`); refuses to start without ``PROSE_REDIS_URL``."""
 
     @asynccontextmanager
     async def run(app: FastAPI) -> AsyncIterator[dict[str, Any]]:
@@ -67,6 +70,8 @@ def lifespan(
         )
         collector = RedisCollector(lambda: queue_conn)
         metrics.register(collector)
+        access, access_filter = logging.getLogger("uvicorn.access"), AccessLogFilter(settings.access_log)
+        access.addFilter(access_filter)
         try:
             yield {
                 "resources": Resources(
@@ -79,6 +84,7 @@ def lifespan(
                 )
             }
         finally:
+            access.removeFilter(access_filter)
             metrics.unregister(collector)
             if poll_conn is not None:
                 poll_conn.close()

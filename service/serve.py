@@ -81,7 +81,10 @@ def run_api(settings: Settings, host: str, port: int, stop: StopRequest) -> None
     """uvicorn until SIGTERM / SIGINT (not at all when one came already). While it runs uvicorn
     handles the signals itself; after its graceful shutdown it raises the signal again for the
     handler it found, :class:`StopRequest`, which records it."""
-    server = uvicorn.Server(uvicorn.Config(create_app(settings), host=host, port=port, log_level="info"))
+    config = uvicorn.Config(
+        create_app(settings), host=host, port=port, log_level="info", access_log=settings.access_log != "off"
+    )
+    server = uvicorn.Server(config)
     stop.server = server
     if stop.signal is None:
         server.run()
