@@ -5,11 +5,12 @@ in one capture and not in the other.
 Segmentation may split an object in one capture and not in the other: a plant seen whole in the
 reference ("gray": its pot and leaves together) is green leaves and a purple pot 15 cm apart in
 the source. As nodes the two disagree in label and box; as objects (the leaves with the pot)
-they are the one plant. A group is scored as one node (:func:`merged`: the union's points, colours, box, height; its label
-the colour word of its mean colour when its parts are named by colour, :func:`group_label`) with
-the matcher's appearance score (:func:`~prose.stages.correspondence.appearance.appearance_scores`).
-A group grows (:meth:`Objects.grow`) by nearby nodes, the one that raises the pair's score most
-first, while one does.
+they are the one plant. A group is scored as one node (:func:`merged`: the union's points,
+colours, box, height; its label the colour word of its mean colour when its parts are named by
+colour, :func:`group_label`) with the matcher's appearance score
+(:func:`~prose.stages.correspondence.appearance.appearance_scores`). A group grows
+(:meth:`Objects.grow`) by nearby nodes, the one that raises the pair's score most first, while
+one does.
 """
 
 from __future__ import annotations
