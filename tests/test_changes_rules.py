@@ -170,6 +170,13 @@ def test_a_rigid_object_in_parts_that_lie_apart_moves_as_one():
     assert moved_pairs(block) == [(1, 11)], block["moved"]
     assert block["moved"][0]["parts"] == {"reference": [2], "source": [12]}
     assert block["removed"] == [] and block["added"] == []
+    # The matcher paired the shades too: still one lamp moved, one entry.
+    block = detect(ref, src, [(0, 10), (1, 11), (2, 12)])
+    assert len(block["moved"]) == 1, block["moved"]
+    entry = block["moved"][0]
+    assert {entry["reference_node"], *entry["parts"]["reference"]} == {1, 2}
+    assert {entry["source_node"], *entry["parts"]["source"]} == {11, 12}
+    assert block["removed"] == [] and block["added"] == []
 
 
 def test_a_removal_needs_its_place_seen_free_on_removed_min_free_of_its_points():
@@ -248,6 +255,30 @@ def test_an_object_segmented_into_parts_in_one_capture_only_is_judged_as_one_obj
         15,
     )
     block = detect(ref, both, [(0, 10), (2, 13)])
+    assert block["moved"] == [] and [e["reference_node"] for e in block["removed"]] == [2], block
+
+
+def test_an_object_in_parts_the_matcher_did_not_pair_is_found_as_one_object():
+    """The same plant, the matcher pairing only the tables: as nodes no leftover pair shares a
+    label (gray against purple and green), as objects the plant and the source's pot with its
+    leaves are one, moved. With the look-alike plant the pairing is a guess again: removed."""
+    old, new, twin = plant("old"), plant("new"), plant("twin")
+    ref = joined(capture({0: TABLE, 2: old["pot"], 3: old["leaves"]}, [FRONT]), 2, 3)
+    src = capture({10: TABLE, 12: new["pot"], 13: new["leaves"]}, [FRONT, BACK])
+    block = detect(ref, src, [(0, 10)])
+    assert [e["reference_node"] for e in block["moved"]] == [2], block["moved"]
+    entry = block["moved"][0]
+    assert entry["matched_by"] == "changes" and entry["parts"]["reference"] == []
+    assert {entry["source_node"], *entry["parts"]["source"]} == {12, 13}
+    assert entry["confidence"] >= build_config().matcher.min_score * build_config().changes.min_free
+    np.testing.assert_allclose(entry["translation"], [0.0, 0.0, -5.0], atol=0.1)
+    assert block["removed"] == [] and block["added"] == []
+    both = joined(
+        capture({10: TABLE, 12: new["pot"], 13: new["leaves"], 14: twin["pot"], 15: twin["leaves"]}, [FRONT, BACK]),
+        14,
+        15,
+    )
+    block = detect(ref, both, [(0, 10)])
     assert block["moved"] == [] and [e["reference_node"] for e in block["removed"]] == [2], block
 
 

@@ -38,7 +38,8 @@ still standing are out.
 - Objects in parts: a matched pair refused as nodes (labels differ, no clear margin) is judged
   again as objects, each node grown by the nearby nodes of its capture that make the two look
   more alike (:mod:`prose.stages.objects`), held to the same label and margin rules, its rivals
-  grown alike; its groups' other nodes are its ``parts``. Leftover pairs' rivals are grown so.
+  grown alike; its groups' other nodes are its ``parts``. Leftover pairs' rivals are grown so,
+  and the leftovers no pair as nodes explains are paired again as objects, whatever their labels.
 - Parts: segmentation splits one object into several nodes. A node within ``part_gap_m`` of a
   moved node in its capture, and a pair of nodes that one of the move's own well-fitting motions
   lays onto each other (a lamp's shade and stand, farther apart), are ``parts`` of that move,
@@ -61,169 +62,24 @@ without a transform no place of one capture can be found in the other.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from prose.assignment import linear_sum_assignment
 from prose.config import ChangesConfig, MatcherConfig, PipelineConfig
-from prose.stages.correspondence.appearance import appearance_scores
+from prose.stages.change_scene import Move, Scene, in_moves
 from prose.stages.correspondence.correspondences import Correspondences, Match
-from prose.stages.objects import Objects, touches
+from prose.stages.objects import touches
 from prose.stages.parsed import ParsedCapture
-from prose.stages.places import Place, object_motion, overlay, place
+from prose.stages.places import object_motion, overlay
 from prose.stages.registration.gravity import gravity_pair_hypotheses
 from prose.stages.registration.result import Registration
-from prose.stages.registration.scoring import subsample
-from prose.stages.scene_graph import SceneGraph
 from prose.transforms import transform_points
 
 
-@dataclass
-class _Scene:
-    """Both captures' node points, registered into the reference geometry's frame, their places,
-    the appearance scores of every (reference, source) pair and the nodes that could have changed."""
-
-    reference: SceneGraph
-    source: SceneGraph
-    ref_points: dict[int, np.ndarray]
-    src_points: dict[int, np.ndarray]
-    ref_places: dict[int, Place]
-    src_places: dict[int, Place]
-    unit: float  # reference geometry units per reference capture unit
-    scores: np.ndarray  # (N_ref, N_src) appearance similarity, rows and columns in node order
-    open: dict[str, set[int]]  # role -> nodes of min_points or more not seen occupied (and not in place)
-    index: dict[str, dict[int, int]] = field(default_factory=dict)  # role -> node id -> row / column of scores
-    scale: float = 1.0  # reference units per source unit (the registration's), for appearance lengths
-    objects: Objects | None = None  # groups of nodes judged as objects (prose.stages.objects)
-
-    @classmethod
-    def build(
-        cls,
-        conf: ChangesConfig,
-        matcher: MatcherConfig,
-        reference: ParsedCapture,
-        source: ParsedCapture,
-        T: np.ndarray,
-        scale: float,
-    ) -> _Scene:
-        R, S = reference.graph, source.graph
-        ref_points = {n.id: subsample(R.node_points(n.id), conf.max_points).astype(np.float64) for n in R.nodes}
-        src_points = {
-            n.id: transform_points(T, subsample(S.node_points(n.id), conf.max_points).astype(np.float64))
-            for n in S.nodes
-        }
-        to_source = np.linalg.inv(T)
-        ref_places = {i: place(p, source.geometry, to_source, conf) for i, p in ref_points.items()}
-        src_places = {i: place(p, reference.geometry, np.eye(4), conf) for i, p in src_points.items()}
-        open_ = {
-            role: {
-                i
-                for i, p in places.items()
-                if len(points[i]) >= conf.min_points and not p.occupied(conf, conf.veto_observed)
-            }
-            for role, places, points in (("reference", ref_places, ref_points), ("source", src_places, src_points))
-        }
-        return cls(
-            R,
-            S,
-            ref_points,
-            src_points,
-            ref_places,
-            src_places,
-            reference.geometry.capture_scale,
-            appearance_scores(matcher, R, S, scale),
-            open_,
-            {role: {n.id: k for k, n in enumerate(g.nodes)} for role, g in (("reference", R), ("source", S))},
-            scale,
-            Objects({"reference": R, "source": S}, matcher, scale),
-        )
-
-    def lengths(self, v: np.ndarray) -> list[float]:
-        return [round(float(x), 4) for x in np.asarray(v, float) / self.unit]
-
-    def score(self, ref_node: int, src_node: int) -> float:
-        return float(self.scores[self.index["reference"][ref_node], self.index["source"][src_node]])
-
-    def could_have_moved(self, conf: ChangesConfig, ref_node: int, src_node: int) -> bool:
-        """The depth evidence of a move: one of the two places seen vacated, neither seen still
-        holding the object (on ``veto_observed`` of its points, mostly in place)."""
-        places = (self.ref_places[ref_node], self.src_places[src_node])
-        return any(p.vacated(conf) for p in places) and not any(p.occupied(conf, conf.veto_observed) for p in places)
-
-    def distinct(
-        self,
-        conf: ChangesConfig,
-        ref_node: int,
-        src_node: int,
-        members: dict[str, list[int]] | None = None,
-        covered: dict[str, set[int]] | None = None,
-    ) -> bool:
-        """Whether the two nodes look more alike than either looks like a *rival* by ``min_margin``:
-        another node of the other's capture that could have changed too (``open``), not a part of
-        the node it stands in for (within ``part_gap_m`` of it), of the same label under
-        ``same_label``. The depth cannot tell a moved object from a removed one whose look-alike
-        stands where the other capture did not look; only a clear appearance margin can. The two
-        stand for their groups ``members`` (role -> node ids, the pair's node first; default: the
-        nodes alone). With ``covered`` (role -> nodes the moves found so far cover) a rival stands
-        for its own group too (:meth:`Objects.grow`, from nodes no move covers): a look-alike split into
-        parts; without, for itself (the matcher's pairs judged as nodes, as before groups)."""
-        members = members or {"reference": [ref_node], "source": [src_node]}
-        assert self.objects is not None
-        best, labels = self.objects.judge(members)
-        points = {"reference": self.ref_points, "source": self.src_points}
-        rival_score = -np.inf
-        for role, own in (("reference", ref_node), ("source", src_node)):
-            for x in sorted(self.open[role] - set(members[role])):
-                if touches(points[role][x], points[role][own], conf.part_gap_m):
-                    continue
-                rival = {**members, role: [x]}
-                if covered is not None:
-                    pool = self.open[role] - set(members[role]) - covered[role]
-                    rival = self.objects.grow(conf, rival, role, pool, points[role])
-                score, rival_labels = self.objects.judge(rival)
-                if conf.same_label and rival_labels[role] != labels[role]:
-                    continue
-                rival_score = max(rival_score, score)
-        return bool(rival_score < best - conf.min_margin)
-
-    def graph(self, role: str) -> SceneGraph:
-        return self.reference if role == "reference" else self.source
-
-    def grouped(self, conf: ChangesConfig, ref_node: int, src_node: int, exclude: dict[str, set[int]]) -> dict | None:
-        """The pair judged as objects (module docstring, "Objects in parts"): the source node, then
-        the reference node, grown into its group (:meth:`Objects.grow`; ``exclude``: role -> nodes other
-        moves cover); role -> the groups' other nodes (the move's parts) when a group grew and the
-        two pass the checks a node pair is held to (``same_label``, :meth:`distinct`), else None."""
-        members: dict[str, list[int]] = {"reference": [ref_node], "source": [src_node]}
-        assert self.objects is not None
-        points = {"reference": self.ref_points, "source": self.src_points}
-        for role in ("source", "reference"):
-            members = self.objects.grow(conf, members, role, self.open[role] - exclude[role], points[role])
-        if all(len(ids) == 1 for ids in members.values()):
-            return None
-        labels = self.objects.judge(members)[1]
-        if conf.same_label and labels["reference"] != labels["source"]:
-            return None
-        if not self.distinct(conf, ref_node, src_node, members, exclude):
-            return None
-        return {role: sorted(ids[1:]) for role, ids in members.items()}
-
-
-@dataclass
-class _Move:
-    """A moved object: its match, who paired it ("matcher" or "changes": leftovers paired by
-    appearance) and the other nodes it covers in each capture (over-segmentation)."""
-
-    match: Match
-    matched_by: str = "matcher"
-    parts: dict[str, list[int]] = field(default_factory=lambda: {"reference": [], "source": []})
-
-
-def classify_matches(conf: ChangesConfig, scene: _Scene, matches: list[Match]) -> tuple[list[Match], list[_Move]]:
+def classify_matches(conf: ChangesConfig, scene: Scene, matches: list[Match]) -> tuple[list[Match], list[Move]]:
     """The matches laid onto each other (in place; their nodes leave ``scene.open``), and those that
     moved (module docstring): judged as nodes first, then the pairs refused as nodes (labels or
-    margin) judged again as objects, each node with its parts (:meth:`_Scene.grouped`); the rest
+    margin) judged again as objects, each node with its parts (:meth:`Scene.grouped`); the rest
     are wrong matches whose nodes are treated as unmatched."""
     in_place = [
         m
@@ -244,26 +100,26 @@ def classify_matches(conf: ChangesConfig, scene: _Scene, matches: list[Match]) -
             continue
         labelled = not conf.same_label or m.reference_label == m.source_label
         if labelled and scene.distinct(conf, m.reference_node, m.source_node):
-            moved.append(_Move(m))
+            moved.append(Move(m))
         else:
             refused.append(m)
     for m in refused:
-        covered = _in_moves(moved)
+        covered = in_moves(moved)
         if m.reference_node in covered["reference"] or m.source_node in covered["source"]:
             continue
         parts = scene.grouped(conf, m.reference_node, m.source_node, covered)
         if parts is not None:
-            moved.append(_Move(m, parts=parts))
+            moved.append(Move(m, parts=parts))
     return in_place, moved
 
 
-def fold_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: dict[str, list[int]]) -> list[_Move]:
+def fold_parts(conf: ChangesConfig, scene: Scene, moves: list[Move], vacated: dict[str, list[int]]) -> list[Move]:
     """Over-segmentation splits one object into several nodes: a moved pair whose two nodes both
     touch (``part_gap_m``) another moved pair's nodes is folded into the larger pair, and a vacated
     node touching a moved pair's node in its capture is a part of that move. ``vacated``: role ->
     unmatched vacated node ids, the folded ones removed from it in place."""
     points = {"reference": scene.ref_points, "source": scene.src_points}
-    kept: list[_Move] = []
+    kept: list[Move] = []
     for mv in sorted(moves, key=lambda mv: -len(scene.ref_points[mv.match.reference_node])):
         host = next(
             (
@@ -302,22 +158,36 @@ def fold_parts(conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: 
 
 
 def fold_rigid_parts(
-    conf: ChangesConfig, scene: _Scene, moves: list[_Move], vacated: dict[str, list[int]], used: dict[str, set[int]]
+    conf: ChangesConfig, scene: Scene, moves: list[Move], vacated: dict[str, list[int]], used: dict[str, set[int]]
 ) -> None:
     """A rigid object split into nodes that lie apart (a lamp's shade and its stand, farther than
     ``part_gap_m``) moves as one: a reference node and a source node that no match or move
     explains (``scene.open``), which one of the move's own motions lays onto each other
     (``min_overlay`` within ``overlay_m``), are parts of that move. The motions are the yaws that
     fit the move's nodes (``min_overlay``; a symmetric stand fits several, and only its other part
-    tells them apart). Folds into ``moves``, out of ``vacated`` and into ``used`` (role -> nodes
+    tells them apart). Another of ``moves`` whose pair one of those motions lays onto each other
+    (the matcher paired the shades and the stands apart) is folded into it, its nodes and parts
+    the move's parts. Folds into ``moves``, out of ``vacated`` and into ``used`` (role -> nodes
     any move covers) in place."""
-    for mv in moves:
+    for mv in list(moves):
+        if mv not in moves:
+            continue  # folded into an earlier move
         ref_node, src_node = mv.match.reference_node, mv.match.source_node
         up = scene.reference.up
         hypotheses = gravity_pair_hypotheses(
             scene.ref_points[ref_node], scene.src_points[src_node], up, up, conf.overlay_m
         )
         carries = [np.linalg.inv(motion) for motion, fit in hypotheses if fit >= conf.min_overlay]  # ref -> src place
+        for other in [k for k in moves if k is not mv]:  # the other part's own move: one object, one entry
+            r_k, s_k = other.match.reference_node, other.match.source_node
+            if any(
+                overlay(transform_points(carry, scene.ref_points[r_k]), scene.src_points[s_k], conf.overlay_m)
+                >= conf.min_overlay
+                for carry in carries
+            ):
+                for role, node_id in (("reference", r_k), ("source", s_k)):
+                    mv.parts[role] += [node_id, *other.parts[role]]
+                moves.remove(other)
         for r in sorted(scene.open["reference"] - used["reference"]):
             s = next(
                 (
@@ -339,39 +209,54 @@ def fold_rigid_parts(
 
 
 def pair_leftovers(
-    conf: ChangesConfig, matcher: MatcherConfig, scene: _Scene, vacated: dict[str, list[int]], used: dict[str, set[int]]
-) -> list[_Move]:
+    conf: ChangesConfig, matcher: MatcherConfig, scene: Scene, vacated: dict[str, list[int]], used: dict[str, set[int]]
+) -> list[Move]:
     """Nodes no match explains (``scene.open`` less ``used``: role -> nodes already in a move)
     that look alike, assigned one-to-one (Hungarian) on the appearance score above
-    ``matcher.min_score``, each pair judged as a matched one is (:meth:`_Scene.could_have_moved`,
-    :meth:`_Scene.distinct`): an object the matcher did not pair, seen gone from one place and
-    new at another (or new where the other capture did not look), moved. The pairs leave
-    ``vacated`` (role -> unmatched vacated node ids)."""
+    ``matcher.min_score``, each pair judged as a matched one is (:meth:`Scene.could_have_moved`,
+    :meth:`Scene.distinct`): an object the matcher did not pair, seen gone from one place and
+    new at another (or new where the other capture did not look), moved. Then the pairs of the
+    nodes left, whatever their labels, best score first, judged as objects (:meth:`Scene.grouped`,
+    their groups' score above ``min_score``): an object segmented into parts in one capture, named
+    by other colours there. The pairs and their parts leave ``vacated`` (role -> unmatched vacated
+    node ids)."""
     R, S = scene.reference, scene.source
     rows = [n.id for n in R.nodes if n.id in scene.open["reference"] and n.id not in used["reference"]]
     cols = [n.id for n in S.nodes if n.id in scene.open["source"] and n.id not in used["source"]]
     if not rows or not cols:
         return []
-    score = np.array([[scene.score(r, c) for c in cols] for r in rows])
+    raw = np.array([[scene.score(r, c) for c in cols] for r in rows])
     allowed = np.array([[scene.could_have_moved(conf, r, c) for c in cols] for r in rows], bool)
-    if conf.same_label:
-        allowed &= np.array([[R.node(r).label == S.node(c).label for c in cols] for r in rows], bool)
-    score = np.where(allowed, score, -1.0)
+    labelled = np.array([[R.node(r).label == S.node(c).label or not conf.same_label for c in cols] for r in rows])
+    score = np.where(allowed & labelled, raw, -1.0)
     out = []
     for a, b in zip(*linear_sum_assignment(-score)):
         r, c = rows[a], cols[b]
         if score[a, b] < matcher.min_score or not scene.distinct(conf, r, c, covered=used):
             continue
-        out.append(
-            _Move(Match(r, c, R.node(r).label, S.node(c).label, float(score[a, b]), False), matched_by="changes")
-        )
-        for role, node_id in (("reference", r), ("source", c)):
-            if node_id in vacated[role]:
-                vacated[role].remove(node_id)
+        out.append(Move(Match(r, c, R.node(r).label, S.node(c).label, float(score[a, b]), False), "changes"))
+    # The nodes left, whatever their labels, as objects: best-looking pairs first.
+    for a, b in sorted(zip(*np.nonzero(allowed)), key=lambda ab: (-raw[ab], ab)):
+        r, c = rows[a], cols[b]
+        exclude = {role: used[role] | ids for role, ids in in_moves(out).items()}
+        if r in exclude["reference"] or c in exclude["source"]:
+            continue
+        # One side grown, the other whole: an object in parts in one capture only (both grown from
+        # a poor pair, unrelated nodes can add up to a look-alike).
+        found = [
+            (scene.objects.judge({"reference": [r, *g["reference"]], "source": [c, *g["source"]]})[0], g)
+            for g in (scene.grouped(conf, r, c, exclude, (role,)) for role in ("source", "reference"))
+            if g
+        ]
+        value, parts = max(found, key=lambda vg: vg[0], default=(0.0, None))
+        if parts is not None and value >= matcher.min_score:  # the group's score
+            out.append(Move(Match(r, c, R.node(r).label, S.node(c).label, value, False), "changes", parts))
+    for role, ids in in_moves(out).items():
+        vacated[role][:] = [i for i in vacated[role] if i not in ids]
     return out
 
 
-def _moved_entry(conf: ChangesConfig, scene: _Scene, mv: _Move) -> dict:
+def _moved_entry(conf: ChangesConfig, scene: Scene, mv: Move) -> dict:
     m = mv.match
     places = [scene.ref_places[m.reference_node], scene.src_places[m.source_node]]
     seen = [p.free for p in places if p.observed >= conf.min_observed]
@@ -402,7 +287,7 @@ def _moved_entry(conf: ChangesConfig, scene: _Scene, mv: _Move) -> dict:
     }
 
 
-def _unmatched_entry(conf: ChangesConfig, scene: _Scene, role: str, node_id: int) -> dict:
+def _unmatched_entry(conf: ChangesConfig, scene: Scene, role: str, node_id: int) -> dict:
     graph = scene.reference if role == "reference" else scene.source
     p = (scene.ref_places if role == "reference" else scene.src_places)[node_id]
     centroid = (scene.ref_points if role == "reference" else scene.src_points)[node_id].mean(axis=0)
@@ -413,14 +298,6 @@ def _unmatched_entry(conf: ChangesConfig, scene: _Scene, role: str, node_id: int
         "centroid": scene.lengths(centroid),
         "confidence": round(p.free * coverage, 4),
         "place": p.to_json(),
-    }
-
-
-def _in_moves(moves: list[_Move]) -> dict[str, set[int]]:
-    """role -> the nodes the moves cover (their match's and their parts)."""
-    return {
-        "reference": {mv.match.reference_node for mv in moves} | {i for mv in moves for i in mv.parts["reference"]},
-        "source": {mv.match.source_node for mv in moves} | {i for mv in moves for i in mv.parts["source"]},
     }
 
 
@@ -450,9 +327,9 @@ def detect(
             "the registration is invalid: without a transform no place of one capture can be found in the other"
         )
     cc = conf.changes
-    scene = _Scene.build(cc, conf.matcher, reference, source, np.asarray(reg.transform, float), float(reg.scale))
+    scene = Scene.build(cc, conf.matcher, reference, source, np.asarray(reg.transform, float), float(reg.scale))
     in_place, moves = classify_matches(cc, scene, corr.matches)
-    covered = _in_moves(moves)
+    covered = in_moves(moves)
     taken = {
         "reference": {m.reference_node for m in in_place} | covered["reference"],
         "source": {m.source_node for m in in_place} | covered["source"],
@@ -469,14 +346,14 @@ def detect(
         for r in places
     }
     vacated = {r: [i for i in ids if i not in small[r]] for r, ids in vacated.items()}
-    used = _in_moves(moves)
+    used = in_moves(moves)
     fold_rigid_parts(cc, scene, moves, vacated, used)  # parts of the matcher's moves before any leftover pairs
     if cc.repair_leftovers:
         leftovers = fold_parts(cc, scene, pair_leftovers(cc, conf.matcher, scene, vacated, used), vacated)
-        used = _in_moves(moves + leftovers)
+        used = in_moves(moves + leftovers)
         fold_rigid_parts(cc, scene, leftovers, vacated, used)
         moves += leftovers
-    taken = {r: taken[r] | covered for r, covered in _in_moves(moves).items()}
+    taken = {r: taken[r] | covered for r, covered in in_moves(moves).items()}
     unmatched = {r: [i for i in ids if places[r][i].free >= cc.removed_min_free] for r, ids in vacated.items()}
     unobserved = {
         r: [
