@@ -6,8 +6,7 @@ Starts an embedded redis-server and the API (uvicorn, one process, no workers: t
 queued, which is what pollers see most of the time; at log level info with the access log
 ``PROSE_ACCESS_LOG`` chooses, as ``prose serve`` runs it, its output in ``api.log``), submits
 one small synthetic pair, then polls with N concurrent clients and prints the latency
-percentiles. Target (issue 5): p99 < 20 ms
-at 100 pollers on the development machine.
+percentiles. Target (issue 5): p99 < 20 ms at 100 pollers on the development machine.
 
 Load models:
 - ``retry-after`` (default): each poller behaves like ``prose.client`` and any well-behaved

@@ -85,7 +85,7 @@ class Settings(BaseSettings):
         "no-polls",
         description="The API's access log (one line per request, uvicorn's): 'all'; 'no-polls': every request but "
         "the polls answered 200 (GET /jobs/{id}, /scans/{id}; counted in /metrics all the same), which at 100 "
-        "clients polling once a second are 100 lines a second and a third of a poll's CPU; 'off'.",
+        "clients polling once a second are 100 lines a second and 0.1-0.2 ms of a poll's 0.5-0.7 ms of CPU; 'off'.",
     )
     default_options: dict = Field(
         default_factory=dict,

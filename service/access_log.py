@@ -4,7 +4,8 @@ answered 200; ``off``.
 
 Why the polls: a client waiting for a job polls ``GET /jobs/{id}`` at its ``Retry-After`` (1 s),
 so 100 waiting clients write 100 lines a second that say only that the job is not done, and
-writing them costs about a third of a poll's CPU (docs/service.md, "The access log"). A poll
+writing them costs 0.1 to 0.2 ms of the API's CPU per poll, of 0.5 to 0.7 ms in all
+(docs/service.md, "The access log"). A poll
 answered otherwise (401, 404, 503, ...) is written; every poll is counted in the latency
 histogram of ``/metrics`` either way.
 """
@@ -14,8 +15,9 @@ from __future__ import annotations
 import logging
 import re
 
-#: A job's or a scan's status path (the query string cut off).
-POLL_PATH = re.compile(r"/(jobs|scans)/[^/?]+")
+#: A job's or a scan's status path, without its query string (groups: the collection, the id);
+#: :mod:`service.poll` answers the same paths.
+POLL_PATH = re.compile(r"/(jobs|scans)/([^/]+)")
 
 
 class AccessLogFilter(logging.Filter):

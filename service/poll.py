@@ -14,18 +14,16 @@ of the endpoint (OpenAPI, validation, errors); this is its cache in front.
 
 from __future__ import annotations
 
-import re
-
 import redis
 from fastapi import APIRouter
 from starlette.routing import BaseRoute
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from jobs.records import TERMINAL
+from service.access_log import POLL_PATH
 from service.deps import Resources, owner_of
 from service.problems import ProblemError
 
-_PATH = re.compile(r"/(jobs|scans)/([^/]+)")
 _KIND = {"jobs": "registration", "scans": "scan"}
 
 
@@ -50,7 +48,7 @@ class PollShortcut:
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http" and scope["method"] == "GET":
-            match = _PATH.fullmatch(scope["path"])
+            match = POLL_PATH.fullmatch(scope["path"])
             if match is not None and await self._answer(scope, send, match[1], match[2]):
                 return
         await self.app(scope, receive, send)
