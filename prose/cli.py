@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prose.allocator import reuse_freed_memory
 from prose.chain import steps
 from prose.client import Client, ServiceError
 from prose.config import PRESETS, ConfigError, json_object, load_config
@@ -319,6 +320,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    reuse_freed_memory()  # every command of this process runs stages or starts those that do
     args = build_parser(next((a for a in argv if not a.startswith("-")), None)).parse_args(argv)
     try:
         return args.func(args)

@@ -44,6 +44,7 @@ from jobs.queues import IN_PROCESS_QUEUES, QUEUES, STAGE_FUNC, parse_queues
 from jobs.retention import housekeeping
 from jobs.settings import get_settings
 from jobs.store import LocalStore
+from prose.allocator import release_free_memory, reuse_freed_memory
 from workers.advertise import Heartbeat, capabilities
 from workers.pool import reap_local_workers
 from workers.ready import ProseQueue, sweep_stalled
@@ -76,7 +77,15 @@ class ProseWorker:
 
 
 class GpuWorker(ProseWorker, SimpleWorker):
-    """Runs every job in this process (models stay loaded, no fork after CUDA init)."""
+    """Runs every job in this process (models stay loaded, no fork after CUDA init). The heap's
+    free memory goes back to the kernel after each job (:mod:`prose.allocator` keeps it during
+    one)."""
+
+    def execute_job(self, job, queue) -> None:
+        try:
+            super().execute_job(job, queue)
+        finally:
+            release_free_memory()
 
     def kill_horse(self, sig=None) -> None:
         # SimpleWorker has no horse to kill: interrupt the job running in the main thread.
@@ -208,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--name", help="worker name (default: generated)")
     p.add_argument("--burst", action="store_true", help="exit when the queues are empty")
     args = p.parse_args(argv)
+    reuse_freed_memory()  # the stages' temporaries (prose.allocator); the GPU worker trims after each job
     try:
         queues = parse_queues(args.queues)
     except ValueError as exc:

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from prose.allocator import reuse_freed_memory
 from prose.chain import steps
 from prose.config import ConfigError, json_object, load_config, validate, with_overrides
 from prose.eval.baselines import available, run_baseline
@@ -316,7 +317,9 @@ def run_pairs(
     ``progress``: each PROSE run shows its stages on stderr (``prose.progress``)."""
     records = []
     ctx = get_context("spawn")
-    with ProcessPoolExecutor(max_workers=1, mp_context=ctx, max_tasks_per_child=1) as pool:
+    with ProcessPoolExecutor(
+        max_workers=1, mp_context=ctx, max_tasks_per_child=1, initializer=reuse_freed_memory
+    ) as pool:
         for pair in pairs:
             record = {k: pair[k] for k in ("id", "level", "axis", "seed", "kind")}
             record["synth"] = pair.get("synth")

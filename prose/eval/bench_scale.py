@@ -25,6 +25,7 @@ from contextlib import contextmanager
 from multiprocessing import get_context
 from pathlib import Path
 
+from prose.allocator import reuse_freed_memory
 from prose.chain import check, plan_keys, steps, upload_digest
 from prose.config import load_config
 from prose.eval.synth import SynthConfig, render_pair
@@ -149,7 +150,8 @@ def run_bench_scale(args: argparse.Namespace) -> int:
         pair_dir = out / f"frames_{n}"
         with ProcessPoolExecutor(1, mp_context=ctx) as pool:
             rendered = pool.submit(_render, pair_dir, args.seed, n, synth).result()
-        with ProcessPoolExecutor(1, mp_context=ctx) as pool:  # a fresh process: its peak memory is its own
+        # a fresh process: its peak memory is its own
+        with ProcessPoolExecutor(1, mp_context=ctx, initializer=reuse_freed_memory) as pool:
             run = pool.submit(register_measured, str(pair_dir), args.config, args.preset).result()
         report["sizes"][n] = {**rendered, **run}
         print("\n".join(format_size(n, run)), flush=True)
