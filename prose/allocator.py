@@ -11,9 +11,9 @@ trim threshold to 1 GiB, so blocks under 32 MiB come from the heap and stay ther
 for the next one. Larger blocks are still mapped and unmapped.
 
 Measured with ``prose register --one-process`` on default-suite pairs (docs/pipeline.md, "Sixth
-round"): system CPU 0.45 s a pair against 0.75 s, peak RSS unchanged. Setting only one of the
-two is worse than setting neither: setting either ends glibc's adjustment of both, so the other
-stays at its 128 KiB start.
+round"): system CPU 0.40 to 0.41 s a pair against 0.54 to 0.66 s, the same user CPU and peak
+RSS. Setting only one of the two is worse than setting neither: setting either ends glibc's
+adjustment of both, so the other stays at its 128 KiB start.
 
 A process that runs many jobs and keeps its memory between them (the GPU worker) gives the free
 heap back after each job (:func:`release_free_memory`). Nothing is changed where the C library

@@ -320,7 +320,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    reuse_freed_memory()  # every command of this process runs stages or starts those that do
+    reuse_freed_memory()  # for the commands that run stages (prose.allocator); the others allocate little
     args = build_parser(next((a for a in argv if not a.startswith("-")), None)).parse_args(argv)
     try:
         return args.func(args)
