@@ -5,9 +5,8 @@ answered 200; ``off``.
 Why the polls: a client waiting for a job polls ``GET /jobs/{id}`` at its ``Retry-After`` (1 s),
 so 100 waiting clients write 100 lines a second that say only that the job is not done, and
 writing them costs 0.1 to 0.2 ms of the API's CPU per poll, of 0.5 to 0.7 ms in all
-(docs/service.md, "The access log"). A poll
-answered otherwise (401, 404, 503, ...) is written; every poll is counted in the latency
-histogram of ``/metrics`` either way.
+(docs/service.md, "The access log"). A poll answered otherwise (401, 404, 503, ...) is written;
+every poll is counted in the latency histogram of ``/metrics`` either way.
 """
 
 from __future__ import annotations
